@@ -1,0 +1,1 @@
+"""Stride: a short-horizon personalization service."""

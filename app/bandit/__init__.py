@@ -1,0 +1,49 @@
+"""The bandit core: strategies, oracles and the policy, shared by the service and the simulator.
+
+Imports only numpy, scipy and pydantic. Arrays have a leading batch axis (players or runs) and,
+where per arm, an arm axis.
+"""
+
+from app.bandit.config import (
+    BanditConfig,
+    EDecrConfig,
+    EGreedyConfig,
+    MeanOracleConfig,
+    OracleConfig,
+    RegressionOracleConfig,
+    StrategyConfig,
+    UCB1Config,
+    UCBTConfig,
+)
+from app.bandit.oracles import Estimate, MeanOracle, RegressionOracle, State
+from app.bandit.policy import ORACLES, STRATEGIES, Decision, Policy
+from app.bandit.rng import Purpose, decision_uniforms, player_keys
+from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, student_t_critical
+
+__all__ = [
+    "ORACLES",
+    "STRATEGIES",
+    "UCB1",
+    "UCBT",
+    "BanditConfig",
+    "Decision",
+    "EDecr",
+    "EDecrConfig",
+    "EGreedy",
+    "EGreedyConfig",
+    "Estimate",
+    "MeanOracle",
+    "MeanOracleConfig",
+    "OracleConfig",
+    "Policy",
+    "Purpose",
+    "RegressionOracle",
+    "RegressionOracleConfig",
+    "State",
+    "StrategyConfig",
+    "UCB1Config",
+    "UCBTConfig",
+    "decision_uniforms",
+    "player_keys",
+    "student_t_critical",
+]

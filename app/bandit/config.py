@@ -1,0 +1,143 @@
+"""Typed, frozen, validated configurations for strategies, oracles and whole bandits.
+
+Every config carries a ``kind`` tag; the unions below are discriminated on it, so an API body,
+a CLI option, a stored experiment and a simulation spec all validate through the same models.
+Bounds are declared on the fields; an invalid config raises ``pydantic.ValidationError`` naming
+the field.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+__all__ = [
+    "BanditConfig",
+    "EDecrConfig",
+    "EGreedyConfig",
+    "MeanOracleConfig",
+    "OracleConfig",
+    "RegressionOracleConfig",
+    "StrategyConfig",
+    "UCB1Config",
+    "UCBTConfig",
+]
+
+
+class _Config(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+# --- strategies -------------------------------------------------------------------------------
+
+
+class EGreedyConfig(_Config):
+    """epsilon-greedy: explore (uniform arm) with probability ``epsilon``, else the best estimate."""
+
+    kind: Literal["egreedy"] = "egreedy"
+    epsilon: float = Field(0.1, ge=0.0, le=1.0)
+
+
+class EDecrConfig(_Config):
+    """epsilon-decreasing: explore with probability ``1 / t**epsilon``, t the 1-based study day."""
+
+    kind: Literal["edecr"] = "edecr"
+    epsilon: float = Field(1.0, ge=0.0, le=10.0)
+
+
+class UCB1Config(_Config):
+    """UCB1: ``mean_a + c * sqrt(2 ln t / n_a)``, t the 1-based study day."""
+
+    kind: Literal["ucb1"] = "ucb1"
+    c: float = Field(1.0, ge=0.0, le=1e12)
+
+
+class UCBTConfig(_Config):
+    """UCBT: ``mean_a + t* * s_a / sqrt(n_a)``, t* the one-sided Student-t critical value.
+
+    ``t*`` has ``n_a - 1`` degrees of freedom (for the mean oracle) and is replaced by the
+    standard normal quantile beyond ``normal_beyond_df`` degrees of freedom (the paper: 2.326
+    beyond 200 at 99%). Each arm is pulled ``min_pulls`` times before the policy engages.
+    """
+
+    kind: Literal["ucbt"] = "ucbt"
+    confidence: float = Field(0.99, gt=0.5, lt=1.0)
+    normal_beyond_df: int = Field(200, ge=1, le=100_000)
+    min_pulls: int = Field(2, ge=2, le=1000)
+
+
+StrategyConfig = Annotated[
+    EGreedyConfig | EDecrConfig | UCB1Config | UCBTConfig, Field(discriminator="kind")
+]
+
+
+# --- oracles ----------------------------------------------------------------------------------
+
+
+class MeanOracleConfig(_Config):
+    """Per-arm sample mean and sample variance of the observed rewards."""
+
+    kind: Literal["mean"] = "mean"
+
+
+class RegressionOracleConfig(_Config):
+    """The paper's regression oracle (Section IV-A).
+
+    An OLS fit over all past observations of ``reward ~ [1] + lag_1..lag_m + O_a``, where lag_i
+    is the i-th most recent *observed* reward of any arm and O_a the value of the arm pulled;
+    the estimate for arm a is the fit evaluated at today's lags and O_a.
+
+    Open choices the paper leaves (see docs/reproduction.md):
+
+    - ``intercept``: include a constant column. The paper's Eq. (6) has none; without it the fit
+      cannot tell the reward level from the arm effect (all O_a <= 0), so the default is True.
+    - ``padding``: rows whose m lags are not all available yet (the first m observations):
+      ``"zero"`` fills the missing lags with 0, ``"skip"`` leaves such rows out of the fit.
+    - ``underdetermined``: what is estimated while the normal matrix is not positive definite
+      or there are no more rows than coefficients: ``"mean"`` uses the per-arm means (as a
+      least-squares routine refusing an underdetermined fit would), ``"min_norm"`` uses the
+      minimum-norm least-squares solution.
+    - ``ridge``: an L2 penalty on every coefficient but the intercept, in scaled units (0 = OLS).
+      With a positive penalty the fit is used as soon as its matrix is positive definite.
+    - ``scale``: rewards and lags are divided by this before the fit, for conditioning only
+      (OLS predictions do not depend on it; ridge and min-norm solutions do).
+    """
+
+    kind: Literal["regression"] = "regression"
+    lags: int = Field(7, ge=0, le=60)
+    intercept: bool = True
+    padding: Literal["zero", "skip"] = "zero"
+    underdetermined: Literal["mean", "min_norm"] = "mean"
+    ridge: float = Field(0.0, ge=0.0, le=1e9)
+    scale: float = Field(10_000.0, gt=0.0, le=1e12)
+
+
+OracleConfig = Annotated[MeanOracleConfig | RegressionOracleConfig, Field(discriminator="kind")]
+
+
+# --- a whole bandit ---------------------------------------------------------------------------
+
+
+class BanditConfig(_Config):
+    """Everything a decision depends on besides the history and the random draws.
+
+    ``arm_values`` are the O_a of the arms (their count is the number of arms).
+    ``forced_pulls``: every arm is pulled this many times (observed rewards), in random order,
+    before the strategy engages; 1 is the paper's "no forced exploration", 4 its "forced".
+    """
+
+    arm_values: tuple[float, ...] = Field(min_length=2, max_length=64)
+    strategy: StrategyConfig
+    oracle: OracleConfig = MeanOracleConfig()
+    forced_pulls: int = Field(1, ge=0, le=1000)
+
+    @model_validator(mode="after")
+    def _finite_values(self) -> BanditConfig:
+        if any(abs(v) > 1e9 for v in self.arm_values):
+            raise ValueError("arm_values must lie within [-1e9, 1e9]")
+        return self
+
+    @property
+    def n_arms(self) -> int:
+        return len(self.arm_values)

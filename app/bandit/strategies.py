@@ -1,0 +1,115 @@
+"""Strategies: how estimates become a choice.
+
+A strategy gives, for study day t (1-based), a probability of exploring (choosing an arm
+uniformly at random) and a score per arm; otherwise the arm with the highest score is chosen
+(ties broken uniformly at random). Forced exploration is applied by the policy before either.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+import numpy.typing as npt
+from scipy import stats
+
+from app.bandit.config import EDecrConfig, EGreedyConfig, UCB1Config, UCBTConfig
+from app.bandit.oracles import Estimate
+
+__all__ = ["EDecr", "EGreedy", "Strategy", "UCB1", "UCBT", "student_t_critical"]
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class EGreedy:
+    """Explore with probability epsilon; else the arm with the highest estimate."""
+
+    min_pulls = 0
+    needs_stderr = False
+
+    def __init__(self, config: EGreedyConfig) -> None:
+        self.config = config
+
+    def explore_probability(self, day: int) -> float:
+        return self.config.epsilon
+
+    def scores(self, est: Estimate, day: int) -> FloatArray:
+        return est.value
+
+
+class EDecr:
+    """Explore with probability 1 / t**epsilon (t the 1-based day); else the best estimate."""
+
+    min_pulls = 0
+    needs_stderr = False
+
+    def __init__(self, config: EDecrConfig) -> None:
+        self.config = config
+
+    def explore_probability(self, day: int) -> float:
+        return min(1.0, 1.0 / float(day) ** self.config.epsilon)
+
+    def scores(self, est: Estimate, day: int) -> FloatArray:
+        return est.value
+
+
+class UCB1:
+    """Score ``mean_a + c * sqrt(2 ln t / n_a)``; an arm with n_a = 0 scores +inf."""
+
+    min_pulls = 0
+    needs_stderr = False
+
+    def __init__(self, config: UCB1Config) -> None:
+        self.config = config
+
+    def explore_probability(self, day: int) -> float:
+        return 0.0
+
+    def scores(self, est: Estimate, day: int) -> FloatArray:
+        two_ln_t = 2.0 * math.log(day)  # scalar: identical for every batch size
+        seen = est.count > 0
+        bonus = self.config.c * np.sqrt(two_ln_t / np.where(seen, est.count, 1))
+        return est.value + np.where(seen, bonus, np.inf)
+
+
+@lru_cache(maxsize=64)
+def _t_table(confidence: float, normal_beyond_df: int) -> FloatArray:
+    """t*[df] for df = 0..normal_beyond_df + 1; df = 0 is +inf, the last entry the normal quantile."""
+    df = np.arange(1, normal_beyond_df + 1)
+    table = np.empty(normal_beyond_df + 2)
+    table[0] = np.inf
+    table[1 : normal_beyond_df + 1] = stats.t.ppf(confidence, df)
+    table[-1] = stats.norm.ppf(confidence)
+    table.flags.writeable = False
+    return table
+
+
+def student_t_critical(dof: npt.NDArray[np.int64], confidence: float = 0.99, normal_beyond_df: int = 200) -> FloatArray:
+    """One-sided critical value t* of Student's t with ``dof`` degrees of freedom.
+
+    Beyond ``normal_beyond_df`` degrees of freedom the standard normal quantile is used.
+    """
+    table = _t_table(confidence, normal_beyond_df)
+    return table[np.clip(dof, 0, normal_beyond_df + 1)]
+
+
+class UCBT:
+    """Score ``mean_a + t* * s_a / sqrt(n_a)`` (the oracle's stderr); no tunable constant."""
+
+    needs_stderr = True
+
+    def __init__(self, config: UCBTConfig) -> None:
+        self.config = config
+        self.min_pulls = config.min_pulls
+
+    def explore_probability(self, day: int) -> float:
+        return 0.0
+
+    def scores(self, est: Estimate, day: int) -> FloatArray:
+        assert est.stderr is not None and est.dof is not None
+        crit = student_t_critical(est.dof, self.config.confidence, self.config.normal_beyond_df)
+        return est.value + crit * est.stderr
+
+
+Strategy = EGreedy | EDecr | UCB1 | UCBT
