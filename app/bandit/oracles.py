@@ -107,26 +107,28 @@ class MeanOracle:
         return Estimate(value, stderr, count - 1, count)
 
 
-def _cholesky(a: FloatArray, rel_tol: float) -> tuple[list[list[FloatArray]], BoolArray]:
-    """Lower Cholesky factor of a batch of SPD matrices laid out (p, p, n): L[i][j] of shape (n,).
+def _cholesky(
+    a: list[list[FloatArray]], rel_tol: float
+) -> tuple[list[list[FloatArray]], BoolArray]:
+    """Lower Cholesky factor of a batch of SPD matrices given as a[i][j] (i >= j), each (n,).
 
     ``ok`` is False where a pivot falls below ``rel_tol`` times its diagonal entry (the matrix
     is singular or not positive definite); such entries are computed with a unit pivot and must
     not be used.
     """
-    p = a.shape[0]
+    p = len(a)
     low: list[list[FloatArray]] = [[np.zeros(0)] * p for _ in range(p)]
-    ok = np.ones(a.shape[2], dtype=bool)
+    ok = np.ones(a[0][0].shape[0], dtype=bool)
     for j in range(p):
-        s = a[j, j]
+        s = a[j][j]
         for k in range(j):
             s = s - low[j][k] * low[j][k]
-        good = s > rel_tol * a[j, j]
+        good = s > rel_tol * a[j][j]
         ok &= good
         d = np.sqrt(np.where(good, s, 1.0))
         low[j][j] = d
         for i in range(j + 1, p):
-            s = a[i, j]
+            s = a[i][j]
             for k in range(j):
                 s = s - low[i][k] * low[j][k]
             low[i][j] = s / d
@@ -156,17 +158,30 @@ def _backward(low: list[list[FloatArray]], z: list[FloatArray]) -> list[FloatArr
     return x
 
 
+def _dot(a: list[FloatArray], b: list[FloatArray]) -> FloatArray:
+    total = a[0] * b[0]
+    for i in range(1, len(a)):
+        total = total + a[i] * b[i]
+    return total
+
+
 class RegressionOracle:
     """The paper's regression oracle; see ``RegressionOracleConfig`` for the open choices.
 
     Features of an observation of arm a with reward y: ``[1] + (lag_1..lag_m) + [O_a]``, lags
     being the m most recent observed rewards before it (most recent first); all rewards are
-    divided by ``scale``. State: the per-arm mean statistics plus the normal equations
-    ``xtx`` (n, p, p), ``xty`` (n, p), ``yty`` (n,), the number of fitted ``rows`` (n,), the lag
-    buffer ``lag`` (n, m) and how many of its entries are filled, ``filled`` (n,).
+    divided by ``scale``. State: the per-arm mean statistics plus
+
+    - ``xtx`` (p(p+1)/2, n): the lower triangle of X'X, packed row by row (entry (i, j), i >= j,
+      at i(i+1)/2 + j), and ``xty`` (p, n): X'y. These two are stored feature-major (batch axis
+      last), the one exception to the batch-first layout: every operation on them is
+      elementwise over the batch, and contiguous batch vectors make that several times faster;
+    - ``yty`` (n,), the number of fitted ``rows`` (n,), the lag buffer ``lag`` (n, m) and the
+      number of its entries filled so far, ``filled`` (n,).
     """
 
     REL_TOL = 1e-10
+    BATCH_LAST = frozenset({"xtx", "xty"})
 
     def __init__(self, config: RegressionOracleConfig, arm_values: tuple[float, ...]) -> None:
         self.config = config
@@ -174,10 +189,10 @@ class RegressionOracle:
         self._mean = MeanOracle(MeanOracleConfig(), arm_values)
         self._values = np.asarray(arm_values, dtype=np.float64)
         self._icpt = 1 if config.intercept else 0
-        self.n_coef = self._icpt + config.lags + 1
-        penalty = np.full(self.n_coef, config.ridge)
-        penalty[: self._icpt] = 0.0
-        self._penalty = penalty
+        p = self.n_coef = self._icpt + config.lags + 1
+        self._tri = [(i, j) for i in range(p) for j in range(i + 1)]
+        self._tri_i = np.array([i for i, _ in self._tri])
+        self._tri_j = np.array([j for _, j in self._tri])
 
     @property
     def n_arms(self) -> int:
@@ -187,8 +202,8 @@ class RegressionOracle:
         p, m = self.n_coef, self.config.lags
         state = self._mean.init(n)
         state.update(
-            xtx=np.zeros((n, p, p)),
-            xty=np.zeros((n, p)),
+            xtx=np.zeros((len(self._tri), n)),
+            xty=np.zeros((p, n)),
             yty=np.zeros(n),
             rows=np.zeros(n, dtype=np.int64),
             lag=np.zeros((n, m)),
@@ -196,9 +211,10 @@ class RegressionOracle:
         )
         return state
 
-    def _features(self, lag: FloatArray, arm_value: FloatArray) -> FloatArray:
-        parts = [np.ones((lag.shape[0], self._icpt)), lag, arm_value[:, None]]
-        return np.concatenate(parts, axis=1)
+    def _features(self, lag: FloatArray, arm_value: FloatArray) -> list[FloatArray]:
+        """The p feature vectors, each of shape (n,), for lags (n, m) and arm values (n,)."""
+        ones = [np.ones(lag.shape[0])] if self._icpt else []
+        return [*ones, *(lag[:, i] for i in range(self.config.lags)), arm_value]
 
     def update(self, state: State, arms: IntArray, rewards: FloatArray, observed: BoolArray) -> State:
         m = self.config.lags
@@ -206,18 +222,29 @@ class RegressionOracle:
         y = rewards / self.config.scale
         x = self._features(state["lag"], self._values[arms])
         use = observed if self.config.padding == "zero" else observed & (state["filled"] >= m)
-        new["xtx"] = np.where(use[:, None, None], state["xtx"] + x[:, :, None] * x[:, None, :], state["xtx"])
-        new["xty"] = np.where(use[:, None], state["xty"] + x * y[:, None], state["xty"])
-        new["yty"] = np.where(use, state["yty"] + y * y, state["yty"])
-        new["rows"] = state["rows"] + use
-        shifted = np.concatenate([y[:, None], state["lag"][:, : m - 1]], axis=1) if m else state["lag"]
-        new["lag"] = np.where(observed[:, None], shifted, state["lag"])
+        everyone = bool(use.all())
+        xtx, xty = np.empty_like(state["xtx"]), np.empty_like(state["xty"])
+        for k, (i, j) in enumerate(self._tri):
+            xtx[k] = state["xtx"][k] + x[i] * x[j]
+        for i in range(self.n_coef):
+            xty[i] = state["xty"][i] + x[i] * y
+        yty = state["yty"] + y * y
+        if not everyone:
+            xtx = np.where(use, xtx, state["xtx"])
+            xty = np.where(use, xty, state["xty"])
+            yty = np.where(use, yty, state["yty"])
+        new.update(xtx=xtx, xty=xty, yty=yty, rows=state["rows"] + use)
+        if m:
+            shifted = np.concatenate([y[:, None], state["lag"][:, : m - 1]], axis=1)
+            new["lag"] = shifted if bool(observed.all()) else np.where(observed[:, None], shifted, state["lag"])
+        else:
+            new["lag"] = state["lag"]
         new["filled"] = np.minimum(state["filled"] + observed, m)
         return new
 
     def fold(self, arms: IntArray, rewards: FloatArray, observed: BoolArray) -> State:
         n = arms.shape[0]
-        m, p = self.config.lags, self.n_coef
+        m = self.config.lags
         state = self._mean.fold(arms, rewards, observed)
         fit = self.init(n)
         for b in range(n):
@@ -225,93 +252,88 @@ class RegressionOracle:
             y = rewards[b, idx] / self.config.scale
             k = y.shape[0]
             padded = np.concatenate([np.zeros(m), y])
-            # lagmat[j, i] = y[j - 1 - i], zero where that index is negative.
-            lagmat = np.stack([padded[m - 1 - i : m - 1 - i + k] for i in range(m)], axis=1)
-            lagmat = lagmat.reshape(k, m)
-            x = self._features(lagmat, self._values[arms[b, idx]])
+            # lagmat[r, i] = y[r - 1 - i], zero where that index is negative.
+            lagmat = np.stack([padded[m - 1 - i : m - 1 - i + k] for i in range(m)], axis=1).reshape(k, m)
+            x = np.stack(self._features(lagmat, self._values[arms[b, idx]]), axis=1)
             use = np.ones(k, bool) if self.config.padding == "zero" else np.arange(k) >= m
             xu, yu = x[use], y[use]
             if xu.shape[0]:
-                fit["xtx"][b] = np.cumsum(xu[:, :, None] * xu[:, None, :], axis=0)[-1]
-                fit["xty"][b] = np.cumsum(xu * yu[:, None], axis=0)[-1]
+                # cumsum adds row by row, the same additions update() performs.
+                fit["xtx"][:, b] = np.cumsum(xu[:, self._tri_i] * xu[:, self._tri_j], axis=0)[-1]
+                fit["xty"][:, b] = np.cumsum(xu * yu[:, None], axis=0)[-1]
                 fit["yty"][b] = np.cumsum(yu * yu)[-1]
             fit["rows"][b] = xu.shape[0]
-            recent = padded[::-1][:m] if m else np.zeros(0)
-            fit["lag"][b] = recent
+            fit["lag"][b] = padded[::-1][:m]
             fit["filled"][b] = min(k, m)
         for key in ("xtx", "xty", "yty", "rows", "lag", "filled"):
             state[key] = fit[key]
         return state
 
-    def estimate(self, state: State, with_stderr: bool = False) -> Estimate:
-        p, n_arms = self.n_coef, self.n_arms
-        mean = self._mean.estimate(state, with_stderr)
-        a = state["xtx"] + self._penalty[:, None] * np.eye(p)
-        a_t = np.ascontiguousarray(np.moveaxis(a, 0, -1))  # (p, p, n): contiguous batch vectors
-        b_t = np.ascontiguousarray(state["xty"].T)
-        low, ok = _cholesky(a_t, self.REL_TOL)
-        beta = _backward(low, _forward(low, list(b_t)))
-        if self.config.ridge == 0.0:
-            ok &= state["rows"] > p
-        # prediction for arm a: shared part (intercept + lags) + beta_O * O_a, times scale.
-        shared = np.zeros(a_t.shape[2])
-        lag = state["lag"]
-        if self._icpt:
-            shared = shared + beta[0]
+    def _matrix(self, state: State) -> list[list[FloatArray]]:
+        """X'X (+ the ridge penalty off the intercept) as a[i][j], i >= j."""
+        p = self.n_coef
+        a: list[list[FloatArray]] = [[np.zeros(0)] * p for _ in range(p)]
+        for k, (i, j) in enumerate(self._tri):
+            a[i][j] = state["xtx"][k]
+        if self.config.ridge:
+            for i in range(self._icpt, p):
+                a[i][i] = a[i][i] + self.config.ridge
+        return a
+
+    def _predict(self, beta: list[FloatArray], lag: FloatArray) -> FloatArray:
+        """Predictions for every arm, (n, K): (intercept + lag part + beta_O * O_a) * scale."""
+        shared = beta[0] if self._icpt else np.zeros(lag.shape[0])
         for i in range(self.config.lags):
             shared = shared + beta[self._icpt + i] * lag[:, i]
-        beta_o = beta[p - 1]
-        value = np.stack([(shared + beta_o * v) * self.config.scale for v in self.arm_values], axis=1)
-        stderr = dof = None
+        beta_o = beta[self.n_coef - 1]
+        return np.stack([(shared + beta_o * v) * self.config.scale for v in self.arm_values], axis=1)
+
+    def estimate(self, state: State, with_stderr: bool = False) -> Estimate:
+        p = self.n_coef
+        mean = self._mean.estimate(state, with_stderr)
+        low, ok = _cholesky(self._matrix(state), self.REL_TOL)
+        xty = list(state["xty"])
+        beta = _backward(low, _forward(low, xty))
+        if self.config.ridge == 0.0:
+            ok &= state["rows"] > p
+        value = self._predict(beta, state["lag"])
+        stderr: FloatArray | None = None
+        dof: IntArray | None = None
         if with_stderr:
-            rows = state["rows"]
-            resid_dof = rows - p
-            # RSS = y'y - 2 b'beta + beta' A beta = y'y - b'beta at the exact solution.
-            rss = state["yty"]
-            for i in range(p):
-                rss = rss - b_t[i] * beta[i]
+            resid_dof = state["rows"] - p
+            rss = state["yty"] - _dot(xty, beta)  # y'y - b'beta at the solution
             sigma2 = np.maximum(rss, 0.0) / np.where(resid_dof > 0, resid_dof, 1)
+            lag = state["lag"]
             cols = []
             for v in self.arm_values:
-                x = [np.ones_like(shared)] * self._icpt + [lag[:, i] for i in range(self.config.lags)]
-                x.append(np.full_like(shared, v))
-                z = _forward(low, x)
-                q = z[0] * z[0]
-                for i in range(1, p):
-                    q = q + z[i] * z[i]
-                cols.append(np.sqrt(sigma2 * q) * self.config.scale)
+                z = _forward(low, self._features(lag, np.full(lag.shape[0], v)))
+                cols.append(np.sqrt(sigma2 * _dot(z, z)) * self.config.scale)
             stderr = np.where((resid_dof > 0)[:, None], np.stack(cols, axis=1), np.inf)
-            dof = np.repeat(resid_dof[:, None], n_arms, axis=1)
-        if not ok.all():
-            bad = ~ok
+            dof = np.repeat(resid_dof[:, None], self.n_arms, axis=1)
+        bad = ~ok
+        if bad.any():
             if self.config.underdetermined == "min_norm":
                 value = value.copy()
                 value[bad] = self._min_norm_value(state, bad)
-                fallback = value
             else:
-                fallback = mean.value
-            value = np.where(bad[:, None], fallback, value)
-            if with_stderr:
+                value = np.where(bad[:, None], mean.value, value)
+            if stderr is not None and dof is not None:
                 assert mean.stderr is not None and mean.dof is not None
-                assert stderr is not None and dof is not None
                 stderr = np.where(bad[:, None], mean.stderr, stderr)
                 dof = np.where(bad[:, None], mean.dof, dof)
         return Estimate(value, stderr, dof, mean.count)
 
     def _min_norm_value(self, state: State, rows: BoolArray) -> FloatArray:
         """Minimum-norm least-squares predictions for the selected players, shape (r, K)."""
-        a = state["xtx"][rows] + self._penalty[:, None] * np.eye(self.n_coef)
-        pinv = np.linalg.pinv(a, hermitian=True)
-        b = state["xty"][rows]
-        beta = [sum((pinv[:, i, j] * b[:, j] for j in range(1, self.n_coef)), pinv[:, i, 0] * b[:, 0])
-                for i in range(self.n_coef)]
-        lag = state["lag"][rows]
-        shared = np.zeros(a.shape[0])
-        if self._icpt:
-            shared = shared + beta[0]
-        for i in range(self.config.lags):
-            shared = shared + beta[self._icpt + i] * lag[:, i]
-        return np.stack([(shared + beta[-1] * v) * self.config.scale for v in self.arm_values], axis=1)
+        p = self.n_coef
+        a = np.zeros((int(rows.sum()), p, p))
+        for k, (i, j) in enumerate(self._tri):
+            a[:, i, j] = a[:, j, i] = state["xtx"][k][rows]
+        a += np.diag([0.0] * self._icpt + [self.config.ridge] * (p - self._icpt))
+        pinv: FloatArray = np.linalg.pinv(a, hermitian=True)
+        b = [state["xty"][i][rows] for i in range(p)]
+        beta = [_dot([pinv[:, i, j] for j in range(p)], b) for i in range(p)]
+        return self._predict(beta, state["lag"][rows])
 
 
 Oracle = MeanOracle | RegressionOracle

@@ -68,12 +68,23 @@ class Decision:
     forced: BoolArray
 
 
-def _pick(weights: FloatArray, u: FloatArray) -> IntArray:
-    """Index i with probability weights[i] / sum(weights) per row, by inverse CDF of u in [0, 1)."""
-    cum = np.cumsum(weights, axis=1)
-    target = u * cum[:, -1]
-    idx = (cum <= target[:, None]).sum(axis=1)
-    return np.minimum(idx, weights.shape[1] - 1).astype(np.int64)
+def _row_sum(x: npt.NDArray[Any]) -> npt.NDArray[Any]:
+    """Sum over the (short) arm axis, column by column: far faster than an axis reduction."""
+    total = x[:, 0]
+    for a in range(1, x.shape[1]):
+        total = total + x[:, a]
+    return total
+
+
+def _pick(weights: FloatArray, total: FloatArray, u: FloatArray) -> IntArray:
+    """Index i with probability weights[i] / total per row (total = row sum), by inverse CDF of u."""
+    target = u * total
+    cum = weights[:, 0]
+    idx = (cum <= target).astype(np.int64)
+    for a in range(1, weights.shape[1] - 1):
+        cum = cum + weights[:, a]
+        idx += cum <= target
+    return idx
 
 
 class Policy:
@@ -104,17 +115,15 @@ class Policy:
         if day < 1:
             raise ValueError("day is 1-based")
         k = self.n_arms
-        count: Any = state["count"]
-        quota = np.maximum(self.forced_pulls - count, 0).astype(np.float64)
-        quota_total = quota.sum(axis=1)
-        forced = quota_total > 0
-
         est = self.oracle.estimate(state, with_stderr=self.strategy.needs_stderr)
         scores = self.strategy.scores(est, day)
         scores = np.where(np.isnan(scores), -np.inf, scores)
-        best = scores == scores.max(axis=1, keepdims=True)
-        n_best = best.sum(axis=1)
-        greedy = _pick(best.astype(np.float64), u_pick)
+        top = scores[:, 0]
+        for a in range(1, k):
+            top = np.maximum(top, scores[:, a])
+        best = (scores == top[:, None]).astype(np.float64)
+        n_best = _row_sum(best)
+        greedy = _pick(best, n_best, u_pick)
 
         e = self.strategy.explore_probability(day)
         explore = u_coin < e
@@ -123,8 +132,11 @@ class Policy:
         rows = np.arange(arms.shape[0])
         propensity = e / k + (1.0 - e) * best[rows, arms] / n_best
 
+        quota = np.maximum(self.forced_pulls - state["count"], 0).astype(np.float64)
+        quota_total = _row_sum(quota)
+        forced = quota_total > 0
         if forced.any():
-            forced_arm = _pick(quota, u_pick)
+            forced_arm = _pick(quota, quota_total, u_pick)
             arms = np.where(forced, forced_arm, arms)
             share = quota[rows, arms] / np.where(forced, quota_total, 1.0)
             propensity = np.where(forced, share, propensity)

@@ -17,7 +17,7 @@ from scipy import stats
 from app.bandit.config import EDecrConfig, EGreedyConfig, UCB1Config, UCBTConfig
 from app.bandit.oracles import Estimate
 
-__all__ = ["EDecr", "EGreedy", "Strategy", "UCB1", "UCBT", "student_t_critical"]
+__all__ = ["UCB1", "UCBT", "EDecr", "EGreedy", "Strategy", "student_t_critical"]
 
 FloatArray = npt.NDArray[np.float64]
 
