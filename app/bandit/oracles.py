@@ -330,7 +330,7 @@ class RegressionOracle:
         for k, (i, j) in enumerate(self._tri):
             a[:, i, j] = a[:, j, i] = state["xtx"][k][rows]
         a += np.diag([0.0] * self._icpt + [self.config.ridge] * (p - self._icpt))
-        pinv: FloatArray = np.linalg.pinv(a, hermitian=True)
+        pinv = np.asarray(np.linalg.pinv(a, hermitian=True), dtype=np.float64)
         b = [state["xty"][i][rows] for i in range(p)]
         beta = [_dot([pinv[:, i, j] for j in range(p)], b) for i in range(p)]
         return self._predict(beta, state["lag"][rows])
