@@ -1,0 +1,166 @@
+"""Request limits as one pure ASGI middleware: body size, load shedding and per-key rate limits.
+
+- Body size: a request body over ``max_body_bytes`` is refused with 413 before the application
+  sees it; the body is read at most ``max_body_bytes + 1`` bytes far, so an oversized upload
+  cannot grow the server's memory.
+- Load shedding: at most ``max_inflight`` requests are handled at once per process; one more is
+  answered at once with 503 and ``Retry-After`` instead of queueing until it times out.
+- Rate limit: a token bucket per API key (``rate_per_s`` tokens a second, ``burst`` deep; off
+  when ``rate_per_s`` is 0); a request beyond it gets 429 with ``Retry-After``. Buckets are keyed
+  by a digest of the key, never the key itself, and are per process.
+
+Probes (``exempt_paths``) bypass shedding and rate limits, so a saturated server still reports
+its health. Every refusal is an RFC 9457 ``application/problem+json`` body.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from collections import OrderedDict
+from collections.abc import Awaitable, Callable, MutableMapping
+from typing import Any
+
+__all__ = ["LimitsMiddleware", "TokenBuckets"]
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+PROBLEM_BASE = "https://stride.example/problems/"
+
+
+async def send_problem(
+    send: Send, status: int, code: str, title: str, detail: str, path: str, headers: dict[str, str] | None = None
+) -> None:
+    body = json.dumps(
+        {"type": PROBLEM_BASE + code, "title": title, "status": status, "detail": detail,
+         "instance": path, "code": code}
+    ).encode()
+    raw = [(b"content-type", b"application/problem+json"), (b"content-length", str(len(body)).encode())]
+    raw += [(k.lower().encode(), v.encode()) for k, v in (headers or {}).items()]
+    await send({"type": "http.response.start", "status": status, "headers": raw})
+    await send({"type": "http.response.body", "body": body})
+
+
+class TokenBuckets:
+    """Token buckets keyed by string, at most ``max_keys`` remembered (least recently used go)."""
+
+    def __init__(self, rate_per_s: float, burst: int, max_keys: int = 100_000,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.rate, self.burst, self.max_keys, self.clock = rate_per_s, float(burst), max_keys, clock
+        self._buckets: OrderedDict[str, tuple[float, float]] = OrderedDict()
+
+    def take(self, key: str) -> float:
+        """Take one token; returns 0 if granted, else the seconds until one is available."""
+        now = self.clock()
+        tokens, last = self._buckets.pop(key, (self.burst, now))
+        tokens = min(self.burst, tokens + (now - last) * self.rate)
+        wait = 0.0
+        if tokens >= 1.0:
+            tokens -= 1.0
+        else:
+            wait = (1.0 - tokens) / self.rate
+        self._buckets[key] = (tokens, now)
+        if len(self._buckets) > self.max_keys:
+            self._buckets.popitem(last=False)
+        return wait
+
+
+class LimitsMiddleware:
+    def __init__(
+        self,
+        app: ASGIApp,
+        *,
+        max_body_bytes: int,
+        max_inflight: int,
+        rate_per_s: float = 0.0,
+        burst: int = 1,
+        exempt_paths: frozenset[str] = frozenset({"/healthz", "/readyz", "/metrics"}),
+    ) -> None:
+        self.app = app
+        self.max_body_bytes = max_body_bytes
+        self.max_inflight = max_inflight
+        self.buckets = TokenBuckets(rate_per_s, burst) if rate_per_s > 0 else None
+        self.exempt_paths = exempt_paths
+        self.inflight = 0
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        path = scope.get("path", "")
+        if path in self.exempt_paths:
+            await self.app(scope, receive, send)
+            return
+        if self.inflight >= self.max_inflight:
+            await send_problem(send, 503, "overloaded", "Service overloaded",
+                               "too many requests in progress; retry shortly", path, {"Retry-After": "1"})
+            return
+        if self.buckets is not None:
+            key = _bearer_digest(scope)
+            if key is not None:
+                wait = self.buckets.take(key)
+                if wait > 0:
+                    await send_problem(send, 429, "rate_limited", "Too many requests",
+                                       "the rate limit of this API key is exceeded", path,
+                                       {"Retry-After": str(max(1, math.ceil(wait)))})
+                    return
+        self.inflight += 1
+        try:
+            body = await self._read_body(scope, receive)
+            if body is None:
+                await send_problem(send, 413, "payload_too_large", "Payload too large",
+                                   f"request bodies are limited to {self.max_body_bytes} bytes", path)
+                return
+            await self.app(scope, _replay(body, receive), send)
+        finally:
+            self.inflight -= 1
+
+    async def _read_body(self, scope: Scope, receive: Receive) -> bytes | None:
+        """The whole body, or None once it is over the limit (then nothing more is read)."""
+        for name, value in scope.get("headers", []):
+            if name == b"content-length":
+                try:
+                    if int(value) > self.max_body_bytes:
+                        return None
+                except ValueError:
+                    return None
+        chunks: list[bytes] = []
+        size = 0
+        while True:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                break
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.max_body_bytes:
+                return None
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        return b"".join(chunks)
+
+
+def _bearer_digest(scope: Scope) -> str | None:
+    for name, value in scope.get("headers", []):
+        if name == b"authorization":
+            return hashlib.sha256(value).hexdigest()
+    return None
+
+
+def _replay(body: bytes, receive: Receive) -> Receive:
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replay
