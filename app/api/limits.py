@@ -35,11 +35,23 @@ PROBLEM_BASE = "https://stride.example/problems/"
 
 
 async def send_problem(
-    send: Send, status: int, code: str, title: str, detail: str, path: str, headers: dict[str, str] | None = None
+    send: Send,
+    status: int,
+    code: str,
+    title: str,
+    detail: str,
+    path: str,
+    headers: dict[str, str] | None = None,
 ) -> None:
     body = json.dumps(
-        {"type": PROBLEM_BASE + code, "title": title, "status": status, "detail": detail,
-         "instance": path, "code": code}
+        {
+            "type": PROBLEM_BASE + code,
+            "title": title,
+            "status": status,
+            "detail": detail,
+            "instance": path,
+            "code": code,
+        }
     ).encode()
     raw = [(b"content-type", b"application/problem+json"), (b"content-length", str(len(body)).encode())]
     raw += [(k.lower().encode(), v.encode()) for k, v in (headers or {}).items()]
@@ -50,8 +62,13 @@ async def send_problem(
 class TokenBuckets:
     """Token buckets keyed by string, at most ``max_keys`` remembered (least recently used go)."""
 
-    def __init__(self, rate_per_s: float, burst: int, max_keys: int = 100_000,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        rate_per_s: float,
+        burst: int,
+        max_keys: int = 100_000,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         self.rate, self.burst, self.max_keys, self.clock = rate_per_s, float(burst), max_keys, clock
         self._buckets: OrderedDict[str, tuple[float, float]] = OrderedDict()
 
@@ -98,24 +115,43 @@ class LimitsMiddleware:
             await self.app(scope, receive, send)
             return
         if self.inflight >= self.max_inflight:
-            await send_problem(send, 503, "overloaded", "Service overloaded",
-                               "too many requests in progress; retry shortly", path, {"Retry-After": "1"})
+            await send_problem(
+                send,
+                503,
+                "overloaded",
+                "Service overloaded",
+                "too many requests in progress; retry shortly",
+                path,
+                {"Retry-After": "1"},
+            )
             return
         if self.buckets is not None:
             key = _bearer_digest(scope)
             if key is not None:
                 wait = self.buckets.take(key)
                 if wait > 0:
-                    await send_problem(send, 429, "rate_limited", "Too many requests",
-                                       "the rate limit of this API key is exceeded", path,
-                                       {"Retry-After": str(max(1, math.ceil(wait)))})
+                    await send_problem(
+                        send,
+                        429,
+                        "rate_limited",
+                        "Too many requests",
+                        "the rate limit of this API key is exceeded",
+                        path,
+                        {"Retry-After": str(max(1, math.ceil(wait)))},
+                    )
                     return
         self.inflight += 1
         try:
             body = await self._read_body(scope, receive)
             if body is None:
-                await send_problem(send, 413, "payload_too_large", "Payload too large",
-                                   f"request bodies are limited to {self.max_body_bytes} bytes", path)
+                await send_problem(
+                    send,
+                    413,
+                    "payload_too_large",
+                    "Payload too large",
+                    f"request bodies are limited to {self.max_body_bytes} bytes",
+                    path,
+                )
                 return
             await self.app(scope, _replay(body, receive), send)
         finally:

@@ -1,0 +1,156 @@
+"""RFC 9457 problem details for every error, with a stable ``code``; never a stack trace, never an
+echo of the input (FastAPI's default validation handler crashes on NaN and echoes input)."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import JSONResponse
+
+from app.schemas.problems import Problem, ValidationIssue
+from app.services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceError, Unauthorized
+
+__all__ = ["PROBLEM_RESPONSES", "ProblemResponse", "install_problem_handlers", "problem", "problem_responses"]
+
+log = logging.getLogger("stride.api")
+
+MEDIA_TYPE = "application/problem+json"
+
+_STATUS = {NotFound: 404, Conflict: 409, Invalid: 422, Unauthorized: 401, Forbidden: 403}
+_HTTP_CODES = {
+    400: "bad_request",
+    401: "unauthorized",
+    403: "forbidden",
+    404: "not_found",
+    405: "method_not_allowed",
+    406: "not_acceptable",
+    413: "payload_too_large",
+    415: "unsupported_media_type",
+}
+
+
+class ProblemResponse(JSONResponse):
+    media_type = MEDIA_TYPE
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, Mapping):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def problem(
+    request: Request | None,
+    status: int,
+    code: str,
+    detail: str | None = None,
+    *,
+    title: str | None = None,
+    headers: Mapping[str, str] | None = None,
+    errors: list[ValidationIssue] | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> ProblemResponse:
+    body = Problem(
+        type=f"urn:stride:problem:{code}",
+        title=title or HTTPStatus(status).phrase,
+        status=status,
+        detail=detail,
+        instance=request.url.path if request is not None else None,
+        code=code,
+        errors=errors,
+    ).as_dict()
+    if extra:
+        body.update({k: _finite(v) for k, v in extra.items() if k not in body})
+    return ProblemResponse(body, status_code=status, headers=dict(headers or {}))
+
+
+def _service_error(request: Request, exc: Exception) -> ProblemResponse:
+    assert isinstance(exc, ServiceError)
+    status = next((s for cls, s in _STATUS.items() if isinstance(exc, cls)), 400)
+    headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
+    return problem(request, status, exc.code, exc.detail, title=exc.title, headers=headers, extra=exc.extra)
+
+
+def _issue(err: Mapping[str, Any]) -> ValidationIssue:
+    loc = [p if isinstance(p, int | str) else str(p) for p in err.get("loc", ())]
+    msg = str(err.get("msg", "invalid"))
+    ctx = err.get("ctx") or {}
+    if err.get("type") == "json_invalid" and isinstance(ctx.get("error"), str):
+        msg = f"{msg}: {ctx['error']}"
+    return ValidationIssue(loc=loc, msg=msg, type=str(err.get("type", "value_error")))
+
+
+def validation_problem(request: Request, errors: list[Mapping[str, Any]]) -> ProblemResponse:
+    issues = [_issue(e) for e in errors]
+    malformed = any(i.type == "json_invalid" for i in issues)
+    where = "; ".join(f"{'.'.join(str(p) for p in i.loc)}: {i.msg}" for i in issues[:5])
+    return problem(
+        request,
+        422,
+        "malformed_json" if malformed else "validation_error",
+        f"The request is invalid: {where}" if where else "The request is invalid",
+        title="Malformed JSON" if malformed else "Validation error",
+        errors=issues,
+    )
+
+
+def _validation_error(request: Request, exc: Exception) -> ProblemResponse:
+    assert isinstance(exc, RequestValidationError)
+    return validation_problem(request, list(exc.errors()))
+
+
+def _http_error(request: Request, exc: Exception) -> ProblemResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    status = exc.status_code
+    code = _HTTP_CODES.get(status, "http_error")
+    detail = exc.detail if isinstance(exc.detail, str) else None
+    if status == 404 and detail == "Not Found":
+        detail = f"no route {request.method} {request.url.path}"
+        code = "route_not_found"
+    return problem(request, status, code, detail, headers=exc.headers)
+
+
+def _unexpected(request: Request, exc: Exception) -> ProblemResponse:
+    log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+    return problem(request, 500, "internal_error", "An unexpected error occurred; it was logged.")
+
+
+def install_problem_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(ServiceError, _service_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(Exception, _unexpected)
+
+
+def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` entries for the given error statuses."""
+    descriptions = {
+        401: "Missing, unknown or revoked API key (codes: unauthorized, invalid_key, revoked_key).",
+        403: "The key's role cannot use this endpoint (code: forbidden).",
+        404: "Not found, or belongs to another experiment.",
+        409: "Conflict with the stored state.",
+        413: "Request body too large (code: payload_too_large).",
+        422: "Invalid request (codes: validation_error, malformed_json, ...).",
+    }
+    return {
+        s: {
+            "model": Problem,
+            "description": descriptions.get(s, HTTPStatus(s).phrase),
+            "content": {MEDIA_TYPE: {}},
+        }
+        for s in statuses
+    }
+
+
+PROBLEM_RESPONSES = problem_responses(401, 422)

@@ -1,0 +1,166 @@
+"""Client endpoints, scoped to the client key's experiment: decisions, rewards, players."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated
+
+from fastapi import APIRouter, Body, Path, Query, Response, status
+from fastapi.exceptions import RequestValidationError
+
+from app.api.deps import ClientDep, MetricsDep, SessionDep, SettingsDep, VersionsDep
+from app.api.problems import problem_responses
+from app.schemas.common import PLAYER_ID_PATTERN
+from app.schemas.players import (
+    DecisionOut,
+    HistoryPage,
+    NextArmRequest,
+    PlayerSummary,
+    RewardOut,
+    RewardRequest,
+)
+from app.services import players as service
+
+router = APIRouter(prefix="/players", tags=["players (client)"])
+
+PlayerIdPath = Annotated[
+    str,
+    Path(
+        min_length=1,
+        max_length=128,
+        pattern=PLAYER_ID_PATTERN,
+        description="The client's id for the player (1-128 of A-Z a-z 0-9 . _ : @ -).",
+    ),
+]
+
+
+def _now() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+@router.post(
+    "/{player_id}/next-arm",
+    response_model=DecisionOut,
+    status_code=status.HTTP_201_CREATED,
+    responses={
+        200: {"model": DecisionOut, "description": "The decision already made for this player and date."},
+        **problem_responses(401, 403, 409, 413, 422),
+    },
+    summary="The player's intervention for a day (get or create; idempotent per player and date)",
+    description="Creates the player on first use. 201 with a new decision, 200 with the one already "
+    "made for this date (also under concurrent calls). A date before the player's latest decision "
+    "is refused with 409 date_before_latest. The study day t is 1 + the number of the player's "
+    "earlier decisions.",
+)
+def next_arm(
+    player_id: PlayerIdPath,
+    response: Response,
+    session: SessionDep,
+    experiment_id: ClientDep,
+    versions: VersionsDep,
+    metrics: MetricsDep,
+    body: Annotated[NextArmRequest | None, Body()] = None,
+) -> DecisionOut:
+    now = _now()
+    date = body.date if body is not None and body.date is not None else now.date()
+    result = service.next_arm(session, versions, experiment_id, player_id, date, now)
+    if result.created:
+        metrics.decisions.labels(str(experiment_id), result.decision.arm.name).inc()
+    else:
+        response.status_code = status.HTTP_200_OK
+    return result.decision
+
+
+@router.post(
+    "/{player_id}/rewards",
+    response_model=RewardOut,
+    status_code=status.HTTP_201_CREATED,
+    responses={
+        200: {"model": RewardOut, "description": "The same value again (unchanged) or replaced."},
+        **problem_responses(401, 403, 404, 409, 413, 422),
+    },
+    summary="Attach the day's steps to a decision",
+    description="201 stored; 200 the same value again (idempotent) or replaced with replace=true; "
+    "409 reward_conflict for a different value without replace; 404 decision_not_found.",
+)
+def post_reward(
+    player_id: PlayerIdPath,
+    body: RewardRequest,
+    response: Response,
+    session: SessionDep,
+    experiment_id: ClientDep,
+    settings: SettingsDep,
+    metrics: MetricsDep,
+) -> RewardOut:
+    if body.steps > settings.max_steps:
+        raise RequestValidationError(
+            [
+                {
+                    "type": "less_than_equal",
+                    "loc": ("body", "steps"),
+                    "msg": f"Input should be less than or equal to {settings.max_steps}",
+                }
+            ]
+        )
+    result = service.post_reward(
+        session, experiment_id, player_id, body.decision_id, body.steps, body.replace, _now()
+    )
+    if not result.created:
+        response.status_code = status.HTTP_200_OK
+    metrics.rewards.labels(str(experiment_id), result.reward.status).inc()
+    return result.reward
+
+
+@router.get(
+    "/{player_id}",
+    response_model=PlayerSummary,
+    responses=problem_responses(401, 403, 404, 422),
+    summary="The player's summary and most recent decisions",
+)
+def get_player(
+    player_id: PlayerIdPath,
+    session: SessionDep,
+    experiment_id: ClientDep,
+    versions: VersionsDep,
+    settings: SettingsDep,
+) -> PlayerSummary:
+    return service.summary(session, versions, experiment_id, player_id, settings.recent_history)
+
+
+@router.get(
+    "/{player_id}/history",
+    response_model=HistoryPage,
+    responses=problem_responses(401, 403, 404, 422),
+    summary="The player's decisions in day order, a page at a time",
+)
+def get_history(
+    player_id: PlayerIdPath,
+    session: SessionDep,
+    experiment_id: ClientDep,
+    versions: VersionsDep,
+    settings: SettingsDep,
+    after_day: Annotated[int, Query(ge=0, description="Return decisions with day > after_day.")] = 0,
+    limit: Annotated[int, Query(ge=1, description="Page size, at most STRIDE_HISTORY_PAGE_MAX (500).")] = 100,
+) -> HistoryPage:
+    if limit > settings.history_page_max:
+        raise RequestValidationError(
+            [
+                {
+                    "type": "less_than_equal",
+                    "loc": ("query", "limit"),
+                    "msg": f"Input should be less than or equal to {settings.history_page_max}",
+                }
+            ]
+        )
+    return service.history(session, versions, experiment_id, player_id, after_day, limit)
+
+
+@router.delete(
+    "/{player_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses=problem_responses(401, 403, 404, 422),
+    summary="Erase the player: every decision and reward",
+)
+def delete_player(player_id: PlayerIdPath, session: SessionDep, experiment_id: ClientDep) -> Response:
+    service.delete_player(session, experiment_id, player_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

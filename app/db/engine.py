@@ -1,0 +1,99 @@
+"""Engine and transactions for SQLite (embedded default) and PostgreSQL (psycopg 3).
+
+SQLite: WAL, ``busy_timeout``, ``synchronous`` from the settings, foreign keys on. pysqlite's own
+transaction handling is switched off so that SQLAlchemy's "begin" emits the ``BEGIN``: a write
+transaction starts with ``BEGIN IMMEDIATE`` (it takes the write lock up front, so a transaction
+that reads then writes never fails with "database is locked" half-way), and write transactions
+of this process are serialised by a lock, which removes the lock back-off tails of many pooled
+writers. Read transactions use a deferred ``BEGIN`` and run concurrently (WAL).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.engine import make_url
+from sqlalchemy.orm import Session
+
+from app.settings import Settings
+
+__all__ = ["Database"]
+
+_IMMEDIATE = "stride_sqlite_immediate"
+
+
+class Database:
+    """One engine, and the per-request transaction every route runs in."""
+
+    def __init__(self, url: str, settings: Settings) -> None:
+        self.url = make_url(url)
+        self.is_sqlite = self.url.get_backend_name() == "sqlite"
+        self.dialect_name = self.url.get_backend_name()
+        self.engine: Engine = self._make_engine(settings)
+        self._write_lock = threading.Lock() if self.is_sqlite else None
+
+    def _make_engine(self, settings: Settings) -> Engine:
+        if not self.is_sqlite:
+            return create_engine(
+                self.url,
+                pool_size=settings.db_pool_size,
+                max_overflow=settings.db_max_overflow,
+                pool_pre_ping=True,
+            )
+        database = self.url.database
+        if not database or database == ":memory:":
+            raise ValueError("SQLite needs a file database (sqlite:///path/to/file.db)")
+        Path(database).parent.mkdir(parents=True, exist_ok=True)
+        engine = create_engine(
+            self.url,
+            connect_args={"check_same_thread": False, "timeout": settings.sqlite_busy_timeout_ms / 1000},
+            pool_size=settings.db_pool_size,
+            max_overflow=settings.db_max_overflow,
+        )
+        synchronous = settings.sqlite_synchronous
+        busy = settings.sqlite_busy_timeout_ms
+
+        @event.listens_for(engine, "connect")
+        def _on_connect(dbapi_connection: Any, _record: Any) -> None:
+            dbapi_connection.isolation_level = None  # SQLAlchemy emits BEGIN (below), not pysqlite
+            cur = dbapi_connection.cursor()
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute(f"PRAGMA synchronous={synchronous}")
+            cur.execute(f"PRAGMA busy_timeout={int(busy)}")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.close()
+
+        @event.listens_for(engine, "begin")
+        def _on_begin(conn: Any) -> None:
+            immediate = conn.get_execution_options().get(_IMMEDIATE, False)
+            conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+        return engine
+
+    @contextmanager
+    def transaction(self, write: bool = True) -> Iterator[Session]:
+        """A session whose single transaction commits on success and rolls back on error."""
+        lock = self._write_lock if write else None
+        if lock is not None:
+            lock.acquire()
+        try:
+            with Session(self.engine, expire_on_commit=False, autoflush=False) as session:
+                if self.is_sqlite and write:
+                    session.connection(execution_options={_IMMEDIATE: True})
+                try:
+                    yield session
+                    session.commit()
+                except BaseException:
+                    session.rollback()
+                    raise
+        finally:
+            if lock is not None:
+                lock.release()
+
+    def dispose(self) -> None:
+        self.engine.dispose()

@@ -1,0 +1,127 @@
+"""SQLAlchemy 2.0 models: the schema Alembic migrates to (never created with ``create_all``).
+
+Players and decisions form the log a decision is computed from: a player's decisions ordered by
+study day ``day`` (1-based, no gaps) with their arm and, once posted, the day's ``steps``.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    CheckConstraint,
+    Date,
+    DateTime,
+    Double,
+    ForeignKey,
+    Integer,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+__all__ = ["ApiKey", "Base", "Decision", "Experiment", "ExperimentVersion", "Player"]
+
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_N_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+# 64-bit ids on PostgreSQL; SQLite only auto-increments an INTEGER PRIMARY KEY (the rowid).
+BigId = BigInteger().with_variant(Integer(), "sqlite")
+Timestamp = DateTime(timezone=True)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+
+
+class Experiment(Base):
+    __tablename__ = "experiments"
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    description: Mapped[str | None] = mapped_column(Text)
+    current_version: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
+    updated_at: Mapped[dt.datetime] = mapped_column(Timestamp)
+
+
+class ExperimentVersion(Base):
+    """One immutable configuration of an experiment (arms, strategy, oracle, forced pulls, seed)."""
+
+    __tablename__ = "experiment_versions"
+
+    experiment_id: Mapped[int] = mapped_column(
+        BigId, ForeignKey("experiments.id", ondelete="CASCADE"), primary_key=True
+    )
+    version: Mapped[int] = mapped_column(Integer, primary_key=True)
+    config: Mapped[dict[str, Any]] = mapped_column(JSON)
+    created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
+
+
+class ApiKey(Base):
+    """An API key, stored as a public prefix (to find it) and the SHA-256 of the whole key."""
+
+    __tablename__ = "api_keys"
+    __table_args__ = (
+        CheckConstraint("role IN ('admin', 'client')", name="role"),
+        CheckConstraint(
+            "(role = 'admin' AND experiment_id IS NULL) OR (role = 'client' AND experiment_id IS NOT NULL)",
+            name="scope",
+        ),
+    )
+
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    prefix: Mapped[str] = mapped_column(String(32), unique=True)
+    key_hash: Mapped[str] = mapped_column(String(64))
+    role: Mapped[str] = mapped_column(String(16))
+    experiment_id: Mapped[int | None] = mapped_column(
+        BigId, ForeignKey("experiments.id", ondelete="CASCADE"), index=True
+    )
+    label: Mapped[str | None] = mapped_column(String(200))
+    created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
+    revoked_at: Mapped[dt.datetime | None] = mapped_column(Timestamp)
+
+
+class Player(Base):
+    __tablename__ = "players"
+    __table_args__ = (UniqueConstraint("experiment_id", "external_id"),)
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    experiment_id: Mapped[int] = mapped_column(BigId, ForeignKey("experiments.id", ondelete="CASCADE"))
+    external_id: Mapped[str] = mapped_column(String(128))
+    created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
+
+
+class Decision(Base):
+    """One day's decision for a player; ``steps`` is NULL until the day's reward arrives."""
+
+    __tablename__ = "decisions"
+    __table_args__ = (
+        UniqueConstraint("player_id", "day"),
+        UniqueConstraint("player_id", "date"),
+        CheckConstraint("day >= 1", name="day_positive"),
+        CheckConstraint("steps IS NULL OR steps >= 0", name="steps_nonnegative"),
+    )
+
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    player_id: Mapped[int] = mapped_column(BigId, ForeignKey("players.id", ondelete="CASCADE"))
+    day: Mapped[int] = mapped_column(Integer)
+    date: Mapped[dt.date] = mapped_column(Date)
+    arm_index: Mapped[int] = mapped_column(Integer)
+    propensity: Mapped[float] = mapped_column(Double)
+    forced: Mapped[bool] = mapped_column(Boolean)
+    config_version: Mapped[int] = mapped_column(Integer)
+    steps: Mapped[int | None] = mapped_column(BigInteger)
+    created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
+    rewarded_at: Mapped[dt.datetime | None] = mapped_column(Timestamp)

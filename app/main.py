@@ -1,0 +1,81 @@
+"""The FastAPI application: ``app.main:app``; ``create_app(settings)`` for tests and tools."""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from starlette.concurrency import run_in_threadpool
+
+from app.api.middleware import BodyLimitMiddleware
+from app.api.problems import install_problem_handlers
+from app.api.routes import experiments, health, players
+from app.db import Database
+from app.db.migrate import upgrade_head
+from app.metrics import Metrics, MetricsMiddleware
+from app.services import experiments as experiments_service
+from app.services.experiments import VersionCache
+from app.settings import Settings, get_settings
+
+__all__ = ["app", "create_app"]
+
+log = logging.getLogger("stride")
+
+DESCRIPTION = """
+Stride decides, per player and day, which intervention an exergame shows, with a short-horizon
+bandit (the core in `app.bandit`), and learns from the day's step count.
+
+* Admin key (`STRIDE_ADMIN_KEY`, or one stored by `python -m app.cli create-admin-key`): manage
+  experiments and issue client keys.
+* Client key (one experiment): every `/players/...` call is scoped to its experiment; ids of other
+  experiments answer 404 as if they did not exist.
+* Errors are RFC 9457 `application/problem+json` with a stable `code`.
+"""
+
+
+def _startup(settings: Settings, db: Database) -> None:
+    if settings.migrate_on_startup:
+        upgrade_head(settings.database_url)
+    if settings.experiments_file is not None:
+        with db.transaction() as session:
+            for exp, outcome in experiments_service.load_experiments_file(
+                session, settings.experiments_file, dt.datetime.now(dt.UTC)
+            ):
+                log.info("experiment %s (id %s) %s, version %s", exp.name, exp.id, outcome, exp.version)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        db = Database(settings.database_url, settings)
+        await run_in_threadpool(_startup, settings, db)
+        app.state.db = db
+        try:
+            yield
+        finally:
+            db.dispose()
+
+    app = FastAPI(
+        title="Stride decision service",
+        version="0.1.0",
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.versions = VersionCache()
+    app.state.metrics = Metrics()
+    install_problem_handlers(app)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
+    app.include_router(health.router)
+    app.include_router(experiments.router)
+    app.include_router(players.router)
+    return app
+
+
+app = create_app()

@@ -1,0 +1,232 @@
+"""Experiments, their config versions and API keys."""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import dataclass
+from typing import Any, cast
+
+from sqlalchemy import Table, func, select, update
+from sqlalchemy.orm import Session
+
+from app.db.models import ApiKey, Experiment, ExperimentVersion
+from app.repositories._util import utc
+
+__all__ = [
+    "ExperimentRow",
+    "KeyRow",
+    "VersionRow",
+    "bump_version",
+    "find_key",
+    "find_key_by_hash",
+    "get_experiment",
+    "get_experiment_by_name",
+    "get_key",
+    "get_version",
+    "insert_experiment",
+    "insert_key",
+    "insert_version",
+    "list_experiments",
+    "list_keys",
+    "revoke_key",
+    "update_metadata",
+]
+
+_exp = cast(Table, Experiment.__table__)
+_ver = cast(Table, ExperimentVersion.__table__)
+_key = cast(Table, ApiKey.__table__)
+
+
+@dataclass(frozen=True)
+class ExperimentRow:
+    id: int
+    name: str
+    description: str | None
+    current_version: int
+    created_at: dt.datetime
+    updated_at: dt.datetime
+    config: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class VersionRow:
+    experiment_id: int
+    version: int
+    config: dict[str, Any]
+    created_at: dt.datetime
+
+
+@dataclass(frozen=True)
+class KeyRow:
+    id: str
+    prefix: str
+    key_hash: str
+    role: str
+    experiment_id: int | None
+    label: str | None
+    created_at: dt.datetime
+    revoked_at: dt.datetime | None
+
+
+def _experiment_query() -> Any:
+    return select(
+        _exp.c.id,
+        _exp.c.name,
+        _exp.c.description,
+        _exp.c.current_version,
+        _exp.c.created_at,
+        _exp.c.updated_at,
+        _ver.c.config,
+    ).join(_ver, (_ver.c.experiment_id == _exp.c.id) & (_ver.c.version == _exp.c.current_version))
+
+
+def _experiment(row: Any) -> ExperimentRow:
+    return ExperimentRow(
+        row.id,
+        row.name,
+        row.description,
+        row.current_version,
+        utc(row.created_at),
+        utc(row.updated_at),
+        row.config,  # type: ignore[arg-type]
+    )
+
+
+def insert_experiment(session: Session, name: str, description: str | None, now: dt.datetime) -> int:
+    stmt = (
+        _exp.insert()
+        .values(name=name, description=description, current_version=1, created_at=now, updated_at=now)
+        .returning(_exp.c.id)
+    )
+    return int(session.execute(stmt).scalar_one())
+
+
+def insert_version(
+    session: Session, experiment_id: int, version: int, config: dict[str, Any], now: dt.datetime
+) -> None:
+    session.execute(
+        _ver.insert().values(experiment_id=experiment_id, version=version, config=config, created_at=now)
+    )
+
+
+def get_experiment(session: Session, experiment_id: int) -> ExperimentRow | None:
+    row = session.execute(_experiment_query().where(_exp.c.id == experiment_id)).first()
+    return _experiment(row) if row else None
+
+
+def get_experiment_by_name(session: Session, name: str) -> ExperimentRow | None:
+    row = session.execute(_experiment_query().where(_exp.c.name == name)).first()
+    return _experiment(row) if row else None
+
+
+def list_experiments(session: Session, limit: int, offset: int) -> tuple[list[ExperimentRow], int]:
+    rows = session.execute(_experiment_query().order_by(_exp.c.id).limit(limit).offset(offset)).all()
+    total = session.execute(select(func.count()).select_from(_exp)).scalar_one()
+    return [_experiment(r) for r in rows], int(total)
+
+
+def get_version(session: Session, experiment_id: int, version: int) -> VersionRow | None:
+    row = session.execute(
+        select(_ver.c.config, _ver.c.created_at).where(
+            (_ver.c.experiment_id == experiment_id) & (_ver.c.version == version)
+        )
+    ).first()
+    if row is None:
+        return None
+    return VersionRow(experiment_id, version, row.config, utc(row.created_at))  # type: ignore[arg-type]
+
+
+def bump_version(session: Session, experiment_id: int, expected: int, now: dt.datetime) -> bool:
+    """Move the current version from ``expected`` to ``expected + 1``; False if it moved meanwhile."""
+    result = session.execute(
+        update(_exp)
+        .where((_exp.c.id == experiment_id) & (_exp.c.current_version == expected))
+        .values(current_version=expected + 1, updated_at=now)
+    )
+    return result.rowcount == 1  # type: ignore[attr-defined]
+
+
+def update_metadata(session: Session, experiment_id: int, values: dict[str, Any], now: dt.datetime) -> None:
+    session.execute(update(_exp).where(_exp.c.id == experiment_id).values(**values, updated_at=now))
+
+
+# --- keys ---------------------------------------------------------------------------------------
+
+_KEY_COLUMNS = (
+    _key.c.id,
+    _key.c.prefix,
+    _key.c.key_hash,
+    _key.c.role,
+    _key.c.experiment_id,
+    _key.c.label,
+    _key.c.created_at,
+    _key.c.revoked_at,
+)
+
+
+def _keyrow(row: Any) -> KeyRow:
+    return KeyRow(
+        row.id,
+        row.prefix,
+        row.key_hash,
+        row.role,
+        row.experiment_id,
+        row.label,
+        utc(row.created_at),
+        utc(row.revoked_at),  # type: ignore[arg-type]
+    )
+
+
+def insert_key(
+    session: Session,
+    *,
+    key_id: str,
+    prefix: str,
+    key_hash: str,
+    role: str,
+    experiment_id: int | None,
+    label: str | None,
+    now: dt.datetime,
+) -> KeyRow:
+    session.execute(
+        _key.insert().values(
+            id=key_id,
+            prefix=prefix,
+            key_hash=key_hash,
+            role=role,
+            experiment_id=experiment_id,
+            label=label,
+            created_at=now,
+        )
+    )
+    return KeyRow(key_id, prefix, key_hash, role, experiment_id, label, now, None)
+
+
+def find_key(session: Session, prefix: str) -> KeyRow | None:
+    row = session.execute(select(*_KEY_COLUMNS).where(_key.c.prefix == prefix)).first()
+    return _keyrow(row) if row else None
+
+
+def find_key_by_hash(session: Session, key_hash: str) -> KeyRow | None:
+    row = session.execute(select(*_KEY_COLUMNS).where(_key.c.key_hash == key_hash)).first()
+    return _keyrow(row) if row else None
+
+
+def get_key(session: Session, key_id: str) -> KeyRow | None:
+    row = session.execute(select(*_KEY_COLUMNS).where(_key.c.id == key_id)).first()
+    return _keyrow(row) if row else None
+
+
+def list_keys(session: Session, experiment_id: int) -> list[KeyRow]:
+    rows = session.execute(
+        select(*_KEY_COLUMNS)
+        .where(_key.c.experiment_id == experiment_id)
+        .order_by(_key.c.created_at, _key.c.id)
+    ).all()
+    return [_keyrow(r) for r in rows]
+
+
+def revoke_key(session: Session, key_id: str, now: dt.datetime) -> None:
+    session.execute(
+        update(_key).where((_key.c.id == key_id) & _key.c.revoked_at.is_(None)).values(revoked_at=now)
+    )

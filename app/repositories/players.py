@@ -1,0 +1,231 @@
+"""Players and their decision log."""
+
+from __future__ import annotations
+
+import datetime as dt
+from dataclasses import dataclass
+from typing import Any, cast
+
+from sqlalchemy import Table, delete, func, select, update
+from sqlalchemy.orm import Session
+
+from app.db.models import Decision, Player
+from app.repositories._util import insert_ignoring_conflicts, utc
+
+__all__ = [
+    "DecisionRow",
+    "LogRow",
+    "PlayerRow",
+    "arm_stats",
+    "decision_by_date",
+    "decision_for_player",
+    "delete_player",
+    "ensure_player",
+    "get_player",
+    "history_page",
+    "insert_decision",
+    "log",
+    "recent_decisions",
+    "replace_steps",
+    "set_steps_if_unset",
+]
+
+_pl = cast(Table, Player.__table__)
+_dec = cast(Table, Decision.__table__)
+
+
+@dataclass(frozen=True)
+class PlayerRow:
+    id: int
+    external_id: str
+    experiment_id: int
+    created_at: dt.datetime
+
+
+@dataclass(frozen=True)
+class DecisionRow:
+    id: str
+    player_id: int
+    day: int
+    date: dt.date
+    arm_index: int
+    propensity: float
+    forced: bool
+    config_version: int
+    steps: int | None
+    created_at: dt.datetime
+    rewarded_at: dt.datetime | None
+
+
+@dataclass(frozen=True)
+class LogRow:
+    """What a decision needs of each earlier decision."""
+
+    day: int
+    date: dt.date
+    arm_index: int
+    steps: int | None
+
+
+_DECISION_COLUMNS = (
+    _dec.c.id,
+    _dec.c.player_id,
+    _dec.c.day,
+    _dec.c.date,
+    _dec.c.arm_index,
+    _dec.c.propensity,
+    _dec.c.forced,
+    _dec.c.config_version,
+    _dec.c.steps,
+    _dec.c.created_at,
+    _dec.c.rewarded_at,
+)
+
+
+def _decision(row: Any) -> DecisionRow:
+    return DecisionRow(
+        row.id,
+        row.player_id,
+        row.day,
+        row.date,
+        row.arm_index,
+        row.propensity,
+        bool(row.forced),
+        row.config_version,
+        row.steps,
+        utc(row.created_at),
+        utc(row.rewarded_at),  # type: ignore[arg-type]
+    )
+
+
+def _player_id_query(experiment_id: int, external_id: str) -> Any:
+    return select(_pl.c.id).where((_pl.c.experiment_id == experiment_id) & (_pl.c.external_id == external_id))
+
+
+def get_player(session: Session, experiment_id: int, external_id: str) -> PlayerRow | None:
+    row = session.execute(
+        select(_pl.c.id, _pl.c.created_at).where(
+            (_pl.c.experiment_id == experiment_id) & (_pl.c.external_id == external_id)
+        )
+    ).first()
+    if row is None:
+        return None
+    return PlayerRow(row.id, external_id, experiment_id, utc(row.created_at))  # type: ignore[arg-type]
+
+
+def ensure_player(session: Session, experiment_id: int, external_id: str, now: dt.datetime) -> int:
+    """The player's id, creating the player if needed (race-free: ON CONFLICT DO NOTHING)."""
+    found = session.execute(_player_id_query(experiment_id, external_id)).scalar()
+    if found is not None:
+        return int(found)
+    session.execute(
+        insert_ignoring_conflicts(session, _pl).values(
+            experiment_id=experiment_id, external_id=external_id, created_at=now
+        )
+    )
+    return int(session.execute(_player_id_query(experiment_id, external_id)).scalar_one())
+
+
+def delete_player(session: Session, player_id: int) -> None:
+    session.execute(delete(_dec).where(_dec.c.player_id == player_id))
+    session.execute(delete(_pl).where(_pl.c.id == player_id))
+
+
+def log(session: Session, player_id: int) -> list[LogRow]:
+    """The player's decisions ordered by study day."""
+    rows = session.execute(
+        select(_dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps)
+        .where(_dec.c.player_id == player_id)
+        .order_by(_dec.c.day)
+    ).all()
+    return [LogRow(r[0], r[1], r[2], r[3]) for r in rows]
+
+
+def decision_by_date(session: Session, player_id: int, date: dt.date) -> DecisionRow | None:
+    row = session.execute(
+        select(*_DECISION_COLUMNS).where((_dec.c.player_id == player_id) & (_dec.c.date == date))
+    ).first()
+    return _decision(row) if row else None
+
+
+def insert_decision(session: Session, row: DecisionRow) -> bool:
+    """Insert unless (player, day) or (player, date) exists; True if this call inserted it."""
+    result = session.execute(
+        insert_ignoring_conflicts(session, _dec).values(
+            id=row.id,
+            player_id=row.player_id,
+            day=row.day,
+            date=row.date,
+            arm_index=row.arm_index,
+            propensity=row.propensity,
+            forced=row.forced,
+            config_version=row.config_version,
+            steps=None,
+            created_at=row.created_at,
+            rewarded_at=None,
+        )
+    )
+    return result.rowcount == 1  # type: ignore[attr-defined]
+
+
+def _player_scope(experiment_id: int, external_id: str) -> Any:
+    return _dec.c.player_id == _player_id_query(experiment_id, external_id).scalar_subquery()
+
+
+def decision_for_player(
+    session: Session, experiment_id: int, external_id: str, decision_id: str
+) -> DecisionRow | None:
+    row = session.execute(
+        select(*_DECISION_COLUMNS).where(
+            (_dec.c.id == decision_id) & _player_scope(experiment_id, external_id)
+        )
+    ).first()
+    return _decision(row) if row else None
+
+
+def set_steps_if_unset(
+    session: Session, experiment_id: int, external_id: str, decision_id: str, steps: int, now: dt.datetime
+) -> bool:
+    """Attach steps to a decision of this player that has none yet; True if this call did."""
+    result = session.execute(
+        update(_dec)
+        .where(
+            (_dec.c.id == decision_id) & _dec.c.steps.is_(None) & _player_scope(experiment_id, external_id)
+        )
+        .values(steps=steps, rewarded_at=now)
+    )
+    return result.rowcount == 1  # type: ignore[attr-defined]
+
+
+def replace_steps(session: Session, decision_id: str, steps: int, now: dt.datetime) -> None:
+    session.execute(update(_dec).where(_dec.c.id == decision_id).values(steps=steps, rewarded_at=now))
+
+
+def history_page(session: Session, player_id: int, after_day: int, limit: int) -> list[DecisionRow]:
+    rows = session.execute(
+        select(*_DECISION_COLUMNS)
+        .where((_dec.c.player_id == player_id) & (_dec.c.day > after_day))
+        .order_by(_dec.c.day)
+        .limit(limit)
+    ).all()
+    return [_decision(r) for r in rows]
+
+
+def recent_decisions(session: Session, player_id: int, limit: int) -> list[DecisionRow]:
+    rows = session.execute(
+        select(*_DECISION_COLUMNS)
+        .where(_dec.c.player_id == player_id)
+        .order_by(_dec.c.day.desc())
+        .limit(limit)
+    ).all()
+    return [_decision(r) for r in rows]
+
+
+def arm_stats(session: Session, player_id: int) -> dict[int, tuple[int, int, float | None]]:
+    """Per arm index: (pulls, rewarded pulls, mean steps of the rewarded ones)."""
+    rows = session.execute(
+        select(_dec.c.arm_index, func.count(), func.count(_dec.c.steps), func.avg(_dec.c.steps))
+        .where(_dec.c.player_id == player_id)
+        .group_by(_dec.c.arm_index)
+    ).all()
+    return {int(r[0]): (int(r[1]), int(r[2]), None if r[3] is None else float(r[3])) for r in rows}

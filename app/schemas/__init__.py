@@ -1,0 +1,1 @@
+"""Pydantic request and response models (the API contract), apart from the SQLAlchemy models."""

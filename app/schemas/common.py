@@ -1,0 +1,53 @@
+"""Shared field types for request bodies."""
+
+from __future__ import annotations
+
+import datetime as dt
+import re
+from typing import Annotated, Any
+
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt
+
+__all__ = ["IsoDate", "PlayerId", "RequestModel", "ResponseModel", "StrictInt"]
+
+_DATE = re.compile(r"\d{4}-\d{2}-\d{2}")
+
+
+def _iso_date(value: Any) -> Any:
+    # Only the calendar-date string: no timestamps, numbers or datetimes.
+    if isinstance(value, dt.date) and not isinstance(value, dt.datetime):
+        return value
+    if not isinstance(value, str) or not _DATE.fullmatch(value):
+        raise ValueError("must be a calendar date string YYYY-MM-DD")
+    try:
+        return dt.date.fromisoformat(value)
+    except ValueError as exc:
+        raise ValueError(f"invalid calendar date: {exc}") from None
+
+
+IsoDate = Annotated[
+    dt.date,
+    BeforeValidator(_iso_date),
+    Field(description="A calendar date YYYY-MM-DD.", json_schema_extra={"format": "date", "type": "string"}),
+]
+
+PLAYER_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:@\-]{0,127}$"
+PlayerId = Annotated[
+    str,
+    Field(
+        min_length=1,
+        max_length=128,
+        pattern=PLAYER_ID_PATTERN,
+        description="The client's id for the player: 1-128 of A-Z a-z 0-9 . _ : @ -, starting alphanumeric.",
+    ),
+]
+
+
+class RequestModel(BaseModel):
+    """Request bodies: unknown fields are errors, and non-finite floats are refused."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+class ResponseModel(BaseModel):
+    model_config = ConfigDict(from_attributes=True)

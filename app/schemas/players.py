@@ -1,0 +1,95 @@
+"""Player, decision and reward schemas."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Literal
+
+from pydantic import Field, StrictBool, StrictInt
+
+from app.schemas.common import IsoDate, RequestModel, ResponseModel
+
+__all__ = [
+    "ArmRef",
+    "ArmStats",
+    "DecisionOut",
+    "HistoryPage",
+    "NextArmRequest",
+    "PlayerSummary",
+    "RewardOut",
+    "RewardRequest",
+]
+
+
+class NextArmRequest(RequestModel):
+    date: IsoDate | None = Field(
+        None, description="The player's local calendar day (YYYY-MM-DD); default: today in UTC."
+    )
+
+
+class RewardRequest(RequestModel):
+    decision_id: Annotated[str, Field(min_length=1, max_length=64)]
+    steps: Annotated[
+        StrictInt,
+        Field(
+            ge=0,
+            description="The day's step count: a JSON integer, 0 <= steps <= STRIDE_MAX_STEPS "
+            "(default 1,000,000). Floats, strings and booleans are refused.",
+        ),
+    ]
+    replace: StrictBool = Field(
+        False, description="Overwrite a different value already stored for this decision."
+    )
+
+
+class ArmRef(ResponseModel):
+    index: int
+    name: str
+
+
+class DecisionOut(ResponseModel):
+    decision_id: str
+    player_id: str
+    arm: ArmRef
+    day: int = Field(description="Study day t: 1 + the number of the player's earlier decisions.")
+    date: dt.date
+    propensity: float = Field(description="Probability the policy had of choosing this arm.")
+    forced: bool = Field(description="Chosen by forced exploration.")
+    config_version: int
+    steps: int | None = Field(None, description="The day's reward, once posted.")
+    created_at: dt.datetime
+    rewarded_at: dt.datetime | None = None
+
+
+class RewardOut(ResponseModel):
+    decision_id: str
+    steps: int
+    status: Literal["stored", "unchanged", "replaced"]
+    rewarded_at: dt.datetime
+
+
+class ArmStats(ResponseModel):
+    index: int
+    name: str
+    pulls: int
+    rewarded: int
+    mean_steps: float | None
+
+
+class PlayerSummary(ResponseModel):
+    player_id: str
+    experiment_id: int
+    created_at: dt.datetime
+    decisions: int
+    rewarded: int
+    latest_day: int | None
+    latest_date: dt.date | None
+    arms: list[ArmStats] = Field(description="Per arm of the current config version.")
+    recent: list[DecisionOut] = Field(description="The latest decisions, newest first.")
+
+
+class HistoryPage(ResponseModel):
+    items: list[DecisionOut]
+    next_after_day: int | None = Field(
+        None, description="Pass as after_day to get the next page; null on the last page."
+    )

@@ -1,0 +1,50 @@
+"""Domain errors raised by services; the API maps each class to a status and problem details."""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["Conflict", "Forbidden", "Invalid", "NotFound", "ServiceError", "Unauthorized"]
+
+
+class ServiceError(Exception):
+    code = "error"
+    title = "Error"
+
+    def __init__(
+        self, detail: str, *, code: str | None = None, title: str | None = None, **extra: Any
+    ) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        if code is not None:
+            self.code = code
+        if title is not None:
+            self.title = title
+        self.extra = extra
+
+
+class NotFound(ServiceError):
+    code = "not_found"
+    title = "Not found"
+
+
+class Conflict(ServiceError):
+    code = "conflict"
+    title = "Conflict"
+
+
+class Invalid(ServiceError):
+    """A request that is well-formed but cannot apply (e.g. removing arms of an experiment)."""
+
+    code = "invalid_request"
+    title = "Invalid request"
+
+
+class Unauthorized(ServiceError):
+    code = "unauthorized"
+    title = "Unauthorized"
+
+
+class Forbidden(ServiceError):
+    code = "forbidden"
+    title = "Forbidden"

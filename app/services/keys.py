@@ -1,0 +1,127 @@
+"""API keys: generated once, stored as prefix + SHA-256, compared in constant time, revocable."""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import hmac
+import secrets
+from dataclasses import dataclass
+from typing import Literal
+
+from sqlalchemy.orm import Session
+
+from app.repositories import experiments as repo
+from app.schemas.experiments import ApiKeyCreated, ApiKeyOut
+from app.services.errors import NotFound, Unauthorized
+
+__all__ = [
+    "Principal",
+    "authenticate",
+    "create_key",
+    "hash_key",
+    "list_client_keys",
+    "register_admin_key",
+    "revoke_client_key",
+]
+
+Role = Literal["admin", "client"]
+_ROLE_TAG = {"admin": "sta", "client": "stc"}
+
+
+@dataclass(frozen=True)
+class Principal:
+    role: Role
+    key_id: str | None  # None for the admin key from the environment
+    experiment_id: int | None
+
+
+def hash_key(key: str) -> str:
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def _key_out(row: repo.KeyRow) -> ApiKeyOut:
+    return ApiKeyOut(
+        id=row.id,
+        prefix=row.prefix,
+        role=row.role,  # type: ignore[arg-type]
+        experiment_id=row.experiment_id,
+        label=row.label,
+        created_at=row.created_at,
+        revoked_at=row.revoked_at,
+        revoked=row.revoked_at is not None,
+    )
+
+
+def _prefix(key: str) -> str | None:
+    # <tag>_<12 hex id>_<secret>
+    parts = key.split("_", 2)
+    if len(parts) != 3 or parts[0] not in _ROLE_TAG.values() or len(parts[1]) != 12:
+        return None
+    return f"{parts[0]}_{parts[1]}"
+
+
+def create_key(
+    session: Session, role: Role, experiment_id: int | None, label: str | None, now: dt.datetime
+) -> ApiKeyCreated:
+    ident = secrets.token_hex(6)
+    prefix = f"{_ROLE_TAG[role]}_{ident}"
+    key = f"{prefix}_{secrets.token_urlsafe(32)}"
+    row = repo.insert_key(
+        session,
+        key_id=f"key_{ident}",
+        prefix=prefix,
+        key_hash=hash_key(key),
+        role=role,
+        experiment_id=experiment_id,
+        label=label,
+        now=now,
+    )
+    return ApiKeyCreated(**_key_out(row).model_dump(), key=key)
+
+
+def register_admin_key(session: Session, key: str, label: str | None, now: dt.datetime) -> bool:
+    """Store a given admin key (hashed) unless it is stored already; True if it was added."""
+    if _prefix(key) is None or not key.startswith(_ROLE_TAG["admin"] + "_"):
+        raise ValueError("not an admin key of this service (sta_<12 hex>_<secret>)")
+    if repo.find_key_by_hash(session, hash_key(key)) is not None:
+        return False
+    prefix = _prefix(key)
+    assert prefix is not None
+    repo.insert_key(
+        session,
+        key_id="key_" + prefix.split("_")[1],
+        prefix=prefix,
+        key_hash=hash_key(key),
+        role="admin",
+        experiment_id=None,
+        label=label,
+        now=now,
+    )
+    return True
+
+
+def authenticate(session: Session, token: str, env_admin_key: str | None) -> Principal:
+    """The principal a bearer token stands for; Unauthorized for a missing, unknown or revoked key."""
+    digest = hash_key(token)
+    if env_admin_key and hmac.compare_digest(digest, hash_key(env_admin_key)):
+        return Principal("admin", None, None)
+    prefix = _prefix(token)
+    row = repo.find_key(session, prefix) if prefix else None
+    if row is None or not hmac.compare_digest(digest, row.key_hash):
+        raise Unauthorized("unknown API key", code="invalid_key")
+    if row.revoked_at is not None:
+        raise Unauthorized("this API key was revoked", code="revoked_key")
+    return Principal(row.role, row.id, row.experiment_id)  # type: ignore[arg-type]
+
+
+def list_client_keys(session: Session, experiment_id: int) -> list[ApiKeyOut]:
+    return [_key_out(r) for r in repo.list_keys(session, experiment_id)]
+
+
+def revoke_client_key(session: Session, experiment_id: int, key_id: str, now: dt.datetime) -> None:
+    """Revoke (idempotently) a client key of this experiment; NotFound for any other id."""
+    row = repo.get_key(session, key_id)
+    if row is None or row.experiment_id != experiment_id:
+        raise NotFound(f"experiment {experiment_id} has no key {key_id!r}", code="key_not_found")
+    repo.revoke_key(session, key_id, now)

@@ -1,0 +1,239 @@
+"""Decisions, rewards and players: the per-request work behind /players/...
+
+A decision for study day t is computed from the player's log (all earlier decisions ordered by
+day, with the steps posted so far), folded into the oracle's state by the core exactly as the
+simulation engine does. Nothing else is kept, so late rewards are used from the next decision on.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import uuid
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy.orm import Session
+
+from app.bandit import decision_uniforms, player_keys
+from app.repositories import players as repo
+from app.repositories.players import DecisionRow, LogRow
+from app.schemas.players import ArmRef, ArmStats, DecisionOut, HistoryPage, PlayerSummary, RewardOut
+from app.services import experiments as experiments_service
+from app.services.errors import Conflict, NotFound
+from app.services.experiments import CompiledVersion, VersionCache
+
+__all__ = [
+    "NextArm",
+    "Reward",
+    "compute_decision",
+    "delete_player",
+    "history",
+    "next_arm",
+    "post_reward",
+    "summary",
+]
+
+# Retries when a concurrent request for another date of the same player took day t first.
+_MAX_ATTEMPTS = 5
+
+
+@dataclass(frozen=True)
+class NextArm:
+    decision: DecisionOut
+    created: bool
+
+
+@dataclass(frozen=True)
+class Reward:
+    reward: RewardOut
+    created: bool
+
+
+@dataclass(frozen=True)
+class Computed:
+    arm: int
+    propensity: float
+    forced: bool
+
+
+def compute_decision(compiled: CompiledVersion, player_id: str, log: list[LogRow]) -> Computed:
+    """The core's decision for day ``len(log) + 1`` given the player's log (ordered by day)."""
+    policy = compiled.policy
+    t_prev = len(log)
+    arms = np.fromiter((r.arm_index for r in log), dtype=np.int64, count=t_prev).reshape(1, t_prev)
+    rewards = np.fromiter(
+        (0.0 if r.steps is None else float(r.steps) for r in log), dtype=np.float64, count=t_prev
+    ).reshape(1, t_prev)
+    observed = np.fromiter((r.steps is not None for r in log), dtype=np.bool_, count=t_prev).reshape(
+        1, t_prev
+    )
+    state = policy.fold(arms, rewards, observed)
+    day = t_prev + 1
+    keys = player_keys(compiled.config.seed, [player_id])
+    u_coin, u_pick = decision_uniforms(keys, day)
+    d = policy.decide(state, day, u_coin, u_pick)
+    return Computed(int(d.arms[0]), float(d.propensity[0]), bool(d.forced[0]))
+
+
+def _arm_name(compiled: CompiledVersion, index: int) -> str:
+    return compiled.arm_names[index] if index < len(compiled.arm_names) else f"arm {index}"
+
+
+def _out(row: DecisionRow, player_id: str, compiled: CompiledVersion) -> DecisionOut:
+    return DecisionOut(
+        decision_id=row.id,
+        player_id=player_id,
+        arm=ArmRef(index=row.arm_index, name=_arm_name(compiled, row.arm_index)),
+        day=row.day,
+        date=row.date,
+        propensity=row.propensity,
+        forced=row.forced,
+        config_version=row.config_version,
+        steps=row.steps,
+        created_at=row.created_at,
+        rewarded_at=row.rewarded_at,
+    )
+
+
+def _decision_out(
+    session: Session, versions: VersionCache, experiment_id: int, row: DecisionRow, player_id: str
+) -> DecisionOut:
+    return _out(row, player_id, versions.get(session, experiment_id, row.config_version))
+
+
+def next_arm(
+    session: Session,
+    versions: VersionCache,
+    experiment_id: int,
+    player_id: str,
+    date: dt.date,
+    now: dt.datetime,
+) -> NextArm:
+    """Get or create the player's decision for ``date`` (idempotent per player and date)."""
+    pid = repo.ensure_player(session, experiment_id, player_id, now)
+    for _ in range(_MAX_ATTEMPTS):
+        log = repo.log(session, pid)
+        for r in reversed(log):
+            if r.date == date:
+                existing = repo.decision_by_date(session, pid, date)
+                assert existing is not None
+                return NextArm(_decision_out(session, versions, experiment_id, existing, player_id), False)
+        if log and date < log[-1].date:
+            raise Conflict(
+                f"date {date.isoformat()} is before the player's latest decision ({log[-1].date.isoformat()}, "
+                f"day {log[-1].day}); decisions are made in calendar order",
+                code="date_before_latest",
+                latest_date=log[-1].date.isoformat(),
+                latest_day=log[-1].day,
+            )
+        compiled = versions.get(
+            session, experiment_id, experiments_service.current_version(session, experiment_id)
+        )
+        computed = compute_decision(compiled, player_id, log)
+        row = DecisionRow(
+            id="dec_" + uuid.uuid4().hex,
+            player_id=pid,
+            day=len(log) + 1,
+            date=date,
+            arm_index=computed.arm,
+            propensity=computed.propensity,
+            forced=computed.forced,
+            config_version=compiled.version,
+            steps=None,
+            created_at=now,
+            rewarded_at=None,
+        )
+        if repo.insert_decision(session, row):
+            return NextArm(_out(row, player_id, compiled), True)
+        # Lost a race: the winner for this date is the answer; a winner for another date took
+        # this day, so decide again on the longer log.
+        winner = repo.decision_by_date(session, pid, date)
+        if winner is not None:
+            return NextArm(_decision_out(session, versions, experiment_id, winner, player_id), False)
+    raise Conflict("too many concurrent decisions for this player; retry", code="concurrent_decision")
+
+
+def post_reward(
+    session: Session,
+    experiment_id: int,
+    player_id: str,
+    decision_id: str,
+    steps: int,
+    replace: bool,
+    now: dt.datetime,
+) -> Reward:
+    """First write wins: stored (new), unchanged (same value), replaced (replace=True) or Conflict."""
+    if repo.set_steps_if_unset(session, experiment_id, player_id, decision_id, steps, now):
+        return Reward(RewardOut(decision_id=decision_id, steps=steps, status="stored", rewarded_at=now), True)
+    row = repo.decision_for_player(session, experiment_id, player_id, decision_id)
+    if row is None:
+        raise NotFound(f"player {player_id!r} has no decision {decision_id!r}", code="decision_not_found")
+    assert row.steps is not None and row.rewarded_at is not None
+    if row.steps == steps:
+        return Reward(
+            RewardOut(decision_id=decision_id, steps=steps, status="unchanged", rewarded_at=row.rewarded_at),
+            False,
+        )
+    if not replace:
+        raise Conflict(
+            f'decision {decision_id} already has steps={row.steps}; send "replace": true to overwrite it',
+            code="reward_conflict",
+            stored_steps=row.steps,
+        )
+    repo.replace_steps(session, decision_id, steps, now)
+    return Reward(RewardOut(decision_id=decision_id, steps=steps, status="replaced", rewarded_at=now), False)
+
+
+def _player(session: Session, experiment_id: int, player_id: str) -> repo.PlayerRow:
+    row = repo.get_player(session, experiment_id, player_id)
+    if row is None:
+        raise NotFound(f"no player {player_id!r}", code="player_not_found")
+    return row
+
+
+def summary(
+    session: Session, versions: VersionCache, experiment_id: int, player_id: str, recent: int
+) -> PlayerSummary:
+    player = _player(session, experiment_id, player_id)
+    rows = repo.recent_decisions(session, player.id, recent) if recent else []
+    latest = repo.recent_decisions(session, player.id, 1)
+    stats = repo.arm_stats(session, player.id)
+    current = versions.get(
+        session, experiment_id, experiments_service.current_version(session, experiment_id)
+    )
+    n_arms = max([len(current.arm_names), *(i + 1 for i in stats)])
+    arms = []
+    for i in range(n_arms):
+        pulls, rewarded, mean = stats.get(i, (0, 0, None))
+        arms.append(
+            ArmStats(index=i, name=_arm_name(current, i), pulls=pulls, rewarded=rewarded, mean_steps=mean)
+        )
+    return PlayerSummary(
+        player_id=player_id,
+        experiment_id=experiment_id,
+        created_at=player.created_at,
+        decisions=sum(s[0] for s in stats.values()),
+        rewarded=sum(s[1] for s in stats.values()),
+        latest_day=latest[0].day if latest else None,
+        latest_date=latest[0].date if latest else None,
+        arms=arms,
+        recent=[_decision_out(session, versions, experiment_id, r, player_id) for r in rows],
+    )
+
+
+def history(
+    session: Session, versions: VersionCache, experiment_id: int, player_id: str, after_day: int, limit: int
+) -> HistoryPage:
+    player = _player(session, experiment_id, player_id)
+    rows = repo.history_page(session, player.id, after_day, limit + 1)
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return HistoryPage(
+        items=[_decision_out(session, versions, experiment_id, r, player_id) for r in rows],
+        next_after_day=rows[-1].day if more else None,
+    )
+
+
+def delete_player(session: Session, experiment_id: int, player_id: str) -> None:
+    """Erase the player and every decision and reward of theirs."""
+    repo.delete_player(session, _player(session, experiment_id, player_id).id)

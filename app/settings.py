@@ -1,0 +1,47 @@
+"""Typed settings from the environment (prefix ``STRIDE_``), validated once, failing fast."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["Settings", "get_settings"]
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="STRIDE_", extra="ignore", frozen=True)
+
+    database_url: str = Field(
+        default="sqlite:///./data/stride.db",
+        description="SQLAlchemy URL: sqlite:///path (embedded default) or postgresql+psycopg://...",
+    )
+    admin_key: SecretStr | None = Field(
+        default=None, description="Admin key accepted besides admin keys stored by `python -m app.cli`."
+    )
+    sqlite_synchronous: Literal["NORMAL", "FULL"] = Field(
+        default="NORMAL",
+        description="NORMAL survives process crashes; FULL also survives power loss (slower).",
+    )
+    sqlite_busy_timeout_ms: int = Field(default=30_000, ge=0)
+    db_pool_size: int = Field(default=20, ge=1, le=1000)
+    db_max_overflow: int = Field(default=10, ge=0, le=1000)
+    migrate_on_startup: bool = Field(default=True, description="Run `alembic upgrade head` at start-up.")
+    experiments_file: Path | None = Field(
+        default=None, description="JSON or YAML file of experiments created or updated at start-up."
+    )
+    max_steps: int = Field(default=1_000_000, ge=1, le=2**53, description="Largest accepted step count.")
+    max_body_bytes: int = Field(default=64 * 1024, ge=256, description="Largest accepted request body.")
+    history_page_max: int = Field(default=500, ge=1, le=10_000)
+    recent_history: int = Field(
+        default=14, ge=0, le=1000, description="Decisions shown by GET /players/{id}."
+    )
+    data_dir: Path = Field(default=Path("./data"), description="Where the demo admin key file lives.")
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()
