@@ -164,8 +164,11 @@ def insert_decision(session: Session, row: DecisionRow) -> bool:
             created_at=row.created_at,
             rewarded_at=None,
         )
+        .returning(_dec.c.id)
     )
-    return result.rowcount == 1  # type: ignore[attr-defined]
+    # RETURNING yields no row when the conflict clause skipped the insert (rowcount is not
+    # reliable for INSERT ... ON CONFLICT on every driver).
+    return result.first() is not None
 
 
 def _player_scope(experiment_id: int, external_id: str) -> Any:

@@ -1,0 +1,221 @@
+"""Fixtures for the service tests: databases built by Alembic on a real SQLite file and on the
+real PostgreSQL server (skipped, with the reason shown, where none is reachable)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import uuid
+from collections.abc import Callable, Iterator
+from contextlib import closing
+from pathlib import Path
+from typing import Any
+
+import psycopg
+import pytest
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
+from sqlalchemy.engine import make_url
+
+from app.db.migrate import upgrade_head
+from app.main import create_app
+from app.settings import Settings
+
+ADMIN_KEY = "test-admin-key"
+ADMIN = {"Authorization": f"Bearer {ADMIN_KEY}"}
+BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
+
+PAPER_ARMS = [{"name": "A", "value": -0.2}, {"name": "B", "value": -0.1}, {"name": "C", "value": 0.0}]
+
+
+def experiment_body(name: str | None = None, **overrides: Any) -> dict[str, Any]:
+    body: dict[str, Any] = {
+        "name": name or f"exp-{uuid.uuid4().hex[:8]}",
+        "arms": PAPER_ARMS,
+        "strategy": {"kind": "egreedy", "epsilon": 0.11},
+        "oracle": {"kind": "regression", "lags": 7},
+        "forced_pulls": 1,
+        "seed": 0,
+    }
+    body.update(overrides)
+    return body
+
+
+# --- PostgreSQL ---------------------------------------------------------------------------------
+
+
+def _pg_base_url() -> str | None:
+    return os.environ.get("STRIDE_TEST_POSTGRES_URL")
+
+
+def _pg_conninfo(url: str, database: str | None = None) -> str:
+    u = make_url(url)
+    return psycopg.conninfo.make_conninfo(
+        host=u.host or "127.0.0.1",
+        port=u.port or 5432,
+        user=u.username or "postgres",
+        password=u.password or None,
+        dbname=database or u.database or "postgres",
+    )
+
+
+def _pg_admin(sql: str) -> None:
+    url = _pg_base_url()
+    assert url is not None
+    with psycopg.connect(_pg_conninfo(url), autocommit=True, connect_timeout=3) as conn:
+        conn.execute(sql)  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="session")
+def pg_template() -> Iterator[str]:
+    """A database migrated to head once per session; each test gets a copy of it."""
+    url = _pg_base_url()
+    if not url:
+        pytest.skip("PostgreSQL tests need STRIDE_TEST_POSTGRES_URL (scripts/test.sh sets it)")
+    try:
+        _pg_admin("SELECT 1")
+    except psycopg.OperationalError as exc:
+        pytest.skip(f"PostgreSQL server unreachable at {make_url(url).render_as_string(hide_password=True)}: {exc}")
+    name = f"stride_tmpl_{uuid.uuid4().hex[:10]}"
+    _pg_admin(f'CREATE DATABASE "{name}"')
+    try:
+        upgrade_head(make_url(url).set(database=name).render_as_string(hide_password=False))
+        yield name
+    finally:
+        _pg_admin(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@pytest.fixture
+def pg_url(pg_template: str) -> Iterator[str]:
+    url = _pg_base_url()
+    assert url is not None
+    name = f"stride_t_{uuid.uuid4().hex[:12]}"
+    _pg_admin(f'CREATE DATABASE "{name}" TEMPLATE "{pg_template}"')
+    try:
+        yield make_url(url).set(database=name).render_as_string(hide_password=False)
+    finally:
+        _pg_admin(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@pytest.fixture
+def pg_empty_url(pg_template: str) -> Iterator[str]:
+    """A fresh database without any table (for the migration tests)."""
+    url = _pg_base_url()
+    assert url is not None
+    name = f"stride_e_{uuid.uuid4().hex[:12]}"
+    _pg_admin(f'CREATE DATABASE "{name}"')
+    try:
+        yield make_url(url).set(database=name).render_as_string(hide_password=False)
+    finally:
+        _pg_admin(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+# --- SQLite ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("template") / "stride.db"
+    upgrade_head(f"sqlite:///{path}")
+    return path
+
+
+@pytest.fixture
+def sqlite_url(sqlite_template: Path, tmp_path: Path) -> str:
+    path = tmp_path / "data" / "stride.db"
+    path.parent.mkdir()
+    shutil.copy(sqlite_template, path)
+    return f"sqlite:///{path}"
+
+
+# --- the app ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(params=BACKENDS)
+def db_url(request: pytest.FixtureRequest) -> str:
+    name = "sqlite_url" if request.param == "sqlite" else "pg_url"
+    return str(request.getfixturevalue(name))
+
+
+def make_settings(db_url: str, tmp_path: Path, **overrides: Any) -> Settings:
+    values: dict[str, Any] = {
+        "database_url": db_url,
+        "admin_key": ADMIN_KEY,
+        "data_dir": tmp_path / "data",
+        "experiments_file": None,
+    }
+    values.update(overrides)
+    return Settings(**values)
+
+
+@pytest.fixture
+def make_client(db_url: str, tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
+    """Start an app (lifespan included) with settings overrides; all are closed after the test."""
+    opened: list[TestClient] = []
+
+    def factory(**overrides: Any) -> TestClient:
+        app: FastAPI = create_app(make_settings(db_url, tmp_path, **overrides))
+        client = TestClient(app)
+        client.__enter__()
+        opened.append(client)
+        return client
+
+    yield factory
+    for c in reversed(opened):
+        c.__exit__(None, None, None)
+
+
+@pytest.fixture
+def client(make_client: Callable[..., TestClient]) -> TestClient:
+    return make_client()
+
+
+class Api:
+    """Small helpers over a TestClient for the common calls."""
+
+    def __init__(self, client: TestClient) -> None:
+        self.c = client
+
+    def create_experiment(self, **overrides: Any) -> dict[str, Any]:
+        r = self.c.post("/experiments", json=experiment_body(**overrides), headers=ADMIN)
+        assert r.status_code == 201, r.text
+        return r.json()  # type: ignore[no-any-return]
+
+    def client_key(self, experiment_id: int) -> dict[str, str]:
+        r = self.c.post(f"/experiments/{experiment_id}/keys", headers=ADMIN)
+        assert r.status_code == 201, r.text
+        return {"Authorization": f"Bearer {r.json()['key']}"}
+
+    def experiment_with_key(self, **overrides: Any) -> tuple[int, dict[str, str]]:
+        exp = self.create_experiment(**overrides)
+        return exp["id"], self.client_key(exp["id"])
+
+    def next_arm(self, key: dict[str, str], player: str, date: str | None = None) -> Any:
+        body = {"date": date} if date else None
+        return self.c.post(f"/players/{player}/next-arm", json=body, headers=key)
+
+    def reward(self, key: dict[str, str], player: str, decision_id: str, steps: Any, **extra: Any) -> Any:
+        return self.c.post(
+            f"/players/{player}/rewards", json={"decision_id": decision_id, "steps": steps, **extra}, headers=key
+        )
+
+
+@pytest.fixture
+def api(client: TestClient) -> Api:
+    return Api(client)
+
+
+def free_port() -> int:
+    with closing(socket.socket(socket.AF_INET, socket.SOCK_STREAM)) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def assert_problem(r: Any, status: int, code: str) -> dict[str, Any]:
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/problem+json"), r.headers
+    body = r.json()
+    assert body["status"] == status and body["code"] == code, body
+    assert body["type"] and body["title"]
+    return body  # type: ignore[no-any-return]
