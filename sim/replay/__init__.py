@@ -1,0 +1,40 @@
+"""Virtual players replayed through the live Stride API, and a load generator for it.
+
+- ``StrideClient``: the async HTTP client (bounded concurrency, retries, latency records);
+- ``replay_cell`` / ``run_replay``: one cell / many cells of the paper, day by day on a virtual
+  calendar, with the history read back and checked, and the engine comparison;
+- ``Faults``: skipped days, dropped and late rewards, retried next-arm, duplicate rewards;
+- ``ServerProcess``: a uvicorn server on a free loopback port (SQLite in a temporary folder);
+- ``sim.replay.load``: the open-loop load generator (``python -m sim load``).
+"""
+
+from sim.replay.client import ApiError, Recorder, StrideClient, percentiles
+from sim.replay.equivalence import Equivalence, compare_with_engine
+from sim.replay.faults import FaultPlan, Faults
+from sim.replay.run import run_replay
+from sim.replay.runner import (
+    CellReplay,
+    ReplayCheckError,
+    core_check,
+    experiment_body,
+    replay_cell,
+    summarize,
+)
+
+__all__ = [
+    "ApiError",
+    "CellReplay",
+    "Equivalence",
+    "FaultPlan",
+    "Faults",
+    "Recorder",
+    "ReplayCheckError",
+    "StrideClient",
+    "compare_with_engine",
+    "core_check",
+    "experiment_body",
+    "percentiles",
+    "replay_cell",
+    "run_replay",
+    "summarize",
+]

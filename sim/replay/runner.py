@@ -1,0 +1,351 @@
+"""Replaying one cell (simulator x strategy x exploration) through the live API, day by day.
+
+For a cell: create an experiment with the admin key, get a client key, then for each calendar day
+d = 1..horizon (date ``start + d - 1``) and each virtual player i (named ``str(i)``, the engine's
+run id) ask next-arm, compute the reward the simulator gives for the chosen arm on that day, and
+post it. Within a day all players run concurrently (bounded by the client's concurrency) in two
+phases: every player's next-arm, then every reward. A player's own requests are sequential.
+
+Everything sent and received is logged per player. Afterwards every player's history is read
+back and must equal what was sent (``ReplayCheckError`` otherwise); every decision is also
+recomputed with the core from exactly the rewards the service had when it was asked
+(``core_check``), which holds with faults too.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import datetime as dt
+import secrets
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from app.bandit import BanditConfig, Policy, decision_uniforms, player_keys
+from sim.engine import Cell
+from sim.experiments import FORCED_PULLS
+from sim.replay.client import ApiError, StrideClient
+from sim.replay.faults import Faults
+from sim.simulators import ARM_NAMES
+
+__all__ = [
+    "CellReplay",
+    "ReplayCheckError",
+    "SentDecision",
+    "cell_label",
+    "core_check",
+    "experiment_body",
+    "is_forced",
+    "read_back",
+    "replay_cell",
+    "summarize",
+]
+
+IntArray = npt.NDArray[np.int64]
+FloatArray = npt.NDArray[np.float64]
+
+DEFAULT_START = dt.date(2026, 1, 1)
+_MAX_REPORTED = 20
+
+
+class ReplayCheckError(AssertionError):
+    """The service's answers or stored history differ from what the client sent or expects."""
+
+    def __init__(self, cell: str, problems: Sequence[str], total: int | None = None) -> None:
+        self.cell = cell
+        self.problems = list(problems)
+        total = len(self.problems) if total is None else total
+        shown = "\n  ".join(self.problems[:_MAX_REPORTED])
+        more = f"\n  ... and {total - _MAX_REPORTED} more" if total > _MAX_REPORTED else ""
+        super().__init__(f"replay check failed for {cell}: {total} difference(s)\n  {shown}{more}")
+
+
+def is_forced(cell: Cell) -> bool:
+    """The paper's "forced exploration" (four pulls per arm) versus one pull per arm."""
+    return cell.config.forced_pulls == FORCED_PULLS[True]
+
+
+def cell_label(cell: Cell) -> str:
+    return f"{cell.simulator.name}/{cell.name}/{'forced' if is_forced(cell) else 'no-forced'}"
+
+
+@dataclass
+class SentDecision:
+    """One decision as the client saw it, and the reward it sent for it."""
+
+    calendar_day: int
+    date: dt.date
+    day: int
+    decision_id: str
+    arm: int
+    propensity: float
+    forced: bool
+    config_version: int
+    steps: int | None = None  # the reward the simulator gave (sent or not)
+    sent: bool = False  # whether it was posted (so the server must have it)
+    known_before: tuple[bool, ...] = ()  # which earlier decisions' rewards were posted before it
+
+
+@dataclass
+class CellReplay:
+    """The outcome of replaying one cell for players ``str(i)``, i in ``run_ids``."""
+
+    cell: Cell
+    run_ids: list[int]
+    seed: int
+    horizon: int
+    experiment_id: int
+    logs: list[list[SentDecision]]
+    faults: dict[str, int] = field(default_factory=dict)
+    checks: dict[str, int] = field(default_factory=dict)
+
+    def arms_by_day(self) -> IntArray:
+        """Arm of study day t (row t - 1) per player (column), -1 where the player had no day t."""
+        out = np.full((self.horizon, len(self.run_ids)), -1, dtype=np.int64)
+        for j, log in enumerate(self.logs):
+            for d in log:
+                out[d.day - 1, j] = d.arm
+        return out
+
+    def rewards_by_calendar_day(self) -> FloatArray:
+        """Reward posted for calendar day d (row d - 1) per player; NaN where none was posted."""
+        out = np.full((self.horizon, len(self.run_ids)), np.nan)
+        for j, log in enumerate(self.logs):
+            for d in log:
+                if d.sent and d.steps is not None:
+                    out[d.calendar_day - 1, j] = d.steps
+        return out
+
+    @property
+    def decisions(self) -> int:
+        return sum(len(log) for log in self.logs)
+
+
+def experiment_body(name: str, config: BanditConfig, seed: int, arm_names: Sequence[str] = ARM_NAMES) -> dict[str, Any]:
+    """The POST /experiments body for a core config (the API takes the core's configs as-is)."""
+    if len(arm_names) != config.n_arms:
+        raise ValueError("one name per arm")
+    return {
+        "name": name,
+        "arms": [{"name": n, "value": v} for n, v in zip(arm_names, config.arm_values, strict=True)],
+        "strategy": config.strategy.model_dump(mode="json"),
+        "oracle": config.oracle.model_dump(mode="json"),
+        "forced_pulls": config.forced_pulls,
+        "seed": seed,
+    }
+
+
+def _same_decision(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    keys = ("decision_id", "day", "date", "propensity", "config_version", "forced")
+    return all(a.get(k) == b.get(k) for k in keys) and a["arm"]["index"] == b["arm"]["index"]
+
+
+async def replay_cell(
+    client: StrideClient,
+    cell: Cell,
+    *,
+    n_players: int,
+    seed: int,
+    start: dt.date = DEFAULT_START,
+    faults: Faults | None = None,
+    run_ids: Sequence[int] | None = None,
+    name: str | None = None,
+    progress: Callable[[int], object] | None = None,
+    check_history: bool = True,
+) -> CellReplay:
+    """Replay ``cell`` for ``n_players`` virtual players through the API ``client`` talks to.
+
+    ``client`` carries the admin key. Raises ``ReplayCheckError`` on any answer that breaks the
+    API's promises (a retried next-arm that differs, a duplicate reward that is not idempotent,
+    a wrong study day, a history that differs from what was sent).
+    """
+    faults = faults or Faults()
+    ids = list(range(n_players)) if run_ids is None else [int(i) for i in run_ids]
+    n = len(ids)
+    simulator = cell.simulator
+    horizon = simulator.horizon
+    base, adjust = simulator.streams(seed, ids)
+    plan = faults.plan(seed, n, horizon)
+    name = name or f"replay {cell_label(cell)} seed={seed} {secrets.token_hex(4)}"
+
+    experiment = await client.create_experiment(experiment_body(name, cell.config, seed))
+    exp_id = int(experiment["id"])
+    key = await client.create_key(exp_id, label="replay")
+
+    logs: list[list[SentDecision]] = [[] for _ in range(n)]
+    pending: list[SentDecision | None] = [None] * n
+    problems: list[str] = []
+    checks = {"retried_next_arm": 0, "duplicate_rewards": 0, "late_rewards": 0, "dropped_rewards": 0, "skipped_days": 0}
+
+    async def ask(j: int, d: int) -> SentDecision | None:
+        if plan.skip[d - 1, j]:
+            checks["skipped_days"] += 1
+            return None
+        pid = str(ids[j])
+        date = start + dt.timedelta(days=d - 1)
+        out = await client.next_arm(pid, date, key=key)
+        if plan.retry[d - 1, j]:
+            again = await client.next_arm(pid, date, key=key)
+            checks["retried_next_arm"] += 1
+            if not _same_decision(out, again):
+                problems.append(f"player {pid} {date}: retried next-arm gave {again} after {out}")
+        log = logs[j]
+        expected_day = len(log) + 1
+        if out["day"] != expected_day or out.get("date", date.isoformat()) != date.isoformat():
+            problems.append(f"player {pid} {date}: day {out['day']} date {out.get('date')}, expected day {expected_day}")
+        sent = SentDecision(
+            calendar_day=d, date=date, day=int(out["day"]), decision_id=str(out["decision_id"]),
+            arm=int(out["arm"]["index"]), propensity=float(out["propensity"]), forced=bool(out.get("forced", False)),
+            config_version=int(out["config_version"]), known_before=tuple(x.sent for x in log),
+        )
+        log.append(sent)
+        return sent
+
+    async def post(j: int, dec: SentDecision, duplicate: bool) -> None:
+        pid = str(ids[j])
+        assert dec.steps is not None
+        status, body = await client.post_reward(pid, dec.decision_id, dec.steps, key=key)
+        dec.sent = True
+        if status != 201 or body.get("status") != "stored":
+            problems.append(f"player {pid} day {dec.day}: first reward post answered {status} {body}")
+        if duplicate:
+            checks["duplicate_rewards"] += 1
+            status, body = await client.post_reward(pid, dec.decision_id, dec.steps, key=key)
+            if status != 200 or body.get("status") != "unchanged":
+                problems.append(f"player {pid} day {dec.day}: duplicate reward post answered {status} {body}")
+
+    async def reward(j: int, d: int, dec: SentDecision | None) -> None:
+        late = pending[j]
+        if late is not None:
+            pending[j] = None
+            checks["late_rewards"] += 1
+            await post(j, late, bool(plan.duplicate[late.calendar_day - 1, j]))
+        if dec is None:
+            return
+        if plan.drop[d - 1, j]:
+            checks["dropped_rewards"] += 1
+        elif plan.late[d - 1, j]:
+            pending[j] = dec
+        else:
+            await post(j, dec, bool(plan.duplicate[d - 1, j]))
+
+    for d in range(1, horizon + 1):
+        decisions = await asyncio.gather(*(ask(j, d) for j in range(n)))
+        present = [j for j in range(n) if decisions[j] is not None]
+        if present:
+            cols = np.array(present)
+            arms = np.array([decisions[j].arm for j in present], dtype=np.int64)  # type: ignore[union-attr]
+            steps = simulator.rewards(base[d - 1, cols], adjust[d - 1, cols], arms)
+            for j, s in zip(present, steps, strict=True):
+                decisions[j].steps = int(s)  # type: ignore[union-attr]
+        await asyncio.gather(*(reward(j, d, decisions[j]) for j in range(n)))
+        if progress is not None:
+            progress(n)
+    # The last day's late rewards arrive after it.
+    await asyncio.gather(*(reward(j, horizon + 1, None) for j in range(n) if pending[j] is not None))
+
+    result = CellReplay(cell, ids, seed, horizon, exp_id, logs, plan.counts(), checks)
+    if check_history:
+        problems += await read_back(client, result, key)
+    if problems:
+        raise ReplayCheckError(cell_label(cell), problems)
+    return result
+
+
+async def read_back(client: StrideClient, result: CellReplay, key: str) -> list[str]:
+    """Differences between every player's stored history and what the client sent and got."""
+    problems: list[str] = []
+
+    async def one(j: int) -> None:
+        pid = str(result.run_ids[j])
+        sent = result.logs[j]
+        if not sent:
+            try:
+                await client.history(pid, key=key)
+            except ApiError as exc:
+                if exc.status == 404:
+                    return
+                raise
+            problems.append(f"player {pid}: has a history but no decision was made")
+            return
+        items = await client.history(pid, key=key)
+        if len(items) != len(sent):
+            problems.append(f"player {pid}: history has {len(items)} decisions, {len(sent)} were made")
+        for got, exp in zip(items, sent, strict=False):
+            want = {
+                "decision_id": exp.decision_id, "day": exp.day, "date": exp.date.isoformat(), "arm": exp.arm,
+                "steps": exp.steps if exp.sent else None, "propensity": exp.propensity,
+                "config_version": exp.config_version, "forced": exp.forced,
+            }
+            have = {k: got.get(k) for k in want}
+            have["arm"] = got["arm"]["index"]
+            if have != want:
+                diff = {k: (have[k], want[k]) for k in want if have[k] != want[k]}
+                problems.append(f"player {pid} day {exp.day}: stored != sent (stored, sent): {diff}")
+        summary = await client.player(pid, key=key)
+        n_sent = sum(d.sent for d in sent)
+        if summary.get("decisions") != len(sent) or summary.get("rewarded") != n_sent:
+            problems.append(
+                f"player {pid}: summary says {summary.get('decisions')} decisions / {summary.get('rewarded')} "
+                f"rewarded, the client made {len(sent)} / sent {n_sent}"
+            )
+
+    await asyncio.gather(*(one(j) for j in range(len(result.run_ids))))
+    return problems
+
+
+def core_check(result: CellReplay) -> tuple[int, list[str]]:
+    """Recompute every decision with the core from what the service knew when it was asked.
+
+    The state for study day t is the core's ``fold`` of the player's earlier decisions with the
+    rewards the client had posted before asking (``known_before``); the draws are
+    ``decision_uniforms(player_keys(seed, [player]), t)``. Returns (decisions, mismatches).
+    """
+    policy = Policy(result.cell.config)
+    mismatches: list[str] = []
+    total = 0
+    for j, log in enumerate(result.logs):
+        pid = str(result.run_ids[j])
+        keys = player_keys(result.seed, [pid])
+        arms_all = np.array([d.arm for d in log], dtype=np.int64)
+        steps_all = np.array([0.0 if d.steps is None else float(d.steps) for d in log])
+        for t, dec in enumerate(log):
+            observed = np.array(dec.known_before, dtype=bool).reshape(1, t)
+            rewards = np.where(observed[0], steps_all[:t], 0.0).reshape(1, t)
+            state = policy.fold(arms_all[:t].reshape(1, t), rewards, observed)
+            u_coin, u_pick = decision_uniforms(keys, t + 1)
+            want = policy.decide(state, t + 1, u_coin, u_pick)
+            total += 1
+            if int(want.arms[0]) != dec.arm or not np.isclose(float(want.propensity[0]), dec.propensity, rtol=1e-12, atol=0):
+                mismatches.append(
+                    f"player {pid} day {t + 1}: service arm {dec.arm} p={dec.propensity}, "
+                    f"core arm {int(want.arms[0])} p={float(want.propensity[0])}"
+                )
+    return total, mismatches
+
+
+def summarize(rewards: FloatArray, last: int = 7) -> dict[str, float]:
+    """Overall and last-``last``-days average reward with standard errors over players.
+
+    ``rewards``: (horizon, n_players), NaN where no reward. A player's average is over their
+    rewarded days; the figure is the mean over players and its SE is the players' standard
+    deviation over sqrt(n) (players are independent, days within a player are not).
+    """
+    def mean_se(x: FloatArray) -> tuple[float, float]:
+        per_player = np.nanmean(x, axis=0) if x.size else np.array([])
+        per_player = per_player[~np.isnan(per_player)]
+        if per_player.size == 0:
+            return float("nan"), float("nan")
+        se = float(per_player.std(ddof=1) / np.sqrt(per_player.size)) if per_player.size > 1 else float("nan")
+        return float(per_player.mean()), se
+
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # players without any reward in a window
+        overall, overall_se = mean_se(rewards)
+        last7, last7_se = mean_se(rewards[-last:])
+    return {"overall": overall, "overall_se": overall_se, "last7": last7, "last7_se": last7_se}
