@@ -11,6 +11,7 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from sqlalchemy.exc import DBAPIError, InterfaceError, OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse
 
@@ -121,6 +122,19 @@ def _http_error(request: Request, exc: Exception) -> ProblemResponse:
     return problem(request, status, code, detail, headers=exc.headers)
 
 
+def _database_error(request: Request, exc: Exception) -> ProblemResponse:
+    """The database is unreachable (down, restarting, refusing connections) or busy: 503, retryable.
+    Other database errors (constraint violations, bugs) stay 500."""
+    assert isinstance(exc, DBAPIError)
+    if not (isinstance(exc, OperationalError | InterfaceError) or exc.connection_invalidated):
+        return _unexpected(request, exc)
+    log.warning("database unavailable on %s %s: %s", request.method, request.url.path, type(exc.orig).__name__)
+    return problem(
+        request, 503, "database_unavailable", "The database is unavailable; retry shortly.",
+        title="Service unavailable", headers={"Retry-After": "1"},
+    )
+
+
 def _unexpected(request: Request, exc: Exception) -> ProblemResponse:
     log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
     return problem(request, 500, "internal_error", "An unexpected error occurred; it was logged.")
@@ -130,6 +144,7 @@ def install_problem_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ServiceError, _service_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(DBAPIError, _database_error)
     app.add_exception_handler(Exception, _unexpected)
 
 
