@@ -1,0 +1,61 @@
+"""Fixtures of the reliability tests: each module runs against a real uvicorn server process on
+SQLite (a file in tmp, migrated to head with Alembic) and on PostgreSQL (a fresh database per
+module on the server of STRIDE_TEST_POSTGRES_URL; skipped with the reason where none answers)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import httpx
+import pytest
+
+from tests.reliability.harness import (
+    Backend,
+    ServerProcess,
+    create_pg_database,
+    pg_available,
+    sqlite_backend,
+)
+
+
+def make_backend(kind: str, tmp_path_factory: pytest.TempPathFactory, prefix: str) -> Backend:
+    if kind == "sqlite":
+        return sqlite_backend(tmp_path_factory.mktemp(prefix))
+    reason = pg_available()
+    if reason is not None:
+        pytest.skip(reason)
+    return create_pg_database(prefix)
+
+
+@pytest.fixture(scope="module", params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def backend(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Backend]:
+    prefix = "rel_" + request.module.__name__.rsplit(".", 1)[-1].removeprefix("test_")
+    b = make_backend(request.param, tmp_path_factory, prefix)
+    try:
+        yield b
+    finally:
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def server_env() -> dict[str, str]:
+    """Extra STRIDE_* settings of the module's server (override in a module)."""
+    return {}
+
+
+@pytest.fixture(scope="module")
+def server(backend: Backend, server_env: dict[str, str], tmp_path_factory: pytest.TempPathFactory
+           ) -> Iterator[ServerProcess]:
+    logdir = tmp_path_factory.mktemp("server")
+    s = ServerProcess(backend.url, logdir / "server.log", env=server_env)
+    s.start()
+    try:
+        yield s
+    finally:
+        s.stop()
+
+
+@pytest.fixture
+def api(server: ServerProcess) -> Iterator[httpx.Client]:
+    with httpx.Client(base_url=server.base_url, timeout=30) as c:
+        yield c

@@ -1,0 +1,192 @@
+"""Item 4: the crash replay on SQLite (SIGKILL + restart) and the PostgreSQL outage replay
+(private cluster stopped in immediate mode mid-replay and started again). Shared by the bounded
+tests and scripts/reliability/run_full.py; every function returns its figures as a dict."""
+
+from __future__ import annotations
+
+import asyncio
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+from tests.reliability.harness import (
+    PrivateCluster,
+    ServerProcess,
+    create_experiment,
+    create_pg_database,
+    egreedy_experiment,
+    integrity_check,
+    is_problem,
+    sqlite_backend,
+)
+from tests.reliability.replay import Replay
+
+__all__ = ["run_pg_outage", "run_sqlite_crash"]
+
+
+def run_sqlite_crash(
+    workdir: Path, *, players: int, days: int, kills: int, seed: int = 1, workers: int = 8,
+    synchronous: str = "NORMAL",
+) -> dict[str, Any]:
+    backend = sqlite_backend(workdir, "crash.db")
+    assert backend.sqlite_path is not None
+    server = ServerProcess(backend.url, workdir / "server.log", env={"STRIDE_SQLITE_SYNCHRONOUS": synchronous})
+    server.start()
+    integrity: list[str] = []
+    downtimes: list[float] = []
+    try:
+        with httpx.Client(base_url=server.base_url, timeout=30) as c:
+            _, key, _ = create_experiment(c, egreedy_experiment(f"crash-{seed}", seed=seed))
+        replay = Replay(server.base_url, key, players=players, days=days, seed=seed, workers=workers)
+
+        async def kill_and_restart(rp: Replay, at: int) -> dict[str, Any]:
+            t0 = time.perf_counter()
+            server.kill9()
+            result = integrity_check(backend.sqlite_path)  # type: ignore[arg-type]
+            integrity.append(result)
+            await asyncio.to_thread(server.start)
+            downtimes.append(time.perf_counter() - t0)
+            return {"at_attempt": at, "integrity": result, "downtime_s": round(downtimes[-1], 3)}
+
+        stats = asyncio.run(replay.run(replay.random_fault_points(kills), kill_and_restart))
+        counts = replay.verify()
+        final_integrity = None
+        server.stop()
+        final_integrity = integrity_check(backend.sqlite_path)
+    finally:
+        server.stop()
+        backend.close()
+    return {
+        "database": "sqlite",
+        "synchronous": synchronous,
+        "players": players,
+        "days": days,
+        "http_requests": stats.attempts,
+        "http_answers": sum(stats.statuses.values()),
+        "acknowledged_decisions": stats.acked_decisions,
+        "acknowledged_rewards": stats.acked_rewards,
+        "repeats_checked": stats.repeats_checked,
+        "kills": stats.faults,
+        "server_starts": server.starts,
+        "transport_errors": dict(stats.transport_errors),
+        "statuses": dict(sorted(stats.statuses.items())),
+        "server_errors_5xx_non_503": stats.server_errors,
+        "integrity_ok_after_kills": sum(r == "ok" for r in integrity),
+        "integrity_results_not_ok": [r for r in integrity if r != "ok"],
+        "final_integrity": final_integrity,
+        "mean_restart_s": round(statistics.mean(downtimes), 3) if downtimes else None,
+        "elapsed_s": round(stats.elapsed_s, 1),
+        **counts,
+        "violations": stats.violations[:20],
+    }
+
+
+def run_pg_outage(
+    *, players: int, days: int, outages: int = 1, outage_s: float = 3.0, seed: int = 2, workers: int = 8,
+    workdir: Path,
+) -> dict[str, Any]:
+    """Replay against a private cluster; stop it (immediate) ``outages`` times mid-replay for
+    ``outage_s`` seconds each, probing the service meanwhile; start it again; the service process
+    is never restarted. Returns latency figures of the answers given during the outages."""
+    cluster = PrivateCluster()
+    cluster.start()
+    server: ServerProcess | None = None
+    backend = None
+    recoveries: list[float] = []
+    probes: list[tuple[str, int, float, bool]] = []
+    try:
+        backend = create_pg_database("rel_outage", base_url=cluster.url)
+        server = ServerProcess(backend.url, workdir / "server-pg.log",
+                               env={"STRIDE_DB_POOL_SIZE": "10", "STRIDE_DB_MAX_OVERFLOW": "5"})
+        server.start()
+        with httpx.Client(base_url=server.base_url, timeout=30) as c:
+            _, key, _ = create_experiment(c, egreedy_experiment(f"outage-{seed}", seed=seed))
+        replay = Replay(server.base_url, key, players=players, days=days, seed=seed, workers=workers,
+                        timeout=10.0, give_up_s=120.0)
+        base = server.base_url
+
+        async def probe(until: float) -> None:
+            async with httpx.AsyncClient(base_url=base, timeout=10.0) as c:
+                while time.monotonic() < until:
+                    for path in ("/readyz", f"/players/{replay.players[0]}"):
+                        t0 = time.perf_counter()
+                        try:
+                            r = await c.get(path, headers={"Authorization": f"Bearer {key}"})
+                            probes.append((path, r.status_code, time.perf_counter() - t0, is_problem(r)))
+                        except httpx.HTTPError as exc:
+                            probes.append((path, -1, time.perf_counter() - t0, False))
+                            replay.stats.violation(f"probe {path}: {exc!r}")
+                    await asyncio.sleep(0.05)
+
+        async def outage(rp: Replay, at: int) -> dict[str, Any]:
+            await asyncio.to_thread(cluster.stop_immediate)
+            rp.fault_active = True
+            await probe(time.monotonic() + outage_s)
+            rp.fault_active = False
+            await asyncio.to_thread(cluster.start)
+            t0 = time.perf_counter()
+            async with httpx.AsyncClient(base_url=base, timeout=10.0) as c:
+                while True:
+                    r = await c.get("/readyz")
+                    if r.status_code == 200:
+                        break
+                    if time.perf_counter() - t0 > 60:
+                        raise RuntimeError("service did not recover within 60 s of the database restart")
+                    await asyncio.sleep(0.05)
+            recoveries.append(time.perf_counter() - t0)
+            return {"at_attempt": at, "recovery_s": round(recoveries[-1], 3)}
+
+        stats = asyncio.run(replay.run(replay.random_fault_points(outages, 0.3, 0.7), outage))
+        counts = replay.verify()
+    finally:
+        if server is not None:
+            server.stop()
+        if backend is not None:
+            backend.close()
+        cluster.destroy()
+    during = stats.during_fault
+    during_lat = sorted(s for _, s, _ in during) + sorted(p[2] for p in probes)
+    return {
+        "database": "postgres (private cluster, pg_ctl stop -m immediate)",
+        "players": players,
+        "days": days,
+        "http_requests": stats.attempts,
+        "http_answers": sum(stats.statuses.values()),
+        "acknowledged_decisions": stats.acked_decisions,
+        "acknowledged_rewards": stats.acked_rewards,
+        "outages": stats.faults,
+        "outage_s": outage_s,
+        "answers_during_outage": len(during) + len(probes),
+        "statuses_during_outage": _count([s for s, _, _ in during] + [p[1] for p in probes]),
+        "problem_json_during_outage": sum(p for _, _, p in during) + sum(p[3] for p in probes),
+        "non_503_during_outage": sum(s != 503 for s, _, _ in during)
+        + sum(p[1] != 503 for p in probes if p[0] != "/healthz"),
+        "outage_latency_ms_p50": _pct(during_lat, 0.5),
+        "outage_latency_ms_p99": _pct(during_lat, 0.99),
+        "outage_latency_ms_max": _pct(during_lat, 1.0),
+        "recovery_s": [round(r, 3) for r in recoveries],
+        "service_restarts": (server.starts - 1) if server else None,
+        "statuses": dict(sorted(stats.statuses.items())),
+        "server_errors_5xx_non_503": stats.server_errors,
+        "transport_errors": dict(stats.transport_errors),
+        "elapsed_s": round(stats.elapsed_s, 1),
+        **counts,
+        "violations": stats.violations[:20],
+    }
+
+
+def _count(xs: list[int]) -> dict[int, int]:
+    out: dict[int, int] = {}
+    for x in xs:
+        out[x] = out.get(x, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def _pct(xs: list[float], q: float) -> float | None:
+    if not xs:
+        return None
+    xs = sorted(xs)
+    return round(xs[min(len(xs) - 1, int(q * (len(xs) - 1) + 0.5))] * 1000, 1)
