@@ -10,8 +10,9 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
+from app.api.limits import LimitsMiddleware
 from app.api.middleware import BodyLimitMiddleware
-from app.api.problems import install_problem_handlers
+from app.api.problems import install_problem_handlers, install_problem_openapi
 from app.api.routes import experiments, health, players
 from app.db import Database
 from app.db.migrate import upgrade_head
@@ -70,7 +71,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.versions = VersionCache()
     app.state.metrics = Metrics()
     install_problem_handlers(app)
+    install_problem_openapi(app)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    # Load shedding (503) and the per-key rate limit (429 + Retry-After), inside the metrics.
+    app.add_middleware(
+        LimitsMiddleware,
+        max_body_bytes=settings.max_body_bytes,
+        max_inflight=settings.max_inflight,
+        rate_per_s=settings.rate_limit_per_s,
+        burst=settings.rate_limit_burst,
+    )
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     app.include_router(health.router)
     app.include_router(experiments.router)

@@ -18,7 +18,14 @@ from starlette.responses import JSONResponse
 from app.schemas.problems import Problem, ValidationIssue
 from app.services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceError, Unauthorized
 
-__all__ = ["PROBLEM_RESPONSES", "ProblemResponse", "install_problem_handlers", "problem", "problem_responses"]
+__all__ = [
+    "PROBLEM_RESPONSES",
+    "ProblemResponse",
+    "install_problem_handlers",
+    "install_problem_openapi",
+    "problem",
+    "problem_responses",
+]
 
 log = logging.getLogger("stride.api")
 
@@ -169,3 +176,24 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
 
 
 PROBLEM_RESPONSES = problem_responses(401, 422)
+
+
+def install_problem_openapi(app: FastAPI) -> None:
+    """Describe error bodies as ``application/problem+json`` (the media type they are sent with)."""
+    base = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        doc = base()
+        ref = "#/components/schemas/Problem"
+        for ops in doc.get("paths", {}).values():
+            for op in ops.values():
+                for code, resp in op.get("responses", {}).items():
+                    content = resp.get("content", {})
+                    if MEDIA_TYPE in content or (code == "422" and "application/json" in content):
+                        resp["content"] = {MEDIA_TYPE: {"schema": {"$ref": ref}}}
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi  # type: ignore[method-assign]
