@@ -1,0 +1,41 @@
+"""Fixtures for the replay tests: the app in process (ASGI transport) on a SQLite file migrated
+to head by the app's own start-up, and a helper to run a coroutine against it."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Awaitable, Callable, Iterator
+from pathlib import Path
+from typing import Any, TypeVar
+
+import httpx
+import pytest
+
+from app.main import create_app
+from app.settings import Settings
+from sim.replay.client import StrideClient
+
+ADMIN_KEY = "replay-test-admin-key"
+T = TypeVar("T")
+
+InProcess = Callable[[Callable[[StrideClient], Awaitable[T]]], T]
+
+
+async def _with_app(db: Path, fn: Callable[[StrideClient], Awaitable[Any]], concurrency: int) -> Any:
+    app = create_app(Settings(database_url=f"sqlite:///{db}", admin_key=ADMIN_KEY, data_dir=db.parent))
+    # ASGITransport does not run the lifespan; run it here (it migrates the database to head).
+    async with app.router.lifespan_context(app):
+        transport = httpx.ASGITransport(app=app)
+        async with StrideClient("http://stride.test", key=ADMIN_KEY, transport=transport,
+                                concurrency=concurrency) as client:
+            return await fn(client)
+
+
+@pytest.fixture
+def inprocess(tmp_path: Path) -> Iterator[InProcess[Any]]:
+    """``inprocess(fn)`` runs ``await fn(client)`` against a fresh in-process server."""
+
+    def run(fn: Callable[[StrideClient], Awaitable[T]], concurrency: int = 16) -> T:
+        return asyncio.run(_with_app(tmp_path / "stride.db", fn, concurrency))  # type: ignore[no-any-return]
+
+    yield run
