@@ -36,6 +36,13 @@ class Settings(BaseSettings):
     max_steps: int = Field(default=1_000_000, ge=1, le=2**53, description="Largest accepted step count.")
     max_body_bytes: int = Field(default=64 * 1024, ge=256, description="Largest accepted request body.")
     history_page_max: int = Field(default=500, ge=1, le=10_000)
+    rate_limit_per_s: float = Field(
+        default=0.0, ge=0.0, description="Requests a second per API key (token bucket); 0 turns it off."
+    )
+    rate_limit_burst: int = Field(default=50, ge=1, le=1_000_000, description="Token bucket depth per API key.")
+    max_inflight: int = Field(
+        default=512, ge=1, le=100_000, description="Requests handled at once; one more is shed with 503."
+    )
     recent_history: int = Field(
         default=14, ge=0, le=1000, description="Decisions shown by GET /players/{id}."
     )
