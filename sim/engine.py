@@ -1,0 +1,257 @@
+"""The simulation engine: R runs x h days of every cell, vectorised over runs, a client of the core.
+
+Per chunk of runs (a multiple of ``BLOCK`` ids, so that chunks are unions of whole blocks) the
+engine computes once what every cell shares - the decision keys of the runs (run i is the player
+named ``str(i)``), both decision uniforms for every day, and each simulator's base-step and
+adjustment streams - and then plays every cell on them, looping over days only:
+
+    u_coin, u_pick = decision_uniforms(keys, t)
+    d = policy.decide(state, t, u_coin, u_pick)
+    rewards = simulator.rewards(steps[t - 1], adjust[t - 1], d.arms)
+    state = policy.update(state, d.arms, rewards)
+
+Statistics are reduced per block of ``BLOCK`` run ids and the block partials are combined with
+``math.fsum``, so results are bit-identical whatever the chunk size or the number of workers.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from tqdm import tqdm
+
+from app.bandit import BanditConfig, Decision, Policy, decision_uniforms, player_keys
+from sim.simulators import BLOCK, Simulator
+
+__all__ = ["DEFAULT_CHUNK", "LAST_DAYS", "Cell", "CellResult", "Trajectories", "run", "trajectories"]
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+# Runs per chunk: 4 blocks. Measured: the regression oracle runs at 0.89 M decisions/s per core in
+# batches of 16,384 and 0.50 M/s in batches of 65,536 (cache); the mean-oracle strategies are flat.
+DEFAULT_CHUNK = 4 * BLOCK
+LAST_DAYS = 7
+_MOMENTS = 5  # per block: runs, sum and sum of squares of per-run overall means and last-7 means
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One experiment: a bandit configuration played against a simulator. ``name`` labels it."""
+
+    name: str
+    simulator: Simulator
+    config: BanditConfig
+
+
+@dataclass(frozen=True)
+class CellResult:
+    """Aggregates over ``runs`` runs of one cell.
+
+    ``daily``: mean reward by day, shape (h,). ``overall`` / ``last7``: mean over runs of each
+    run's average reward over all h days / the last 7 days, with standard errors std/sqrt(runs).
+    ``arms``: the chosen arms, shape (runs, h), when asked for.
+    """
+
+    cell: Cell
+    runs: int
+    daily: FloatArray
+    overall: float
+    overall_se: float
+    last7: float
+    last7_se: float
+    arms: npt.NDArray[np.int8] | None = None
+
+
+@dataclass(frozen=True)
+class Trajectories:
+    """Decision-by-decision record of some runs of one cell, shapes (n_runs, h)."""
+
+    arms: IntArray
+    rewards: FloatArray
+    propensity: FloatArray
+    forced: npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class _Shared:
+    """What every cell of a chunk shares: decision uniforms (h, n) and each simulator's streams."""
+
+    u_coin: FloatArray
+    u_pick: FloatArray
+    streams: dict[Simulator, tuple[FloatArray, FloatArray]]
+
+
+def _shared(cells: Sequence[Cell], seed: int, run_ids: IntArray) -> _Shared:
+    horizon = _horizon(cells)
+    keys = player_keys(seed, [str(i) for i in run_ids.tolist()])
+    u_coin = np.empty((horizon, run_ids.size))
+    u_pick = np.empty((horizon, run_ids.size))
+    for t in range(1, horizon + 1):
+        u_coin[t - 1], u_pick[t - 1] = decision_uniforms(keys, t)
+    streams = {sim: sim.streams(seed, run_ids) for sim in dict.fromkeys(c.simulator for c in cells)}
+    return _Shared(u_coin, u_pick, streams)
+
+
+def _horizon(cells: Sequence[Cell]) -> int:
+    horizons = {c.simulator.horizon for c in cells}
+    if len(horizons) != 1:
+        raise ValueError("all cells must share one horizon")
+    return horizons.pop()
+
+
+def _play(cell: Cell, shared: _Shared) -> Iterator[tuple[Decision, FloatArray]]:
+    """Yield (decision, rewards) for days 1..h of ``cell`` over the shared chunk; the only loop."""
+    policy = Policy(cell.config)
+    steps, adjust = shared.streams[cell.simulator]
+    state = policy.init(steps.shape[1])
+    for t in range(1, steps.shape[0] + 1):
+        d = policy.decide(state, t, shared.u_coin[t - 1], shared.u_pick[t - 1])
+        rewards = cell.simulator.rewards(steps[t - 1], adjust[t - 1], d.arms)
+        state = policy.update(state, d.arms, rewards)
+        yield d, rewards
+
+
+def _block_partials(rewards: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Per-block sums of a chunk's rewards (h, n): daily sums (nb, h) and moments (nb, 5)."""
+    h, n = rewards.shape
+    overall = rewards.sum(axis=0) / h
+    last = rewards[-LAST_DAYS:].sum(axis=0) / LAST_DAYS
+    starts = range(0, n, BLOCK)
+    daily = np.stack([rewards[:, s : s + BLOCK].sum(axis=1) for s in starts])
+    moments = np.array([
+        [min(BLOCK, n - s), math.fsum(overall[s : s + BLOCK]), math.fsum(overall[s : s + BLOCK] ** 2),
+         math.fsum(last[s : s + BLOCK]), math.fsum(last[s : s + BLOCK] ** 2)]
+        for s in starts
+    ])
+    return daily, moments
+
+
+_ChunkOut = list[tuple[FloatArray, FloatArray, npt.NDArray[np.int8] | None]]
+
+
+def _chunk(cells: Sequence[Cell], seed: int, keep_arms: bool, first: int, n: int) -> _ChunkOut:
+    run_ids = np.arange(first, first + n, dtype=np.int64)
+    shared = _shared(cells, seed, run_ids)
+    h = _horizon(cells)
+    out: _ChunkOut = []
+    for cell in cells:
+        rewards = np.empty((h, n))
+        arms = np.empty((h, n), dtype=np.int8) if keep_arms else None
+        for t, (d, r) in enumerate(_play(cell, shared)):
+            rewards[t] = r
+            if arms is not None:
+                arms[t] = d.arms
+        daily, moments = _block_partials(rewards)
+        out.append((daily, moments, None if arms is None else np.ascontiguousarray(arms.T)))
+    return out
+
+
+_WORKER: tuple[Sequence[Cell], int, bool] | None = None
+
+
+def _worker_init(cells: Sequence[Cell], seed: int, keep_arms: bool) -> None:
+    global _WORKER
+    _WORKER = (cells, seed, keep_arms)
+
+
+def _worker_chunk(span: tuple[int, int]) -> _ChunkOut:
+    assert _WORKER is not None
+    return _chunk(*_WORKER, *span)
+
+
+def _mean_se(s1: float, s2: float, n: int) -> tuple[float, float]:
+    mean = s1 / n
+    var = max(s2 - s1 * mean, 0.0) / (n - 1) if n > 1 else math.nan
+    return mean, math.sqrt(var / n)
+
+
+def run(
+    cells: Sequence[Cell],
+    seed: int,
+    runs: int,
+    *,
+    workers: int = 1,
+    chunk: int = DEFAULT_CHUNK,
+    keep_arms: bool = False,
+    progress: bool | None = None,
+    on_chunk: Callable[[int], None] | None = None,
+) -> list[CellResult]:
+    """Play ``runs`` runs (ids 0..runs-1) of every cell; results in the order of ``cells``.
+
+    ``chunk`` (a multiple of ``BLOCK``) bounds memory; ``workers`` processes share the chunks.
+    Neither changes any result. ``progress``: a tqdm bar on stderr (None: when stderr is a
+    terminal and there is more than one chunk). ``keep_arms`` keeps every chosen arm (runs x h
+    bytes per cell): for small ``runs``.
+    """
+    if runs < 1 or not cells:
+        raise ValueError("need at least one run and one cell")
+    if chunk < BLOCK or chunk % BLOCK:
+        raise ValueError(f"chunk must be a positive multiple of BLOCK = {BLOCK}")
+    _horizon(cells)
+    spans = [(first, min(chunk, runs - first)) for first in range(0, runs, chunk)]
+    if progress is None:
+        progress = len(spans) > 1 and sys.stderr.isatty()
+    pool = None
+    if workers > 1 and len(spans) > 1:
+        # fork: workers inherit the imported modules and the caller needs no __main__ guard. The
+        # pool is made before the progress bar so that no thread exists at fork time.
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        pool = mp.get_context(method).Pool(min(workers, len(spans)), _worker_init, (list(cells), seed, keep_arms))
+    outs: list[_ChunkOut] = []
+    try:
+        if pool is None:
+            results: Iterator[_ChunkOut] = (_chunk(cells, seed, keep_arms, *s) for s in spans)
+        else:
+            results = pool.imap(_worker_chunk, spans)
+        with tqdm(total=runs, unit="run", unit_scale=True, file=sys.stderr, disable=not progress,
+                  desc=f"{len(cells)} cells") as bar:
+            for span, out in zip(spans, results, strict=True):
+                outs.append(out)
+                bar.update(span[1])
+                if on_chunk is not None:
+                    on_chunk(span[1])
+        if pool is not None:
+            pool.close()
+            pool.join()
+    finally:
+        if pool is not None:
+            pool.terminate()
+    return [_combine(cell, [o[k] for o in outs], runs) for k, cell in enumerate(cells)]
+
+
+def _combine(cell: Cell, parts: list[tuple[FloatArray, FloatArray, Any]], runs: int) -> CellResult:
+    daily = np.concatenate([p[0] for p in parts])
+    moments = np.concatenate([p[1] for p in parts])
+    n = int(moments[:, 0].sum())
+    assert n == runs
+    col = [math.fsum(moments[:, j]) for j in range(_MOMENTS)]
+    overall, overall_se = _mean_se(col[1], col[2], n)
+    last7, last7_se = _mean_se(col[3], col[4], n)
+    daily_mean = np.array([math.fsum(daily[:, t]) for t in range(daily.shape[1])]) / n
+    arms = np.concatenate([p[2] for p in parts]) if parts[0][2] is not None else None
+    return CellResult(cell, n, daily_mean, overall, overall_se, last7, last7_se, arms)
+
+
+def trajectories(cell: Cell, seed: int, run_ids: Sequence[int] | IntArray) -> Trajectories:
+    """Every decision of the given runs of ``cell``: what ``run`` computes for them, in any batch.
+
+    The replay client compares these decision by decision with what the service decided for the
+    players named ``str(i)``.
+    """
+    ids = np.asarray(run_ids, dtype=np.int64)
+    shared = _shared([cell], seed, ids)
+    days = list(_play(cell, shared))
+    return Trajectories(
+        arms=np.stack([d.arms for d, _ in days], axis=1),
+        rewards=np.stack([r for _, r in days], axis=1),
+        propensity=np.stack([d.propensity for d, _ in days], axis=1),
+        forced=np.stack([d.forced for d, _ in days], axis=1),
+    )

@@ -1,0 +1,207 @@
+"""The ``replay`` and ``load`` subcommands of ``python -m sim`` (also ``python -m sim.replay``).
+
+``add_replay_commands(subparsers)`` adds both to an argparse subparsers object; each sets
+``func`` to a callable taking the parsed namespace and returning the exit status.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import datetime as dt
+import json
+import math
+import os
+import sys
+from contextlib import ExitStack
+from pathlib import Path
+from typing import Any
+
+from sim.experiments import STRATEGIES, TABLE5, cell, paper_cells, simulator
+
+__all__ = ["add_replay_commands", "main", "write_json"]
+
+
+def _rate(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError("a rate is in [0, 1]")
+    return value
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError("must be >= 1")
+    return value
+
+
+def _finite(value: Any) -> Any:
+    """JSON has no NaN: write null for a missing statistic (e.g. an SE over one player)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def write_json(path: Path, doc: dict[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(_finite(doc), indent=2, allow_nan=False) + "\n")
+    tmp.replace(path)
+
+
+def add_replay_commands(subparsers: Any) -> None:
+    rp = subparsers.add_parser(
+        "replay",
+        help="replay virtual players through a running (or self-started) Stride server",
+        description="Drive N virtual players of a step simulator through the Stride API day by day on a "
+        "virtual calendar, compare every decision with the in-process engine, read every history back, "
+        "and write DIR/results.json. Without --url a server is started on a free loopback port "
+        "(SQLite in a temporary folder) and stopped afterwards. Exits 1 on any difference.",
+    )
+    rp.add_argument("--url", help="base URL of a running server (default: start one)")
+    rp.add_argument("--admin-key", default=os.environ.get("STRIDE_ADMIN_KEY"),
+                    help="admin key of the server at --url (default: $STRIDE_ADMIN_KEY)")
+    rp.add_argument("--simulator", choices=("stationary", "pattern"), default="pattern")
+    rp.add_argument("--reading", choices=("window", "literal"), default="window",
+                    help="the pattern simulator's reading (see sim.simulators)")
+    rp.add_argument("--strategy", choices=STRATEGIES, default="egreedy_reg")
+    rp.add_argument("--param", type=float,
+                    help="the strategy's C or epsilon (default: Table 5's value for the simulator)")
+    rp.add_argument("--forced", action="store_true", help="forced exploration: four pulls per arm (else one)")
+    rp.add_argument("--paper", action="store_true", help="replay all 24 cells of Tables 3 and 4")
+    rp.add_argument("--players", type=_positive, default=20, help="virtual players per cell (run ids 0..N-1)")
+    rp.add_argument("--seed", type=int, default=0)
+    rp.add_argument("--out", type=Path, required=True, help="output folder for results.json")
+    rp.add_argument("--concurrency", type=_positive, default=32, help="connections and requests in flight")
+    rp.add_argument("--start-date", type=dt.date.fromisoformat, default=dt.date(2026, 1, 1),
+                    help="calendar date of study day 1 (YYYY-MM-DD)")
+    for name, what in [("skip", "players skip a day (no next-arm, no reward)"),
+                       ("drop", "a day's reward never arrives"),
+                       ("late", "a day's reward arrives one day late"),
+                       ("retry", "next-arm is asked twice for the same date"),
+                       ("duplicate", "a reward is posted twice")]:
+        rp.add_argument(f"--{name}-rate", type=_rate, default=0.0, metavar="P", help=f"probability a {what}")
+    rp.add_argument("--no-equivalence", action="store_true", help="skip the engine comparison")
+    rp.add_argument("--workers", type=_positive, default=1, help="uvicorn workers of a self-started server")
+    rp.add_argument("--database-url", help="database of a self-started server (default: temporary SQLite)")
+    rp.add_argument("--no-progress", action="store_true")
+    rp.set_defaults(func=replay_command)
+
+    lp = subparsers.add_parser(
+        "load",
+        help="open-loop load test of next-arm + reward cycles (ramp to the ceiling, then sustained)",
+        description="Starts servers on loopback (SQLite; PostgreSQL with 1 and 2 workers), ramps an open-loop "
+        "schedule of next-arm + reward cycles to find the throughput ceiling, then holds 50%% of it; reports "
+        "requests/s, p50/p95/p99 from the intended send times, errors by status, server CPU and memory.",
+    )
+    lp.add_argument("--url", help="load a running server instead (no CPU/memory figures)")
+    lp.add_argument("--admin-key", default=os.environ.get("STRIDE_ADMIN_KEY"))
+    lp.add_argument("--backends", default="sqlite,postgres:1,postgres:2",
+                    help="comma list of sqlite[:workers] / postgres[:workers] (default: %(default)s)")
+    lp.add_argument("--postgres-url", default="postgresql+psycopg://postgres@127.0.0.1:5432/test",
+                    help="a PostgreSQL server (a fresh database stride_load_<random> is created and dropped)")
+    lp.add_argument("--duration", type=float, default=30.0, help="seconds of the sustained phase")
+    lp.add_argument("--step-duration", type=float, default=3.0, help="seconds per ramp step")
+    lp.add_argument("--start-rate", type=float, default=50.0, help="first ramp step, cycles/s")
+    lp.add_argument("--max-rate", type=float, default=2000.0, help="ramp ceiling, cycles/s")
+    lp.add_argument("--ramp-factor", type=float, default=1.5)
+    lp.add_argument("--sustain-fraction", type=float, default=0.5, help="sustained rate as a fraction of the ceiling")
+    lp.add_argument("--overload", type=float, default=2.0,
+                    help="after the sustained phase, a short burst at this multiple of the ceiling (0: none)")
+    lp.add_argument("--players", type=_positive, default=2000, help="distinct players the cycles rotate over")
+    lp.add_argument("--connections", type=_positive, default=64)
+    lp.add_argument("--timeout", type=float, default=10.0, help="client timeout per request, seconds")
+    lp.add_argument("--out", type=Path, required=True)
+    lp.add_argument("--no-progress", action="store_true")
+    lp.set_defaults(func=load_command)
+
+
+# --- replay -------------------------------------------------------------------------------------
+
+
+def _cells(args: argparse.Namespace) -> list[Any]:
+    if args.paper:
+        return paper_cells(reading=args.reading)
+    sim = simulator(args.simulator, args.reading)
+    return [cell(args.strategy, sim, args.forced, param=args.param)]
+
+
+def replay_command(args: argparse.Namespace) -> int:
+    from sim.replay.client import StrideClient
+    from sim.replay.faults import Faults
+    from sim.replay.run import run_replay
+    from sim.replay.server import ServerProcess
+
+    faults = Faults(skip=args.skip_rate, drop=args.drop_rate, late=args.late_rate, retry=args.retry_rate,
+                    duplicate=args.duplicate_rate)
+    cells = _cells(args)
+    with ExitStack() as stack:
+        if args.url:
+            if not args.admin_key:
+                print("replay: --url needs --admin-key (or STRIDE_ADMIN_KEY)", file=sys.stderr)
+                return 2
+            url, key, server_info = args.url, args.admin_key, {"url": args.url, "self_started": False}
+        else:
+            server = stack.enter_context(ServerProcess(args.database_url, workers=args.workers))
+            url, key = server.url, server.admin_key
+            server_info = {"url": url, "self_started": True, "backend": server.backend, "workers": args.workers}
+            print(f"replay: started a server at {url} ({server.backend}, {args.workers} worker(s))", file=sys.stderr)
+
+        async def go() -> dict[str, Any]:
+            async with StrideClient(url, key=key, concurrency=args.concurrency) as client:
+                return await run_replay(client, cells, n_players=args.players, seed=args.seed, faults=faults,
+                                        start=args.start_date, progress=False if args.no_progress else None,
+                                        equivalence=not args.no_equivalence)
+
+        doc = asyncio.run(go())
+    doc["server"] = server_info
+    doc["strategy_parameters"] = {"table5": TABLE5, "override": args.param}
+    out = args.out / "results.json"
+    write_json(out, doc)
+    eq = doc["equivalence"]
+    print(f"replay: {len(doc['cells'])} cell(s) x {args.players} players, {doc['requests']} requests in "
+          f"{doc['elapsed_s']} s ({doc['throughput_rps']} req/s), latency ms {doc['latency_ms']}", file=sys.stderr)
+    if eq is not None:
+        print(f"replay: equivalence with the engine: {eq['decisions']} decisions, {eq['mismatches']} differing arms",
+              file=sys.stderr)
+    print(f"replay: core recomputation: {doc['core_check']}; wrote {out}", file=sys.stderr)
+    if doc["failures"]:
+        print(f"REPLAY FAILED: {len(doc['failures'])} problem(s):", file=sys.stderr)
+        for f in doc["failures"][:30]:
+            print("  " + f, file=sys.stderr)
+        return 1
+    return 0
+
+
+# --- load ---------------------------------------------------------------------------------------
+
+
+def load_command(args: argparse.Namespace) -> int:
+    from sim.replay.load import LoadOptions, run_load_suite
+
+    options = LoadOptions(
+        duration=args.duration, step_duration=args.step_duration, start_rate=args.start_rate,
+        max_rate=args.max_rate, ramp_factor=args.ramp_factor, sustain_fraction=args.sustain_fraction,
+        overload=args.overload, players=args.players, connections=args.connections, timeout=args.timeout,
+        progress=not args.no_progress,
+    )
+    doc = run_load_suite(options, backends=args.backends.split(","), url=args.url, admin_key=args.admin_key,
+                         postgres_url=args.postgres_url)
+    out = args.out / "load.json"
+    write_json(out, doc)
+    for run in doc["runs"]:
+        print(f"load: {run['backend']}: {run.get('summary', run.get('error'))}", file=sys.stderr)
+    print(f"load: wrote {out}", file=sys.stderr)
+    return 1 if doc.get("failures") else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim.replay")
+    add_replay_commands(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return int(args.func(args))
