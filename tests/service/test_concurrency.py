@@ -1,0 +1,176 @@
+"""Real concurrent transactions: a uvicorn server on loopback, many client threads at once."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import uvicorn
+from sqlalchemy import create_engine, text
+
+from app.main import create_app
+from tests.service.conftest import ADMIN, experiment_body, free_port, make_settings
+
+N_THREADS = 24
+
+
+class Server:
+    def __init__(self, db_url: str, tmp_path: Path) -> None:
+        self.port = free_port()
+        app = create_app(make_settings(db_url, tmp_path))
+        config = uvicorn.Config(
+            app, host="127.0.0.1", port=self.port, log_level="warning", ws="none", lifespan="on",
+            limit_concurrency=None, timeout_keep_alive=30,
+        )
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.base = f"http://127.0.0.1:{self.port}"
+
+    def __enter__(self) -> Server:
+        self.thread.start()
+        deadline = time.monotonic() + 30
+        while not self.server.started:
+            assert time.monotonic() < deadline and self.thread.is_alive(), "server did not start"
+            time.sleep(0.05)
+        return self
+
+    def __exit__(self, *_: Any) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=30)
+
+
+@pytest.fixture
+def server(db_url: str, tmp_path: Path) -> Iterator[Server]:
+    with Server(db_url, tmp_path) as s:
+        yield s
+
+
+def _setup(base: str, **overrides: Any) -> dict[str, str]:
+    with httpx.Client(base_url=base) as c:
+        exp = c.post("/experiments", json=experiment_body(**overrides), headers=ADMIN).json()
+        key = c.post(f"/experiments/{exp['id']}/keys", headers=ADMIN).json()["key"]
+    return {"Authorization": f"Bearer {key}"}
+
+
+def _all_at_once(n: int, work: Callable[[int, httpx.Client], Any], base: str) -> list[Any]:
+    """Run work(i, client) in n threads released together; each thread has its own connection."""
+    barrier = threading.Barrier(n)
+    results: list[Any] = [None] * n
+
+    def run(i: int) -> None:
+        with httpx.Client(base_url=base, timeout=60) as c:
+            c.get("/healthz")  # open the connection before the barrier
+            barrier.wait()
+            try:
+                results[i] = work(i, c)
+            except Exception as exc:  # surfaced by the assertions below
+                results[i] = exc
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    return results
+
+
+def _scalar(db_url: str, sql: str) -> Any:
+    engine = create_engine(db_url)
+    with engine.connect() as conn:
+        value = conn.execute(text(sql)).scalar_one()
+    engine.dispose()
+    return value
+
+
+def test_simultaneous_next_arm_for_one_player_day_gives_one_decision(server: Server, db_url: str) -> None:
+    key = _setup(server.base)
+    results = _all_at_once(
+        N_THREADS, lambda i, c: c.post("/players/p1/next-arm", json={"date": "2024-06-01"}, headers=key), server.base
+    )
+    assert all(isinstance(r, httpx.Response) for r in results), results
+    statuses = Counter(r.status_code for r in results)
+    assert statuses == {201: 1, 200: N_THREADS - 1}, statuses
+    assert len({r.json()["decision_id"] for r in results}) == 1
+    assert len({(r.json()["arm"]["index"], r.json()["propensity"]) for r in results}) == 1
+    assert _scalar(db_url, "SELECT count(*) FROM decisions") == 1
+    assert _scalar(db_url, "SELECT count(*) FROM players") == 1
+
+
+def test_simultaneous_next_arm_for_many_dates_keeps_days_consistent(server: Server, db_url: str) -> None:
+    key = _setup(server.base)
+    dates = [f"2024-07-{d:02d}" for d in range(1, 17)]
+    results = _all_at_once(
+        len(dates), lambda i, c: c.post("/players/p/next-arm", json={"date": dates[i]}, headers=key), server.base
+    )
+    assert all(isinstance(r, httpx.Response) for r in results), results
+    ok = [r.json() for r in results if r.status_code in (200, 201)]
+    refused = [r for r in results if r.status_code not in (200, 201)]
+    assert all(r.status_code == 409 and r.json()["code"] == "date_before_latest" for r in refused), [
+        r.text for r in refused
+    ]
+    with httpx.Client(base_url=server.base) as c:
+        hist = c.get("/players/p/history?limit=100", headers=key).json()["items"]
+    assert [h["day"] for h in hist] == list(range(1, len(hist) + 1))
+    assert [h["date"] for h in hist] == sorted(h["date"] for h in hist)  # day order == calendar order
+    assert {d["decision_id"] for d in ok} == {h["decision_id"] for h in hist}
+
+
+def test_simultaneous_different_rewards_have_one_winner(server: Server, db_url: str) -> None:
+    key = _setup(server.base)
+    with httpx.Client(base_url=server.base) as c:
+        d = c.post("/players/p/next-arm", json={"date": "2024-06-01"}, headers=key).json()
+    results = _all_at_once(
+        N_THREADS,
+        lambda i, c: c.post(
+            "/players/p/rewards", json={"decision_id": d["decision_id"], "steps": 1000 + i}, headers=key
+        ),
+        server.base,
+    )
+    assert all(isinstance(r, httpx.Response) for r in results), results
+    statuses = Counter(r.status_code for r in results)
+    assert statuses == {201: 1, 409: N_THREADS - 1}, statuses
+    winner = next(r.json()["steps"] for r in results if r.status_code == 201)
+    assert all(r.json()["stored_steps"] == winner for r in results if r.status_code == 409)
+    assert _scalar(db_url, "SELECT steps FROM decisions") == winner
+
+
+def test_simultaneous_same_reward_is_idempotent(server: Server) -> None:
+    key = _setup(server.base)
+    with httpx.Client(base_url=server.base) as c:
+        d = c.post("/players/p/next-arm", json={"date": "2024-06-01"}, headers=key).json()
+    results = _all_at_once(
+        N_THREADS,
+        lambda i, c: c.post("/players/p/rewards", json={"decision_id": d["decision_id"], "steps": 777}, headers=key),
+        server.base,
+    )
+    statuses = Counter(r.status_code for r in results)
+    assert statuses == {201: 1, 200: N_THREADS - 1}, statuses
+
+
+def test_mixed_load_has_no_errors(server: Server, db_url: str) -> None:
+    key = _setup(server.base, strategy={"kind": "ucbt"}, oracle={"kind": "mean"})
+    days = 12
+
+    def cycle(i: int, c: httpx.Client) -> list[int]:
+        codes = []
+        for day in range(1, days + 1):
+            r = c.post(f"/players/w{i}/next-arm", json={"date": f"2024-08-{day:02d}"}, headers=key)
+            codes.append(r.status_code)
+            if r.status_code == 201:
+                r2 = c.post(
+                    f"/players/w{i}/rewards", json={"decision_id": r.json()["decision_id"], "steps": 5000 + day},
+                    headers=key,
+                )
+                codes.append(r2.status_code)
+        return codes
+
+    results = _all_at_once(16, cycle, server.base)
+    assert all(isinstance(r, list) for r in results), results
+    assert Counter(code for r in results for code in r) == {201: 16 * days * 2}
+    assert _scalar(db_url, "SELECT count(*) FROM decisions WHERE steps IS NOT NULL") == 16 * days
