@@ -313,10 +313,10 @@ class ServerProcess:
         assert self.proc is not None
         return self.proc.pid
 
-    def rss_kib(self) -> int:
-        """Resident set size of the server process (KiB), from /proc."""
+    def rss_kib(self, field: str = "VmRSS") -> int:
+        """Resident set size (VmRSS) or its peak so far (VmHWM) of the server process, in KiB."""
         for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1])
         raise RuntimeError("no VmRSS")
 
