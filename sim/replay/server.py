@@ -27,7 +27,15 @@ from types import TracebackType
 
 import httpx
 
-__all__ = ["ProcSample", "ServerError", "ServerProcess", "free_port", "sample_processes", "temporary_postgres"]
+__all__ = [
+    "ProcSample",
+    "ServerError",
+    "ServerProcess",
+    "free_port",
+    "process_tree",
+    "sample_processes",
+    "temporary_postgres",
+]
 
 ROOT = Path(__file__).resolve().parents[2]
 _CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
@@ -190,6 +198,10 @@ class ServerProcess:
             return self._log.read_text(errors="replace")[-chars:] if self._log else ""
         except OSError:
             return ""
+
+    @property
+    def root_pid(self) -> int | None:
+        return self.proc.pid if self.proc is not None else None
 
     def pids(self) -> list[int]:
         return process_tree(self.proc.pid) if self.proc is not None and self.proc.poll() is None else []
