@@ -1,0 +1,237 @@
+"""``python -m sim``: reproduce the paper's tables and figures, Table 1, the tuning sweep, benchmarks."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from app.bandit import RegressionOracleConfig
+from sim.analysis import backward_elimination, burn_in_profile
+from sim.engine import DEFAULT_CHUNK, CellResult, run
+from sim.experiments import SIMULATORS, STRATEGIES, TABLE5, cell, fig5_cells, paper_cells, simulator
+from sim.paper import TABLE1
+from sim.simulators import BLOCK, Simulator
+
+DEFAULT_WORKERS = min(2, os.cpu_count() or 1)
+TUNE_GRID = {
+    "ucb1": (400.0, 800.0, 1200.0, 1600.0, 2000.0, 2500.0, 3000.0, 4000.0, 6000.0, 10000.0),
+    "egreedy": (0.01, 0.02, 0.03, 0.05, 0.07, 0.09, 0.11, 0.13, 0.15, 0.2),
+    "edecr": (0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2, 1.5),
+}
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float(x) for x in text.split(",") if x)
+
+
+def _engine_args(p: argparse.ArgumentParser, runs: int) -> None:
+    p.add_argument("--runs", type=int, default=runs)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=DEFAULT_WORKERS)
+    p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help=f"runs per chunk, a multiple of {BLOCK}")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--continuous", action="store_true", help="real-valued rewards instead of integer steps")
+    p.add_argument("--simulator-reading", choices=("window", "literal"), default="window",
+                   help="pattern simulator: runs are windows of a stationary stream (default) or the "
+                        "literal reading (days 1-7 Gamma, AR from day 8)")
+
+
+def _regression_args(p: argparse.ArgumentParser) -> None:
+    d = RegressionOracleConfig.model_validate({})
+    g = p.add_argument_group("regression oracle (the paper's open choices; defaults: the reading used)")
+    g.add_argument("--reg-intercept", action=argparse.BooleanOptionalAction, default=d.intercept)
+    g.add_argument("--reg-padding", choices=("zero", "skip"), default=d.padding)
+    g.add_argument("--reg-underdetermined", choices=("mean", "min_norm"), default=d.underdetermined)
+    g.add_argument("--reg-ridge", type=float, default=d.ridge)
+
+
+def _regression(a: argparse.Namespace) -> RegressionOracleConfig:
+    return RegressionOracleConfig.model_validate({
+        "intercept": a.reg_intercept, "padding": a.reg_padding,
+        "underdetermined": a.reg_underdetermined, "ridge": a.reg_ridge})
+
+
+def _run(cells: Sequence[Any], a: argparse.Namespace, **kw: Any) -> list[CellResult]:
+    return run(cells, a.seed, a.runs, workers=a.workers, chunk=a.chunk,
+               progress=False if a.no_progress else None, **kw)
+
+
+def _peak_rss_mb() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, kids) / 1024
+
+
+def cmd_reproduce(a: argparse.Namespace) -> int:
+    from sim.plots import write_figures
+    from sim.report import write_report, write_results
+
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cells = paper_cells(a.simulator_reading, not a.continuous, _regression(a))
+    extra = fig5_cells(not a.continuous)
+    t0 = time.perf_counter()
+    results = _run(cells + extra, a)
+    elapsed = time.perf_counter() - t0
+    main, fig5 = results[: len(cells)], results[len(cells) :]
+    write_results(out / "results.json", main, a.runs, a.seed)
+    (out / "daily.json").write_text(json.dumps(
+        {"runs": a.runs, "seed": a.seed, "cells": [
+            {"simulator": r.cell.simulator.name, "forced": r.cell.config.forced_pulls > 1, "name": r.cell.name,
+             "daily": r.daily.tolist()} for r in results]}) + "\n")
+    figures = [] if a.no_figures else write_figures(out, main, fig5, a.seed, a.simulator_reading)
+    reg = _regression(a)
+    settings = {
+        "pattern reading": a.simulator_reading, "rewards": "continuous" if a.continuous else "integer steps",
+        "regression oracle": f"intercept={reg.intercept}, padding={reg.padding}, "
+                             f"underdetermined={reg.underdetermined}, ridge={reg.ridge:g}",
+        "workers": a.workers, "chunk": a.chunk,
+        "engine time": f"{elapsed:.1f} s for {len(results)} cells ({a.runs * 70 * len(results) / elapsed / 1e6:.1f} M decisions/s)",
+    }
+    write_report(out / "report.md", main, fig5, a.runs, a.seed, settings, figures)
+    print(f"{len(results)} cells x {a.runs:,} runs in {elapsed:.1f} s; peak RSS {_peak_rss_mb():.0f} MB; "
+          f"wrote {out}/results.json, report.md, daily.json and {len(figures)} figures")
+    return 0
+
+
+def cmd_table1(a: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    fit = backward_elimination(Simulator("pattern").stream(a.seed, a.days))
+    print(f"OLS with intercept of S_t on lags 1..7 over one {a.days:,}-day stream of the pattern simulator "
+          f"(seed {a.seed}, {time.perf_counter() - t0:.1f} s); backward elimination at p < 0.05.")
+    print(f"eliminated: {', '.join(f'lag{x}' for x in fit.eliminated) or 'none'}; intercept {fit.intercept:.1f}")
+    print(f"{'feature':8} {'ours':>8} {'p':>10} {'paper sim.':>11} {'MTurk':>8}")
+    for lag in range(1, 8):
+        key = f"lag{lag}"
+        ours = f"{fit.coef[lag]:8.4f} {fit.pvalues[lag]:10.1e}" if lag in fit.coef else f"{'-':>8} {'-':>10}"
+        paper = TABLE1["step_simulator"].get(key)
+        turk = TABLE1["mechanical_turk"].get(key)
+        print(f"S_t-{lag:<4} {ours} {paper if paper is not None else '-':>11} {turk if turk is not None else '-':>8}")
+    if a.out:
+        Path(a.out).write_text(json.dumps({
+            "days": a.days, "seed": a.seed,
+            "kept": {f"lag{k}": v for k, v in fit.coef.items()},
+            "eliminated": [f"lag{k}" for k in fit.eliminated],
+            "pvalues": {f"lag{k}": v for k, v in fit.pvalues.items()},
+        }, indent=2) + "\n")
+    return 0
+
+
+def cmd_tune(a: argparse.Namespace) -> int:
+    grid = {"ucb1": a.grid_c or TUNE_GRID["ucb1"], "egreedy": a.grid_egreedy or TUNE_GRID["egreedy"],
+            "edecr": a.grid_edecr or TUNE_GRID["edecr"]}
+    sims = SIMULATORS if a.simulator == "both" else (a.simulator,)
+    report: dict[str, Any] = {"runs": a.runs, "seed": a.seed, "forced": a.forced, "simulators": {}}
+    for name in sims:
+        sim = simulator(name, a.simulator_reading, not a.continuous)
+        cells = [cell(s, sim, a.forced, param=v, name=f"{s}={v:g}") for s, values in grid.items() for v in values]
+        results = _run(cells, a)
+        entry: dict[str, Any] = {}
+        print(f"\n{name} simulator, {a.runs:,} runs per value, {'forced' if a.forced else 'no forced'} exploration"
+              f" (overall mean, SE in brackets)")
+        for s in grid:
+            rows = [(r.cell.name.split("=")[1], r) for r in results if r.cell.name.startswith(s + "=")]
+            best = max(rows, key=lambda x: x[1].overall)
+            print(f"  {s:8} " + "  ".join(f"{v}:{r.overall:.1f}" for v, r in rows))
+            print(f"  {'':8} best {best[0]} ({best[1].overall:.1f} ({best[1].overall_se:.1f}));"
+                  f" Table 5: {TABLE5[name][s]:g}")
+            entry[s] = {"best": float(best[0]), "table5": TABLE5[name][s],
+                        "overall": {v: r.overall for v, r in rows}, "overall_se": {v: r.overall_se for v, r in rows}}
+        report["simulators"][name] = entry
+    if a.json:
+        Path(a.json).write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+def cmd_bench(a: argparse.Namespace) -> int:
+    sim = simulator("stationary", integer=not a.continuous)
+    rates: dict[str, float] = {}
+    print(f"{a.runs:,} runs x 70 days, stationary simulator, no forced exploration, {a.workers} workers, "
+          f"median of {a.repeat}; wall-clock decisions/s (decisions per CPU-second in brackets)")
+    for s in a.strategies:
+        walls, cpus = [], []
+        for _ in range(a.repeat):
+            c0 = _cpu()
+            t0 = time.perf_counter()
+            run([cell(s, sim, False)], a.seed, a.runs, workers=a.workers, chunk=a.chunk, progress=False)
+            walls.append(time.perf_counter() - t0)
+            cpus.append(_cpu() - c0)
+        decisions = a.runs * sim.horizon
+        rates[s] = decisions / statistics.median(walls)
+        print(f"  {s:12} {rates[s] / 1e6:7.2f} M/s  ({decisions / statistics.median(cpus) / 1e6:.2f} M/CPU-s)")
+    print(f"peak RSS {_peak_rss_mb():.0f} MB")
+    if a.json:
+        Path(a.json).write_text(json.dumps({"runs": a.runs, "decisions_per_s": rates}, indent=2) + "\n")
+    return 0
+
+
+def _cpu() -> float:
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+def cmd_burnin(a: argparse.Namespace) -> int:
+    burn_ins = tuple(int(x) for x in _floats(a.burn_ins))
+    rows = burn_in_profile(a.seed, a.blocks, burn_ins, a.reference)
+    print(f"pattern simulator from Gamma primes, {a.blocks * BLOCK:,} runs: mean of a run's 70-day window "
+          f"after b burn-in days minus the same runs' window after {a.reference} days")
+    for b, d, se in rows:
+        print(f"  b = {b:4d}: {d:+8.1f} ({se:.1f})")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("reproduce", help="Tables 3-4, Figs. 1-5 and the verdicts on the paper's claims")
+    _engine_args(p, 1_000_000)
+    _regression_args(p)
+    p.add_argument("--out", required=True)
+    p.add_argument("--no-figures", action="store_true")
+    p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("table1", help="OLS with backward elimination over one pattern-simulator stream")
+    p.add_argument("--days", type=int, default=500_000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out")
+    p.set_defaults(func=cmd_table1)
+
+    p = sub.add_parser("tune", help="the paper's parameter sweep (C for UCB1, epsilon for the others)")
+    _engine_args(p, 100_000)
+    p.add_argument("--simulator", choices=("both", *SIMULATORS), default="both")
+    p.add_argument("--forced", action="store_true", help="four forced pulls per arm (default one)")
+    p.add_argument("--grid-c", type=_floats)
+    p.add_argument("--grid-egreedy", type=_floats)
+    p.add_argument("--grid-edecr", type=_floats)
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_tune)
+
+    p = sub.add_parser("bench", help="decisions per second per strategy, simulator included")
+    _engine_args(p, 32 * BLOCK)
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--strategies", type=lambda s: s.split(","), default=list(STRATEGIES))
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("burnin", help="how many AR days the window reading must discard")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--blocks", type=int, default=50)
+    p.add_argument("--burn-ins", default="0,10,25,50,75,100,150,200")
+    p.add_argument("--reference", type=int, default=600)
+    p.set_defaults(func=cmd_burnin)
+
+    a = parser.parse_args(argv)
+    return int(a.func(a))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
