@@ -18,6 +18,7 @@ from sim.analysis import backward_elimination, burn_in_profile
 from sim.engine import DEFAULT_CHUNK, CellResult, run
 from sim.experiments import SIMULATORS, STRATEGIES, TABLE5, cell, fig5_cells, paper_cells, simulator
 from sim.paper import TABLE1
+from sim.replay.cli import add_replay_commands
 from sim.simulators import BLOCK, Simulator
 
 DEFAULT_WORKERS = min(2, os.cpu_count() or 1)
@@ -228,6 +229,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--burn-ins", default="0,10,25,50,75,100,150,200")
     p.add_argument("--reference", type=int, default=600)
     p.set_defaults(func=cmd_burnin)
+
+    add_replay_commands(sub)  # replay, load: sim/replay/cli.py
 
     a = parser.parse_args(argv)
     return int(a.func(a))
