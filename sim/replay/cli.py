@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import datetime as dt
 import json
 import math
@@ -78,6 +79,7 @@ def add_replay_commands(subparsers: Any) -> None:
     rp.add_argument("--seed", type=int, default=0)
     rp.add_argument("--out", type=Path, required=True, help="output folder for results.json")
     rp.add_argument("--concurrency", type=_positive, default=32, help="connections and requests in flight")
+    rp.add_argument("--horizon", type=_positive, default=70, help="days per player (the paper: 70)")
     rp.add_argument("--start-date", type=dt.date.fromisoformat, default=dt.date(2026, 1, 1),
                     help="calendar date of study day 1 (YYYY-MM-DD)")
     for name, what in [("skip", "players skip a day (no next-arm, no reward)"),
@@ -126,13 +128,16 @@ def add_replay_commands(subparsers: Any) -> None:
 
 def _cells(args: argparse.Namespace) -> list[Any]:
     if args.paper:
-        return paper_cells(reading=args.reading)
-    sim = simulator(args.simulator, args.reading)
-    return [cell(args.strategy, sim, args.forced, param=args.param)]
+        cells = paper_cells(reading=args.reading)
+    else:
+        cells = [cell(args.strategy, simulator(args.simulator, args.reading), args.forced, param=args.param)]
+    if args.horizon != 70:
+        cells = [dataclasses.replace(c, simulator=dataclasses.replace(c.simulator, horizon=args.horizon)) for c in cells]
+    return cells
 
 
 def replay_command(args: argparse.Namespace) -> int:
-    from sim.replay.client import StrideClient
+    from sim.replay.client import ApiError, StrideClient
     from sim.replay.faults import Faults
     from sim.replay.run import run_replay
     from sim.replay.server import ServerProcess
@@ -158,9 +163,13 @@ def replay_command(args: argparse.Namespace) -> int:
                                         start=args.start_date, progress=False if args.no_progress else None,
                                         equivalence=not args.no_equivalence)
 
-        doc = asyncio.run(go())
+        try:
+            doc = asyncio.run(go())
+        except ApiError as exc:
+            print(f"REPLAY FAILED: the server answered unexpectedly: {exc}", file=sys.stderr)
+            return 1
     doc["server"] = server_info
-    doc["strategy_parameters"] = {"table5": TABLE5, "override": args.param}
+    doc["table5"] = TABLE5
     out = args.out / "results.json"
     write_json(out, doc)
     eq = doc["equivalence"]

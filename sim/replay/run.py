@@ -74,7 +74,10 @@ async def run_replay(
     try:
         for cell in cells:
             bar.set_postfix_str(cell_label(cell))
-            row: dict[str, Any] = {"simulator": cell.simulator.name, "forced": is_forced(cell), "strategy": cell.name}
+            row: dict[str, Any] = {
+                "simulator": cell.simulator.name, "forced": is_forced(cell), "strategy": cell.name,
+                "config": cell.config.model_dump(mode="json"),
+            }
             try:
                 result = await replay_cell(client, cell, n_players=n_players, seed=seed, faults=faults,
                                            start=start, progress=bar.update)

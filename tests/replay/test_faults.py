@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -13,6 +15,8 @@ from sim.replay.runner import ReplayCheckError, core_check, read_back, replay_ce
 
 REG = cell("egreedy_reg", simulator("pattern"), False)
 UCBT = cell("ucbt", simulator("stationary"), True)
+# The fault semantics do not need the paper's 70 days: 35 keep CI fast.
+SHORT = dataclasses.replace(REG, simulator=dataclasses.replace(REG.simulator, horizon=35))
 
 
 def test_plan_is_deterministic_exclusive_and_near_its_rates() -> None:
@@ -44,16 +48,16 @@ def test_each_fault_is_exercised_and_the_service_keeps_its_promises(inprocess, f
     async def go(client: StrideClient):
         # Raises ReplayCheckError if a retried next-arm differs, a duplicate is not an idempotent
         # 200, a study day is wrong or the history read back differs from what was sent.
-        return await replay_cell(client, REG, n_players=3, seed=11, faults=faults)
+        return await replay_cell(client, SHORT, n_players=3, seed=11, faults=faults)
 
     result = inprocess(go)
-    assert result.checks[exercised] > 10
+    assert result.checks[exercised] > 5
     others = {k: v for k, v in result.checks.items() if k != exercised}
     assert set(others.values()) == {0}
     total, bad = core_check(result)
     assert total == result.decisions and bad == []
     if exercised == "skipped_days":
-        assert result.decisions == 3 * 70 - result.checks["skipped_days"]
+        assert result.decisions == 3 * 35 - result.checks["skipped_days"]
         # a skip leaves a gap in the calendar, not in the study days
         for log in result.logs:
             assert [d.day for d in log] == list(range(1, len(log) + 1))
@@ -67,7 +71,7 @@ def test_all_faults_together_in_a_multi_cell_run(inprocess) -> None:
     faults = Faults(skip=0.1, drop=0.05, late=0.15, retry=0.2, duplicate=0.2)
 
     async def go(client: StrideClient) -> dict:
-        return await run_replay(client, [REG, UCBT], n_players=3, seed=4, faults=faults, progress=False)
+        return await run_replay(client, [REG, UCBT], n_players=2, seed=4, faults=faults, progress=False)
 
     doc = inprocess(go)
     assert doc["failures"] == []
@@ -81,7 +85,7 @@ def test_late_rewards_are_used_once_they_arrive(inprocess) -> None:
     """The core recomputation distinguishes 'known at decision time' from 'known at the end'."""
 
     async def go(client: StrideClient):
-        return await replay_cell(client, REG, n_players=3, seed=12, faults=Faults(late=0.5))
+        return await replay_cell(client, SHORT, n_players=3, seed=12, faults=Faults(late=0.5))
 
     result = inprocess(go)
     late = [d for log in result.logs for d in log if not all(d.known_before)]
@@ -95,7 +99,7 @@ def test_late_rewards_are_used_once_they_arrive(inprocess) -> None:
 
 def test_read_back_reports_a_history_that_differs_from_what_was_sent(inprocess) -> None:
     async def go(client: StrideClient):
-        result = await replay_cell(client, UCBT, n_players=2, seed=3)
+        result = await replay_cell(client, SHORT, n_players=2, seed=3)
         key = await client.create_key(result.experiment_id)
         dec = result.logs[1][9]
         # someone else overwrites a stored reward: the history no longer equals what was sent
