@@ -118,6 +118,8 @@ def add_replay_commands(subparsers: Any) -> None:
     lp.add_argument("--players", type=_positive, default=2000, help="distinct players the cycles rotate over")
     lp.add_argument("--connections", type=_positive, default=64)
     lp.add_argument("--timeout", type=float, default=10.0, help="client timeout per request, seconds")
+    lp.add_argument("--server-max-inflight", type=_positive,
+                    help="STRIDE_MAX_INFLIGHT of self-started servers (default: the service's own default)")
     lp.add_argument("--out", type=Path, required=True)
     lp.add_argument("--no-progress", action="store_true")
     lp.set_defaults(func=load_command)
@@ -200,7 +202,9 @@ def load_command(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
     )
     doc = run_load_suite(options, backends=args.backends.split(","), url=args.url, admin_key=args.admin_key,
-                         postgres_url=args.postgres_url)
+                         postgres_url=args.postgres_url,
+                         server_env={"STRIDE_MAX_INFLIGHT": str(args.server_max_inflight)}
+                         if args.server_max_inflight else None)
     out = args.out / "load.json"
     write_json(out, doc)
     for run in doc["runs"]:

@@ -23,6 +23,7 @@ Every loop is bounded (by its schedule length, a drain timeout and a cap on cycl
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import datetime as dt
 import secrets
 import sys
@@ -124,6 +125,10 @@ class LoadGenerator:
         sent = time.perf_counter()
         try:
             r = await self.http.post(path, json=body)
+        except httpx.PoolTimeout:
+            # Never sent: every connection was busy for the whole timeout (a client-side queue).
+            ph.statuses["client_queue_timeout"] += 1
+            return None
         except httpx.TimeoutException:
             ph.statuses["timeout"] += 1
             return None
@@ -305,8 +310,10 @@ async def run_load(url: str, admin_key: str, options: LoadOptions, root_pid: int
         st = overload.statuses
         summary["overload"] = {
             "offered_cycles_per_s": overload.offered_rate,
-            "shed_503": st.get("503", 0), "shed_429": st.get("429", 0), "timeouts": st.get("timeout", 0),
-            "other_errors": overload.errors - st.get("503", 0) - st.get("429", 0) - st.get("timeout", 0),
+            "shed_503": st.get("503", 0), "shed_429": st.get("429", 0), "server_timeouts": st.get("timeout", 0),
+            "client_queue_timeouts": st.get("client_queue_timeout", 0),
+            "other_errors": overload.errors - st.get("503", 0) - st.get("429", 0) - st.get("timeout", 0)
+            - st.get("client_queue_timeout", 0),
             "shed_latency_ms": overload.shed_latency_ms,
             "answered_2xx": sum(v for k, v in st.items() if k.startswith("2")),
         }
@@ -328,13 +335,15 @@ def _parse_backend(spec: str) -> tuple[str, int]:
 
 def run_load_suite(options: LoadOptions, backends: list[str], url: str | None = None,
                    admin_key: str | None = None,
-                   postgres_url: str = "postgresql+psycopg://postgres@127.0.0.1:5432/test") -> dict[str, Any]:
+                   postgres_url: str = "postgresql+psycopg://postgres@127.0.0.1:5432/test",
+                   server_env: dict[str, str] | None = None) -> dict[str, Any]:
     """``run_load`` against a given server, or against self-started servers per backend."""
     import os
 
     runs: list[dict[str, Any]] = []
     failures: list[str] = []
-    meta = {"cpus": os.cpu_count(), "note": "load generator and server share this machine's CPUs"}
+    meta = {"cpus": os.cpu_count(), "note": "load generator and server share this machine's CPUs",
+            "server_env": server_env or {}}
     if url is not None:
         if not admin_key:
             raise ValueError("--url needs --admin-key")
@@ -347,12 +356,13 @@ def run_load_suite(options: LoadOptions, backends: list[str], url: str | None = 
         if options.progress:
             print(f"load: {label}", file=sys.stderr)
         try:
-            if name == "sqlite":
-                with ServerProcess(workers=workers) as server:
+            with contextlib.ExitStack() as stack:
+                db_url = stack.enter_context(temporary_postgres(admin_pg)) if name == "postgres" else None
+                server = stack.enter_context(ServerProcess(db_url, workers=workers, env=server_env))
+                try:
                     out = asyncio.run(run_load(server.url, server.admin_key, options, server.root_pid))
-            else:
-                with temporary_postgres(admin_pg) as db_url, ServerProcess(db_url, workers=workers) as server:
-                    out = asyncio.run(run_load(server.url, server.admin_key, options, server.root_pid))
+                except Exception as exc:
+                    raise RuntimeError(f"{exc}\nserver log:\n{server.log_tail(2000)}") from exc
             runs.append({"backend": label, "workers": workers, **out})
         except Exception as exc:
             failures.append(f"{label}: {type(exc).__name__}: {exc}")
