@@ -183,7 +183,7 @@ def cmd_burnin(a: argparse.Namespace) -> int:
     burn_ins = tuple(int(x) for x in _floats(a.burn_ins))
     rows = burn_in_profile(a.seed, a.blocks, burn_ins, a.reference)
     print(f"pattern simulator from Gamma primes, {a.blocks * BLOCK:,} runs: mean of a run's 70-day window "
-          f"after b burn-in days minus the same runs' window after {a.reference} days")
+          f"after b burn-in days minus the same runs' mean over days {a.reference + 1}..{a.reference + 280}")
     for b, d, se in rows:
         print(f"  b = {b:4d}: {d:+8.1f} ({se:.1f})")
     return 0
@@ -227,7 +227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--blocks", type=int, default=50)
     p.add_argument("--burn-ins", default="0,10,25,50,75,100,150,200")
-    p.add_argument("--reference", type=int, default=600)
+    p.add_argument("--reference", type=int, default=400)
     p.set_defaults(func=cmd_burnin)
 
     add_replay_commands(sub)  # replay, load: sim/replay/cli.py

@@ -61,18 +61,18 @@ def backward_elimination(series: FloatArray, max_lag: int = 7, alpha: float = 0.
 
 
 def burn_in_profile(
-    seed: int, n_blocks: int, burn_ins: tuple[int, ...], reference: int, horizon: int = HORIZON
+    seed: int, n_blocks: int, burn_ins: tuple[int, ...], reference: int, horizon: int = HORIZON, n_ref: int = 4
 ) -> list[tuple[int, float, float]]:
     """How far a run's window mean is from stationarity after ``b`` burn-in days.
 
-    Runs the AR process from Gamma primes for ``reference + horizon`` days over ``n_blocks``
-    blocks of runs; for each b returns (b, mean over runs of (window mean starting after b days
-    minus window mean starting after ``reference`` days), its standard error). Sharing runs
-    between the two windows cancels most of the noise.
+    Runs the AR process from Gamma primes over ``n_blocks`` blocks of runs; for each b returns
+    (b, mean over runs of (the window mean starting after b days minus the reference), its
+    standard error). The reference of a run is the mean of its ``n_ref`` consecutive windows
+    starting after ``reference`` days; sharing runs between the two cancels most of the noise.
     """
-    sim = Simulator("pattern", horizon=reference + horizon, burn_in=0)
+    sim = Simulator("pattern", horizon=reference + n_ref * horizon, burn_in=0)
     steps = np.concatenate([sim.block(seed, b)[0] for b in range(n_blocks)], axis=1)
-    ref = steps[reference : reference + horizon].mean(axis=0)
+    ref = steps[reference:].mean(axis=0)
     rows = []
     for b in burn_ins:
         d = steps[b : b + horizon].mean(axis=0) - ref

@@ -70,6 +70,11 @@ def _z(a: CellResult, b: CellResult, attr: str = "overall") -> float:
     return (getattr(a, attr) - getattr(b, attr)) / se
 
 
+def _ranking(results: dict[Key, CellResult], sim: str, forced: bool) -> list[str]:
+    """The six strategies from best to worst overall."""
+    return sorted(STRATEGIES, key=lambda s: -results[(sim, forced, s)].overall)
+
+
 def _overtake_day(results: dict[Key, CellResult], sim: str) -> int | None:
     """First day from which both regression variants beat all four others every day (no forced)."""
     reg = [results[(sim, False, s)].daily for s in _REG]
@@ -122,7 +127,7 @@ def verdicts(results: Sequence[CellResult], extra: Sequence[CellResult] = ()) ->
     out.append(Verdict("Forced exploration does not raise the overall mean (lower or even)", flat >= n - 2,
                        f"overall not significantly higher (< +2 SE) in {flat}/{n} cells"))
     for sim in SIMULATORS:
-        order = {f: sorted(STRATEGIES, key=lambda s, f=f: -t[(sim, f, s)].overall) for f in (False, True)}
+        order = {f: _ranking(t, sim, f) for f in (False, True)}
         out.append(Verdict(f"Forced exploration leaves the overall order of the six strategies unchanged ({sim})",
                            order[False] == order[True],
                            f"no forced: {' > '.join(order[False])}; forced: {' > '.join(order[True])}"))
