@@ -115,7 +115,9 @@ def cmd_table1(a: argparse.Namespace) -> int:
         ours = f"{fit.coef[lag]:8.4f} {fit.pvalues[lag]:10.1e}" if lag in fit.coef else f"{'-':>8} {'-':>10}"
         paper = TABLE1["step_simulator"].get(key)
         turk = TABLE1["mechanical_turk"].get(key)
-        print(f"S_t-{lag:<4} {ours} {paper if paper is not None else '-':>11} {turk if turk is not None else '-':>8}")
+        paper_col = f"{paper:11.4f}" if paper is not None else f"{'-':>11}"
+        turk_col = f"{turk:8.4f}" if turk is not None else f"{'-':>8}"
+        print(f"S_t-{lag:<4} {ours} {paper_col} {turk_col}")
     if a.out:
         Path(a.out).write_text(json.dumps({
             "days": a.days, "seed": a.seed,

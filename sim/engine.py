@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import multiprocessing as mp
 import sys
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -182,7 +182,6 @@ def run(
     chunk: int = DEFAULT_CHUNK,
     keep_arms: bool = False,
     progress: bool | None = None,
-    on_chunk: Callable[[int], None] | None = None,
 ) -> list[CellResult]:
     """Play ``runs`` runs (ids 0..runs-1) of every cell; results in the order of ``cells``.
 
@@ -216,8 +215,6 @@ def run(
             for span, out in zip(spans, results, strict=True):
                 outs.append(out)
                 bar.update(span[1])
-                if on_chunk is not None:
-                    on_chunk(span[1])
         if pool is not None:
             pool.close()
             pool.join()
