@@ -1,13 +1,24 @@
-"""Dependencies: the request's transaction, the caller's key, shared state; as Annotated aliases."""
+"""Dependencies: the request's transaction with the caller's key, shared state; Annotated aliases.
+
+One transaction per request, in one worker thread: ``RequestTx.client(work)`` /
+``RequestTx.admin(work)`` run, in a single threadpool call, BEGIN (``BEGIN IMMEDIATE`` and the
+in-process write lock on SQLite), the key lookup, ``work(session, ...)`` (a service call, which
+only flushes) and COMMIT, before the route returns. So the commit precedes the response, and the
+SQLite write lock is never held across event-loop turns: holding it across the four threadpool
+hops of a yield-dependency + sync-dependency + sync-route design serialised requests behind
+event-loop latency (measured: ~220 req/s instead of the ~1k the work costs).
+"""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from typing import Annotated
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Annotated, TypeVar
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from sqlalchemy.orm import Session
+from sqlalchemy import Connection
+from starlette.concurrency import run_in_threadpool
 
 from app.db import Database
 from app.metrics import Metrics
@@ -17,76 +28,100 @@ from app.services.experiments import VersionCache
 from app.settings import Settings
 
 __all__ = [
-    "AdminDep",
-    "ClientDep",
+    "ClientScope",
     "MetricsDep",
-    "SessionDep",
+    "RequestTx",
     "SettingsDep",
+    "TxDep",
     "VersionsDep",
 ]
+
+T = TypeVar("T")
 
 _SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 _bearer = HTTPBearer(auto_error=False, description="Authorization: Bearer <admin or client key>")
 
 
-def get_session(request: Request) -> Iterator[Session]:
-    """One transaction per request, committed here (and only here) before the response is sent."""
-    db: Database = request.app.state.db
-    with db.transaction(write=request.method not in _SAFE_METHODS) as session:
-        yield session
+@dataclass(frozen=True)
+class ClientScope:
+    """The client key's experiment (it scopes every /players/... call) and its current version."""
+
+    experiment_id: int
+    current_version: int
 
 
-# scope="function": the commit happens before the response is sent, so a client never sees a
-# decision that is not durable yet (and a failing commit is answered with a 500, not hidden).
-SessionDep = Annotated[Session, Depends(get_session, scope="function")]
+class RequestTx:
+    """The request's unit of work: authenticate, run one service call, commit; all or nothing."""
+
+    def __init__(
+        self,
+        db: Database,
+        settings: Settings,
+        versions: VersionCache,
+        metrics: Metrics,
+        write: bool,
+        token: str | None,
+    ) -> None:
+        self.db, self.settings, self.write, self.token = db, settings, write, token
+        self.versions, self.metrics = versions, metrics  # shared state, so routes need no more dependencies
+
+    def _principal(self, session: Connection) -> keys_service.Principal:
+        if not self.token:
+            raise Unauthorized("send Authorization: Bearer <key>", code="unauthorized")
+        env_key = self.settings.admin_key.get_secret_value() if self.settings.admin_key else None
+        return keys_service.authenticate(session, self.token, env_key)
+
+    def _run_admin(self, work: Callable[[Connection], T]) -> T:
+        with self.db.transaction(write=self.write) as session:
+            if self._principal(session).role != "admin":
+                raise Forbidden("this endpoint needs the admin key", code="admin_key_required")
+            return work(session)
+
+    def _run_client(self, work: Callable[[Connection, ClientScope], T]) -> T:
+        with self.db.transaction(write=self.write) as session:
+            p = self._principal(session)
+            if p.role != "client" or p.experiment_id is None or p.current_version is None:
+                raise Forbidden(
+                    "/players/... needs a client key (it names the experiment); "
+                    "issue one with POST /experiments/{id}/keys",
+                    code="client_key_required",
+                )
+            return work(session, ClientScope(p.experiment_id, p.current_version))
+
+    async def admin(self, work: Callable[[Connection], T]) -> T:
+        return await run_in_threadpool(self._run_admin, work)
+
+    async def client(self, work: Callable[[Connection, ClientScope], T]) -> T:
+        return await run_in_threadpool(self._run_client, work)
 
 
-def get_settings_dep(request: Request) -> Settings:
+async def get_tx(
+    request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+) -> RequestTx:
+    state = request.app.state
+    return RequestTx(
+        state.db,
+        state.settings,
+        state.versions,
+        state.metrics,
+        request.method not in _SAFE_METHODS,
+        credentials.credentials if credentials is not None else None,
+    )
+
+
+async def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings  # type: ignore[no-any-return]
 
 
-def get_versions(request: Request) -> VersionCache:
+async def get_versions(request: Request) -> VersionCache:
     return request.app.state.versions  # type: ignore[no-any-return]
 
 
-def get_metrics(request: Request) -> Metrics:
+async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics  # type: ignore[no-any-return]
 
 
+TxDep = Annotated[RequestTx, Depends(get_tx)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 VersionsDep = Annotated[VersionCache, Depends(get_versions)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
-
-
-def get_principal(
-    session: SessionDep,
-    settings: SettingsDep,
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-) -> keys_service.Principal:
-    if credentials is None or not credentials.credentials:
-        raise Unauthorized("send Authorization: Bearer <key>", code="unauthorized")
-    env_key = settings.admin_key.get_secret_value() if settings.admin_key else None
-    return keys_service.authenticate(session, credentials.credentials, env_key)
-
-
-PrincipalDep = Annotated[keys_service.Principal, Depends(get_principal)]
-
-
-def require_admin(principal: PrincipalDep) -> keys_service.Principal:
-    if principal.role != "admin":
-        raise Forbidden("this endpoint needs the admin key", code="admin_key_required")
-    return principal
-
-
-def require_client(principal: PrincipalDep) -> int:
-    """The experiment the client key belongs to (every /players/... call is scoped to it)."""
-    if principal.role != "client" or principal.experiment_id is None:
-        raise Forbidden(
-            "/players/... needs a client key (it names the experiment); issue one with POST /experiments/{id}/keys",
-            code="client_key_required",
-        )
-    return principal.experiment_id
-
-
-AdminDep = Annotated[keys_service.Principal, Depends(require_admin)]
-ClientDep = Annotated[int, Depends(require_client)]

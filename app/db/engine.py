@@ -16,9 +16,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
-from sqlalchemy.orm import Session
 
 from app.settings import Settings
 
@@ -76,21 +75,21 @@ class Database:
         return engine
 
     @contextmanager
-    def transaction(self, write: bool = True) -> Iterator[Session]:
-        """A session whose single transaction commits on success and rolls back on error."""
+    def transaction(self, write: bool = True) -> Iterator[Connection]:
+        """A connection in a transaction that commits on success and rolls back on error.
+
+        (A Core connection rather than an ORM session: repositories run Core statements only, and
+        the session's bookkeeping cost a measurable share of a request.)
+        """
         lock = self._write_lock if write else None
         if lock is not None:
             lock.acquire()
         try:
-            with Session(self.engine, expire_on_commit=False, autoflush=False) as session:
+            with self.engine.connect() as conn:
                 if self.is_sqlite and write:
-                    session.connection(execution_options={_IMMEDIATE: True})
-                try:
-                    yield session
-                    session.commit()
-                except BaseException:
-                    session.rollback()
-                    raise
+                    conn.execution_options(**{_IMMEDIATE: True})
+                with conn.begin():
+                    yield conn
         finally:
             if lock is not None:
                 lock.release()

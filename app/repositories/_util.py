@@ -3,8 +3,8 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any, overload
 
+from sqlalchemy import Connection
 from sqlalchemy.dialects import postgresql, sqlite
-from sqlalchemy.orm import Session
 
 
 @overload
@@ -18,9 +18,9 @@ def utc(value: dt.datetime | None) -> dt.datetime | None:
     return value.replace(tzinfo=dt.UTC)
 
 
-def insert_ignoring_conflicts(session: Session, table: Any) -> Any:
+def insert_ignoring_conflicts(session: Connection, table: Any) -> Any:
     """``INSERT ... ON CONFLICT DO NOTHING`` for the session's backend."""
-    name = session.get_bind().dialect.name
+    name = session.dialect.name
     if name == "postgresql":
         return postgresql.insert(table).on_conflict_do_nothing()
     if name == "sqlite":

@@ -6,13 +6,13 @@ import datetime as dt
 from dataclasses import dataclass
 from typing import Any, cast
 
-from sqlalchemy import Table, func, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy import Connection, Table, bindparam, func, select, update
 
 from app.db.models import ApiKey, Experiment, ExperimentVersion
 from app.repositories._util import utc
 
 __all__ = [
+    "AuthRow",
     "ExperimentRow",
     "KeyRow",
     "VersionRow",
@@ -92,7 +92,7 @@ def _experiment(row: Any) -> ExperimentRow:
     )
 
 
-def insert_experiment(session: Session, name: str, description: str | None, now: dt.datetime) -> int:
+def insert_experiment(session: Connection, name: str, description: str | None, now: dt.datetime) -> int:
     stmt = (
         _exp.insert()
         .values(name=name, description=description, current_version=1, created_at=now, updated_at=now)
@@ -102,30 +102,30 @@ def insert_experiment(session: Session, name: str, description: str | None, now:
 
 
 def insert_version(
-    session: Session, experiment_id: int, version: int, config: dict[str, Any], now: dt.datetime
+    session: Connection, experiment_id: int, version: int, config: dict[str, Any], now: dt.datetime
 ) -> None:
     session.execute(
         _ver.insert().values(experiment_id=experiment_id, version=version, config=config, created_at=now)
     )
 
 
-def get_experiment(session: Session, experiment_id: int) -> ExperimentRow | None:
+def get_experiment(session: Connection, experiment_id: int) -> ExperimentRow | None:
     row = session.execute(_experiment_query().where(_exp.c.id == experiment_id)).first()
     return _experiment(row) if row else None
 
 
-def get_experiment_by_name(session: Session, name: str) -> ExperimentRow | None:
+def get_experiment_by_name(session: Connection, name: str) -> ExperimentRow | None:
     row = session.execute(_experiment_query().where(_exp.c.name == name)).first()
     return _experiment(row) if row else None
 
 
-def list_experiments(session: Session, limit: int, offset: int) -> tuple[list[ExperimentRow], int]:
+def list_experiments(session: Connection, limit: int, offset: int) -> tuple[list[ExperimentRow], int]:
     rows = session.execute(_experiment_query().order_by(_exp.c.id).limit(limit).offset(offset)).all()
     total = session.execute(select(func.count()).select_from(_exp)).scalar_one()
     return [_experiment(r) for r in rows], int(total)
 
 
-def get_version(session: Session, experiment_id: int, version: int) -> VersionRow | None:
+def get_version(session: Connection, experiment_id: int, version: int) -> VersionRow | None:
     row = session.execute(
         select(_ver.c.config, _ver.c.created_at).where(
             (_ver.c.experiment_id == experiment_id) & (_ver.c.version == version)
@@ -136,7 +136,7 @@ def get_version(session: Session, experiment_id: int, version: int) -> VersionRo
     return VersionRow(experiment_id, version, row.config, utc(row.created_at))  # type: ignore[arg-type]
 
 
-def bump_version(session: Session, experiment_id: int, expected: int, now: dt.datetime) -> bool:
+def bump_version(session: Connection, experiment_id: int, expected: int, now: dt.datetime) -> bool:
     """Move the current version from ``expected`` to ``expected + 1``; False if it moved meanwhile."""
     result = session.execute(
         update(_exp)
@@ -146,7 +146,7 @@ def bump_version(session: Session, experiment_id: int, expected: int, now: dt.da
     return result.rowcount == 1  # type: ignore[attr-defined]
 
 
-def update_metadata(session: Session, experiment_id: int, values: dict[str, Any], now: dt.datetime) -> None:
+def update_metadata(session: Connection, experiment_id: int, values: dict[str, Any], now: dt.datetime) -> None:
     session.execute(update(_exp).where(_exp.c.id == experiment_id).values(**values, updated_at=now))
 
 
@@ -178,7 +178,7 @@ def _keyrow(row: Any) -> KeyRow:
 
 
 def insert_key(
-    session: Session,
+    session: Connection,
     *,
     key_id: str,
     prefix: str,
@@ -202,22 +202,50 @@ def insert_key(
     return KeyRow(key_id, prefix, key_hash, role, experiment_id, label, now, None)
 
 
-def find_key(session: Session, prefix: str) -> KeyRow | None:
-    row = session.execute(select(*_KEY_COLUMNS).where(_key.c.prefix == prefix)).first()
-    return _keyrow(row) if row else None
+@dataclass(frozen=True)
+class AuthRow:
+    """What authenticating a request needs: the key and its experiment's current version."""
+
+    id: str
+    key_hash: str
+    role: str
+    experiment_id: int | None
+    revoked: bool
+    current_version: int | None
 
 
-def find_key_by_hash(session: Session, key_hash: str) -> KeyRow | None:
+_FIND_KEY = (
+    select(
+        _key.c.id,
+        _key.c.key_hash,
+        _key.c.role,
+        _key.c.experiment_id,
+        _key.c.revoked_at,
+        _exp.c.current_version,
+    )
+    .select_from(_key.outerjoin(_exp, _exp.c.id == _key.c.experiment_id))
+    .where(_key.c.prefix == bindparam("prefix"))
+)
+
+
+def find_key(session: Connection, prefix: str) -> AuthRow | None:
+    row = session.execute(_FIND_KEY, {"prefix": prefix}).first()
+    if row is None:
+        return None
+    return AuthRow(row[0], row[1], row[2], row[3], row[4] is not None, row[5])
+
+
+def find_key_by_hash(session: Connection, key_hash: str) -> KeyRow | None:
     row = session.execute(select(*_KEY_COLUMNS).where(_key.c.key_hash == key_hash)).first()
     return _keyrow(row) if row else None
 
 
-def get_key(session: Session, key_id: str) -> KeyRow | None:
+def get_key(session: Connection, key_id: str) -> KeyRow | None:
     row = session.execute(select(*_KEY_COLUMNS).where(_key.c.id == key_id)).first()
     return _keyrow(row) if row else None
 
 
-def list_keys(session: Session, experiment_id: int) -> list[KeyRow]:
+def list_keys(session: Connection, experiment_id: int) -> list[KeyRow]:
     rows = session.execute(
         select(*_KEY_COLUMNS)
         .where(_key.c.experiment_id == experiment_id)
@@ -226,7 +254,7 @@ def list_keys(session: Session, experiment_id: int) -> list[KeyRow]:
     return [_keyrow(r) for r in rows]
 
 
-def revoke_key(session: Session, key_id: str, now: dt.datetime) -> None:
+def revoke_key(session: Connection, key_id: str, now: dt.datetime) -> None:
     session.execute(
         update(_key).where((_key.c.id == key_id) & _key.c.revoked_at.is_(None)).values(revoked_at=now)
     )

@@ -6,8 +6,7 @@ import datetime as dt
 from dataclasses import dataclass
 from typing import Any, cast
 
-from sqlalchemy import Table, delete, func, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy import Connection, Table, bindparam, delete, func, select, update
 
 from app.db.models import Decision, Player
 from app.repositories._util import insert_ignoring_conflicts, utc
@@ -24,7 +23,9 @@ __all__ = [
     "get_player",
     "history_page",
     "insert_decision",
+    "insert_player",
     "log",
+    "player_log",
     "recent_decisions",
     "replace_steps",
     "set_steps_if_unset",
@@ -102,7 +103,7 @@ def _player_id_query(experiment_id: int, external_id: str) -> Any:
     return select(_pl.c.id).where((_pl.c.experiment_id == experiment_id) & (_pl.c.external_id == external_id))
 
 
-def get_player(session: Session, experiment_id: int, external_id: str) -> PlayerRow | None:
+def get_player(session: Connection, experiment_id: int, external_id: str) -> PlayerRow | None:
     row = session.execute(
         select(_pl.c.id, _pl.c.created_at).where(
             (_pl.c.experiment_id == experiment_id) & (_pl.c.external_id == external_id)
@@ -113,7 +114,7 @@ def get_player(session: Session, experiment_id: int, external_id: str) -> Player
     return PlayerRow(row.id, external_id, experiment_id, utc(row.created_at))  # type: ignore[arg-type]
 
 
-def ensure_player(session: Session, experiment_id: int, external_id: str, now: dt.datetime) -> int:
+def ensure_player(session: Connection, experiment_id: int, external_id: str, now: dt.datetime) -> int:
     """The player's id, creating the player if needed (race-free: ON CONFLICT DO NOTHING)."""
     found = session.execute(_player_id_query(experiment_id, external_id)).scalar()
     if found is not None:
@@ -126,12 +127,40 @@ def ensure_player(session: Session, experiment_id: int, external_id: str, now: d
     return int(session.execute(_player_id_query(experiment_id, external_id)).scalar_one())
 
 
-def delete_player(session: Session, player_id: int) -> None:
+def delete_player(session: Connection, player_id: int) -> None:
     session.execute(delete(_dec).where(_dec.c.player_id == player_id))
     session.execute(delete(_pl).where(_pl.c.id == player_id))
 
 
-def log(session: Session, player_id: int) -> list[LogRow]:
+_PLAYER_LOG = (
+    select(_pl.c.id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps)
+    .select_from(_pl.outerjoin(_dec, _dec.c.player_id == _pl.c.id))
+    .where(
+        (_pl.c.experiment_id == bindparam("experiment_id")) & (_pl.c.external_id == bindparam("external_id"))
+    )
+    .order_by(_dec.c.day)
+)
+
+
+def player_log(session: Connection, experiment_id: int, external_id: str) -> tuple[int | None, list[LogRow]]:
+    """The player's id (None if unknown) and decisions ordered by study day, in one query."""
+    rows = session.execute(_PLAYER_LOG, {"experiment_id": experiment_id, "external_id": external_id}).all()
+    if not rows:
+        return None, []
+    return rows[0][0], [LogRow(r[1], r[2], r[3], r[4]) for r in rows if r[1] is not None]
+
+
+def insert_player(session: Connection, experiment_id: int, external_id: str, now: dt.datetime) -> int:
+    """Create the player unless it exists (ON CONFLICT DO NOTHING: concurrent creators agree)."""
+    session.execute(
+        insert_ignoring_conflicts(session, _pl).values(
+            experiment_id=experiment_id, external_id=external_id, created_at=now
+        )
+    )
+    return int(session.execute(_player_id_query(experiment_id, external_id)).scalar_one())
+
+
+def log(session: Connection, player_id: int) -> list[LogRow]:
     """The player's decisions ordered by study day."""
     rows = session.execute(
         select(_dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps)
@@ -141,70 +170,90 @@ def log(session: Session, player_id: int) -> list[LogRow]:
     return [LogRow(r[0], r[1], r[2], r[3]) for r in rows]
 
 
-def decision_by_date(session: Session, player_id: int, date: dt.date) -> DecisionRow | None:
+def decision_by_date(session: Connection, player_id: int, date: dt.date) -> DecisionRow | None:
     row = session.execute(
         select(*_DECISION_COLUMNS).where((_dec.c.player_id == player_id) & (_dec.c.date == date))
     ).first()
     return _decision(row) if row else None
 
 
-def insert_decision(session: Session, row: DecisionRow) -> bool:
+_INSERT_DECISION: dict[str, Any] = {}
+
+
+def insert_decision(session: Connection, row: DecisionRow) -> bool:
     """Insert unless (player, day) or (player, date) exists; True if this call inserted it."""
+    stmt = _INSERT_DECISION.get(session.dialect.name)
+    if stmt is None:
+        # Built once per backend: the statement's construction and cache key are a measurable
+        # share of a request otherwise.
+        stmt = insert_ignoring_conflicts(session, _dec).returning(_dec.c.id)
+        _INSERT_DECISION[session.dialect.name] = stmt
     result = session.execute(
-        insert_ignoring_conflicts(session, _dec).values(
-            id=row.id,
-            player_id=row.player_id,
-            day=row.day,
-            date=row.date,
-            arm_index=row.arm_index,
-            propensity=row.propensity,
-            forced=row.forced,
-            config_version=row.config_version,
-            steps=None,
-            created_at=row.created_at,
-            rewarded_at=None,
-        )
-        .returning(_dec.c.id)
+        stmt,
+        {
+            "id": row.id,
+            "player_id": row.player_id,
+            "day": row.day,
+            "date": row.date,
+            "arm_index": row.arm_index,
+            "propensity": row.propensity,
+            "forced": row.forced,
+            "config_version": row.config_version,
+            "steps": None,
+            "created_at": row.created_at,
+            "rewarded_at": None,
+        },
     )
     # RETURNING yields no row when the conflict clause skipped the insert (rowcount is not
     # reliable for INSERT ... ON CONFLICT on every driver).
     return result.first() is not None
 
 
-def _player_scope(experiment_id: int, external_id: str) -> Any:
+def _player_scope(experiment_id: Any, external_id: Any) -> Any:
     return _dec.c.player_id == _player_id_query(experiment_id, external_id).scalar_subquery()
 
 
+_SCOPE = _player_scope(bindparam("experiment_id"), bindparam("external_id"))
+_DECISION_FOR_PLAYER = select(*_DECISION_COLUMNS).where((_dec.c.id == bindparam("decision_id")) & _SCOPE)
+_SET_STEPS = (
+    update(_dec)
+    .where((_dec.c.id == bindparam("decision_id")) & _dec.c.steps.is_(None) & _SCOPE)
+    .values(steps=bindparam("new_steps"), rewarded_at=bindparam("now"))
+)
+
+
 def decision_for_player(
-    session: Session, experiment_id: int, external_id: str, decision_id: str
+    session: Connection, experiment_id: int, external_id: str, decision_id: str
 ) -> DecisionRow | None:
     row = session.execute(
-        select(*_DECISION_COLUMNS).where(
-            (_dec.c.id == decision_id) & _player_scope(experiment_id, external_id)
-        )
+        _DECISION_FOR_PLAYER,
+        {"decision_id": decision_id, "experiment_id": experiment_id, "external_id": external_id},
     ).first()
     return _decision(row) if row else None
 
 
 def set_steps_if_unset(
-    session: Session, experiment_id: int, external_id: str, decision_id: str, steps: int, now: dt.datetime
+    session: Connection, experiment_id: int, external_id: str, decision_id: str, steps: int, now: dt.datetime
 ) -> bool:
     """Attach steps to a decision of this player that has none yet; True if this call did."""
     result = session.execute(
-        update(_dec)
-        .where(
-            (_dec.c.id == decision_id) & _dec.c.steps.is_(None) & _player_scope(experiment_id, external_id)
-        )
-        .values(steps=steps, rewarded_at=now)
+        _SET_STEPS,
+        {
+            "decision_id": decision_id,
+            "experiment_id": experiment_id,
+            "external_id": external_id,
+            "new_steps": steps,
+            "now": now,
+        },
     )
-    return result.rowcount == 1  # type: ignore[attr-defined]
+    return result.rowcount == 1
 
 
-def replace_steps(session: Session, decision_id: str, steps: int, now: dt.datetime) -> None:
+def replace_steps(session: Connection, decision_id: str, steps: int, now: dt.datetime) -> None:
     session.execute(update(_dec).where(_dec.c.id == decision_id).values(steps=steps, rewarded_at=now))
 
 
-def history_page(session: Session, player_id: int, after_day: int, limit: int) -> list[DecisionRow]:
+def history_page(session: Connection, player_id: int, after_day: int, limit: int) -> list[DecisionRow]:
     rows = session.execute(
         select(*_DECISION_COLUMNS)
         .where((_dec.c.player_id == player_id) & (_dec.c.day > after_day))
@@ -214,7 +263,7 @@ def history_page(session: Session, player_id: int, after_day: int, limit: int) -
     return [_decision(r) for r in rows]
 
 
-def recent_decisions(session: Session, player_id: int, limit: int) -> list[DecisionRow]:
+def recent_decisions(session: Connection, player_id: int, limit: int) -> list[DecisionRow]:
     rows = session.execute(
         select(*_DECISION_COLUMNS)
         .where(_dec.c.player_id == player_id)
@@ -224,7 +273,7 @@ def recent_decisions(session: Session, player_id: int, limit: int) -> list[Decis
     return [_decision(r) for r in rows]
 
 
-def arm_stats(session: Session, player_id: int) -> dict[int, tuple[int, int, float | None]]:
+def arm_stats(session: Connection, player_id: int) -> dict[int, tuple[int, int, float | None]]:
     """Per arm index: (pulls, rewarded pulls, mean steps of the rewarded ones)."""
     rows = session.execute(
         select(_dec.c.arm_index, func.count(), func.count(_dec.c.steps), func.avg(_dec.c.steps))

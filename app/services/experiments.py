@@ -12,8 +12,8 @@ from typing import Any
 
 import yaml
 from pydantic import TypeAdapter
+from sqlalchemy import Connection
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session
 
 from app.bandit import Policy
 from app.repositories import experiments as repo
@@ -62,7 +62,7 @@ class VersionCache:
         self._lock = threading.Lock()
         self._max = max_entries
 
-    def get(self, session: Session, experiment_id: int, version: int) -> CompiledVersion:
+    def get(self, session: Connection, experiment_id: int, version: int) -> CompiledVersion:
         key = (experiment_id, version)
         hit = self._entries.get(key)
         if hit is not None:
@@ -112,7 +112,7 @@ def _stored(cfg: ExperimentConfig) -> dict[str, Any]:
     return cfg.model_dump(mode="json")
 
 
-def create_experiment(session: Session, body: ExperimentCreate, now: dt.datetime) -> ExperimentOut:
+def create_experiment(session: Connection, body: ExperimentCreate, now: dt.datetime) -> ExperimentOut:
     if repo.get_experiment_by_name(session, body.name) is not None:
         raise Conflict(f"an experiment named {body.name!r} exists", code="experiment_exists")
     cfg = ExperimentConfig.model_validate(body.model_dump(include=set(_VERSIONED)))
@@ -127,31 +127,31 @@ def create_experiment(session: Session, body: ExperimentCreate, now: dt.datetime
     return _out(row)
 
 
-def _require(session: Session, experiment_id: int) -> repo.ExperimentRow:
+def _require(session: Connection, experiment_id: int) -> repo.ExperimentRow:
     row = repo.get_experiment(session, experiment_id)
     if row is None:
         raise NotFound(f"no experiment {experiment_id}", code="experiment_not_found")
     return row
 
 
-def get_experiment(session: Session, experiment_id: int) -> ExperimentOut:
+def get_experiment(session: Connection, experiment_id: int) -> ExperimentOut:
     return _out(_require(session, experiment_id))
 
 
-def require_experiment(session: Session, experiment_id: int) -> None:
+def require_experiment(session: Connection, experiment_id: int) -> None:
     _require(session, experiment_id)
 
 
-def current_version(session: Session, experiment_id: int) -> int:
+def current_version(session: Connection, experiment_id: int) -> int:
     return _require(session, experiment_id).current_version
 
 
-def list_experiments(session: Session, limit: int, offset: int) -> ExperimentList:
+def list_experiments(session: Connection, limit: int, offset: int) -> ExperimentList:
     rows, total = repo.list_experiments(session, limit, offset)
     return ExperimentList(items=[_out(r) for r in rows], total=total, limit=limit, offset=offset)
 
 
-def get_version(session: Session, experiment_id: int, version: int) -> ExperimentVersionOut:
+def get_version(session: Connection, experiment_id: int, version: int) -> ExperimentVersionOut:
     _require(session, experiment_id)
     row = repo.get_version(session, experiment_id, version)
     if row is None:
@@ -170,7 +170,7 @@ def get_version(session: Session, experiment_id: int, version: int) -> Experimen
 
 
 def update_experiment(
-    session: Session, experiment_id: int, body: ExperimentUpdate, now: dt.datetime
+    session: Connection, experiment_id: int, body: ExperimentUpdate, now: dt.datetime
 ) -> ExperimentOut:
     """Apply the fields given; a changed config becomes version current + 1 (later decisions use it)."""
     row = _require(session, experiment_id)
@@ -212,7 +212,7 @@ def update_experiment(
 
 
 def upsert_experiment(
-    session: Session, body: ExperimentCreate, now: dt.datetime
+    session: Connection, body: ExperimentCreate, now: dt.datetime
 ) -> tuple[ExperimentOut, str]:
     """Create by name, or update to this config; returns the experiment and created|updated|unchanged."""
     row = repo.get_experiment_by_name(session, body.name)
@@ -236,5 +236,5 @@ def parse_experiments_file(path: Path) -> list[ExperimentCreate]:
     return _FILE_ADAPTER.validate_python(data)
 
 
-def load_experiments_file(session: Session, path: Path, now: dt.datetime) -> list[tuple[ExperimentOut, str]]:
+def load_experiments_file(session: Connection, path: Path, now: dt.datetime) -> list[tuple[ExperimentOut, str]]:
     return [upsert_experiment(session, body, now) for body in parse_experiments_file(path)]

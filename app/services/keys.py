@@ -9,7 +9,7 @@ import secrets
 from dataclasses import dataclass
 from typing import Literal
 
-from sqlalchemy.orm import Session
+from sqlalchemy import Connection
 
 from app.repositories import experiments as repo
 from app.schemas.experiments import ApiKeyCreated, ApiKeyOut
@@ -34,6 +34,7 @@ class Principal:
     role: Role
     key_id: str | None  # None for the admin key from the environment
     experiment_id: int | None
+    current_version: int | None = None  # of the client key's experiment, read with the key
 
 
 def hash_key(key: str) -> str:
@@ -62,7 +63,7 @@ def _prefix(key: str) -> str | None:
 
 
 def create_key(
-    session: Session, role: Role, experiment_id: int | None, label: str | None, now: dt.datetime
+    session: Connection, role: Role, experiment_id: int | None, label: str | None, now: dt.datetime
 ) -> ApiKeyCreated:
     ident = secrets.token_hex(6)
     prefix = f"{_ROLE_TAG[role]}_{ident}"
@@ -80,7 +81,7 @@ def create_key(
     return ApiKeyCreated(**_key_out(row).model_dump(), key=key)
 
 
-def register_admin_key(session: Session, key: str, label: str | None, now: dt.datetime) -> bool:
+def register_admin_key(session: Connection, key: str, label: str | None, now: dt.datetime) -> bool:
     """Store a given admin key (hashed) unless it is stored already; True if it was added."""
     if _prefix(key) is None or not key.startswith(_ROLE_TAG["admin"] + "_"):
         raise ValueError("not an admin key of this service (sta_<12 hex>_<secret>)")
@@ -101,7 +102,7 @@ def register_admin_key(session: Session, key: str, label: str | None, now: dt.da
     return True
 
 
-def authenticate(session: Session, token: str, env_admin_key: str | None) -> Principal:
+def authenticate(session: Connection, token: str, env_admin_key: str | None) -> Principal:
     """The principal a bearer token stands for; Unauthorized for a missing, unknown or revoked key."""
     digest = hash_key(token)
     if env_admin_key and hmac.compare_digest(digest, hash_key(env_admin_key)):
@@ -110,16 +111,16 @@ def authenticate(session: Session, token: str, env_admin_key: str | None) -> Pri
     row = repo.find_key(session, prefix) if prefix else None
     if row is None or not hmac.compare_digest(digest, row.key_hash):
         raise Unauthorized("unknown API key", code="invalid_key")
-    if row.revoked_at is not None:
+    if row.revoked:
         raise Unauthorized("this API key was revoked", code="revoked_key")
-    return Principal(row.role, row.id, row.experiment_id)  # type: ignore[arg-type]
+    return Principal(row.role, row.id, row.experiment_id, row.current_version)  # type: ignore[arg-type]
 
 
-def list_client_keys(session: Session, experiment_id: int) -> list[ApiKeyOut]:
+def list_client_keys(session: Connection, experiment_id: int) -> list[ApiKeyOut]:
     return [_key_out(r) for r in repo.list_keys(session, experiment_id)]
 
 
-def revoke_client_key(session: Session, experiment_id: int, key_id: str, now: dt.datetime) -> None:
+def revoke_client_key(session: Connection, experiment_id: int, key_id: str, now: dt.datetime) -> None:
     """Revoke (idempotently) a client key of this experiment; NotFound for any other id."""
     row = repo.get_key(session, key_id)
     if row is None or row.experiment_id != experiment_id:

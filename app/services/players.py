@@ -12,7 +12,7 @@ import uuid
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy.orm import Session
+from sqlalchemy import Connection
 
 from app.bandit import decision_uniforms, player_keys
 from app.repositories import players as repo
@@ -41,12 +41,14 @@ _MAX_ATTEMPTS = 5
 class NextArm:
     decision: DecisionOut
     created: bool
+    experiment_id: int
 
 
 @dataclass(frozen=True)
 class Reward:
     reward: RewardOut
     created: bool
+    experiment_id: int
 
 
 @dataclass(frozen=True)
@@ -96,28 +98,39 @@ def _out(row: DecisionRow, player_id: str, compiled: CompiledVersion) -> Decisio
 
 
 def _decision_out(
-    session: Session, versions: VersionCache, experiment_id: int, row: DecisionRow, player_id: str
+    session: Connection, versions: VersionCache, experiment_id: int, row: DecisionRow, player_id: str
 ) -> DecisionOut:
     return _out(row, player_id, versions.get(session, experiment_id, row.config_version))
 
 
 def next_arm(
-    session: Session,
+    session: Connection,
     versions: VersionCache,
     experiment_id: int,
+    current_version: int,
     player_id: str,
     date: dt.date,
     now: dt.datetime,
 ) -> NextArm:
-    """Get or create the player's decision for ``date`` (idempotent per player and date)."""
-    pid = repo.ensure_player(session, experiment_id, player_id, now)
-    for _ in range(_MAX_ATTEMPTS):
-        log = repo.log(session, pid)
+    """Get or create the player's decision for ``date`` (idempotent per player and date).
+
+    ``current_version`` is the experiment's version read in this transaction; a new decision
+    uses it, an existing one keeps its own.
+    """
+    pid, log = repo.player_log(session, experiment_id, player_id)
+    if pid is None:
+        pid = repo.insert_player(session, experiment_id, player_id, now)
+        log = repo.log(session, pid)  # empty unless a concurrent request created the player first
+    for attempt in range(_MAX_ATTEMPTS):
+        if attempt:
+            log = repo.log(session, pid)
         for r in reversed(log):
             if r.date == date:
                 existing = repo.decision_by_date(session, pid, date)
                 assert existing is not None
-                return NextArm(_decision_out(session, versions, experiment_id, existing, player_id), False)
+                return NextArm(
+                    _decision_out(session, versions, experiment_id, existing, player_id), False, experiment_id
+                )
         if log and date < log[-1].date:
             raise Conflict(
                 f"date {date.isoformat()} is before the player's latest decision ({log[-1].date.isoformat()}, "
@@ -126,9 +139,7 @@ def next_arm(
                 latest_date=log[-1].date.isoformat(),
                 latest_day=log[-1].day,
             )
-        compiled = versions.get(
-            session, experiment_id, experiments_service.current_version(session, experiment_id)
-        )
+        compiled = versions.get(session, experiment_id, current_version)
         computed = compute_decision(compiled, player_id, log)
         row = DecisionRow(
             id="dec_" + uuid.uuid4().hex,
@@ -144,17 +155,19 @@ def next_arm(
             rewarded_at=None,
         )
         if repo.insert_decision(session, row):
-            return NextArm(_out(row, player_id, compiled), True)
+            return NextArm(_out(row, player_id, compiled), True, experiment_id)
         # Lost a race: the winner for this date is the answer; a winner for another date took
         # this day, so decide again on the longer log.
         winner = repo.decision_by_date(session, pid, date)
         if winner is not None:
-            return NextArm(_decision_out(session, versions, experiment_id, winner, player_id), False)
+            return NextArm(
+                _decision_out(session, versions, experiment_id, winner, player_id), False, experiment_id
+            )
     raise Conflict("too many concurrent decisions for this player; retry", code="concurrent_decision")
 
 
 def post_reward(
-    session: Session,
+    session: Connection,
     experiment_id: int,
     player_id: str,
     decision_id: str,
@@ -164,7 +177,11 @@ def post_reward(
 ) -> Reward:
     """First write wins: stored (new), unchanged (same value), replaced (replace=True) or Conflict."""
     if repo.set_steps_if_unset(session, experiment_id, player_id, decision_id, steps, now):
-        return Reward(RewardOut(decision_id=decision_id, steps=steps, status="stored", rewarded_at=now), True)
+        return Reward(
+            RewardOut(decision_id=decision_id, steps=steps, status="stored", rewarded_at=now),
+            True,
+            experiment_id,
+        )
     row = repo.decision_for_player(session, experiment_id, player_id, decision_id)
     if row is None:
         raise NotFound(f"player {player_id!r} has no decision {decision_id!r}", code="decision_not_found")
@@ -173,6 +190,7 @@ def post_reward(
         return Reward(
             RewardOut(decision_id=decision_id, steps=steps, status="unchanged", rewarded_at=row.rewarded_at),
             False,
+            experiment_id,
         )
     if not replace:
         raise Conflict(
@@ -181,10 +199,14 @@ def post_reward(
             stored_steps=row.steps,
         )
     repo.replace_steps(session, decision_id, steps, now)
-    return Reward(RewardOut(decision_id=decision_id, steps=steps, status="replaced", rewarded_at=now), False)
+    return Reward(
+        RewardOut(decision_id=decision_id, steps=steps, status="replaced", rewarded_at=now),
+        False,
+        experiment_id,
+    )
 
 
-def _player(session: Session, experiment_id: int, player_id: str) -> repo.PlayerRow:
+def _player(session: Connection, experiment_id: int, player_id: str) -> repo.PlayerRow:
     row = repo.get_player(session, experiment_id, player_id)
     if row is None:
         raise NotFound(f"no player {player_id!r}", code="player_not_found")
@@ -192,7 +214,7 @@ def _player(session: Session, experiment_id: int, player_id: str) -> repo.Player
 
 
 def summary(
-    session: Session, versions: VersionCache, experiment_id: int, player_id: str, recent: int
+    session: Connection, versions: VersionCache, experiment_id: int, player_id: str, recent: int
 ) -> PlayerSummary:
     player = _player(session, experiment_id, player_id)
     rows = repo.recent_decisions(session, player.id, recent) if recent else []
@@ -222,7 +244,7 @@ def summary(
 
 
 def history(
-    session: Session, versions: VersionCache, experiment_id: int, player_id: str, after_day: int, limit: int
+    session: Connection, versions: VersionCache, experiment_id: int, player_id: str, after_day: int, limit: int
 ) -> HistoryPage:
     player = _player(session, experiment_id, player_id)
     rows = repo.history_page(session, player.id, after_day, limit + 1)
@@ -234,6 +256,6 @@ def history(
     )
 
 
-def delete_player(session: Session, experiment_id: int, player_id: str) -> None:
+def delete_player(session: Connection, experiment_id: int, player_id: str) -> None:
     """Erase the player and every decision and reward of theirs."""
     repo.delete_player(session, _player(session, experiment_id, player_id).id)

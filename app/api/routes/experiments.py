@@ -6,8 +6,9 @@ import datetime as dt
 from typing import Annotated
 
 from fastapi import APIRouter, Body, Query, Response, status
+from sqlalchemy import Connection
 
-from app.api.deps import AdminDep, SessionDep
+from app.api.deps import TxDep
 from app.api.problems import problem_responses
 from app.schemas.experiments import (
     ApiKeyCreate,
@@ -36,20 +37,20 @@ def _now() -> dt.datetime:
     responses=problem_responses(401, 403, 409, 422),
     summary="Create an experiment (version 1)",
 )
-def create_experiment(body: ExperimentCreate, session: SessionDep, _: AdminDep) -> ExperimentOut:
-    return service.create_experiment(session, body, _now())
+async def create_experiment(body: ExperimentCreate, tx: TxDep) -> ExperimentOut:
+    now = _now()
+    return await tx.admin(lambda s: service.create_experiment(s, body, now))
 
 
 @router.get(
     "", response_model=ExperimentList, responses=problem_responses(401, 403, 422), summary="List experiments"
 )
-def list_experiments(
-    session: SessionDep,
-    _: AdminDep,
+async def list_experiments(
+    tx: TxDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 100,
     offset: Annotated[int, Query(ge=0)] = 0,
 ) -> ExperimentList:
-    return service.list_experiments(session, limit, offset)
+    return await tx.admin(lambda s: service.list_experiments(s, limit, offset))
 
 
 @router.get(
@@ -58,8 +59,8 @@ def list_experiments(
     responses=problem_responses(401, 403, 404, 422),
     summary="Read an experiment (its current version)",
 )
-def get_experiment(experiment_id: int, session: SessionDep, _: AdminDep) -> ExperimentOut:
-    return service.get_experiment(session, experiment_id)
+async def get_experiment(experiment_id: int, tx: TxDep) -> ExperimentOut:
+    return await tx.admin(lambda s: service.get_experiment(s, experiment_id))
 
 
 @router.patch(
@@ -70,10 +71,9 @@ def get_experiment(experiment_id: int, session: SessionDep, _: AdminDep) -> Expe
     description="Later decisions use the new version; earlier decisions keep theirs. Arms may be "
     "renamed, revalued or appended but not removed (code arms_removed).",
 )
-def update_experiment(
-    experiment_id: int, body: ExperimentUpdate, session: SessionDep, _: AdminDep
-) -> ExperimentOut:
-    return service.update_experiment(session, experiment_id, body, _now())
+async def update_experiment(experiment_id: int, body: ExperimentUpdate, tx: TxDep) -> ExperimentOut:
+    now = _now()
+    return await tx.admin(lambda s: service.update_experiment(s, experiment_id, body, now))
 
 
 @router.get(
@@ -82,8 +82,8 @@ def update_experiment(
     responses=problem_responses(401, 403, 404, 422),
     summary="Read one config version of an experiment",
 )
-def get_version(experiment_id: int, version: int, session: SessionDep, _: AdminDep) -> ExperimentVersionOut:
-    return service.get_version(session, experiment_id, version)
+async def get_version(experiment_id: int, version: int, tx: TxDep) -> ExperimentVersionOut:
+    return await tx.admin(lambda s: service.get_version(s, experiment_id, version))
 
 
 @router.post(
@@ -93,11 +93,16 @@ def get_version(experiment_id: int, version: int, session: SessionDep, _: AdminD
     responses=problem_responses(401, 403, 404, 422),
     summary="Issue a client key for this experiment (the key is shown only here)",
 )
-def create_key(
-    experiment_id: int, session: SessionDep, _: AdminDep, body: Annotated[ApiKeyCreate | None, Body()] = None
+async def create_key(
+    experiment_id: int, tx: TxDep, body: Annotated[ApiKeyCreate | None, Body()] = None
 ) -> ApiKeyCreated:
-    service.require_experiment(session, experiment_id)
-    return keys_service.create_key(session, "client", experiment_id, body.label if body else None, _now())
+    now, label = _now(), body.label if body else None
+
+    def work(session: Connection) -> ApiKeyCreated:
+        service.require_experiment(session, experiment_id)
+        return keys_service.create_key(session, "client", experiment_id, label, now)
+
+    return await tx.admin(work)
 
 
 @router.get(
@@ -106,9 +111,12 @@ def create_key(
     responses=problem_responses(401, 403, 404, 422),
     summary="List the experiment's client keys (without the keys themselves)",
 )
-def list_keys(experiment_id: int, session: SessionDep, _: AdminDep) -> list[ApiKeyOut]:
-    service.require_experiment(session, experiment_id)
-    return keys_service.list_client_keys(session, experiment_id)
+async def list_keys(experiment_id: int, tx: TxDep) -> list[ApiKeyOut]:
+    def work(session: Connection) -> list[ApiKeyOut]:
+        service.require_experiment(session, experiment_id)
+        return keys_service.list_client_keys(session, experiment_id)
+
+    return await tx.admin(work)
 
 
 @router.delete(
@@ -117,6 +125,7 @@ def list_keys(experiment_id: int, session: SessionDep, _: AdminDep) -> list[ApiK
     responses=problem_responses(401, 403, 404, 422),
     summary="Revoke a client key (idempotent)",
 )
-def revoke_key(experiment_id: int, key_id: str, session: SessionDep, _: AdminDep) -> Response:
-    keys_service.revoke_client_key(session, experiment_id, key_id, _now())
+async def revoke_key(experiment_id: int, key_id: str, tx: TxDep) -> Response:
+    now = _now()
+    await tx.admin(lambda s: keys_service.revoke_client_key(s, experiment_id, key_id, now))
     return Response(status_code=status.HTTP_204_NO_CONTENT)

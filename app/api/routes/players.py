@@ -8,7 +8,7 @@ from typing import Annotated
 from fastapi import APIRouter, Body, Path, Query, Response, status
 from fastapi.exceptions import RequestValidationError
 
-from app.api.deps import ClientDep, MetricsDep, SessionDep, SettingsDep, VersionsDep
+from app.api.deps import TxDep
 from app.api.problems import problem_responses
 from app.schemas.common import PLAYER_ID_PATTERN
 from app.schemas.players import (
@@ -52,20 +52,21 @@ def _now() -> dt.datetime:
     "is refused with 409 date_before_latest. The study day t is 1 + the number of the player's "
     "earlier decisions.",
 )
-def next_arm(
+async def next_arm(
     player_id: PlayerIdPath,
     response: Response,
-    session: SessionDep,
-    experiment_id: ClientDep,
-    versions: VersionsDep,
-    metrics: MetricsDep,
+    tx: TxDep,
     body: Annotated[NextArmRequest | None, Body()] = None,
 ) -> DecisionOut:
     now = _now()
     date = body.date if body is not None and body.date is not None else now.date()
-    result = service.next_arm(session, versions, experiment_id, player_id, date, now)
+    result = await tx.client(
+        lambda s, c: service.next_arm(
+            s, tx.versions, c.experiment_id, c.current_version, player_id, date, now
+        )
+    )
     if result.created:
-        metrics.decisions.labels(str(experiment_id), result.decision.arm.name).inc()
+        tx.metrics.decisions.labels(str(result.experiment_id), result.decision.arm.name).inc()
     else:
         response.status_code = status.HTTP_200_OK
     return result.decision
@@ -83,31 +84,31 @@ def next_arm(
     description="201 stored; 200 the same value again (idempotent) or replaced with replace=true; "
     "409 reward_conflict for a different value without replace; 404 decision_not_found.",
 )
-def post_reward(
+async def post_reward(
     player_id: PlayerIdPath,
     body: RewardRequest,
     response: Response,
-    session: SessionDep,
-    experiment_id: ClientDep,
-    settings: SettingsDep,
-    metrics: MetricsDep,
+    tx: TxDep,
 ) -> RewardOut:
-    if body.steps > settings.max_steps:
+    if body.steps > tx.settings.max_steps:
         raise RequestValidationError(
             [
                 {
                     "type": "less_than_equal",
                     "loc": ("body", "steps"),
-                    "msg": f"Input should be less than or equal to {settings.max_steps}",
+                    "msg": f"Input should be less than or equal to {tx.settings.max_steps}",
                 }
             ]
         )
-    result = service.post_reward(
-        session, experiment_id, player_id, body.decision_id, body.steps, body.replace, _now()
+    now = _now()
+    result = await tx.client(
+        lambda s, c: service.post_reward(
+            s, c.experiment_id, player_id, body.decision_id, body.steps, body.replace, now
+        )
     )
     if not result.created:
         response.status_code = status.HTTP_200_OK
-    metrics.rewards.labels(str(experiment_id), result.reward.status).inc()
+    tx.metrics.rewards.labels(str(result.experiment_id), result.reward.status).inc()
     return result.reward
 
 
@@ -117,14 +118,12 @@ def post_reward(
     responses=problem_responses(401, 403, 404, 422),
     summary="The player's summary and most recent decisions",
 )
-def get_player(
+async def get_player(
     player_id: PlayerIdPath,
-    session: SessionDep,
-    experiment_id: ClientDep,
-    versions: VersionsDep,
-    settings: SettingsDep,
+    tx: TxDep,
 ) -> PlayerSummary:
-    return service.summary(session, versions, experiment_id, player_id, settings.recent_history)
+    recent = tx.settings.recent_history
+    return await tx.client(lambda s, c: service.summary(s, tx.versions, c.experiment_id, player_id, recent))
 
 
 @router.get(
@@ -133,26 +132,25 @@ def get_player(
     responses=problem_responses(401, 403, 404, 422),
     summary="The player's decisions in day order, a page at a time",
 )
-def get_history(
+async def get_history(
     player_id: PlayerIdPath,
-    session: SessionDep,
-    experiment_id: ClientDep,
-    versions: VersionsDep,
-    settings: SettingsDep,
+    tx: TxDep,
     after_day: Annotated[int, Query(ge=0, description="Return decisions with day > after_day.")] = 0,
     limit: Annotated[int, Query(ge=1, description="Page size, at most STRIDE_HISTORY_PAGE_MAX (500).")] = 100,
 ) -> HistoryPage:
-    if limit > settings.history_page_max:
+    if limit > tx.settings.history_page_max:
         raise RequestValidationError(
             [
                 {
                     "type": "less_than_equal",
                     "loc": ("query", "limit"),
-                    "msg": f"Input should be less than or equal to {settings.history_page_max}",
+                    "msg": f"Input should be less than or equal to {tx.settings.history_page_max}",
                 }
             ]
         )
-    return service.history(session, versions, experiment_id, player_id, after_day, limit)
+    return await tx.client(
+        lambda s, c: service.history(s, tx.versions, c.experiment_id, player_id, after_day, limit)
+    )
 
 
 @router.delete(
@@ -161,6 +159,6 @@ def get_history(
     responses=problem_responses(401, 403, 404, 422),
     summary="Erase the player: every decision and reward",
 )
-def delete_player(player_id: PlayerIdPath, session: SessionDep, experiment_id: ClientDep) -> Response:
-    service.delete_player(session, experiment_id, player_id)
+async def delete_player(player_id: PlayerIdPath, tx: TxDep) -> Response:
+    await tx.client(lambda s, c: service.delete_player(s, c.experiment_id, player_id))
     return Response(status_code=status.HTTP_204_NO_CONTENT)
