@@ -190,3 +190,31 @@ def _pct(xs: list[float], q: float) -> float | None:
         return None
     xs = sorted(xs)
     return round(xs[min(len(xs) - 1, int(q * (len(xs) - 1) + 0.5))] * 1000, 1)
+
+
+STRATEGIES: dict[str, dict[str, Any]] = {
+    "egreedy": {"kind": "egreedy", "epsilon": 0.11},
+    "edecr": {"kind": "edecr", "epsilon": 0.7},
+    "ucb1": {"kind": "ucb1", "c": 2500},
+    "ucbt": {"kind": "ucbt"},
+}
+
+
+def seeded_sequences(
+    db_url: str, workdir: Path, *, players: int, days: int, seed: int, strategies: tuple[str, ...],
+    workers: int = 4, tag: str = "",
+) -> dict[str, list[tuple[str, str, int, int, float]]]:
+    """Per strategy, the decision sequence of a fault-free seeded replay on a fresh database."""
+    out: dict[str, list[tuple[str, str, int, int, float]]] = {}
+    with ServerProcess(db_url, workdir / f"server-det{tag}.log") as server:
+        for name in strategies:
+            with httpx.Client(base_url=server.base_url, timeout=30) as c:
+                _, key, _ = create_experiment(
+                    c, egreedy_experiment(f"det-{name}", seed=seed, strategy=STRATEGIES[name]))
+            replay = Replay(server.base_url, key, players=players, days=days, seed=seed, workers=workers,
+                            repeat_rate=0.0)
+            stats = asyncio.run(replay.run())
+            if stats.violations:
+                raise AssertionError(stats.violations[:5])
+            out[name] = replay.sequence()
+    return out

@@ -216,7 +216,8 @@ def test_keys_are_not_in_plaintext_in_the_database_or_the_log(
     assert "api_keys" in dump  # the dump is real: it has the keys table
     log_text = server.log_text()
     for key in (ka, kb, ADMIN_KEY):
-        secret = key.rsplit("_", 1)[-1]
+        secret = key.split("_", 2)[-1]  # tag_id_secret (client keys) or name_secret (the admin key)
+        assert len(secret) >= 16
         assert key not in dump, "a key is stored in plaintext"
         assert secret not in dump, "the secret part of a key is stored in plaintext"
         assert key not in log_text and secret not in log_text, "a key appears in the server log"
