@@ -250,7 +250,7 @@ async def run_load(url: str, admin_key: str, options: LoadOptions, root_pid: int
     from sim.simulators import ARM_VALUES
 
     config = BanditConfig(arm_values=ARM_VALUES, strategy=EGreedyConfig(epsilon=0.03),
-                          oracle=RegressionOracleConfig(), forced_pulls=4)
+                          oracle=RegressionOracleConfig.model_validate({}), forced_pulls=4)
     async with StrideClient(url, key=admin_key, concurrency=4) as admin:
         exp = await admin.create_experiment(experiment_body(f"load {secrets.token_hex(4)}", config, seed=1))
         key = await admin.create_key(int(exp["id"]), label="load")
