@@ -123,6 +123,10 @@ def _http_error(request: Request, exc: Exception) -> ProblemResponse:
     status = exc.status_code
     code = _HTTP_CODES.get(status, "http_error")
     detail = exc.detail if isinstance(exc.detail, str) else None
+    if status == 400 and detail == "There was an error parsing the body":
+        # A body that is not even text (e.g. invalid UTF-8): malformed JSON like any other.
+        return problem(request, 422, "malformed_json", "The request body is not valid JSON text.",
+                       title="Malformed JSON")
     if status == 404 and detail == "Not Found":
         detail = f"no route {request.method} {request.url.path}"
         code = "route_not_found"

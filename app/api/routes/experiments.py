@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Query, Response, status
+from fastapi import APIRouter, Body, Path, Query, Response, status
 from sqlalchemy import Connection
 
 from app.api.deps import TxDep
@@ -24,6 +24,11 @@ from app.services import experiments as service
 from app.services import keys as keys_service
 
 router = APIRouter(prefix="/experiments", tags=["experiments (admin)"])
+
+# Ids and versions beyond the columns' range (BIGINT ids, INTEGER versions) are refused with 422
+# instead of reaching the database, where they overflowed into a 500.
+ExperimentId = Annotated[int, Path(ge=1, le=2**63 - 1)]
+VersionNo = Annotated[int, Path(ge=1, le=2**31 - 1)]
 
 
 def _now() -> dt.datetime:
@@ -48,7 +53,7 @@ async def create_experiment(body: ExperimentCreate, tx: TxDep) -> ExperimentOut:
 async def list_experiments(
     tx: TxDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**63 - 1)] = 0,
 ) -> ExperimentList:
     return await tx.admin(lambda s: service.list_experiments(s, limit, offset))
 
@@ -59,7 +64,7 @@ async def list_experiments(
     responses=problem_responses(401, 403, 404, 422),
     summary="Read an experiment (its current version)",
 )
-async def get_experiment(experiment_id: int, tx: TxDep) -> ExperimentOut:
+async def get_experiment(experiment_id: ExperimentId, tx: TxDep) -> ExperimentOut:
     return await tx.admin(lambda s: service.get_experiment(s, experiment_id))
 
 
@@ -71,7 +76,7 @@ async def get_experiment(experiment_id: int, tx: TxDep) -> ExperimentOut:
     description="Later decisions use the new version; earlier decisions keep theirs. Arms may be "
     "renamed, revalued or appended but not removed (code arms_removed).",
 )
-async def update_experiment(experiment_id: int, body: ExperimentUpdate, tx: TxDep) -> ExperimentOut:
+async def update_experiment(experiment_id: ExperimentId, body: ExperimentUpdate, tx: TxDep) -> ExperimentOut:
     now = _now()
     return await tx.admin(lambda s: service.update_experiment(s, experiment_id, body, now))
 
@@ -82,7 +87,7 @@ async def update_experiment(experiment_id: int, body: ExperimentUpdate, tx: TxDe
     responses=problem_responses(401, 403, 404, 422),
     summary="Read one config version of an experiment",
 )
-async def get_version(experiment_id: int, version: int, tx: TxDep) -> ExperimentVersionOut:
+async def get_version(experiment_id: ExperimentId, version: VersionNo, tx: TxDep) -> ExperimentVersionOut:
     return await tx.admin(lambda s: service.get_version(s, experiment_id, version))
 
 
@@ -94,7 +99,7 @@ async def get_version(experiment_id: int, version: int, tx: TxDep) -> Experiment
     summary="Issue a client key for this experiment (the key is shown only here)",
 )
 async def create_key(
-    experiment_id: int, tx: TxDep, body: Annotated[ApiKeyCreate | None, Body()] = None
+    experiment_id: ExperimentId, tx: TxDep, body: Annotated[ApiKeyCreate | None, Body()] = None
 ) -> ApiKeyCreated:
     now, label = _now(), body.label if body else None
 
@@ -111,7 +116,7 @@ async def create_key(
     responses=problem_responses(401, 403, 404, 422),
     summary="List the experiment's client keys (without the keys themselves)",
 )
-async def list_keys(experiment_id: int, tx: TxDep) -> list[ApiKeyOut]:
+async def list_keys(experiment_id: ExperimentId, tx: TxDep) -> list[ApiKeyOut]:
     def work(session: Connection) -> list[ApiKeyOut]:
         service.require_experiment(session, experiment_id)
         return keys_service.list_client_keys(session, experiment_id)
@@ -125,7 +130,7 @@ async def list_keys(experiment_id: int, tx: TxDep) -> list[ApiKeyOut]:
     responses=problem_responses(401, 403, 404, 422),
     summary="Revoke a client key (idempotent)",
 )
-async def revoke_key(experiment_id: int, key_id: str, tx: TxDep) -> Response:
+async def revoke_key(experiment_id: ExperimentId, key_id: str, tx: TxDep) -> Response:
     now = _now()
     await tx.admin(lambda s: keys_service.revoke_client_key(s, experiment_id, key_id, now))
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -135,7 +135,9 @@ async def get_player(
 async def get_history(
     player_id: PlayerIdPath,
     tx: TxDep,
-    after_day: Annotated[int, Query(ge=0, description="Return decisions with day > after_day.")] = 0,
+    after_day: Annotated[
+        int, Query(ge=0, le=2**31 - 1, description="Return decisions with day > after_day.")
+    ] = 0,
     limit: Annotated[int, Query(ge=1, description="Page size, at most STRIDE_HISTORY_PAGE_MAX (500).")] = 100,
 ) -> HistoryPage:
     if limit > tx.settings.history_page_max:
