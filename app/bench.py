@@ -203,7 +203,7 @@ def _free_port() -> int:
 
 
 @contextmanager
-def _uvicorn(target: str, env: dict[str, str]) -> Iterator[int]:
+def _uvicorn(target: str, env: dict[str, str], workers: int = 1) -> Iterator[int]:
     port = _free_port()
     cmd = [
         sys.executable,
@@ -221,6 +221,8 @@ def _uvicorn(target: str, env: dict[str, str]) -> Iterator[int]:
         "uvloop",
         "--http",
         "httptools",
+        "--workers",
+        str(workers),
     ]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, start_new_session=True)
     try:
@@ -297,6 +299,15 @@ def _database(backend: str, postgres_url: str, workdir: Path) -> Iterator[str]:
             c.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')  # type: ignore[arg-type]
 
 
+@contextmanager
+def _migrated(url: str) -> Iterator[str]:
+    """Migrate before the server starts (several workers must not race to create the schema)."""
+    from app.db.migrate import upgrade_head
+
+    upgrade_head(url)
+    yield url
+
+
 # --- the bandit computation alone --------------------------------------------------------------
 
 
@@ -364,7 +375,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 admin_key = "bench-admin-" + secrets.token_hex(8)
                 with (
                     _database(backend, args.postgres_url, workdir) as url,
-                    _uvicorn("app.main:app", _service_env(url, admin_key, workdir / backend)) as port,
+                    _migrated(url) as url,
+                    _uvicorn("app.main:app", _service_env(url, admin_key, workdir / backend), args.workers) as port,
                 ):
                     client_key = asyncio.run(_setup_experiment(port, admin_key))
                     load = CycleLoad(args.players, args.connections)
@@ -427,6 +439,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--warmup", type=float, default=2.0)
     p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes of the service (baseline: 1)")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = p.parse_args(argv)
     results = run(args)

@@ -18,6 +18,7 @@ from app.db import Database
 from app.db.migrate import upgrade_head
 from app.metrics import Metrics, MetricsMiddleware
 from app.services import experiments as experiments_service
+from app.services.errors import Conflict
 from app.services.experiments import VersionCache
 from app.settings import Settings, get_settings
 
@@ -41,11 +42,18 @@ def _startup(settings: Settings, db: Database) -> None:
     if settings.migrate_on_startup:
         upgrade_head(settings.database_url)
     if settings.experiments_file is not None:
-        with db.transaction() as session:
-            for exp, outcome in experiments_service.load_experiments_file(
-                session, settings.experiments_file, dt.datetime.now(dt.UTC)
-            ):
-                log.info("experiment %s (id %s) %s, version %s", exp.name, exp.id, outcome, exp.version)
+        for attempt in range(3):
+            try:
+                with db.transaction() as session:
+                    loaded = experiments_service.load_experiments_file(
+                        session, settings.experiments_file, dt.datetime.now(dt.UTC)
+                    )
+                break
+            except Conflict:  # another worker process loaded the same file at the same moment
+                if attempt == 2:
+                    raise
+        for exp, outcome in loaded:
+            log.info("experiment %s (id %s) %s, version %s", exp.name, exp.id, outcome, exp.version)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
