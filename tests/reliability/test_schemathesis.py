@@ -1,0 +1,26 @@
+"""Item 1, bounded: schemathesis with all four phases (stateful on), positive and negative data, on
+both databases: zero server errors, every non-2xx is problem+json, every response matches the
+schema. The full run (200+ examples per operation) is scripts/reliability/run_full.sh."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from tests.reliability.fuzz import run_schemathesis
+from tests.reliability.harness import Backend
+
+pytest.importorskip("schemathesis")
+
+
+@pytest.mark.slow
+def test_schemathesis_finds_nothing(backend: Backend, tmp_path: Path) -> None:
+    r = run_schemathesis(backend.url, tmp_path, max_examples=15)
+    for scope in ("client", "admin"):
+        s = r[scope]
+        assert s["exit_code"] == 0, s["report_tail"]
+        assert s["unique_failures"] == 0
+        assert s["operations_tested"] and s["operations_tested"] >= (5 if scope == "client" else 9), s
+        assert s["test_cases"] and s["test_cases"] > 100, s
+    assert r["server_log_5xx"] == 0
