@@ -170,8 +170,17 @@ class Simulator:
         return steps, adjust
 
     def range_streams(self, seed: int, first: int, n: int) -> tuple[FloatArray, FloatArray]:
-        """``streams`` for the contiguous runs [first, first + n)."""
-        return self.streams(seed, np.arange(first, first + n))
+        """``streams`` for the contiguous runs [first, first + n), by slicing whole blocks."""
+        if first < 0 or n < 0:
+            raise ValueError("run ids are non-negative")
+        lo, hi = first // BLOCK, -(-(first + n) // BLOCK)
+        blocks = [self.block(seed, b) for b in range(lo, hi)]
+        cut = slice(first - lo * BLOCK, first - lo * BLOCK + n)
+        if len(blocks) == 1:
+            return blocks[0][0][:, cut].copy(), blocks[0][1][:, cut].copy()
+        steps = np.concatenate([s for s, _ in blocks], axis=1)[:, cut]
+        adjust = np.concatenate([u for _, u in blocks], axis=1)[:, cut]
+        return np.ascontiguousarray(steps), np.ascontiguousarray(adjust)
 
     def stream(self, seed: int, days: int) -> FloatArray:
         """One long series of base steps, shape (days,): the stationary simulator's i.i.d. draws,
