@@ -81,6 +81,7 @@ def run_sqlite_crash(
         "elapsed_s": round(stats.elapsed_s, 1),
         **counts,
         "violations": stats.violations[:20],
+        "sequence": replay.sequence(),
     }
 
 

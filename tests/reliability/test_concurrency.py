@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import datetime as dt
+import os
 import ssl
 from collections import Counter
 
@@ -24,7 +25,7 @@ from tests.reliability.harness import (
     history,
 )
 
-ROUNDS = 6
+ROUNDS = int(os.environ.get("STRIDE_RELIABILITY_ROUNDS", "6"))  # the full run repeats more
 
 
 @pytest.fixture(scope="module")
