@@ -68,7 +68,7 @@ PATTERN_NOISE_SCALE = 3500.0
 # (docs/reproduction.md, `python -m sim burnin`): started from Gamma(2.8, 3100) primes, the mean of
 # a run's 70-day window is within one standard error (about 6 steps at 400k runs) of the stationary
 # one from 50 burn-in days on, and the autocorrelation of S is 0.015 at lag 100; 150 days leave a
-# margin of 3x for about 3 ms of CPU per 1,000 runs.
+# margin of 3x for about 5.6 ms of CPU per 1,000 runs.
 BURN_IN = 150
 
 SimulatorName = Literal["stationary", "pattern"]
