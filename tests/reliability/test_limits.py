@@ -141,7 +141,7 @@ def test_history_pages_are_capped(server: ServerProcess, exp: tuple[int, str]) -
 
 
 def test_per_key_rate_limit_answers_429_with_retry_after(backend: Backend, tmp_path: Path) -> None:
-    env = {"STRIDE_RATE_LIMIT_PER_S": "1", "STRIDE_RATE_LIMIT_BURST": "8"}
+    env = {"STRIDE_RATE_LIMIT_PER_S": "0.5", "STRIDE_RATE_LIMIT_BURST": "8"}  # slow refill: robust to a slow host
     with ServerProcess(backend.url, tmp_path / "server.log", env=env) as server, \
             httpx.Client(base_url=server.base_url, timeout=30) as api:
         _, ka, _ = create_experiment(api, egreedy_experiment(f"rate-{backend.name}-{time.time_ns()}"))
