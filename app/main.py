@@ -90,9 +90,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         burst=settings.rate_limit_burst,
     )
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
-    app.include_router(health.router)
-    app.include_router(experiments.router)
+    # The hot client routes first: routes are matched in order.
     app.include_router(players.router)
+    app.include_router(experiments.router)
+    app.include_router(health.router)
     return app
 
 
