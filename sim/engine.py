@@ -89,18 +89,14 @@ class _Shared:
     streams: dict[Simulator, tuple[FloatArray, FloatArray]]
 
 
-def _shared(cells: Sequence[Cell], seed: int, run_ids: IntArray, contiguous: bool = False) -> _Shared:
+def _shared(cells: Sequence[Cell], seed: int, run_ids: IntArray) -> _Shared:
     horizon = _horizon(cells)
     keys = player_keys(seed, [str(i) for i in run_ids.tolist()])
     u_coin = np.empty((horizon, run_ids.size))
     u_pick = np.empty((horizon, run_ids.size))
     for t in range(1, horizon + 1):
         u_coin[t - 1], u_pick[t - 1] = decision_uniforms(keys, t)
-    sims = dict.fromkeys(c.simulator for c in cells)
-    if contiguous:
-        streams = {sim: sim.range_streams(seed, int(run_ids[0]), run_ids.size) for sim in sims}
-    else:
-        streams = {sim: sim.streams(seed, run_ids) for sim in sims}
+    streams = {sim: sim.streams(seed, run_ids) for sim in dict.fromkeys(c.simulator for c in cells)}
     return _Shared(u_coin, u_pick, streams)
 
 
@@ -143,7 +139,7 @@ _ChunkOut = list[tuple[FloatArray, FloatArray, npt.NDArray[np.int8] | None]]
 
 def _chunk(cells: Sequence[Cell], seed: int, keep_arms: bool, first: int, n: int) -> _ChunkOut:
     run_ids = np.arange(first, first + n, dtype=np.int64)
-    shared = _shared(cells, seed, run_ids, contiguous=True)
+    shared = _shared(cells, seed, run_ids)
     h = _horizon(cells)
     out: _ChunkOut = []
     for cell in cells:

@@ -154,11 +154,14 @@ class Simulator:
     def streams(self, seed: int, run_ids: Sequence[int] | IntArray) -> tuple[FloatArray, FloatArray]:
         """Base steps and adjustment uniforms of the given runs, shapes (h, n), in the given order.
 
-        Generates every block the ids touch (each once) and gathers the runs from them.
+        Generates every block the ids touch (each once) and gathers the runs from them (slices
+        them, for a contiguous range).
         """
         ids = np.asarray(run_ids, dtype=np.int64)
         if ids.size and ids.min() < 0:
             raise ValueError("run ids are non-negative")
+        if ids.size > 1 and (np.diff(ids) == 1).all():
+            return self.range_streams(seed, int(ids[0]), ids.size)
         steps = np.empty((self.horizon, ids.size))
         adjust = np.empty((self.horizon, ids.size))
         blocks = ids // BLOCK
