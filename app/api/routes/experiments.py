@@ -39,7 +39,7 @@ def _now() -> dt.datetime:
     "",
     status_code=status.HTTP_201_CREATED,
     response_model=ExperimentOut,
-    responses=problem_responses(401, 403, 409, 422),
+    responses=problem_responses(401, 403, 409, 413, 422),
     summary="Create an experiment (version 1)",
 )
 async def create_experiment(body: ExperimentCreate, tx: TxDep) -> ExperimentOut:
@@ -71,7 +71,7 @@ async def get_experiment(experiment_id: ExperimentId, tx: TxDep) -> ExperimentOu
 @router.patch(
     "/{experiment_id}",
     response_model=ExperimentOut,
-    responses=problem_responses(401, 403, 404, 409, 422),
+    responses=problem_responses(401, 403, 404, 409, 413, 422),
     summary="Update an experiment; a changed config becomes a new version",
     description="Later decisions use the new version; earlier decisions keep theirs. Arms may be "
     "renamed, revalued or appended but not removed (code arms_removed).",
@@ -95,7 +95,7 @@ async def get_version(experiment_id: ExperimentId, version: VersionNo, tx: TxDep
     "/{experiment_id}/keys",
     status_code=status.HTTP_201_CREATED,
     response_model=ApiKeyCreated,
-    responses=problem_responses(401, 403, 404, 422),
+    responses=problem_responses(401, 403, 404, 413, 422),
     summary="Issue a client key for this experiment (the key is shown only here)",
 )
 async def create_key(
