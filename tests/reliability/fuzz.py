@@ -52,7 +52,7 @@ def run_schemathesis(db_url: str, workdir: Path, *, max_examples: int, checks: s
             t0 = time.perf_counter()
             proc = subprocess.run(cmd, cwd=str(ROOT), env=env_run, capture_output=True, text=True, timeout=3600)
             text = proc.stdout + proc.stderr
-            m = re.search(r"(\d+) generated(?:, (\d+) found (\d+) unique failures)?", text)
+            m = re.search(r"(\d+) generated(?:, (\d+) found (\d+) unique failures?)?", text)
             ops = re.search(r"Tested: (\d+)", text)
             stateful = re.search(r"(\S+)\s+Stateful", text)
             out[scope] = {
