@@ -11,7 +11,6 @@ from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from app.api.limits import LimitsMiddleware
-from app.api.middleware import BodyLimitMiddleware
 from app.api.problems import install_problem_handlers, install_problem_openapi
 from app.api.routes import experiments, health, players
 from app.db import Database
@@ -80,8 +79,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.metrics = Metrics()
     install_problem_handlers(app)
     install_problem_openapi(app)
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
-    # Load shedding (503) and the per-key rate limit (429 + Retry-After), inside the metrics.
+    # Body cap (413), load shedding (503) and the per-key rate limit (429 + Retry-After), inside
+    # the metrics so that refusals are counted too.
     app.add_middleware(
         LimitsMiddleware,
         max_body_bytes=settings.max_body_bytes,

@@ -41,7 +41,7 @@ class Settings(BaseSettings):
     )
     rate_limit_burst: int = Field(default=50, ge=1, le=1_000_000, description="Token bucket depth per API key.")
     max_inflight: int = Field(
-        default=512, ge=1, le=100_000, description="Requests handled at once; one more is shed with 503."
+        default=128, ge=1, le=100_000, description="Requests handled at once; one more is shed with 503."
     )
     recent_history: int = Field(
         default=14, ge=0, le=1000, description="Decisions shown by GET /players/{id}."

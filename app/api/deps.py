@@ -92,6 +92,12 @@ class RequestTx:
         return await run_in_threadpool(self._run_admin, work)
 
     async def client(self, work: Callable[[Connection, ClientScope], T]) -> T:
+        if self.db.is_sqlite:
+            # SQLite runs in-process and its write transactions are serialised anyway: running
+            # the (sub-millisecond) unit of work on the event loop saves the thread hand-offs and
+            # the GIL contention between the loop and the worker holding the write lock.
+            # Measured with `python -m app.bench`: same CPU per request, p99 57 -> 43 ms.
+            return self._run_client(work)
         return await run_in_threadpool(self._run_client, work)
 
 

@@ -16,12 +16,15 @@ its health. Every refusal is an RFC 9457 ``application/problem+json`` body.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import time
 from collections import OrderedDict
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
+
+from starlette.requests import Request
+
+from app.api.problems import problem
 
 __all__ = ["LimitsMiddleware", "TokenBuckets"]
 
@@ -31,32 +34,20 @@ Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
-PROBLEM_BASE = "https://stride.example/problems/"
-
 
 async def send_problem(
+    scope: Scope,
+    receive: Receive,
     send: Send,
     status: int,
     code: str,
     title: str,
     detail: str,
-    path: str,
     headers: dict[str, str] | None = None,
 ) -> None:
-    body = json.dumps(
-        {
-            "type": PROBLEM_BASE + code,
-            "title": title,
-            "status": status,
-            "detail": detail,
-            "instance": path,
-            "code": code,
-        }
-    ).encode()
-    raw = [(b"content-type", b"application/problem+json"), (b"content-length", str(len(body)).encode())]
-    raw += [(k.lower().encode(), v.encode()) for k, v in (headers or {}).items()]
-    await send({"type": "http.response.start", "status": status, "headers": raw})
-    await send({"type": "http.response.body", "body": body})
+    """Answer with the service's problem+json (the same builder as every other error)."""
+    response = problem(Request(scope), status, code, detail, title=title, headers=headers)
+    await response(scope, receive, send)
 
 
 class TokenBuckets:
@@ -110,18 +101,18 @@ class LimitsMiddleware:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        path = scope.get("path", "")
-        if path in self.exempt_paths:
+        if scope.get("path", "") in self.exempt_paths:
             await self.app(scope, receive, send)
             return
         if self.inflight >= self.max_inflight:
             await send_problem(
+                scope,
+                receive,
                 send,
                 503,
                 "overloaded",
                 "Service overloaded",
                 "too many requests in progress; retry shortly",
-                path,
                 {"Retry-After": "1"},
             )
             return
@@ -131,12 +122,13 @@ class LimitsMiddleware:
                 wait = self.buckets.take(key)
                 if wait > 0:
                     await send_problem(
+                        scope,
+                        receive,
                         send,
                         429,
                         "rate_limited",
                         "Too many requests",
                         "the rate limit of this API key is exceeded",
-                        path,
                         {"Retry-After": str(max(1, math.ceil(wait)))},
                     )
                     return
@@ -145,12 +137,13 @@ class LimitsMiddleware:
             body = await self._read_body(scope, receive)
             if body is None:
                 await send_problem(
+                    scope,
+                    receive,
                     send,
                     413,
                     "payload_too_large",
-                    "Payload too large",
-                    f"request bodies are limited to {self.max_body_bytes} bytes",
-                    path,
+                    "Content too large",
+                    f"The request body exceeds {self.max_body_bytes} bytes.",
                 )
                 return
             await self.app(scope, _replay(body, receive), send)
