@@ -29,31 +29,37 @@ class _Config(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
+class _StrictConfig(_Config):
+    """Strategy and oracle parameters: no coercion (``true`` is not 1, ``"0.1"`` is not 0.1)."""
+
+    model_config = ConfigDict(strict=True)
+
+
 # --- strategies -------------------------------------------------------------------------------
 
 
-class EGreedyConfig(_Config):
+class EGreedyConfig(_StrictConfig):
     """epsilon-greedy: explore (uniform arm) with probability ``epsilon``, else the best estimate."""
 
     kind: Literal["egreedy"] = "egreedy"
     epsilon: float = Field(0.1, ge=0.0, le=1.0)
 
 
-class EDecrConfig(_Config):
+class EDecrConfig(_StrictConfig):
     """epsilon-decreasing: explore with probability ``1 / t**epsilon``, t the 1-based study day."""
 
     kind: Literal["edecr"] = "edecr"
     epsilon: float = Field(1.0, ge=0.0, le=10.0)
 
 
-class UCB1Config(_Config):
+class UCB1Config(_StrictConfig):
     """UCB1: ``mean_a + c * sqrt(2 ln t / n_a)``, t the 1-based study day."""
 
     kind: Literal["ucb1"] = "ucb1"
     c: float = Field(1.0, ge=0.0, le=1e12)
 
 
-class UCBTConfig(_Config):
+class UCBTConfig(_StrictConfig):
     """UCBT: ``mean_a + t* * s_a / sqrt(n_a)``, t* the one-sided Student-t critical value.
 
     ``t*`` has ``n_a - 1`` degrees of freedom (for the mean oracle) and is replaced by the
@@ -75,13 +81,13 @@ StrategyConfig = Annotated[
 # --- oracles ----------------------------------------------------------------------------------
 
 
-class MeanOracleConfig(_Config):
+class MeanOracleConfig(_StrictConfig):
     """Per-arm sample mean and sample variance of the observed rewards."""
 
     kind: Literal["mean"] = "mean"
 
 
-class RegressionOracleConfig(_Config):
+class RegressionOracleConfig(_StrictConfig):
     """The paper's regression oracle (Section IV-A).
 
     An OLS fit over all past observations of ``reward ~ [1] + lag_1..lag_m + O_a``, where lag_i
@@ -127,10 +133,10 @@ class BanditConfig(_Config):
     before the strategy engages; 1 is the paper's "no forced exploration", 4 its "forced".
     """
 
-    arm_values: tuple[float, ...] = Field(min_length=2, max_length=64)
+    arm_values: tuple[Annotated[float, Field(strict=True)], ...] = Field(min_length=2, max_length=64)
     strategy: StrategyConfig
     oracle: OracleConfig = MeanOracleConfig()
-    forced_pulls: int = Field(1, ge=0, le=1000)
+    forced_pulls: int = Field(1, ge=0, le=1000, strict=True)
 
     @model_validator(mode="after")
     def _finite_values(self) -> BanditConfig:

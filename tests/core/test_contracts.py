@@ -188,6 +188,12 @@ class TestPolicyContract:
         ({"strategy": {"kind": "ucbt"}, "oracle": {"kind": "regression", "ridge": -1}}, "ridge"),
         ({"strategy": {"kind": "ucbt"}, "forced_pulls": -1}, "forced_pulls"),
         ({"strategy": {"kind": "ucbt"}, "arm_values": [0.0]}, "arm_values"),
+        ({"strategy": {"kind": "ucbt"}, "arm_values": [0.0, True]}, "arm_values"),
+        ({"strategy": {"kind": "ucbt"}, "forced_pulls": True}, "forced_pulls"),
+        ({"strategy": {"kind": "egreedy", "epsilon": "0.1"}}, "epsilon"),
+        ({"strategy": {"kind": "ucbt"}, "oracle": {"kind": "regression", "ridge": False}}, "ridge"),
+        ({"strategy": {"kind": "ucbt"}, "oracle": {"kind": "regression", "lags": 7.0}}, "lags"),
+        ({"strategy": {"kind": "ucbt"}, "oracle": {"kind": "regression", "intercept": 1}}, "intercept"),
     ],
 )
 def test_invalid_configs_are_rejected_naming_the_field(payload: dict, field: str) -> None:
