@@ -109,7 +109,7 @@ def test_container_command_migrates_and_serves(backend: str, tmp_path: Path, req
 
 
 def test_alembic_cli_upgrade_head(tmp_path: Path) -> None:
-    url = f"sqlite:///{tmp_path / 'a.db'}"
+    url = f"sqlite:///{tmp_path / 'not-yet' / 'a.db'}"  # a fresh checkout has no data/ folder
     out = subprocess.run(
         ["alembic", "upgrade", "head"], cwd=ROOT, env=_env(STRIDE_DATABASE_URL=url), capture_output=True, text=True
     )
@@ -123,7 +123,9 @@ def test_alembic_cli_upgrade_head(tmp_path: Path) -> None:
 def test_run_sh_prints_keys_and_a_working_curl(tmp_path: Path) -> None:
     port = free_port()
     env = _env(
-        STRIDE_DATABASE_URL=f"sqlite:///{tmp_path / 'demo.db'}", STRIDE_DATA_DIR=str(tmp_path), STRIDE_PORT=str(port)
+        STRIDE_DATABASE_URL=f"sqlite:///{tmp_path / 'data' / 'demo.db'}",  # data/ does not exist yet
+        STRIDE_DATA_DIR=str(tmp_path / "data"),
+        STRIDE_PORT=str(port),
     )
     log = tmp_path / "run.log"
     with _running(["bash", "scripts/run.sh"], env, log) as proc:
