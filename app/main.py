@@ -19,6 +19,7 @@ from app.metrics import Metrics, MetricsMiddleware
 from app.services import experiments as experiments_service
 from app.services.errors import Conflict
 from app.services.experiments import VersionCache
+from app.services.keys import PrincipalCache
 from app.settings import Settings, get_settings
 
 __all__ = ["app", "create_app"]
@@ -77,6 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.versions = VersionCache()
     app.state.metrics = Metrics()
+    app.state.principals = PrincipalCache(settings.auth_cache_seconds)
     install_problem_handlers(app)
     install_problem_openapi(app)
     # Body cap (413), load shedding (503) and the per-key rate limit (429 + Retry-After), inside

@@ -43,6 +43,14 @@ class Settings(BaseSettings):
     max_inflight: int = Field(
         default=128, ge=1, le=100_000, description="Requests handled at once; one more is shed with 503."
     )
+    auth_cache_seconds: float = Field(
+        default=1.0,
+        ge=0.0,
+        le=3600.0,
+        description="How long a process reuses an authenticated key (0: look it up on every request). "
+        "Admin writes clear it in their process; other processes see a revocation or a new "
+        "experiment version within this time.",
+    )
     recent_history: int = Field(
         default=14, ge=0, le=1000, description="Decisions shown by GET /players/{id}."
     )

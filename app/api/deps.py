@@ -59,23 +59,33 @@ class RequestTx:
         settings: Settings,
         versions: VersionCache,
         metrics: Metrics,
+        principals: keys_service.PrincipalCache,
         write: bool,
         token: str | None,
     ) -> None:
         self.db, self.settings, self.write, self.token = db, settings, write, token
-        self.versions, self.metrics = versions, metrics  # shared state, so routes need no more dependencies
+        # shared state, so routes need no more dependencies
+        self.versions, self.metrics, self.principals = versions, metrics, principals
 
     def _principal(self, session: Connection) -> keys_service.Principal:
         if not self.token:
             raise Unauthorized("send Authorization: Bearer <key>", code="unauthorized")
+        cached = self.principals.get(self.token)
+        if cached is not None:
+            return cached
         env_key = self.settings.admin_key.get_secret_value() if self.settings.admin_key else None
-        return keys_service.authenticate(session, self.token, env_key)
+        principal = keys_service.authenticate(session, self.token, env_key)
+        self.principals.put(self.token, principal)
+        return principal
 
     def _run_admin(self, work: Callable[[Connection], T]) -> T:
         with self.db.transaction(write=self.write) as session:
             if self._principal(session).role != "admin":
                 raise Forbidden("this endpoint needs the admin key", code="admin_key_required")
-            return work(session)
+            result = work(session)
+        if self.write:  # a key revoked or an experiment version added: cached principals are stale
+            self.principals.clear()
+        return result
 
     def _run_client(self, work: Callable[[Connection, ClientScope], T]) -> T:
         with self.db.transaction(write=self.write) as session:
@@ -110,6 +120,7 @@ async def get_tx(
         state.settings,
         state.versions,
         state.metrics,
+        state.principals,
         request.method not in _SAFE_METHODS,
         credentials.credentials if credentials is not None else None,
     )

@@ -6,6 +6,10 @@ import datetime as dt
 import hashlib
 import hmac
 import secrets
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -17,6 +21,7 @@ from app.services.errors import NotFound, Unauthorized
 
 __all__ = [
     "Principal",
+    "PrincipalCache",
     "authenticate",
     "create_key",
     "hash_key",
@@ -35,6 +40,45 @@ class Principal:
     key_id: str | None  # None for the admin key from the environment
     experiment_id: int | None
     current_version: int | None = None  # of the client key's experiment, read with the key
+
+
+class PrincipalCache:
+    """Authenticated principals by key digest, for ``ttl_s`` seconds (0 turns it off).
+
+    Per process. Any admin write in this process clears it, so a revoked key or a new experiment
+    version takes effect here at once; in other processes it takes effect within ``ttl_s``.
+    Only successful authentications are cached, keyed by the SHA-256 of the key, never the key.
+    """
+
+    def __init__(self, ttl_s: float, max_entries: int = 10_000, clock: Callable[[], float] = time.monotonic) -> None:
+        self.ttl_s, self.max_entries, self.clock = ttl_s, max_entries, clock
+        self._entries: OrderedDict[str, tuple[float, Principal]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, token: str) -> Principal | None:
+        if self.ttl_s <= 0:
+            return None
+        digest = hash_key(token)
+        with self._lock:
+            entry = self._entries.get(digest)
+            if entry is None:
+                return None
+            if entry[0] <= self.clock():
+                del self._entries[digest]
+                return None
+            return entry[1]
+
+    def put(self, token: str, principal: Principal) -> None:
+        if self.ttl_s <= 0:
+            return
+        with self._lock:
+            self._entries[hash_key(token)] = (self.clock() + self.ttl_s, principal)
+            if len(self._entries) > self.max_entries:
+                self._entries.popitem(last=False)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._entries.clear()
 
 
 def hash_key(key: str) -> str:
