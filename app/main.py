@@ -89,6 +89,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         max_inflight=settings.max_inflight,
         rate_per_s=settings.rate_limit_per_s,
         burst=settings.rate_limit_burst,
+        max_lag_s=settings.shed_lag_ms / 1000,
     )
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     # The hot client routes first: routes are matched in order.

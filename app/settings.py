@@ -43,6 +43,13 @@ class Settings(BaseSettings):
     max_inflight: int = Field(
         default=128, ge=1, le=100_000, description="Requests handled at once; one more is shed with 503."
     )
+    shed_lag_ms: float = Field(
+        default=250.0,
+        ge=0.0,
+        le=60_000.0,
+        description="Shed new requests with 503 while the event loop lags more than this (sustained "
+        "overload); 0 turns it off.",
+    )
     auth_cache_seconds: float = Field(
         default=1.0,
         ge=0.0,

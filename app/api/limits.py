@@ -4,7 +4,11 @@
   sees it; the body is read at most ``max_body_bytes + 1`` bytes far, so an oversized upload
   cannot grow the server's memory.
 - Load shedding: at most ``max_inflight`` requests are handled at once per process; one more is
-  answered at once with 503 and ``Retry-After`` instead of queueing until it times out.
+  answered at once with 503 and ``Retry-After`` instead of queueing until it times out. And
+  while the event loop lags more than ``max_lag_s`` behind (sustained overload: work that runs
+  on the loop, such as SQLite units of work, keeps the in-flight count low while requests queue
+  in front of it), new requests are shed the same way. The lag is measured by a 10 ms ticker;
+  a burst handled within one loop iteration is not shed, only overload that persists.
 - Rate limit: a token bucket per API key (``rate_per_s`` tokens a second, ``burst`` deep; off
   when ``rate_per_s`` is 0); a request beyond it gets 429 with ``Retry-After``. Buckets are keyed
   by a digest of the key, never the key itself, and are per process.
@@ -15,6 +19,8 @@ its health. Every refusal is an RFC 9457 ``application/problem+json`` body.
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import hashlib
 import math
 import time
@@ -88,14 +94,41 @@ class LimitsMiddleware:
         max_inflight: int,
         rate_per_s: float = 0.0,
         burst: int = 1,
+        max_lag_s: float = 0.0,
         exempt_paths: frozenset[str] = frozenset({"/healthz", "/readyz", "/metrics"}),
     ) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
         self.max_inflight = max_inflight
         self.buckets = TokenBuckets(rate_per_s, burst) if rate_per_s > 0 else None
+        self.max_lag_s = max_lag_s
         self.exempt_paths = exempt_paths
         self.inflight = 0
+        self.lag_s = 0.0
+        self._ticker: asyncio.Task[None] | None = None
+
+    TICK_S = 0.01
+
+    async def _tick(self) -> None:
+        """Measures how late the event loop runs a 10 ms sleep: its lag behind ready work."""
+        while True:
+            start = time.monotonic()
+            await asyncio.sleep(self.TICK_S)
+            self.lag_s = time.monotonic() - start - self.TICK_S
+
+    def _overloaded(self) -> bool:
+        if self.inflight >= self.max_inflight:
+            return True
+        if self.max_lag_s <= 0:
+            return False
+        ticker = self._ticker
+        if ticker is None or ticker.done() or ticker.get_loop() is not asyncio.get_running_loop():
+            self.lag_s = 0.0
+            self._ticker = asyncio.get_running_loop().create_task(self._tick())
+            if ticker is not None and not ticker.done():
+                with contextlib.suppress(RuntimeError):  # its loop is closed already
+                    ticker.cancel()
+        return self.lag_s > self.max_lag_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -104,7 +137,7 @@ class LimitsMiddleware:
         if scope.get("path", "") in self.exempt_paths:
             await self.app(scope, receive, send)
             return
-        if self.inflight >= self.max_inflight:
+        if self._overloaded():
             await send_problem(
                 scope,
                 receive,

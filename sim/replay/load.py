@@ -78,6 +78,7 @@ class PhaseResult:
     completed: int = 0
     requests: int = 0
     statuses: Counter[str] = field(default_factory=Counter)
+    problems: Counter[str] = field(default_factory=Counter)  # "409 date_before_latest": count
     latency_ms: dict[str, dict[str, float | None]] = field(default_factory=dict)
     shed_latency_ms: dict[str, float | None] = field(default_factory=dict)
     achieved_cycles_per_s: float = 0.0
@@ -88,6 +89,7 @@ class PhaseResult:
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["statuses"] = dict(sorted(self.statuses.items()))
+        d["problems"] = dict(sorted(self.problems.items()))
         return d
 
 
@@ -98,6 +100,7 @@ class _Phase:
         self.lat: dict[str, list[float]] = {"next_arm": [], "reward": [], "cycle": []}
         self.shed: list[float] = []
         self.statuses: Counter[str] = Counter()
+        self.problems: Counter[str] = Counter()
         self.completed = 0
         self.in_flight = 0
 
@@ -137,6 +140,11 @@ class LoadGenerator:
             return None
         now = time.perf_counter()
         ph.statuses[str(r.status_code)] += 1
+        if r.status_code >= 400:  # which problem: the stable code of the problem+json body
+            try:
+                ph.problems[f"{r.status_code} {r.json().get('code')}"] += 1
+            except ValueError:
+                ph.problems[f"{r.status_code} (no problem body)"] += 1
         if r.status_code in (429, 503):
             ph.shed.append(now - sent)
             return None
@@ -200,6 +208,7 @@ class LoadGenerator:
         window = max(send_end - t0, 1e-9)
         res = PhaseResult(name, rate, round(end - t0, 3), scheduled=n, completed=ph.completed)
         res.statuses = ph.statuses
+        res.problems = ph.problems
         res.requests = sum(v for k, v in ph.statuses.items() if k.isdigit())
         res.errors = sum(v for k, v in ph.statuses.items() if not k.startswith("2"))
         res.latency_ms = {k: {"n": len(v), **percentiles(v)} for k, v in ph.lat.items()}  # type: ignore[dict-item]

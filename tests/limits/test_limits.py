@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 
 import httpx
 from fastapi import FastAPI, Request
@@ -24,6 +25,11 @@ def _app(**limits) -> tuple[FastAPI, asyncio.Event, list[int]]:
     @app.get("/slow")
     async def slow() -> dict:
         await release.wait()
+        return {"ok": True}
+
+    @app.get("/block")
+    async def block() -> dict:
+        time.sleep(0.03)  # work on the event loop, as SQLite units of work are
         return {"ok": True}
 
     @app.get("/healthz")
@@ -112,3 +118,37 @@ def test_token_bucket_refills_at_its_rate() -> None:
     buckets.take("x")
     buckets.take("y")  # evicts "k", the least recently used
     assert "k" not in buckets._buckets and len(buckets._buckets) == 2
+
+
+def test_sustained_event_loop_lag_is_shed_and_recovers() -> None:
+    app, _, _ = _app(max_body_bytes=1000, max_inflight=1000, max_lag_s=0.02)
+
+    async def run():
+        async with _client(app) as c:
+            first = await c.get("/block")  # starts the lag ticker
+            loaded = await asyncio.gather(*(c.get("/block") for _ in range(20)))
+            for _ in range(5):  # overload persisting over several loop iterations
+                loaded += await asyncio.gather(*(c.get("/block") for _ in range(5)))
+            probe = await c.get("/healthz")
+            await asyncio.sleep(0.1)  # idle: the ticker sees the loop on time again
+            after = await c.get("/block")
+            return first, loaded, probe, after
+
+    first, loaded, probe, after = asyncio.run(run())
+    assert first.status_code == 200
+    codes = [r.status_code for r in loaded]
+    assert codes.count(503) >= 1 and codes.count(200) >= 1, codes
+    shed = next(r for r in loaded if r.status_code == 503)
+    assert shed.json()["code"] == "overloaded" and shed.headers["retry-after"] == "1"
+    assert probe.status_code == 200
+    assert after.status_code == 200
+
+
+def test_lag_shedding_off_by_zero() -> None:
+    app, _, _ = _app(max_body_bytes=1000, max_inflight=1000, max_lag_s=0.0)
+
+    async def run():
+        async with _client(app) as c:
+            return await asyncio.gather(*(c.get("/block") for _ in range(15)))
+
+    assert [r.status_code for r in asyncio.run(run())] == [200] * 15
