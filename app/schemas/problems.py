@@ -22,7 +22,7 @@ class Problem(BaseModel):
         extra="allow",
         json_schema_extra={
             "example": {
-                "type": "https://stride.example/problems/reward_conflict",
+                "type": "urn:stride:problem:reward_conflict",
                 "title": "Reward conflict",
                 "status": 409,
                 "detail": "decision dec_... already has steps=4200; send replace=true to overwrite",
