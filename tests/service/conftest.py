@@ -8,7 +8,7 @@ import shutil
 import socket
 import uuid
 from collections.abc import Callable, Iterator
-from contextlib import closing
+from contextlib import closing, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +67,19 @@ def _pg_admin(sql: str) -> None:
         conn.execute(sql)  # type: ignore[arg-type]
 
 
+@contextmanager
+def _pg_database(prefix: str, template: str | None = None) -> Iterator[str]:
+    """A uniquely named database (a copy of ``template`` if given), dropped afterwards; yields its URL."""
+    url = _pg_base_url()
+    assert url is not None
+    name = f"{prefix}_{uuid.uuid4().hex[:12]}"
+    _pg_admin(f'CREATE DATABASE "{name}"' + (f' TEMPLATE "{template}"' if template else ""))
+    try:
+        yield make_url(url).set(database=name).render_as_string(hide_password=False)
+    finally:
+        _pg_admin(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
 @pytest.fixture(scope="session")
 def pg_template() -> Iterator[str]:
     """A database migrated to head once per session; each test gets a copy of it."""
@@ -77,38 +90,22 @@ def pg_template() -> Iterator[str]:
         _pg_admin("SELECT 1")
     except psycopg.OperationalError as exc:
         pytest.skip(f"PostgreSQL server unreachable at {make_url(url).render_as_string(hide_password=True)}: {exc}")
-    name = f"stride_tmpl_{uuid.uuid4().hex[:10]}"
-    _pg_admin(f'CREATE DATABASE "{name}"')
-    try:
-        upgrade_head(make_url(url).set(database=name).render_as_string(hide_password=False))
-        yield name
-    finally:
-        _pg_admin(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    with _pg_database("stride_tmpl") as template_url:
+        upgrade_head(template_url)
+        yield make_url(template_url).database or ""
 
 
 @pytest.fixture
 def pg_url(pg_template: str) -> Iterator[str]:
-    url = _pg_base_url()
-    assert url is not None
-    name = f"stride_t_{uuid.uuid4().hex[:12]}"
-    _pg_admin(f'CREATE DATABASE "{name}" TEMPLATE "{pg_template}"')
-    try:
-        yield make_url(url).set(database=name).render_as_string(hide_password=False)
-    finally:
-        _pg_admin(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    with _pg_database("stride_t", template=pg_template) as url:
+        yield url
 
 
 @pytest.fixture
 def pg_empty_url(pg_template: str) -> Iterator[str]:
     """A fresh database without any table (for the migration tests)."""
-    url = _pg_base_url()
-    assert url is not None
-    name = f"stride_e_{uuid.uuid4().hex[:12]}"
-    _pg_admin(f'CREATE DATABASE "{name}"')
-    try:
-        yield make_url(url).set(database=name).render_as_string(hide_password=False)
-    finally:
-        _pg_admin(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    with _pg_database("stride_e") as url:
+        yield url
 
 
 # --- SQLite ---------------------------------------------------------------------------------------
