@@ -170,6 +170,19 @@ def log(session: Connection, player_id: int) -> list[LogRow]:
     return [LogRow(r[0], r[1], r[2], r[3]) for r in rows]
 
 
+def lock_player(session: Connection, player_id: int) -> None:
+    """Hold the player's row until the transaction ends, so its decisions are made one at a time.
+
+    PostgreSQL only: SQLite transactions on this service are already serialized (BEGIN IMMEDIATE).
+    Under READ COMMITTED, statements after the lock see everything committed before it.
+    ``FOR NO KEY UPDATE``, not ``FOR UPDATE``: the latter conflicts with the ``FOR KEY SHARE``
+    lock a decision insert's foreign-key check takes on this row, which deadlocks a lock holder
+    waiting on another transaction's pending insert of the same day (seen in the 16-date burst).
+    """
+    if session.dialect.name == "postgresql":
+        session.execute(select(_pl.c.id).where(_pl.c.id == player_id).with_for_update(key_share=True))
+
+
 def decision_by_date(session: Connection, player_id: int, date: dt.date) -> DecisionRow | None:
     row = session.execute(
         select(*_DECISION_COLUMNS).where((_dec.c.player_id == player_id) & (_dec.c.date == date))

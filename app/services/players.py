@@ -157,12 +157,15 @@ def next_arm(
         if repo.insert_decision(session, row):
             return NextArm(_out(row, player_id, compiled), True, experiment_id)
         # Lost a race: the winner for this date is the answer; a winner for another date took
-        # this day, so decide again on the longer log.
+        # this day, so decide again on the longer log. From here on hold the player's row lock:
+        # the losers of a burst then decide one after another instead of racing again (without
+        # it, 16 simultaneous dates for one new player could exhaust the attempts).
         winner = repo.decision_by_date(session, pid, date)
         if winner is not None:
             return NextArm(
                 _decision_out(session, versions, experiment_id, winner, player_id), False, experiment_id
             )
+        repo.lock_player(session, pid)
     raise Conflict("too many concurrent decisions for this player; retry", code="concurrent_decision")
 
 

@@ -103,22 +103,29 @@ def test_simultaneous_next_arm_for_one_player_day_gives_one_decision(server: Ser
 
 
 def test_simultaneous_next_arm_for_many_dates_keeps_days_consistent(server: Server, db_url: str) -> None:
+    """16 dates at once for one new player, three times: each request gets its date's decision or
+    409 date_before_latest, never a 5xx (a deadlock or exhausted retries showed up here 1 in 3
+    on PostgreSQL before the losers of a race took the player's row lock)."""
     key = _setup(server.base)
     dates = [f"2024-07-{d:02d}" for d in range(1, 17)]
-    results = _all_at_once(
-        len(dates), lambda i, c: c.post("/players/p/next-arm", json={"date": dates[i]}, headers=key), server.base
-    )
-    assert all(isinstance(r, httpx.Response) for r in results), results
-    ok = [r.json() for r in results if r.status_code in (200, 201)]
-    refused = [r for r in results if r.status_code not in (200, 201)]
-    assert all(r.status_code == 409 and r.json()["code"] == "date_before_latest" for r in refused), [
-        r.text for r in refused
-    ]
-    with httpx.Client(base_url=server.base) as c:
-        hist = c.get("/players/p/history?limit=100", headers=key).json()["items"]
-    assert [h["day"] for h in hist] == list(range(1, len(hist) + 1))
-    assert [h["date"] for h in hist] == sorted(h["date"] for h in hist)  # day order == calendar order
-    assert {d["decision_id"] for d in ok} == {h["decision_id"] for h in hist}
+    for player in ("p0", "p1", "p2"):
+        results = _all_at_once(
+            len(dates),
+            lambda i, c, player=player: c.post(f"/players/{player}/next-arm", json={"date": dates[i]}, headers=key),
+            server.base,
+        )
+        assert all(isinstance(r, httpx.Response) for r in results), results
+        ok = [r.json() for r in results if r.status_code in (200, 201)]
+        refused = [r for r in results if r.status_code not in (200, 201)]
+        assert ok
+        assert all(r.status_code == 409 and r.json()["code"] == "date_before_latest" for r in refused), [
+            r.text for r in refused if r.status_code != 409 or r.json()["code"] != "date_before_latest"
+        ]
+        with httpx.Client(base_url=server.base) as c:
+            hist = c.get(f"/players/{player}/history?limit=100", headers=key).json()["items"]
+        assert [h["day"] for h in hist] == list(range(1, len(hist) + 1))
+        assert [h["date"] for h in hist] == sorted(h["date"] for h in hist)  # day order == calendar order
+        assert {d["decision_id"] for d in ok} == {h["decision_id"] for h in hist}
 
 
 def test_simultaneous_different_rewards_have_one_winner(server: Server, db_url: str) -> None:
