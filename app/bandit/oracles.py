@@ -11,11 +11,16 @@ is the batch of players or runs):
 - ``estimate(state, with_stderr) -> Estimate``: per-arm value and its uncertainty, shape (n, K).
 
 Arithmetic is elementwise over the batch (no BLAS, no reductions across the batch), so a player
-computed alone gets exactly the numbers it gets inside a batch of a million.
+computed alone gets exactly the numbers it gets inside a batch of a million. The regression
+oracle's small linear algebra (Cholesky factor and triangular solves) runs on one player's
+numbers as Python floats when the batch has one player, as the service always does: the same
+code and the same IEEE-754 operations (+, -, *, / and square root are correctly rounded in both
+numpy and Python), so the same bits, at a fraction of the cost of size-1 numpy calls.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -107,9 +112,19 @@ class MeanOracle:
         return Estimate(value, stderr, count - 1, count)
 
 
-def _cholesky(
-    a: list[list[FloatArray]], rel_tol: float
-) -> tuple[list[list[FloatArray]], BoolArray]:
+# The helpers below take either (n,) arrays or, for a batch of one, Python floats (see the module
+# docstring); ``Vec`` is either.
+Vec = Any
+
+
+def _pivot(good: Vec, s: Vec) -> Vec:
+    """sqrt(s) where ``good``, else 1."""
+    if isinstance(s, float):
+        return math.sqrt(s) if good else 1.0
+    return np.sqrt(np.where(good, s, 1.0))
+
+
+def _cholesky(a: list[list[Vec]], rel_tol: float) -> tuple[list[list[Vec]], Vec]:
     """Lower Cholesky factor of a batch of SPD matrices given as a[i][j] (i >= j), each (n,).
 
     ``ok`` is False where a pivot falls below ``rel_tol`` times its diagonal entry (the matrix
@@ -117,15 +132,15 @@ def _cholesky(
     not be used.
     """
     p = len(a)
-    low: list[list[FloatArray]] = [[np.zeros(0)] * p for _ in range(p)]
-    ok = np.ones(a[0][0].shape[0], dtype=bool)
+    low: list[list[Vec]] = [[0.0] * p for _ in range(p)]
+    ok: Vec = True if isinstance(a[0][0], float) else np.ones(a[0][0].shape[0], dtype=bool)
     for j in range(p):
         s = a[j][j]
         for k in range(j):
             s = s - low[j][k] * low[j][k]
         good = s > rel_tol * a[j][j]
-        ok &= good
-        d = np.sqrt(np.where(good, s, 1.0))
+        ok = ok & good
+        d = _pivot(good, s)
         low[j][j] = d
         for i in range(j + 1, p):
             s = a[i][j]
@@ -135,9 +150,9 @@ def _cholesky(
     return low, ok
 
 
-def _forward(low: list[list[FloatArray]], b: list[FloatArray]) -> list[FloatArray]:
+def _forward(low: list[list[Vec]], b: list[Vec]) -> list[Vec]:
     """Solve L z = b."""
-    z: list[FloatArray] = []
+    z: list[Vec] = []
     for i in range(len(b)):
         s = b[i]
         for k in range(i):
@@ -146,10 +161,10 @@ def _forward(low: list[list[FloatArray]], b: list[FloatArray]) -> list[FloatArra
     return z
 
 
-def _backward(low: list[list[FloatArray]], z: list[FloatArray]) -> list[FloatArray]:
+def _backward(low: list[list[Vec]], z: list[Vec]) -> list[Vec]:
     """Solve L^T x = z."""
     p = len(z)
-    x: list[FloatArray] = [np.zeros(0)] * p
+    x: list[Vec] = [0.0] * p
     for i in reversed(range(p)):
         s = z[i]
         for k in range(i + 1, p):
@@ -158,7 +173,7 @@ def _backward(low: list[list[FloatArray]], z: list[FloatArray]) -> list[FloatArr
     return x
 
 
-def _dot(a: list[FloatArray], b: list[FloatArray]) -> FloatArray:
+def _dot(a: list[Vec], b: list[Vec]) -> Vec:
     total = a[0] * b[0]
     for i in range(1, len(a)):
         total = total + a[i] * b[i]
@@ -291,12 +306,23 @@ class RegressionOracle:
     def estimate(self, state: State, with_stderr: bool = False) -> Estimate:
         p = self.n_coef
         mean = self._mean.estimate(state, with_stderr)
-        low, ok = _cholesky(self._matrix(state), self.REL_TOL)
-        xty = list(state["xty"])
+        # One player (the service): the same arithmetic on Python floats, see the module docstring.
+        one = state["yty"].shape[0] == 1
+        a: list[list[Vec]] = self._matrix(state)
+        xty: list[Vec] = list(state["xty"])
+        if one:
+            a = [[float(v[0]) if j <= i else 0.0 for j, v in enumerate(row)] for i, row in enumerate(a)]
+            xty = [float(v[0]) for v in xty]
+        low, ok = _cholesky(a, self.REL_TOL)
         beta = _backward(low, _forward(low, xty))
+        if one:
+            ok = np.array([ok])
+            beta_arrays = [np.array([b]) for b in beta]
+        else:
+            beta_arrays = beta
         if self.config.ridge == 0.0:
             ok &= state["rows"] > p
-        value = self._predict(beta, state["lag"])
+        value = self._predict(beta_arrays, state["lag"])
         stderr: FloatArray | None = None
         dof: IntArray | None = None
         if with_stderr:
@@ -306,7 +332,10 @@ class RegressionOracle:
             lag = state["lag"]
             cols = []
             for v in self.arm_values:
-                z = _forward(low, self._features(lag, np.full(lag.shape[0], v)))
+                features: list[Vec] = self._features(lag, np.full(lag.shape[0], v))
+                if one:
+                    features = [float(f[0]) for f in features]
+                z = _forward(low, features)
                 cols.append(np.sqrt(sigma2 * _dot(z, z)) * self.config.scale)
             stderr = np.where((resid_dof > 0)[:, None], np.stack(cols, axis=1), np.inf)
             dof = np.repeat(resid_dof[:, None], self.n_arms, axis=1)
