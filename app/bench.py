@@ -38,6 +38,8 @@ from typing import Any
 from fastapi import FastAPI
 from pydantic import BaseModel
 
+from app.main import telemetry_config
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # --- the baseline app ---------------------------------------------------------------------------
@@ -49,7 +51,9 @@ class Item(BaseModel):
     value: float
 
 
-baseline_app = FastAPI()
+# The same FastAPI settings as the service (native OpenTelemetry off, as STRIDE_OPENTELEMETRY's
+# default), so the ratio compares the service's own work, not a configuration difference.
+baseline_app = FastAPI(telemetry=telemetry_config(False))
 
 
 @baseline_app.get("/item")

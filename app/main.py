@@ -8,6 +8,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from fastapi.telemetry import TelemetryConfig
 from starlette.concurrency import run_in_threadpool
 
 from app.api.limits import LimitsMiddleware
@@ -22,7 +23,7 @@ from app.services.experiments import VersionCache
 from app.services.keys import PrincipalCache
 from app.settings import Settings, get_settings
 
-__all__ = ["app", "create_app"]
+__all__ = ["app", "create_app", "telemetry_config"]
 
 log = logging.getLogger("stride")
 
@@ -56,6 +57,11 @@ def _startup(settings: Settings, db: Database) -> None:
             log.info("experiment %s (id %s) %s, version %s", exp.name, exp.id, outcome, exp.version)
 
 
+def telemetry_config(enabled: bool) -> TelemetryConfig:
+    """FastAPI's native OpenTelemetry instrumentation, all on or all off (STRIDE_OPENTELEMETRY)."""
+    return {"tracing": enabled, "metrics": enabled, "logs": enabled, "operation_spans": enabled}
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
 
@@ -74,6 +80,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="0.1.0",
         description=DESCRIPTION,
         lifespan=lifespan,
+        telemetry=telemetry_config(settings.opentelemetry),
     )
     app.state.settings = settings
     app.state.versions = VersionCache()

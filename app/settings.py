@@ -50,6 +50,12 @@ class Settings(BaseSettings):
         description="Shed new requests with 503 while the event loop lags more than this (sustained "
         "overload); 0 turns it off.",
     )
+    opentelemetry: bool = Field(
+        default=False,
+        description="FastAPI's native OpenTelemetry spans, metrics and logs (for a deployment that "
+        "configures an OpenTelemetry SDK and exporter). Off by default: without an SDK they record "
+        "nothing and cost a measurable share of a request; /metrics (Prometheus) is always on.",
+    )
     auth_cache_seconds: float = Field(
         default=1.0,
         ge=0.0,

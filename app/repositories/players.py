@@ -7,8 +7,10 @@ from dataclasses import dataclass
 from typing import Any, cast
 
 from sqlalchemy import Connection, Table, bindparam, delete, func, select, update
+from sqlalchemy.dialects import postgresql, sqlite
 
 from app.db.models import Decision, Player
+from app.db.prepared import Prepared
 from app.repositories._util import insert_ignoring_conflicts, utc
 
 __all__ = [
@@ -142,9 +144,12 @@ _PLAYER_LOG = (
 )
 
 
+_PLAYER_LOG_HOT = Prepared(_PLAYER_LOG)
+
+
 def player_log(session: Connection, experiment_id: int, external_id: str) -> tuple[int | None, list[LogRow]]:
     """The player's id (None if unknown) and decisions ordered by study day, in one query."""
-    rows = session.execute(_PLAYER_LOG, {"experiment_id": experiment_id, "external_id": external_id}).all()
+    rows = _PLAYER_LOG_HOT.rows(session, {"experiment_id": experiment_id, "external_id": external_id})
     if not rows:
         return None, []
     return rows[0][0], [LogRow(r[1], r[2], r[3], r[4]) for r in rows if r[1] is not None]
@@ -190,36 +195,39 @@ def decision_by_date(session: Connection, player_id: int, date: dt.date) -> Deci
     return _decision(row) if row else None
 
 
-_INSERT_DECISION: dict[str, Any] = {}
+_INSERT_DECISION = {
+    name: Prepared(ins.insert(_dec).on_conflict_do_nothing().returning(_dec.c.id), column_keys=_dec.c.keys())
+    for name, ins in (("postgresql", postgresql), ("sqlite", sqlite))
+}
 
 
 def insert_decision(session: Connection, row: DecisionRow) -> bool:
-    """Insert unless (player, day) or (player, date) exists; True if this call inserted it."""
+    """Insert unless (player, day) or (player, date) exists; True if this call inserted it.
+
+    ``INSERT ... ON CONFLICT DO NOTHING RETURNING id``: no row comes back when the conflict clause
+    skipped the insert (rowcount is not reliable for it on every driver).
+    """
     stmt = _INSERT_DECISION.get(session.dialect.name)
     if stmt is None:
-        # Built once per backend: the statement's construction and cache key are a measurable
-        # share of a request otherwise.
-        stmt = insert_ignoring_conflicts(session, _dec).returning(_dec.c.id)
-        _INSERT_DECISION[session.dialect.name] = stmt
-    result = session.execute(
-        stmt,
-        {
-            "id": row.id,
-            "player_id": row.player_id,
-            "day": row.day,
-            "date": row.date,
-            "arm_index": row.arm_index,
-            "propensity": row.propensity,
-            "forced": row.forced,
-            "config_version": row.config_version,
-            "steps": None,
-            "created_at": row.created_at,
-            "rewarded_at": None,
-        },
+        raise NotImplementedError(f"unsupported database backend {session.dialect.name!r}")
+    return bool(
+        stmt.rows(
+            session,
+            {
+                "id": row.id,
+                "player_id": row.player_id,
+                "day": row.day,
+                "date": row.date,
+                "arm_index": row.arm_index,
+                "propensity": row.propensity,
+                "forced": row.forced,
+                "config_version": row.config_version,
+                "steps": None,
+                "created_at": row.created_at,
+                "rewarded_at": None,
+            },
+        )
     )
-    # RETURNING yields no row when the conflict clause skipped the insert (rowcount is not
-    # reliable for INSERT ... ON CONFLICT on every driver).
-    return result.first() is not None
 
 
 def _player_scope(experiment_id: Any, external_id: Any) -> Any:
@@ -233,6 +241,7 @@ _SET_STEPS = (
     .where((_dec.c.id == bindparam("decision_id")) & _dec.c.steps.is_(None) & _SCOPE)
     .values(steps=bindparam("new_steps"), rewarded_at=bindparam("now"))
 )
+_SET_STEPS_HOT = Prepared(_SET_STEPS)
 
 
 def decision_for_player(
@@ -249,8 +258,8 @@ def set_steps_if_unset(
     session: Connection, experiment_id: int, external_id: str, decision_id: str, steps: int, now: dt.datetime
 ) -> bool:
     """Attach steps to a decision of this player that has none yet; True if this call did."""
-    result = session.execute(
-        _SET_STEPS,
+    count = _SET_STEPS_HOT.rowcount(
+        session,
         {
             "decision_id": decision_id,
             "experiment_id": experiment_id,
@@ -259,7 +268,7 @@ def set_steps_if_unset(
             "now": now,
         },
     )
-    return result.rowcount == 1
+    return count == 1
 
 
 def replace_steps(session: Connection, decision_id: str, steps: int, now: dt.datetime) -> None:
