@@ -37,6 +37,13 @@ def _positive(text: str) -> int:
     return value
 
 
+def _multiples(text: str) -> tuple[float, ...]:
+    values = tuple(float(x) for x in text.split(",") if x.strip())
+    if any(v < 0 for v in values):
+        raise argparse.ArgumentTypeError("multiples are >= 0")
+    return tuple(v for v in values if v > 0)
+
+
 def _finite(value: Any) -> Any:
     """JSON has no NaN: write null for a missing statistic (e.g. an SE over one player)."""
     if isinstance(value, float) and not math.isfinite(value):
@@ -98,8 +105,10 @@ def add_replay_commands(subparsers: Any) -> None:
         "load",
         help="open-loop load test of next-arm + reward cycles (ramp to the ceiling, then sustained)",
         description="Starts servers on loopback (SQLite; PostgreSQL with 1 and 2 workers), ramps an open-loop "
-        "schedule of next-arm + reward cycles to find the throughput ceiling, then holds 50%% of it; reports "
-        "requests/s, p50/p95/p99 from the intended send times, errors by status, server CPU and memory.",
+        "schedule of next-arm + reward cycles to find the throughput ceiling, then holds 50%% of it, then "
+        "overloads it; reports requests/s, p50/p95/p99 from the intended send times, errors by status and "
+        "problem code, shed answers, and the CPU of the server, the generator and the machine, and memory. "
+        "See docs/load.md.",
     )
     lp.add_argument("--url", help="load a running server instead (no CPU/memory figures)")
     lp.add_argument("--admin-key", default=os.environ.get("STRIDE_ADMIN_KEY"))
@@ -110,13 +119,22 @@ def add_replay_commands(subparsers: Any) -> None:
     lp.add_argument("--duration", type=float, default=30.0, help="seconds of the sustained phase")
     lp.add_argument("--step-duration", type=float, default=3.0, help="seconds per ramp step")
     lp.add_argument("--start-rate", type=float, default=50.0, help="first ramp step, cycles/s")
-    lp.add_argument("--max-rate", type=float, default=2000.0, help="ramp ceiling, cycles/s")
+    lp.add_argument("--max-rate", type=float, default=5000.0, help="ramp ceiling, cycles/s")
     lp.add_argument("--ramp-factor", type=float, default=1.5)
+    lp.add_argument("--refine", type=int, default=2,
+                    help="after the first saturated step, this many steps bisect towards the ceiling")
+    lp.add_argument("--keep-up-p99-ms", type=float, default=1000.0,
+                    help="a ramp step keeps up only if its cycle p99 is at most this")
     lp.add_argument("--sustain-fraction", type=float, default=0.5, help="sustained rate as a fraction of the ceiling")
-    lp.add_argument("--overload", type=float, default=2.0,
-                    help="after the sustained phase, a short burst at this multiple of the ceiling (0: none)")
-    lp.add_argument("--players", type=_positive, default=2000, help="distinct players the cycles rotate over")
-    lp.add_argument("--connections", type=_positive, default=64)
+    lp.add_argument("--overload", type=_multiples, default=(2.0, 4.0),
+                    help="after the sustained phase, one step at each of these multiples of the ceiling "
+                    "(comma list; 0: none; default: 2,4)")
+    lp.add_argument("--players", type=_positive, default=2000,
+                    help="players the cycles rotate over (more are added if all have a cycle in flight)")
+    lp.add_argument("--connections", type=_positive, default=256,
+                    help="keep-alive connections of the generator (split over --generators)")
+    lp.add_argument("--generators", type=int, default=1,
+                    help="load generator processes (0: in the orchestrating process)")
     lp.add_argument("--timeout", type=float, default=10.0, help="client timeout per request, seconds")
     lp.add_argument("--server-max-inflight", type=_positive,
                     help="STRIDE_MAX_INFLIGHT of self-started servers (default: the service's own default)")
@@ -197,8 +215,9 @@ def load_command(args: argparse.Namespace) -> int:
 
     options = LoadOptions(
         duration=args.duration, step_duration=args.step_duration, start_rate=args.start_rate,
-        max_rate=args.max_rate, ramp_factor=args.ramp_factor, sustain_fraction=args.sustain_fraction,
-        overload=args.overload, players=args.players, connections=args.connections, timeout=args.timeout,
+        max_rate=args.max_rate, ramp_factor=args.ramp_factor, refine=args.refine,
+        keep_up_p99_ms=args.keep_up_p99_ms, sustain_fraction=args.sustain_fraction, overload=args.overload,
+        players=args.players, connections=args.connections, generators=args.generators, timeout=args.timeout,
         progress=not args.no_progress,
     )
     doc = run_load_suite(options, backends=args.backends.split(","), url=args.url, admin_key=args.admin_key,
@@ -208,9 +227,35 @@ def load_command(args: argparse.Namespace) -> int:
     out = args.out / "load.json"
     write_json(out, doc)
     for run in doc["runs"]:
-        print(f"load: {run['backend']}: {run.get('summary', run.get('error'))}", file=sys.stderr)
+        print(f"load: {run['backend']}: {_load_line(run)}", file=sys.stderr)
     print(f"load: wrote {out}", file=sys.stderr)
     return 1 if doc.get("failures") else 0
+
+
+def _load_line(run: dict[str, Any]) -> str:
+    """One line per backend: ceiling, sustained latency, errors, resources, overload answers."""
+    s = run.get("summary")
+    if s is None:
+        return str(run.get("error"))
+    lat = s["sustained_latency_ms"]
+    step = s.get("ceiling_step") or {}
+    parts = [
+        f"ceiling {s['ceiling_cycles_per_s']} cycles/s (server CPU {step.get('server_cpu_percent')}%, "
+        f"generator CPU {step.get('generator_cpu_percent')}%)",
+        f"sustained {s['sustained_cycles_per_s']} cycles/s: p50/p95/p99 ms next-arm "
+        f"{lat['next_arm']['p50']}/{lat['next_arm']['p95']}/{lat['next_arm']['p99']}, reward "
+        f"{lat['reward']['p50']}/{lat['reward']['p95']}/{lat['reward']['p99']}, cycle "
+        f"{lat['cycle']['p50']}/{lat['cycle']['p95']}/{lat['cycle']['p99']}",
+        f"errors {s['sustained_errors']} {s.get('sustained_problems') or ''}".rstrip(),
+        f"server CPU {s['server'].get('cpu_percent')}%, RSS {s['server'].get('rss_mb_first')} -> "
+        f"{s['server'].get('rss_mb_last')} MB ({s['server'].get('rss_mb_per_min')} MB/min)" if s.get("server") else "",
+    ]
+    for v in s.get("overload", []):
+        parts.append(f"overload x{v['multiple']:g}: 2xx {v['answered_2xx']}, 503 {v['shed_503']}, 429 {v['shed_429']} "
+                     f"(p99 {v['shed_latency_ms']['p99']} ms), timeouts {v['timeouts']}, "
+                     f"queue timeouts {v['client_queue_timeouts']}, other {v['other_errors']}")
+    parts.append(f"targets {s['targets']}")
+    return "; ".join(p for p in parts if p)
 
 
 def main(argv: list[str] | None = None) -> int:

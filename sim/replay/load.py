@@ -1,21 +1,39 @@
 """Open-loop load of next-arm + reward cycles: a ramp to the ceiling, a sustained phase, overload.
 
-Cycles are sent on a schedule (cycle k at ``t0 + k / rate``), whether or not earlier ones have
+Cycles are sent on a schedule (cycle i at ``t0 + i / rate``), whether or not earlier ones have
 been answered; a cycle is next-arm for a player and date, then the reward for that decision.
 Latency is measured from the *intended* send time (so client-side queueing under overload counts,
-avoiding coordinated omission). Players rotate over ``players`` ids; a player's dates advance one
-day per visit and after 70 days a new player takes the slot, so histories stay study-sized.
+avoiding coordinated omission).
+
+Players (``Schedule``): a cycle takes the player that has waited longest among those with no
+cycle in flight, and the player's date advances one day per visit; after 70 days a fresh player
+id takes the slot, so histories stay study-sized. A player therefore never has two cycles in
+flight, and its dates are sent in calendar order. (The earlier rotation ``slot = i % players``
+sent day d + 1 on schedule even while day d was still in flight; whenever latency exceeded
+``players / rate``, or two requests were reordered on their way, the later date was decided
+first and the earlier one was refused with 409 ``date_before_latest``: the service's documented
+answer, not a defect. See tests/replay/test_load_schedule.py.) A player whose cycle ended with
+no answer (time-out, broken connection, cut off at the end of a phase) is retired: the server may
+still act on the lost request, so a fresh id takes its slot. If every player is busy, a new slot
+is added (bounded by ``max_in_flight``).
+
+The HTTP client is ``app.bench.Connection``: a minimal asyncio HTTP/1.1 keep-alive client that
+costs far less CPU per request than httpx, in a pool of ``connections`` connections (one request
+at a time each). The generator runs in ``generators`` spawned processes (0: in this process);
+each sends its share of the same schedule (cycle i goes to process ``i % generators``, with its
+own players), and this process orchestrates and samples CPU and memory from /proc every second:
+the server's process tree, the generator processes, PostgreSQL's processes, and the machine.
 
 Phases, per server:
 
 1. ramp: rates ``start_rate * ramp_factor**i`` (up to ``max_rate``), ``step_duration`` s each;
    a step *keeps up* if it completes >= 95% of its cycles within the step plus a grace period,
-   with < 1% errors and cycle p99 below ``keep_up_p99_ms``. The ceiling is the completed-cycle
-   throughput of the best step that kept up; the ramp stops at the first step that does not.
-2. sustained: ``sustain_fraction`` x the ceiling for ``duration`` s, with the server's CPU and
-   RSS sampled from /proc every second (memory slope reported).
-3. overload: ``overload`` x the ceiling for one step: how many answers are fast 503/429 problem
-   details and how many time out.
+   with <= 1% errors and cycle p99 below ``keep_up_p99_ms``. At the first step that does not,
+   ``refine`` more steps bisect (geometrically) between the last rate that kept up and it. The
+   ceiling is the completed-cycle throughput of the best step that kept up.
+2. sustained: ``sustain_fraction`` x the ceiling for ``duration`` s (memory slope reported).
+3. overload: one step at each multiple of the ceiling in ``overload``: how many answers are
+   503/429 problem details, how fast, and how many requests time out.
 
 Every loop is bounded (by its schedule length, a drain timeout and a cap on cycles in flight).
 """
@@ -25,24 +43,34 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import datetime as dt
+import json
+import math
+import multiprocessing
+import os
 import secrets
 import sys
 import time
-from collections import Counter
+import traceback
+from collections import Counter, deque
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
+from multiprocessing.connection import Connection as Pipe
+from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
-import httpx
 import numpy as np
 
-from sim.replay.client import StrideClient, percentiles
+from app.bench import Connection
+from sim.replay.client import StrideClient
 from sim.replay.runner import experiment_body
 from sim.replay.server import ProcSample, ServerProcess, process_tree, sample_processes, temporary_postgres
 
-__all__ = ["LoadOptions", "PhaseResult", "run_load", "run_load_suite"]
+__all__ = ["LoadOptions", "LoadWorker", "PhaseResult", "Schedule", "Visit", "run_load", "run_load_suite"]
 
 START = dt.date(2026, 1, 1)
 HORIZON = 70
+_SHED = (429, 503)
 
 
 @dataclass(frozen=True)
@@ -50,12 +78,14 @@ class LoadOptions:
     duration: float = 30.0
     step_duration: float = 3.0
     start_rate: float = 50.0
-    max_rate: float = 2000.0
+    max_rate: float = 5000.0
     ramp_factor: float = 1.5
+    refine: int = 2
     sustain_fraction: float = 0.5
-    overload: float = 2.0
+    overload: tuple[float, ...] = (2.0, 4.0)
     players: int = 2000
-    connections: int = 64
+    connections: int = 256
+    generators: int = 1
     timeout: float = 10.0
     keep_up_p99_ms: float = 1000.0
     max_in_flight: int = 20_000
@@ -67,6 +97,370 @@ class LoadOptions:
             raise ValueError("durations and rates must be positive, max_rate >= start_rate")
         if self.ramp_factor <= 1.0 or not 0 < self.sustain_fraction <= 1.0:
             raise ValueError("ramp_factor > 1 and 0 < sustain_fraction <= 1")
+        if self.generators < 0 or self.connections < max(1, self.generators) or self.players < max(1, self.generators):
+            raise ValueError("generators >= 0, and at least one connection and one player per generator")
+        if isinstance(self.overload, int | float):  # a single multiple
+            object.__setattr__(self, "overload", (float(self.overload),) if self.overload > 0 else ())
+        object.__setattr__(self, "overload", tuple(float(m) for m in self.overload if m > 0))
+
+
+# --- players and dates ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Visit:
+    slot: int
+    generation: int
+    day: int  # 0-based day of the player's study
+    player: str
+    date: str
+
+
+class Schedule:
+    """Which player and date each cycle visits: never two cycles of one player in flight.
+
+    ``take()`` gives the free slot that has waited longest (a new slot if none is free) at its
+    next date; ``done(visit, reusable)`` frees it. A slot's date advances one day per visit; after
+    ``horizon`` days, or when the visit is not ``reusable`` (the server's state is unknown), the
+    slot gets the next generation: a new player id, from day 0.
+    """
+
+    def __init__(self, players: int, prefix: str, horizon: int = HORIZON, start: dt.date = START) -> None:
+        if players < 1 or horizon < 1:
+            raise ValueError("players >= 1 and horizon >= 1")
+        self.prefix, self.horizon = prefix, horizon
+        self._dates = [(start + dt.timedelta(days=d)).isoformat() for d in range(horizon)]
+        self._free: deque[int] = deque(range(players))
+        self._state: dict[int, tuple[int, int]] = {}  # slot -> (generation, day) of its next visit
+        self._busy: dict[int, Visit] = {}
+        self.slots = players
+        self.retired = 0
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._busy)
+
+    def take(self) -> Visit:
+        if self._free:
+            slot = self._free.popleft()
+        else:
+            slot, self.slots = self.slots, self.slots + 1
+        generation, day = self._state.get(slot, (0, 0))
+        visit = self._busy[slot] = Visit(slot, generation, day, f"{self.prefix}g{generation}s{slot}",
+                                         self._dates[day])
+        return visit
+
+    def done(self, visit: Visit, reusable: bool = True) -> None:
+        if self._busy.get(visit.slot) != visit:
+            raise ValueError(f"{visit} is not in flight")
+        del self._busy[visit.slot]
+        generation, day = visit.generation, visit.day + 1
+        if not reusable:
+            self.retired += 1
+        if day >= self.horizon or not reusable:
+            generation, day = generation + 1, 0
+        self._state[visit.slot] = (generation, day)
+        self._free.append(visit.slot)
+
+
+# --- the client side: one generator (process) ---------------------------------------------------
+
+
+class _Pool:
+    """Keep-alive connections (``app.bench.Connection``), one request at a time each; LIFO reuse,
+    so a low rate keeps few connections warm, and one idle longer than ``IDLE_S`` is replaced
+    (uvicorn closes a connection idle for 5 s)."""
+
+    IDLE_S = 3.0
+
+    def __init__(self, host: str, port: int, key: str, size: int) -> None:
+        self.host, self.port, self.key, self.size = host, port, key, size
+        self._sem = asyncio.Semaphore(size)
+        self._idle: list[tuple[Connection, float]] = []
+        self.opened = 0
+
+    async def acquire(self) -> Connection:
+        await self._sem.acquire()
+        try:
+            now = time.monotonic()
+            while self._idle:
+                conn, last = self._idle.pop()
+                if now - last < self.IDLE_S:
+                    return conn
+                conn.close()
+            reader, writer = await asyncio.open_connection(self.host, self.port)
+            self.opened += 1
+            return Connection(reader, writer, self.key)
+        except BaseException:
+            self._sem.release()
+            raise
+
+    def release(self, conn: Connection, reusable: bool) -> None:
+        if reusable:
+            self._idle.append((conn, time.monotonic()))
+        else:
+            conn.close()
+        self._sem.release()
+
+    def close(self) -> None:
+        for conn, _ in self._idle:
+            conn.close()
+        self._idle.clear()
+
+
+class _Record:
+    """Raw records of one generator's share of a phase (plain types: they cross processes)."""
+
+    def __init__(self) -> None:
+        self.lat: dict[str, list[float]] = {"next_arm": [], "reward": [], "cycle": []}
+        self.shed_send: list[float] = []  # 503/429: seconds from the request's send to its answer
+        self.shed_intended: list[float] = []  # ... and from the cycle's intended send time
+        self.shed_problem_json = 0
+        self.send_lag: list[float] = []  # how late cycles started (the generator's own lag)
+        self.statuses: Counter[str] = Counter()
+        self.problems: Counter[str] = Counter()
+        self.examples: dict[str, list[Any]] = {}
+        self.scheduled = 0
+        self.completed = 0
+
+    def problem(self, status: int, payload: bytes) -> bool:
+        try:
+            body = json.loads(payload)
+        except ValueError:
+            body = None
+        code = body.get("code") if isinstance(body, dict) else None
+        key = f"{status} {code or '(no problem body)'}"
+        self.problems[key] += 1
+        examples = self.examples.setdefault(key, [])
+        if len(examples) < 3:
+            examples.append(body if body is not None else payload[:300].decode(errors="replace"))
+        return isinstance(body, dict) and body.get("status") == status and "type" in body
+
+
+_OK, _REFUSED, _LOST = "ok", "refused", "lost"
+
+
+class LoadWorker:
+    """One generator: its own connections and players, and its share of each phase's schedule."""
+
+    def __init__(self, url: str, key: str, options: LoadOptions, index: int = 0, workers: int = 1,
+                 tag: str = "") -> None:
+        parts = urlsplit(url)
+        if parts.scheme != "http" or parts.hostname is None:
+            raise ValueError(f"the load generator speaks plain http: {url!r}")
+        o = self.o = options
+        self.index, self.workers = index, workers
+
+        def share(total: int) -> int:
+            return max(1, total // workers + (1 if index < total % workers else 0))
+
+        self.max_in_flight = share(o.max_in_flight)
+        self.schedule = Schedule(share(o.players), f"L{tag}w{index}")
+        self.pool = _Pool(parts.hostname, parts.port or 80, key, share(o.connections))
+
+    def close(self) -> None:
+        self.pool.close()
+
+    async def run_phase(self, rate: float, seconds: float, t0: float, grace: float) -> dict[str, Any]:
+        """Send cycles ``index, index + workers, ...`` of the schedule ``t0 + i / rate`` (the
+        monotonic clock, shared by processes) of ``int(rate * seconds)`` cycles; wait up to
+        ``grace`` s after the last for stragglers, then cut them off."""
+        rec = _Record()
+        n = max(1, int(rate * seconds))
+        cpu0 = time.process_time()
+        tasks: set[asyncio.Task[None]] = set()
+        for i in range(self.index, n, self.workers):
+            intended = t0 + i / rate
+            delay = intended - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            rec.scheduled += 1
+            if len(tasks) >= self.max_in_flight:
+                rec.statuses["client_overflow"] += 1  # bounded memory: the cycle is counted as failed
+                continue
+            task = asyncio.create_task(self._cycle(rec, i, intended))
+            tasks.add(task)
+            task.add_done_callback(tasks.discard)
+        send_end = time.monotonic()
+        if tasks:
+            _, pending = await asyncio.wait(set(tasks), timeout=grace)
+            if pending:
+                rec.statuses["unfinished"] += len(pending)
+                for t in pending:
+                    t.cancel()
+                await asyncio.gather(*pending, return_exceptions=True)
+        end = time.monotonic()
+        return {
+            "scheduled": rec.scheduled, "completed": rec.completed, "lat": rec.lat,
+            "shed_send": rec.shed_send, "shed_intended": rec.shed_intended,
+            "shed_problem_json": rec.shed_problem_json, "send_lag": rec.send_lag,
+            "statuses": dict(rec.statuses), "problems": dict(rec.problems), "examples": rec.examples,
+            "t0": t0, "send_end": send_end, "end": end, "cpu_s": time.process_time() - cpu0,
+            "players": self.schedule.slots, "retired_players": self.schedule.retired,
+            "connections_opened": self.pool.opened, "pid": os.getpid(),
+        }
+
+    async def _call(self, rec: _Record, kind: str, path: str, body: bytes, since: float) -> tuple[str, Any]:
+        try:
+            conn = await asyncio.wait_for(self.pool.acquire(), self.o.timeout)
+        except TimeoutError:
+            # Never sent: every connection was busy for the whole timeout (a client-side queue).
+            rec.statuses["client_queue_timeout"] += 1
+            return _LOST, None
+        except OSError as exc:
+            rec.statuses[f"connect_{type(exc).__name__}"] += 1
+            return _LOST, None
+        sent = time.monotonic()
+        reusable = False
+        try:
+            status, payload = await asyncio.wait_for(conn.request("POST", path, body), self.o.timeout)
+            reusable = True
+        except TimeoutError:
+            rec.statuses["timeout"] += 1
+            return _LOST, None
+        except (OSError, EOFError, ValueError, asyncio.LimitOverrunError) as exc:  # EOFError: IncompleteRead
+            rec.statuses[type(exc).__name__] += 1
+            return _LOST, None
+        finally:
+            self.pool.release(conn, reusable)
+        now = time.monotonic()
+        rec.statuses[str(status)] += 1
+        if status >= 400:
+            is_problem = rec.problem(status, payload)
+            if status in _SHED:
+                rec.shed_send.append(now - sent)
+                rec.shed_intended.append(now - since)
+                rec.shed_problem_json += is_problem
+            return _REFUSED, status
+        rec.lat[kind].append(now - since)
+        return _OK, payload
+
+    async def _cycle(self, rec: _Record, i: int, intended: float) -> None:
+        visit = self.schedule.take()
+        rec.send_lag.append(time.monotonic() - intended)
+        reusable = False
+        try:
+            outcome, answer = await self._call(rec, "next_arm", f"/players/{visit.player}/next-arm",
+                                               b'{"date":"%s"}' % visit.date.encode(), intended)
+            # A shed request did nothing, so the player is still in a known state; any other
+            # refusal (or no answer) retires it.
+            reusable = outcome == _OK or answer in _SHED
+            if outcome != _OK:
+                return
+            dec = json.loads(answer)
+            start = time.monotonic()
+            steps = 4000 + 1500 * int(dec["arm"]["index"]) + (i * 7919) % 3000
+            outcome, answer = await self._call(
+                rec, "reward", f"/players/{visit.player}/rewards",
+                b'{"decision_id":"%s","steps":%d}' % (dec["decision_id"].encode(), steps), start)
+            reusable = outcome == _OK or answer in _SHED
+            if outcome == _OK:
+                rec.completed += 1
+                rec.lat["cycle"].append(time.monotonic() - intended)
+        finally:  # also when cut off (cancelled): then reusable is False
+            self.schedule.done(visit, reusable)
+
+
+def _generator_main(pipe: Pipe, url: str, key: str, options: dict[str, Any], index: int, workers: int,
+                    tag: str) -> None:
+    """A generator process: runs the phases the orchestrator sends over ``pipe``."""
+    options["overload"] = tuple(options["overload"])
+    worker_options = LoadOptions(**options)
+
+    async def serve() -> None:
+        worker = LoadWorker(url, key, worker_options, index, workers, tag)
+        loop = asyncio.get_running_loop()
+        try:
+            while True:
+                try:
+                    cmd = await loop.run_in_executor(None, pipe.recv)
+                except EOFError:  # the orchestrator is gone
+                    return
+                if cmd[0] != "phase":
+                    return
+                try:
+                    pipe.send(("ok", await worker.run_phase(*cmd[1:])))
+                except Exception:
+                    pipe.send(("error", traceback.format_exc()))
+        finally:
+            worker.close()
+
+    try:
+        import uvloop
+
+        uvloop.run(serve())
+    except ImportError:
+        asyncio.run(serve())
+
+
+class _Generators:
+    """The generator: in this process (``generators=0``) or in spawned processes."""
+
+    def __init__(self, url: str, key: str, options: LoadOptions, tag: str) -> None:
+        self.o = options
+        self.local: LoadWorker | None = None
+        self.procs: list[Any] = []
+        self.pipes: list[Pipe] = []
+        if options.generators == 0:
+            self.local = LoadWorker(url, key, options, 0, 1, tag)
+            return
+        ctx = multiprocessing.get_context("spawn")
+        for i in range(options.generators):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_generator_main, name=f"stride-load-{i}", daemon=True,
+                               args=(child, url, key, asdict(options), i, options.generators, tag))
+            proc.start()
+            child.close()
+            self.procs.append(proc)
+            self.pipes.append(parent)
+
+    def pids(self) -> list[int]:
+        return [p.pid for p in self.procs if p.pid is not None] if self.procs else [os.getpid()]
+
+    async def phase(self, rate: float, seconds: float, grace: float) -> list[dict[str, Any]]:
+        if self.local is not None:
+            return [await self.local.run_phase(rate, seconds, time.monotonic() + 0.05, grace)]
+        t0 = time.monotonic() + 0.3  # every process starts on the same schedule
+        for pipe in self.pipes:
+            pipe.send(("phase", rate, seconds, t0, grace))
+        wait = seconds + grace + 120.0
+        loop = asyncio.get_running_loop()
+        replies = await asyncio.gather(*(loop.run_in_executor(None, _receive, p, wait) for p in self.pipes))
+        return replies
+
+    def close(self) -> None:
+        if self.local is not None:
+            self.local.close()
+        for pipe in self.pipes:
+            with contextlib.suppress(OSError):
+                pipe.send(("stop",))
+        for proc in self.procs:
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(timeout=5)
+
+
+def _receive(pipe: Pipe, timeout: float) -> dict[str, Any]:
+    if not pipe.poll(timeout):
+        raise RuntimeError(f"a generator process did not report within {timeout:.0f} s")
+    status, payload = pipe.recv()
+    if status != "ok":
+        raise RuntimeError(f"a generator process failed:\n{payload}")
+    return payload  # type: ignore[no-any-return]
+
+
+# --- the orchestrator: phases, CPU and memory ----------------------------------------------------
+
+
+def _pcts(values: Iterable[float], qs: Iterable[float] = (50, 95, 99)) -> dict[str, float | int | None]:
+    """n, pXX and max in milliseconds of values in seconds."""
+    arr = np.asarray(list(values), dtype=np.float64)
+    out: dict[str, float | int | None] = {"n": int(arr.size)}
+    for q in qs:
+        out[f"p{q:g}"] = None if arr.size == 0 else round(float(np.percentile(arr, q)) * 1000.0, 3)
+    out["max"] = None if arr.size == 0 else round(float(arr.max()) * 1000.0, 3)
+    return out
 
 
 @dataclass
@@ -78,13 +472,20 @@ class PhaseResult:
     completed: int = 0
     requests: int = 0
     statuses: Counter[str] = field(default_factory=Counter)
-    problems: Counter[str] = field(default_factory=Counter)  # "409 date_before_latest": count
-    latency_ms: dict[str, dict[str, float | None]] = field(default_factory=dict)
-    shed_latency_ms: dict[str, float | None] = field(default_factory=dict)
+    problems: Counter[str] = field(default_factory=Counter)  # "503 overloaded": count
+    problem_examples: dict[str, list[Any]] = field(default_factory=dict)
+    latency_ms: dict[str, dict[str, float | int | None]] = field(default_factory=dict)
+    shed_latency_ms: dict[str, float | int | None] = field(default_factory=dict)  # from the send
+    shed_latency_from_intended_ms: dict[str, float | int | None] = field(default_factory=dict)
+    shed_problem_json: int = 0
+    send_lag_ms: dict[str, float | int | None] = field(default_factory=dict)
     achieved_cycles_per_s: float = 0.0
     achieved_requests_per_s: float = 0.0
     errors: int = 0
     server: dict[str, Any] = field(default_factory=dict)
+    generator: dict[str, Any] = field(default_factory=dict)
+    database: dict[str, Any] = field(default_factory=dict)
+    machine: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -93,138 +494,82 @@ class PhaseResult:
         return d
 
 
-class _Phase:
-    """Raw records of one phase: per request (kind, intended start, end, status)."""
+def _merge(name: str, rate: float, raws: list[dict[str, Any]]) -> PhaseResult:
+    t0 = min(r["t0"] for r in raws)
+    send_end = max(r["send_end"] for r in raws)
+    end = max(r["end"] for r in raws)
+    res = PhaseResult(name, rate, round(end - t0, 3))
+    lat: dict[str, list[float]] = {"next_arm": [], "reward": [], "cycle": []}
+    shed_send: list[float] = []
+    shed_intended: list[float] = []
+    lag: list[float] = []
+    for r in raws:
+        res.scheduled += r["scheduled"]
+        res.completed += r["completed"]
+        res.statuses.update(r["statuses"])
+        res.problems.update(r["problems"])
+        res.shed_problem_json += r["shed_problem_json"]
+        for k, v in r["examples"].items():
+            res.problem_examples.setdefault(k, []).extend(v[: max(0, 3 - len(res.problem_examples.get(k, [])))])
+        for k in lat:
+            lat[k] += r["lat"][k]
+        shed_send += r["shed_send"]
+        shed_intended += r["shed_intended"]
+        lag += r["send_lag"]
+    res.requests = sum(v for k, v in res.statuses.items() if k.isdigit())
+    res.errors = sum(v for k, v in res.statuses.items() if not k.startswith("2"))
+    res.latency_ms = {k: _pcts(v) for k, v in lat.items()}
+    res.shed_latency_ms = _pcts(shed_send)
+    res.shed_latency_from_intended_ms = _pcts(shed_intended)
+    res.send_lag_ms = _pcts(lag)
+    span = max(end - t0, send_end - t0, 1e-9)  # completions that straggle past the window count too
+    res.achieved_cycles_per_s = round(res.completed / span, 1)
+    res.achieved_requests_per_s = round(res.requests / span, 1)
+    res.generator = {
+        "processes": len(raws),
+        "cpu_percent": round(sum(r["cpu_s"] for r in raws) / span * 100.0, 1),  # 100 = one core
+        "cpu_percent_per_process": [round(r["cpu_s"] / span * 100.0, 1) for r in raws],
+        "players": sum(r["players"] for r in raws),
+        "retired_players": sum(r["retired_players"] for r in raws),
+        "connections_opened": sum(r["connections_opened"] for r in raws),
+    }
+    return res
 
-    def __init__(self) -> None:
-        self.lat: dict[str, list[float]] = {"next_arm": [], "reward": [], "cycle": []}
-        self.shed: list[float] = []
-        self.statuses: Counter[str] = Counter()
-        self.problems: Counter[str] = Counter()
-        self.completed = 0
-        self.in_flight = 0
+
+@dataclass(frozen=True)
+class _Sample:
+    at: float
+    server: ProcSample | None
+    database: ProcSample
+    orchestrator: float  # this process's CPU seconds
+    machine: tuple[float, float, float]  # busy, nice and total CPU ticks of /proc/stat
 
 
-class LoadGenerator:
-    def __init__(self, url: str, key: str, options: LoadOptions) -> None:
-        self.url, self.key, self.o = url, key, options
-        limits = httpx.Limits(max_connections=options.connections, max_keepalive_connections=options.connections)
-        self.http = httpx.AsyncClient(
-            base_url=url, headers={"Authorization": f"Bearer {key}"}, timeout=httpx.Timeout(options.timeout),
-            transport=httpx.AsyncHTTPTransport(limits=limits), limits=limits,
-        )
-        self.k = 0  # global cycle counter: players and dates keep advancing across phases
-        self.run_tag = secrets.token_hex(3)
+def _machine_ticks() -> tuple[float, float, float]:
+    try:
+        fields = [float(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError, IndexError):
+        return (0.0, 0.0, 0.0)
+    total = sum(fields[:8])
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0.0)
+    return (total - idle, fields[1], total)
 
-    async def aclose(self) -> None:
-        await self.http.aclose()
 
-    def _target(self, k: int) -> tuple[str, str]:
-        slot, visit = k % self.o.players, k // self.o.players
-        generation, day = divmod(visit, HORIZON)
-        return f"L{self.run_tag}g{generation}s{slot}", (START + dt.timedelta(days=day)).isoformat()
+def _postgres_pids() -> list[int]:
+    """Every process named ``postgres`` (the cluster's backends serve only this run when quiet)."""
+    out = []
+    for entry in os.scandir("/proc"):
+        if entry.name.isdigit():
+            with contextlib.suppress(OSError):
+                if Path(entry.path, "comm").read_text().strip() == "postgres":
+                    out.append(int(entry.name))
+    return out
 
-    async def _call(self, ph: _Phase, kind: str, path: str, body: dict[str, Any], since: float) -> Any:
-        sent = time.perf_counter()
-        try:
-            r = await self.http.post(path, json=body)
-        except httpx.PoolTimeout:
-            # Never sent: every connection was busy for the whole timeout (a client-side queue).
-            ph.statuses["client_queue_timeout"] += 1
-            return None
-        except httpx.TimeoutException:
-            ph.statuses["timeout"] += 1
-            return None
-        except httpx.HTTPError as exc:
-            ph.statuses[type(exc).__name__] += 1
-            return None
-        now = time.perf_counter()
-        ph.statuses[str(r.status_code)] += 1
-        if r.status_code >= 400:  # which problem: the stable code of the problem+json body
-            try:
-                ph.problems[f"{r.status_code} {r.json().get('code')}"] += 1
-            except ValueError:
-                ph.problems[f"{r.status_code} (no problem body)"] += 1
-        if r.status_code in (429, 503):
-            ph.shed.append(now - sent)
-            return None
-        if r.status_code >= 400:
-            return None
-        ph.lat[kind].append(now - since)
-        return r.json()
 
-    async def _cycle(self, ph: _Phase, k: int, intended: float) -> None:
-        ph.in_flight += 1
-        try:
-            player, date = self._target(k)
-            dec = await self._call(ph, "next_arm", f"/players/{player}/next-arm", {"date": date}, intended)
-            if dec is None:
-                return
-            start = time.perf_counter()
-            steps = 4000 + 1500 * int(dec["arm"]["index"]) + (k * 7919) % 3000
-            ok = await self._call(ph, "reward", f"/players/{player}/rewards",
-                                  {"decision_id": dec["decision_id"], "steps": steps}, start)
-            if ok is not None:
-                ph.completed += 1
-                ph.lat["cycle"].append(time.perf_counter() - intended)
-        finally:
-            ph.in_flight -= 1
-
-    async def phase(self, name: str, rate: float, seconds: float, root_pid: int | None,
-                    grace: float | None = None) -> PhaseResult:
-        """Send ``rate`` cycles/s for ``seconds``; wait up to ``grace`` s for stragglers."""
-        ph = _Phase()
-        n = max(1, int(rate * seconds))
-        tasks: set[asyncio.Task[None]] = set()
-        samples: list[ProcSample] = []
-        sampler = asyncio.create_task(self._sample(root_pid, samples)) if root_pid else None
-        t0 = time.perf_counter() + 0.05
-        for i in range(n):
-            intended = t0 + i / rate
-            delay = intended - time.perf_counter()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            if ph.in_flight >= self.o.max_in_flight:
-                ph.statuses["client_overflow"] += 1  # bounded memory: the cycle is counted as failed
-                continue
-            task = asyncio.create_task(self._cycle(ph, self.k, intended))
-            self.k += 1
-            tasks.add(task)
-            task.add_done_callback(tasks.discard)
-        send_end = time.perf_counter()
-        grace = self.o.timeout * 2 + 1 if grace is None else grace
-        if tasks:
-            _, pending = await asyncio.wait(set(tasks), timeout=grace)
-            for t in pending:
-                t.cancel()
-            if pending:
-                ph.statuses["unfinished"] += len(pending)
-                await asyncio.gather(*pending, return_exceptions=True)
-        end = time.perf_counter()
-        if sampler is not None:
-            sampler.cancel()
-            await asyncio.gather(sampler, return_exceptions=True)
-            samples.append(sample_processes(process_tree(root_pid or 0)))
-        window = max(send_end - t0, 1e-9)
-        res = PhaseResult(name, rate, round(end - t0, 3), scheduled=n, completed=ph.completed)
-        res.statuses = ph.statuses
-        res.problems = ph.problems
-        res.requests = sum(v for k, v in ph.statuses.items() if k.isdigit())
-        res.errors = sum(v for k, v in ph.statuses.items() if not k.startswith("2"))
-        res.latency_ms = {k: {"n": len(v), **percentiles(v)} for k, v in ph.lat.items()}  # type: ignore[dict-item]
-        res.shed_latency_ms = {"n": len(ph.shed), **percentiles(ph.shed)}  # type: ignore[dict-item]
-        # Throughput over the sending window (completions that straggle past it count too).
-        res.achieved_cycles_per_s = round(ph.completed / max(end - t0, window), 1)
-        res.achieved_requests_per_s = round(res.requests / max(end - t0, window), 1)
-        if samples:
-            res.server = _server_stats(samples)
-        return res
-
-    async def _sample(self, root_pid: int, out: list[ProcSample]) -> None:
-        while True:  # cancelled at the end of the phase
-            # the tree is re-read each time: uvicorn's workers start after the supervisor
-            out.append(sample_processes(process_tree(root_pid)))
-            await asyncio.sleep(1.0)
+def _sample(root_pid: int | None, postgres: bool) -> _Sample:
+    server = sample_processes(process_tree(root_pid)) if root_pid else None
+    db = sample_processes(_postgres_pids()) if postgres else ProcSample(time.monotonic(), 0.0, 0, 0)
+    return _Sample(time.monotonic(), server, db, time.process_time(), _machine_ticks())
 
 
 def _server_stats(samples: list[ProcSample]) -> dict[str, Any]:
@@ -244,6 +589,48 @@ def _server_stats(samples: list[ProcSample]) -> dict[str, Any]:
     }
 
 
+def _resources(samples: list[_Sample], res: PhaseResult) -> None:
+    first, last = samples[0], samples[-1]
+    span = max(last.at - first.at, 1e-9)
+    if first.server is not None and last.server is not None:
+        res.server = _server_stats([s.server for s in samples if s.server is not None])
+    if last.database.processes:
+        res.database = {"cpu_percent": round(max(0.0, last.database.cpu_s - first.database.cpu_s) / span * 100, 1),
+                        "processes": last.database.processes, "note": "every process named postgres"}
+    res.generator["orchestrator_cpu_percent"] = round((last.orchestrator - first.orchestrator) / span * 100, 1)
+    busy, nice, total = (b - a for a, b in zip(first.machine, last.machine, strict=True))
+    if total > 0:
+        cpus = os.cpu_count() or 1
+        res.machine = {"cpus": cpus, "busy_percent": round(busy / total * cpus * 100, 1),
+                       "nice_percent": round(nice / total * cpus * 100, 1)}
+
+
+class _Run:
+    def __init__(self, gens: _Generators, options: LoadOptions, root_pid: int | None, postgres: bool) -> None:
+        self.gens, self.o, self.root_pid, self.postgres = gens, options, root_pid, postgres
+
+    async def phase(self, name: str, rate: float, seconds: float, grace: float | None = None) -> PhaseResult:
+        grace = self.o.timeout * 2 + 1 if grace is None else grace
+        samples = [_sample(self.root_pid, self.postgres)]
+        stop = asyncio.Event()
+
+        async def sampler() -> None:
+            while not stop.is_set():
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(stop.wait(), 1.0)
+                samples.append(_sample(self.root_pid, self.postgres))
+
+        task = asyncio.create_task(sampler())
+        try:
+            raws = await self.gens.phase(rate, seconds, grace)
+        finally:
+            stop.set()
+            await task
+        res = _merge(name, rate, raws)
+        _resources(samples, res)
+        return res
+
+
 def _keeps_up(p: PhaseResult, o: LoadOptions) -> bool:
     p99 = p.latency_ms["cycle"].get("p99")
     return (
@@ -253,85 +640,163 @@ def _keeps_up(p: PhaseResult, o: LoadOptions) -> bool:
     )
 
 
-async def run_load(url: str, admin_key: str, options: LoadOptions, root_pid: int | None = None) -> dict[str, Any]:
-    """Ramp, sustained and overload phases against the server at ``url``."""
+def _step_view(p: PhaseResult) -> dict[str, Any]:
+    lag_p99 = p.send_lag_ms.get("p99")
+    per_proc = p.generator.get("cpu_percent_per_process") or [0.0]
+    return {
+        "offered_cycles_per_s": p.offered_rate,
+        "achieved_cycles_per_s": p.achieved_cycles_per_s,
+        "cycle_p99_ms": p.latency_ms["cycle"].get("p99"),
+        "errors": p.errors,
+        "server_cpu_percent": p.server.get("cpu_percent"),
+        "generator_cpu_percent": p.generator.get("cpu_percent"),
+        "database_cpu_percent": p.database.get("cpu_percent"),
+        "machine_busy_percent": p.machine.get("busy_percent"),
+        "generator_send_lag_p99_ms": lag_p99,
+        # The generator cannot be what limits the step if it starts its cycles on time and has
+        # CPU to spare.
+        "generator_limited": bool((lag_p99 is not None and lag_p99 > 50.0) or max(per_proc) > 90.0),
+    }
+
+
+def _log(o: LoadOptions, text: str) -> None:
+    if o.progress:
+        print(text, file=sys.stderr, flush=True)
+
+
+def _experiment_config() -> Any:
+    """The pattern simulator's epsilon-greedy + regression cell with forced exploration."""
     from app.bandit import BanditConfig, EGreedyConfig, RegressionOracleConfig
     from sim.simulators import ARM_VALUES
 
-    config = BanditConfig(arm_values=ARM_VALUES, strategy=EGreedyConfig(epsilon=0.03),
-                          oracle=RegressionOracleConfig.model_validate({}), forced_pulls=4)
+    return BanditConfig(arm_values=ARM_VALUES, strategy=EGreedyConfig(epsilon=0.03),
+                        oracle=RegressionOracleConfig.model_validate({}), forced_pulls=4)
+
+
+async def run_load(url: str, admin_key: str, options: LoadOptions, root_pid: int | None = None,
+                   postgres: bool = False) -> dict[str, Any]:
+    """Ramp, sustained and overload phases against the server at ``url``."""
     async with StrideClient(url, key=admin_key, concurrency=4) as admin:
-        exp = await admin.create_experiment(experiment_body(f"load {secrets.token_hex(4)}", config, seed=1))
+        exp = await admin.create_experiment(
+            experiment_body(f"load {secrets.token_hex(4)}", _experiment_config(), seed=1))
         key = await admin.create_key(int(exp["id"]), label="load")
     o = options
-    gen = LoadGenerator(url, key, o)
-    log = sys.stderr if o.progress else None
+    gens = _Generators(url, key, o, secrets.token_hex(3))
+    run = _Run(gens, o, root_pid, postgres)
+    ramp: list[dict[str, Any]] = []
+    overload: list[PhaseResult] = []
     try:
-        await gen.phase("warmup", o.start_rate, o.warmup, None)
-        ramp: list[dict[str, Any]] = []
-        ceiling = 0.0
+        await run.phase("warmup", o.start_rate, o.warmup)
+        pause = min(2.0, 2 * o.step_duration)
+        ceiling, best, saturated = 0.0, None, None
+        ok_rate, bad_rate = 0.0, math.inf
         rate = o.start_rate
-        for _ in range(64):  # bounded: the rate grows geometrically to max_rate
-            p = await gen.phase(f"ramp@{rate:g}", rate, o.step_duration, root_pid, grace=max(2.0, o.step_duration))
+        refining = 0
+        for _ in range(64):  # bounded: the rate grows geometrically to max_rate, then a few bisections
+            p = await run.phase(f"ramp@{rate:g}", rate, o.step_duration, grace=max(2.0, o.step_duration))
             ok = _keeps_up(p, o)
             ramp.append({**p.as_dict(), "keeps_up": ok})
-            if log:
-                print(f"  ramp {rate:7.1f}/s: {p.achieved_cycles_per_s:7.1f} cycles/s, p99 "
-                      f"{p.latency_ms['cycle'].get('p99')} ms, errors {p.errors} -> {'ok' if ok else 'saturated'}",
-                      file=log)
-            if not ok:
+            _log(o, f"  ramp {rate:7.1f}/s: {p.achieved_cycles_per_s:7.1f} cycles/s, p99 "
+                    f"{p.latency_ms['cycle'].get('p99')} ms, errors {p.errors}, server CPU "
+                    f"{p.server.get('cpu_percent')}%, generator CPU {p.generator.get('cpu_percent')}% "
+                    f"-> {'ok' if ok else 'saturated'}")
+            if ok:
+                ok_rate = max(ok_rate, rate)
+                if p.achieved_cycles_per_s > ceiling:
+                    ceiling, best = p.achieved_cycles_per_s, p
+            else:
+                bad_rate = min(bad_rate, rate)
+                if saturated is None or rate < saturated.offered_rate:
+                    saturated = p
+                await asyncio.sleep(pause)  # let the saturated step's backlog clear
+            if bad_rate == math.inf:
+                if rate >= o.max_rate:
+                    break
+                rate = min(o.max_rate, rate * o.ramp_factor)
+                continue
+            if refining >= o.refine or ok_rate <= 0:
                 break
-            ceiling = max(ceiling, p.achieved_cycles_per_s)
-            if rate >= o.max_rate:
-                break
-            rate = min(o.max_rate, rate * o.ramp_factor)
+            refining += 1
+            rate = round(math.sqrt(ok_rate * bad_rate), 1)
         if ceiling <= 0:
             ceiling = o.start_rate / o.ramp_factor
-        await asyncio.sleep(1.0)  # let the saturated step's backlog clear
+        await asyncio.sleep(1.0)
         sustained_rate = round(o.sustain_fraction * ceiling, 1)
-        sustained = await gen.phase("sustained", sustained_rate, o.duration, root_pid)
-        if log:
-            print(f"  sustained {sustained_rate}/s for {o.duration:g} s: p99 {sustained.latency_ms['next_arm'].get('p99')}"
-                  f" ms (next-arm), errors {sustained.errors}", file=log)
-        overload = None
-        if o.overload > 0:
-            overload = await gen.phase("overload", round(o.overload * ceiling, 1), o.step_duration, root_pid)
+        s = await run.phase("sustained", sustained_rate, o.duration)
+        _log(o, f"  sustained {sustained_rate}/s for {o.duration:g} s: p99 {s.latency_ms['next_arm'].get('p99')} ms "
+                f"(next-arm), errors {s.errors}, server CPU {s.server.get('cpu_percent')}%")
+        for m in o.overload:
+            await asyncio.sleep(pause)
+            p = await run.phase(f"overload x{m:g}", round(m * ceiling, 1), o.step_duration, grace=o.timeout + 2)
+            overload.append(p)
+            _log(o, f"  overload x{m:g} ({p.offered_rate}/s): statuses {dict(p.statuses)}, shed p99 "
+                    f"{p.shed_latency_ms.get('p99')} ms")
     finally:
-        await gen.aclose()
-    s = sustained
+        gens.close()
     req_p99 = [s.latency_ms[k].get("p99") for k in ("next_arm", "reward")]
-    summary = {
+    summary: dict[str, Any] = {
         "ceiling_cycles_per_s": round(ceiling, 1),
         "ceiling_requests_per_s": round(2 * ceiling, 1),
+        "ceiling_step": _step_view(best) if best is not None else None,
+        "first_saturated_step": _step_view(saturated) if saturated is not None else None,
         "sustained_cycles_per_s": s.achieved_cycles_per_s,
         "sustained_requests_per_s": s.achieved_requests_per_s,
         "sustained_latency_ms": {k: s.latency_ms[k] for k in ("next_arm", "reward", "cycle")},
         "sustained_errors": s.errors,
+        "sustained_problems": dict(s.problems),
         "server": s.server,
+        "generator": s.generator,
+        "database": s.database,
+        "machine": s.machine,
         "targets": {
             "zero_errors_at_sustained": s.errors == 0,
             "p99_le_25ms_at_sustained": all(p is not None and p <= 25.0 for p in req_p99),
             "memory_flat": (s.server.get("rss_mb_per_min") is not None and abs(s.server["rss_mb_per_min"]) < 1.0)
             if s.server else None,
         },
+        "overload": [_overload_view(p, m) for p, m in zip(overload, o.overload, strict=False)],
     }
-    if overload is not None:
-        st = overload.statuses
-        summary["overload"] = {
-            "offered_cycles_per_s": overload.offered_rate,
-            "shed_503": st.get("503", 0), "shed_429": st.get("429", 0), "server_timeouts": st.get("timeout", 0),
-            "client_queue_timeouts": st.get("client_queue_timeout", 0),
-            "other_errors": overload.errors - st.get("503", 0) - st.get("429", 0) - st.get("timeout", 0)
-            - st.get("client_queue_timeout", 0),
-            "shed_latency_ms": overload.shed_latency_ms,
-            "answered_2xx": sum(v for k, v in st.items() if k.startswith("2")),
-        }
+    if overload:
+        views = summary["overload"]
+        summary["targets"]["overload_no_timeouts"] = all(v["timeouts"] + v["client_queue_timeouts"] == 0
+                                                         for v in views)
+        summary["targets"]["overload_sheds_fast"] = all(
+            v["shed_503"] + v["shed_429"] > 0 and (v["shed_latency_ms"]["p99"] or 0.0) <= 100.0 for v in views)
     return {
         "options": asdict(o),
         "summary": summary,
         "ramp": ramp,
         "sustained": s.as_dict(),
-        "overload": overload.as_dict() if overload else None,
+        "overload": [p.as_dict() for p in overload],
+    }
+
+
+def _overload_view(p: PhaseResult, multiple: float) -> dict[str, Any]:
+    st = p.statuses
+    shed = st.get("503", 0) + st.get("429", 0)
+    timeouts, queued = st.get("timeout", 0), st.get("client_queue_timeout", 0)
+    answered_2xx = sum(v for k, v in st.items() if k.startswith("2"))
+    return {
+        "multiple": multiple,
+        "offered_cycles_per_s": p.offered_rate,
+        "scheduled_cycles": p.scheduled,
+        "completed_cycles": p.completed,
+        "answers": p.requests,
+        "answered_2xx": answered_2xx,
+        "shed_503": st.get("503", 0),
+        "shed_429": st.get("429", 0),
+        "shed_problem_json": p.shed_problem_json,
+        "shed_latency_ms": p.shed_latency_ms,
+        "shed_latency_from_intended_ms": p.shed_latency_from_intended_ms,
+        "latency_2xx_ms": {k: p.latency_ms[k] for k in ("next_arm", "reward")},
+        "timeouts": timeouts,
+        "client_queue_timeouts": queued,
+        "unfinished": st.get("unfinished", 0),
+        "other_errors": p.errors - shed - timeouts - queued - st.get("unfinished", 0),
+        "statuses": dict(sorted(st.items())),
+        "problems": dict(sorted(p.problems.items())),
+        "server_cpu_percent": p.server.get("cpu_percent"),
+        "generator_cpu_percent": p.generator.get("cpu_percent"),
     }
 
 
@@ -347,12 +812,10 @@ def run_load_suite(options: LoadOptions, backends: list[str], url: str | None = 
                    postgres_url: str = "postgresql+psycopg://postgres@127.0.0.1:5432/test",
                    server_env: dict[str, str] | None = None) -> dict[str, Any]:
     """``run_load`` against a given server, or against self-started servers per backend."""
-    import os
-
     runs: list[dict[str, Any]] = []
     failures: list[str] = []
     meta = {"cpus": os.cpu_count(), "note": "load generator and server share this machine's CPUs",
-            "server_env": server_env or {}}
+            "server_env": server_env or {}, "load_average_at_start": _loadavg()}
     if url is not None:
         if not admin_key:
             raise ValueError("--url needs --admin-key")
@@ -362,14 +825,14 @@ def run_load_suite(options: LoadOptions, backends: list[str], url: str | None = 
     for spec in backends:
         name, workers = _parse_backend(spec)
         label = f"{name}:{workers}"
-        if options.progress:
-            print(f"load: {label}", file=sys.stderr)
+        _log(options, f"load: {label}")
         try:
             with contextlib.ExitStack() as stack:
                 db_url = stack.enter_context(temporary_postgres(admin_pg)) if name == "postgres" else None
                 server = stack.enter_context(ServerProcess(db_url, workers=workers, env=server_env))
                 try:
-                    out = asyncio.run(run_load(server.url, server.admin_key, options, server.root_pid))
+                    out = asyncio.run(run_load(server.url, server.admin_key, options, server.root_pid,
+                                               postgres=name == "postgres"))
                 except Exception as exc:
                     raise RuntimeError(f"{exc}\nserver log:\n{server.log_tail(2000)}") from exc
             runs.append({"backend": label, "workers": workers, **out})
@@ -377,3 +840,10 @@ def run_load_suite(options: LoadOptions, backends: list[str], url: str | None = 
             failures.append(f"{label}: {type(exc).__name__}: {exc}")
             runs.append({"backend": label, "workers": workers, "error": f"{type(exc).__name__}: {exc}"})
     return {"machine": meta, "runs": runs, "failures": failures}
+
+
+def _loadavg() -> list[float] | None:
+    try:
+        return [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
+    except (OSError, ValueError):
+        return None

@@ -112,5 +112,6 @@ def test_short_load_run_reports_ceiling_latency_and_server_resources(server: Ser
     assert doc["sustained"]["offered_rate"] == pytest.approx(0.5 * s["ceiling_cycles_per_s"], abs=0.1)
     assert s["sustained_latency_ms"]["next_arm"]["p99"] > 0
     assert s["server"]["cpu_percent"] > 0 and s["server"]["rss_mb_max"] > 10
-    assert set(s["targets"]) == {"zero_errors_at_sustained", "p99_le_25ms_at_sustained", "memory_flat"}
-    assert s["overload"]["offered_cycles_per_s"] > s["ceiling_cycles_per_s"]
+    assert {"zero_errors_at_sustained", "p99_le_25ms_at_sustained", "memory_flat"} <= set(s["targets"])
+    (over,) = s["overload"]
+    assert over["multiple"] == 1.5 and over["offered_cycles_per_s"] > s["ceiling_cycles_per_s"]
