@@ -5,11 +5,13 @@ transaction handling is switched off so that SQLAlchemy's "begin" emits the ``BE
 transaction starts with ``BEGIN IMMEDIATE`` (it takes the write lock up front, so a transaction
 that reads then writes never fails with "database is locked" half-way), and write transactions
 of this process are serialised by a lock, which removes the lock back-off tails of many pooled
-writers. Read transactions use a deferred ``BEGIN`` and run concurrently (WAL).
+writers; they all use one connection kept open for them. Read transactions use a deferred
+``BEGIN`` on pooled connections and run concurrently (WAL).
 """
 
 from __future__ import annotations
 
+import sqlite3
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -18,6 +20,7 @@ from typing import Any
 
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import DBAPIError
 
 from app.settings import Settings
 
@@ -35,6 +38,7 @@ class Database:
         self.dialect_name = self.url.get_backend_name()
         self.engine: Engine = self._make_engine(settings)
         self._write_lock = threading.Lock() if self.is_sqlite else None
+        self._writer: Connection | None = None
 
     def _make_engine(self, settings: Settings) -> Engine:
         if not self.is_sqlite:
@@ -69,8 +73,12 @@ class Database:
 
         @event.listens_for(engine, "begin")
         def _on_begin(conn: Any) -> None:
-            immediate = conn.get_execution_options().get(_IMMEDIATE, False)
-            conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+            sql = "BEGIN IMMEDIATE" if conn.get_execution_options().get(_IMMEDIATE, False) else "BEGIN"
+            # On the driver connection: exec_driver_sql's execution context cost ~15 us a request.
+            try:
+                conn.connection.dbapi_connection.execute(sql)
+            except sqlite3.Error as exc:  # as exec_driver_sql would raise it (503 for "locked")
+                raise DBAPIError.instance(sql, (), exc, sqlite3.Error, dialect=conn.dialect) from exc
 
         return engine
 
@@ -81,18 +89,30 @@ class Database:
         (A Core connection rather than an ORM session: repositories run Core statements only, and
         the session's bookkeeping cost a measurable share of a request.)
         """
-        lock = self._write_lock if write else None
-        if lock is not None:
-            lock.acquire()
-        try:
-            with self.engine.connect() as conn:
-                if self.is_sqlite and write:
+        if self._write_lock is not None and write:
+            # SQLite writes: one at a time (the lock), on one connection kept for them, which
+            # saves the pool's checkout and check-in (~10 us a request).
+            with self._write_lock:
+                conn = self._writer
+                if conn is None or conn.closed or conn.invalidated:
+                    conn = self._writer = self.engine.connect()
                     conn.execution_options(**{_IMMEDIATE: True})
-                with conn.begin():
-                    yield conn
-        finally:
-            if lock is not None:
-                lock.release()
+                try:
+                    with conn.begin():
+                        yield conn
+                except BaseException:
+                    if conn.invalidated:  # e.g. the file went away: start afresh next time
+                        conn.close()
+                        self._writer = None
+                    raise
+            return
+        with self.engine.connect() as conn, conn.begin():
+            yield conn
 
     def dispose(self) -> None:
+        if self._write_lock is not None:
+            with self._write_lock:
+                if self._writer is not None:
+                    self._writer.close()
+                    self._writer = None
         self.engine.dispose()
