@@ -131,8 +131,8 @@ def add_replay_commands(subparsers: Any) -> None:
                     "(comma list; 0: none; default: 2,4)")
     lp.add_argument("--players", type=_positive, default=2000,
                     help="players the cycles rotate over (more are added if all have a cycle in flight)")
-    lp.add_argument("--connections", type=_positive, default=256,
-                    help="keep-alive connections of the generator (split over --generators)")
+    lp.add_argument("--connections", type=_positive, default=1024,
+                    help="most keep-alive connections of the generator (split over --generators); opened as needed")
     lp.add_argument("--generators", type=int, default=1,
                     help="load generator processes (0: in the orchestrating process)")
     lp.add_argument("--timeout", type=float, default=10.0, help="client timeout per request, seconds")

@@ -49,6 +49,7 @@ import multiprocessing
 import os
 import secrets
 import sys
+import threading
 import time
 import traceback
 from collections import Counter, deque
@@ -84,7 +85,7 @@ class LoadOptions:
     sustain_fraction: float = 0.5
     overload: tuple[float, ...] = (2.0, 4.0)
     players: int = 2000
-    connections: int = 256
+    connections: int = 1024
     generators: int = 1
     timeout: float = 10.0
     keep_up_p99_ms: float = 1000.0
@@ -536,10 +537,21 @@ def _merge(name: str, rate: float, raws: list[dict[str, Any]]) -> PhaseResult:
     return res
 
 
+def _run_queue_wait_s(pids: list[int]) -> float:
+    """Seconds the main threads of ``pids`` (the event loops) spent runnable but waiting for a
+    CPU (/proc/<pid>/schedstat): CPU time they wanted and the machine's other processes had."""
+    total = 0
+    for pid in pids:
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            total += int(Path(f"/proc/{pid}/schedstat").read_text().split()[1])
+    return total / 1e9
+
+
 @dataclass(frozen=True)
 class _Sample:
     at: float
     server: ProcSample | None
+    server_wait_s: float
     database: ProcSample
     orchestrator: float  # this process's CPU seconds
     machine: tuple[float, float, float]  # busy, nice and total CPU ticks of /proc/stat
@@ -567,9 +579,10 @@ def _postgres_pids() -> list[int]:
 
 
 def _sample(root_pid: int | None, postgres: bool) -> _Sample:
-    server = sample_processes(process_tree(root_pid)) if root_pid else None
+    pids = process_tree(root_pid) if root_pid else []
+    server = sample_processes(pids) if root_pid else None
     db = sample_processes(_postgres_pids()) if postgres else ProcSample(time.monotonic(), 0.0, 0, 0)
-    return _Sample(time.monotonic(), server, db, time.process_time(), _machine_ticks())
+    return _Sample(time.monotonic(), server, _run_queue_wait_s(pids), db, time.process_time(), _machine_ticks())
 
 
 def _server_stats(samples: list[ProcSample]) -> dict[str, Any]:
@@ -594,6 +607,8 @@ def _resources(samples: list[_Sample], res: PhaseResult) -> None:
     span = max(last.at - first.at, 1e-9)
     if first.server is not None and last.server is not None:
         res.server = _server_stats([s.server for s in samples if s.server is not None])
+        # CPU time the server's event loops wanted but did not get (other processes had it).
+        res.server["run_queue_wait_percent"] = round((last.server_wait_s - first.server_wait_s) / span * 100, 1)
     if last.database.processes:
         res.database = {"cpu_percent": round(max(0.0, last.database.cpu_s - first.database.cpu_s) / span * 100, 1),
                         "processes": last.database.processes, "note": "every process named postgres"}
@@ -603,6 +618,39 @@ def _resources(samples: list[_Sample], res: PhaseResult) -> None:
         cpus = os.cpu_count() or 1
         res.machine = {"cpus": cpus, "busy_percent": round(busy / total * cpus * 100, 1),
                        "nice_percent": round(nice / total * cpus * 100, 1)}
+
+
+class _StateProbe:
+    """Every 10 ms, in a thread: is each server process's main thread (its event loop) runnable?
+
+    A loop that is runnable (state R: running, or waiting for a CPU) nearly all the time is
+    saturated, whatever share of a CPU the machine's other processes leave it."""
+
+    def __init__(self, pids: list[int]) -> None:
+        self.pids = pids
+        self.counts = {pid: [0, 0] for pid in pids}  # pid -> [runnable samples, samples]
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="stride-load-probe", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.01):
+            for pid in self.pids:
+                with contextlib.suppress(OSError, ValueError):
+                    stat = Path(f"/proc/{pid}/stat").read_text()
+                    c = self.counts[pid]
+                    c[0] += stat[stat.rindex(")") + 2] == "R"
+                    c[1] += 1
+
+    def __enter__(self) -> _StateProbe:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def percents(self) -> list[float]:
+        return [round(100.0 * r / n, 1) for r, n in self.counts.values() if n]
 
 
 class _Run:
@@ -621,13 +669,17 @@ class _Run:
                 samples.append(_sample(self.root_pid, self.postgres))
 
         task = asyncio.create_task(sampler())
-        try:
-            raws = await self.gens.phase(rate, seconds, grace)
-        finally:
-            stop.set()
-            await task
+        tree = process_tree(self.root_pid) if self.root_pid else []
+        with _StateProbe(tree[1:] if len(tree) > 1 else tree) as probe:  # uvicorn's workers, not its supervisor
+            try:
+                raws = await self.gens.phase(rate, seconds, grace)
+            finally:
+                stop.set()
+                await task
         res = _merge(name, rate, raws)
         _resources(samples, res)
+        if res.server and probe.percents():
+            res.server["loop_runnable_percent"] = probe.percents()
         return res
 
 
@@ -649,6 +701,8 @@ def _step_view(p: PhaseResult) -> dict[str, Any]:
         "cycle_p99_ms": p.latency_ms["cycle"].get("p99"),
         "errors": p.errors,
         "server_cpu_percent": p.server.get("cpu_percent"),
+        "server_run_queue_wait_percent": p.server.get("run_queue_wait_percent"),
+        "server_loop_runnable_percent": p.server.get("loop_runnable_percent"),
         "generator_cpu_percent": p.generator.get("cpu_percent"),
         "database_cpu_percent": p.database.get("cpu_percent"),
         "machine_busy_percent": p.machine.get("busy_percent"),
@@ -698,7 +752,9 @@ async def run_load(url: str, admin_key: str, options: LoadOptions, root_pid: int
             ramp.append({**p.as_dict(), "keeps_up": ok})
             _log(o, f"  ramp {rate:7.1f}/s: {p.achieved_cycles_per_s:7.1f} cycles/s, p99 "
                     f"{p.latency_ms['cycle'].get('p99')} ms, errors {p.errors}, server CPU "
-                    f"{p.server.get('cpu_percent')}%, generator CPU {p.generator.get('cpu_percent')}% "
+                    f"{p.server.get('cpu_percent')}% (+{p.server.get('run_queue_wait_percent')}% waiting; loop "
+                    f"runnable {p.server.get('loop_runnable_percent')}%), "
+                    f"generator CPU {p.generator.get('cpu_percent')}%, machine {p.machine.get('busy_percent')}% "
                     f"-> {'ok' if ok else 'saturated'}")
             if ok:
                 ok_rate = max(ok_rate, rate)
@@ -714,7 +770,12 @@ async def run_load(url: str, admin_key: str, options: LoadOptions, root_pid: int
                     break
                 rate = min(o.max_rate, rate * o.ramp_factor)
                 continue
-            if refining >= o.refine or ok_rate <= 0:
+            if ok_rate <= 0:  # the first step was already too fast: step down
+                if rate / o.ramp_factor < 1.0:
+                    break
+                rate = round(rate / o.ramp_factor, 1)
+                continue
+            if refining >= o.refine:
                 break
             refining += 1
             rate = round(math.sqrt(ok_rate * bad_rate), 1)
