@@ -29,6 +29,13 @@ class Settings(BaseSettings):
     sqlite_busy_timeout_ms: int = Field(default=30_000, ge=0)
     db_pool_size: int = Field(default=20, ge=1, le=1000)
     db_max_overflow: int = Field(default=10, ge=0, le=1000)
+    db_pre_ping: bool = Field(
+        default=False,
+        description="PostgreSQL: test each pooled connection with a round trip before using it. Off "
+        "by default (it is one more round trip on every request): after a database restart the "
+        "first request on a stale connection answers 503 database_unavailable (retryable) and the "
+        "pool is recycled.",
+    )
     migrate_on_startup: bool = Field(default=True, description="Run `alembic upgrade head` at start-up.")
     experiments_file: Path | None = Field(
         default=None, description="JSON or YAML file of experiments created or updated at start-up."

@@ -46,7 +46,7 @@ class Database:
                 self.url,
                 pool_size=settings.db_pool_size,
                 max_overflow=settings.db_max_overflow,
-                pool_pre_ping=True,
+                pool_pre_ping=settings.db_pre_ping,
             )
         database = self.url.database
         if not database or database == ":memory:":
