@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Annotated, TypeVar
 
 from fastapi import Depends, Request
-from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security.utils import get_authorization_scheme_param
 from sqlalchemy import Connection
 from starlette.concurrency import run_in_threadpool
 
@@ -39,7 +39,6 @@ __all__ = [
 T = TypeVar("T")
 
 _SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
-_bearer = HTTPBearer(auto_error=False, description="Authorization: Bearer <admin or client key>")
 
 
 @dataclass(frozen=True)
@@ -111,9 +110,11 @@ class RequestTx:
         return await run_in_threadpool(self._run_client, work)
 
 
-async def get_tx(
-    request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
-) -> RequestTx:
+async def get_tx(request: Request) -> RequestTx:
+    # The bearer token parsed as fastapi.security.HTTPBearer does, without its sub-dependency
+    # (~15 us a request); the security scheme is added to the OpenAPI document by
+    # app.api.problems.install_problem_openapi.
+    scheme, token = get_authorization_scheme_param(request.headers.get("authorization"))
     state = request.app.state
     return RequestTx(
         state.db,
@@ -122,7 +123,7 @@ async def get_tx(
         state.metrics,
         state.principals,
         request.method not in _SAFE_METHODS,
-        credentials.credentials if credentials is not None else None,
+        token if scheme.lower() == "bearer" and token else None,
     )
 
 

@@ -182,8 +182,12 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
 PROBLEM_RESPONSES = problem_responses(401, 422)
 
 
+SECURITY_SCHEME = "HTTPBearer"
+
+
 def install_problem_openapi(app: FastAPI) -> None:
-    """Describe error bodies as ``application/problem+json`` (the media type they are sent with)."""
+    """Describe error bodies as ``application/problem+json`` (the media type they are sent with),
+    and the bearer key on every endpoint that takes one (see ``app.api.deps.get_tx``)."""
     base = app.openapi
 
     def openapi() -> dict[str, Any]:
@@ -191,8 +195,15 @@ def install_problem_openapi(app: FastAPI) -> None:
             return app.openapi_schema
         doc = base()
         ref = "#/components/schemas/Problem"
+        doc.setdefault("components", {}).setdefault("securitySchemes", {})[SECURITY_SCHEME] = {
+            "type": "http",
+            "scheme": "bearer",
+            "description": "Authorization: Bearer <admin or client key>",
+        }
         for ops in doc.get("paths", {}).values():
             for op in ops.values():
+                if "401" in op.get("responses", {}):  # every endpoint that takes a key documents 401
+                    op["security"] = [{SECURITY_SCHEME: []}]
                 for code, resp in op.get("responses", {}).items():
                     content = resp.get("content", {})
                     if MEDIA_TYPE in content or (code == "422" and "application/json" in content):

@@ -141,6 +141,9 @@ def make_settings(db_url: str, tmp_path: Path, **overrides: Any) -> Settings:
         "admin_key": ADMIN_KEY,
         "data_dir": tmp_path / "data",
         "experiments_file": None,
+        # The event-loop-lag shedder (tests/limits tests it) off: on a busy machine a test's own
+        # work can hold the GIL long enough to look like overload and turn answers into 503s.
+        "shed_lag_ms": 0,
     }
     values.update(overrides)
     return Settings(**values)
