@@ -9,7 +9,7 @@ if command -v pg_ctlcluster >/dev/null 2>&1 && ! pg_isready -q -h 127.0.0.1 -p 5
   for _ in $(seq 1 30); do pg_isready -q -h 127.0.0.1 -p 5432 && break; sleep 1; done
 fi
 export STRIDE_TEST_POSTGRES_URL=${STRIDE_TEST_POSTGRES_URL:-postgresql+psycopg://postgres@127.0.0.1:5432/test}
-.venv/bin/ruff check app sim tests
+.venv/bin/ruff check app sim tests docs/scripts
 .venv/bin/mypy app/bandit
 set +e
 .venv/bin/python -m pytest "$@"

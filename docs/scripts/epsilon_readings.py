@@ -10,24 +10,49 @@ Usage, from the repository root:
     nice -n 19 .venv/bin/python docs/scripts/epsilon_readings.py RUNS SEED OUT.json [VARIANT,VARIANT]
 (docs/reproduction.md: RUNS = 200000, SEED = 0.) The optional list restricts the variants measured.
 """
-import json, math, sys, time
-import numpy as np
-from app.bandit import Policy
-from sim.engine import _shared, _play
-from sim.experiments import cell, simulator
-from sim.simulators import ARM_LOW, ARM_HIGH, BLOCK, Simulator
 
-RUNS = int(sys.argv[1]); SEED = int(sys.argv[2]); OUT = sys.argv[3]
+import json
+import math
+import sys
+import time
+
+import numpy as np
+
+from app.bandit import Policy
+from sim.engine import _play, _shared
+from sim.experiments import cell, simulator
+from sim.simulators import ARM_HIGH, ARM_LOW, BLOCK, Simulator
+
+RUNS = int(sys.argv[1])
+SEED = int(sys.argv[2])
+OUT = sys.argv[3]
 ONLY = sys.argv[4].split(",") if len(sys.argv) > 4 else None
 CHUNK = 4 * BLOCK
 K = 3
 EPS = {"egreedy": 0.11, "edecr": 0.7}
 
 
-def play(steps, adjust, uc, up, strat, forced, *, tie="random", t_mode="day", coin_in_forced=False,
-         update_explore=True, explore_others=False, fixed_u=None, stats=None, greedy_by="mean", zero_init=False):
+def play(
+    steps,
+    adjust,
+    uc,
+    up,
+    strat,
+    forced,
+    *,
+    tie="random",
+    t_mode="day",
+    coin_in_forced=False,
+    update_explore=True,
+    explore_others=False,
+    fixed_u=None,
+    stats=None,
+    greedy_by="mean",
+    zero_init=False,
+):
     h, n = steps.shape
-    cnt = np.zeros((n, K)); tot = np.zeros((n, K))
+    cnt = np.zeros((n, K))
+    tot = np.zeros((n, K))
     out = np.empty((h, n))
     rows = np.arange(n)
     forced_end = np.zeros(n)  # last forced day per run
@@ -75,10 +100,7 @@ def play(steps, adjust, uc, up, strat, forced, *, tie="random", t_mode="day", co
             arm = np.where(in_forced & ~explore, forced_arm, arm)
         else:
             arm = np.where(in_forced, forced_arm, arm)
-        if fixed_u is None:
-            u = adjust[t - 1]
-        else:
-            u = fixed_u[arm, rows]
+        u = adjust[t - 1] if fixed_u is None else fixed_u[arm, rows]
         low = ARM_LOW[arm]
         r = np.rint(steps[t - 1] * (1.0 + low + (ARM_HIGH[arm] - low) * u))
         out[t - 1] = r
@@ -87,7 +109,7 @@ def play(steps, adjust, uc, up, strat, forced, *, tie="random", t_mode="day", co
         cnt += hit
         tot += np.where(hit, r[:, None], 0.0)
         quota2 = np.maximum(forced - cnt, 0).sum(1)
-        forced_end = np.where(in_forced & (quota2 == 0) , t, forced_end)
+        forced_end = np.where(in_forced & (quota2 == 0), t, forced_end)
     return out
 
 
@@ -95,7 +117,8 @@ def play_core(cfg_cell, steps, adjust, uc, up, fixed_u=None):
     pol = Policy(cfg_cell.config)
     h, n = steps.shape
     st = pol.init(n)
-    out = np.empty((h, n)); rows = np.arange(n)
+    out = np.empty((h, n))
+    rows = np.arange(n)
     for t in range(1, h + 1):
         d = pol.decide(st, t, uc[t - 1], up[t - 1])
         u = adjust[t - 1] if fixed_u is None else fixed_u[d.arms, rows]
@@ -133,9 +156,13 @@ for strat in ("egreedy", "edecr"):
         VARIANTS += [(key, "greedy_by_sum", dict(greedy_by="sum"))]
         if f == 1:
             VARIANTS += [(key, "zero_init_no_forced", dict(zero_init=True))]
-VARIANTS += [("ucb1/nf", "default", dict(core=True)), ("ucb1/nf", "fixed_r_per_run", dict(core=True, fixed=True)),
-             ("ucb1/nf", "forced_outside_horizon", dict(core=True, outside=True)),
-             ("ucb1/forced", "default", dict(core=True)), ("ucb1/forced", "forced_outside_horizon", dict(core=True, outside=True))]
+VARIANTS += [
+    ("ucb1/nf", "default", dict(core=True)),
+    ("ucb1/nf", "fixed_r_per_run", dict(core=True, fixed=True)),
+    ("ucb1/nf", "forced_outside_horizon", dict(core=True, outside=True)),
+    ("ucb1/forced", "default", dict(core=True)),
+    ("ucb1/forced", "forced_outside_horizon", dict(core=True, outside=True)),
+]
 if ONLY:
     VARIANTS = [v for v in VARIANTS if v[1] in ONLY or v[1] == "default"]
 
@@ -184,50 +211,90 @@ for first in range(0, RUNS, CHUNK):
         if kw.get("core"):
             rew = play_core(cell(strat, sim70, fl == "forced"), st, ad, uc, up, fixed_u=fx)
         else:
-            extra = {k: v for k, v in kw.items() if k in ("tie", "t_mode", "coin_in_forced", "update_explore", "explore_others", "greedy_by", "zero_init")}
+            extra = {
+                k: v
+                for k, v in kw.items()
+                if k
+                in (
+                    "tie",
+                    "t_mode",
+                    "coin_in_forced",
+                    "update_explore",
+                    "explore_others",
+                    "greedy_by",
+                    "zero_init",
+                )
+            }
             stats = {}
             rew = play(st, ad, uc, up, strat, forced, fixed_u=fx, stats=stats, **extra)
             if name.startswith("tie") or name == "default":
                 acc.setdefault((key, name + "#ties"), [0])[0] += stats.get("ties", 0)
-        o, l = summarize(rew, skip)
+        o, last7 = summarize(rew, skip)
         if kw.get("outside"):  # paired baseline on the same long streams: the default, first 70 days
             if kw.get("core"):
-                b = play_core(cell(strat, Simulator("stationary", horizon=st.shape[0]), fl == "forced"), st[:70], ad[:70], uc[:70], up[:70])
+                b = play_core(
+                    cell(strat, Simulator("stationary", horizon=st.shape[0]), fl == "forced"),
+                    st[:70],
+                    ad[:70],
+                    uc[:70],
+                    up[:70],
+                )
             else:
                 b = play(st[:70], ad[:70], uc[:70], up[:70], strat, forced)
             bo, bl = summarize(b)
             acc.setdefault((key, name + "#base"), [[], []])
-            acc[(key, name + "#base")][0].append(bo); acc[(key, name + "#base")][1].append(bl)
+            acc[(key, name + "#base")][0].append(bo)
+            acc[(key, name + "#base")][1].append(bl)
         a = acc.setdefault((key, name), [[], []])
-        a[0].append(o); a[1].append(l)
+        a[0].append(o)
+        a[1].append(last7)
     print(f"{first + n} runs, {time.time() - t0:.0f} s", flush=True)
 
-PAPER = {"egreedy/nf": (8919.6, 9001.9), "edecr/nf": (8930.1, 9022.0), "egreedy/forced": (8947.0, 9064.1),
-         "edecr/forced": (8956.7, 9083.2), "ucb1/nf": (8989.7, 9114.5), "ucb1/forced": (8982.8, 9129.6)}
+PAPER = {
+    "egreedy/nf": (8919.6, 9001.9),
+    "edecr/nf": (8930.1, 9022.0),
+    "egreedy/forced": (8947.0, 9064.1),
+    "edecr/forced": (8956.7, 9083.2),
+    "ucb1/nf": (8989.7, 9114.5),
+    "ucb1/forced": (8982.8, 9129.6),
+}
 res = {}
 for (key, name), v in acc.items():
     if name.endswith("#ties"):
-        res[f"{key} {name}"] = v[0]; continue
+        res[f"{key} {name}"] = v[0]
+        continue
     if name.endswith("#base"):
         continue
-    o = np.concatenate(v[0]); l = np.concatenate(v[1])
-    if name == "forced_outside_horizon":
-        bv = acc[(key, name + "#base")]
-    else:
-        bv = acc[(key, "default")]
-    bo = np.concatenate(bv[0]); bl = np.concatenate(bv[1])
+    o = np.concatenate(v[0])
+    last7 = np.concatenate(v[1])
+    bv = acc[(key, name + "#base")] if name == "forced_outside_horizon" else acc[(key, "default")]
+    bo = np.concatenate(bv[0])
+    bl = np.concatenate(bv[1])
     entry = {}
-    for lab, x, bx, pv in (("overall", o, bo, PAPER[key][0]), ("last7", l, bl, PAPER[key][1])):
+    for lab, x, bx, pv in (("overall", o, bo, PAPER[key][0]), ("last7", last7, bl, PAPER[key][1])):
         m, se = x.mean(), x.std(ddof=1) / math.sqrt(x.size)
         comb = se * math.sqrt(1 + x.size / 1e6)
         d = x - bx
-        entry[lab] = dict(mean=m, se=se, gap=m - pv, gap_se=(m - pv) / comb,
-                          diff_vs_default=d.mean(), diff_se=d.std(ddof=1) / math.sqrt(x.size))
+        entry[lab] = dict(
+            mean=m,
+            se=se,
+            gap=m - pv,
+            gap_se=(m - pv) / comb,
+            diff_vs_default=d.mean(),
+            diff_se=d.std(ddof=1) / math.sqrt(x.size),
+        )
     res[f"{key} {name}"] = entry
-json.dump({"runs": RUNS, "seed": SEED, "results": res}, open(OUT, "w"), indent=1)
+with open(OUT, "w") as fh:
+    json.dump({"runs": RUNS, "seed": SEED, "results": res}, fh, indent=1)
 for k, e in res.items():
     if isinstance(e, int):
-        print(f"{k:45} {e}"); continue
-    print(f"{k:45} " + "  ".join(
-        f"{lab}: {e[lab]['mean']:.1f} ({e[lab]['se']:.1f}) gap {e[lab]['gap']:+.1f} [{e[lab]['gap_se']:+.1f}] "
-        f"d {e[lab]['diff_vs_default']:+.1f}±{e[lab]['diff_se']:.1f}" for lab in ("overall", "last7")))
+        print(f"{k:45} {e}")
+        continue
+    print(
+        f"{k:45} "
+        + "  ".join(
+            f"{lab}: {e[lab]['mean']:.1f} ({e[lab]['se']:.1f}) gap {e[lab]['gap']:+.1f} [{e[lab]['gap_se']:+.1f}] "
+            f"d {e[lab]['diff_vs_default']:+.1f}±{e[lab]['diff_se']:.1f}"
+            for lab in ("overall", "last7")
+        )
+    )
