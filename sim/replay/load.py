@@ -168,24 +168,33 @@ class Schedule:
 
 
 class _Pool:
-    """Keep-alive connections (``app.bench.Connection``), one request at a time each; LIFO reuse,
-    so a low rate keeps few connections warm, and one idle longer than ``IDLE_S`` is replaced
-    (uvicorn closes a connection idle for 5 s)."""
+    """Keep-alive connections (``app.bench.Connection``), one request at a time each, at most
+    ``size``; a new one is opened only when none is idle. Reuse is FIFO (the connection idle
+    longest goes next), so requests spread over every open connection, and so over every worker
+    of a multi-worker server (the kernel hands each connection to one worker); one idle longer
+    than ``IDLE_S`` is replaced (uvicorn closes a connection idle for 5 s)."""
 
     IDLE_S = 3.0
 
     def __init__(self, host: str, port: int, key: str, size: int) -> None:
         self.host, self.port, self.key, self.size = host, port, key, size
         self._sem = asyncio.Semaphore(size)
-        self._idle: list[tuple[Connection, float]] = []
+        self._idle: deque[tuple[Connection, float]] = deque()
         self.opened = 0
+
+    async def warm(self, n: int) -> None:
+        """Open up to ``n`` connections now (so the first requests spread over the workers)."""
+        n = min(n, self.size) - len(self._idle)
+        conns = await asyncio.gather(*(self.acquire() for _ in range(max(0, n))))
+        for conn in conns:
+            self.release(conn, True)
 
     async def acquire(self) -> Connection:
         await self._sem.acquire()
         try:
             now = time.monotonic()
             while self._idle:
-                conn, last = self._idle.pop()
+                conn, last = self._idle.popleft()
                 if now - last < self.IDLE_S:
                     return conn
                 conn.close()
@@ -268,6 +277,8 @@ class LoadWorker:
         ``grace`` s after the last for stragglers, then cut them off."""
         rec = _Record()
         n = max(1, int(rate * seconds))
+        # Enough warm connections for the rate at ~20 ms a request, spread over the workers.
+        await self.pool.warm(max(4, min(64, int(rate / self.workers * 0.02 * 2) + 4)))
         cpu0 = time.process_time()
         tasks: set[asyncio.Task[None]] = set()
         for i in range(self.index, n, self.workers):
@@ -418,10 +429,12 @@ class _Generators:
     def pids(self) -> list[int]:
         return [p.pid for p in self.procs if p.pid is not None] if self.procs else [os.getpid()]
 
-    async def phase(self, rate: float, seconds: float, grace: float) -> list[dict[str, Any]]:
+    def start_delay(self) -> float:
+        return 0.05 if self.local is not None else 0.3  # every process starts on the same schedule
+
+    async def phase(self, rate: float, seconds: float, grace: float, t0: float) -> list[dict[str, Any]]:
         if self.local is not None:
-            return [await self.local.run_phase(rate, seconds, time.monotonic() + 0.05, grace)]
-        t0 = time.monotonic() + 0.3  # every process starts on the same schedule
+            return [await self.local.run_phase(rate, seconds, t0, grace)]
         for pipe in self.pipes:
             pipe.send(("phase", rate, seconds, t0, grace))
         wait = seconds + grace + 120.0
@@ -552,7 +565,7 @@ class _Sample:
     at: float
     server: ProcSample | None
     server_wait_s: float
-    database: ProcSample
+    database: dict[int, float]  # CPU seconds per PostgreSQL process
     orchestrator: float  # this process's CPU seconds
     machine: tuple[float, float, float]  # busy, nice and total CPU ticks of /proc/stat
 
@@ -581,7 +594,7 @@ def _postgres_pids() -> list[int]:
 def _sample(root_pid: int | None, postgres: bool) -> _Sample:
     pids = process_tree(root_pid) if root_pid else []
     server = sample_processes(pids) if root_pid else None
-    db = sample_processes(_postgres_pids()) if postgres else ProcSample(time.monotonic(), 0.0, 0, 0)
+    db = {pid: sample_processes([pid]).cpu_s for pid in _postgres_pids()} if postgres else {}
     return _Sample(time.monotonic(), server, _run_queue_wait_s(pids), db, time.process_time(), _machine_ticks())
 
 
@@ -609,9 +622,10 @@ def _resources(samples: list[_Sample], res: PhaseResult) -> None:
         res.server = _server_stats([s.server for s in samples if s.server is not None])
         # CPU time the server's event loops wanted but did not get (other processes had it).
         res.server["run_queue_wait_percent"] = round((last.server_wait_s - first.server_wait_s) / span * 100, 1)
-    if last.database.processes:
-        res.database = {"cpu_percent": round(max(0.0, last.database.cpu_s - first.database.cpu_s) / span * 100, 1),
-                        "processes": last.database.processes, "note": "every process named postgres"}
+    if last.database:  # backends that started during the phase count in full
+        cpu = sum(v - first.database.get(pid, 0.0) for pid, v in last.database.items())
+        res.database = {"cpu_percent": round(max(0.0, cpu) / span * 100, 1), "processes": len(last.database),
+                        "note": "every process named postgres on the machine"}
     res.generator["orchestrator_cpu_percent"] = round((last.orchestrator - first.orchestrator) / span * 100, 1)
     busy, nice, total = (b - a for a, b in zip(first.machine, last.machine, strict=True))
     if total > 0:
@@ -620,19 +634,36 @@ def _resources(samples: list[_Sample], res: PhaseResult) -> None:
                        "nice_percent": round(nice / total * cpus * 100, 1)}
 
 
+def _event_loops(root_pid: int | None) -> list[int]:
+    """The server's processes that run an event loop: uvicorn itself with one worker, else its
+    workers (not the supervisor, nor multiprocessing's resource tracker)."""
+    if not root_pid:
+        return []
+    tree = process_tree(root_pid)
+    if len(tree) == 1:
+        return tree
+    out = []
+    for pid in tree[1:]:
+        with contextlib.suppress(OSError):
+            if b"resource_tracker" not in Path(f"/proc/{pid}/cmdline").read_bytes():
+                out.append(pid)
+    return out
+
+
 class _StateProbe:
     """Every 10 ms, in a thread: is each server process's main thread (its event loop) runnable?
 
     A loop that is runnable (state R: running, or waiting for a CPU) nearly all the time is
     saturated, whatever share of a CPU the machine's other processes leave it."""
 
-    def __init__(self, pids: list[int]) -> None:
-        self.pids = pids
+    def __init__(self, pids: list[int], start: float) -> None:
+        self.pids, self.start = pids, start
         self.counts = {pid: [0, 0] for pid in pids}  # pid -> [runnable samples, samples]
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="stride-load-probe", daemon=True)
 
     def _run(self) -> None:
+        self._stop.wait(max(0.0, self.start - time.monotonic()))
         while not self._stop.wait(0.01):
             for pid in self.pids:
                 with contextlib.suppress(OSError, ValueError):
@@ -659,20 +690,22 @@ class _Run:
 
     async def phase(self, name: str, rate: float, seconds: float, grace: float | None = None) -> PhaseResult:
         grace = self.o.timeout * 2 + 1 if grace is None else grace
-        samples = [_sample(self.root_pid, self.postgres)]
+        t0 = time.monotonic() + self.gens.start_delay()
+        samples: list[_Sample] = []
         stop = asyncio.Event()
 
-        async def sampler() -> None:
+        async def sampler() -> None:  # from the first intended send on, not the set-up before it
+            await asyncio.sleep(max(0.0, t0 - time.monotonic()))
+            samples.append(_sample(self.root_pid, self.postgres))
             while not stop.is_set():
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(stop.wait(), 1.0)
                 samples.append(_sample(self.root_pid, self.postgres))
 
         task = asyncio.create_task(sampler())
-        tree = process_tree(self.root_pid) if self.root_pid else []
-        with _StateProbe(tree[1:] if len(tree) > 1 else tree) as probe:  # uvicorn's workers, not its supervisor
+        with _StateProbe(_event_loops(self.root_pid), t0) as probe:
             try:
-                raws = await self.gens.phase(rate, seconds, grace)
+                raws = await self.gens.phase(rate, seconds, grace, t0)
             finally:
                 stop.set()
                 await task
