@@ -211,7 +211,12 @@ def replay_command(args: argparse.Namespace) -> int:
 
 
 def load_command(args: argparse.Namespace) -> int:
+    import signal
+
     from sim.replay.load import LoadOptions, run_load_suite
+
+    # SIGTERM like Ctrl-C: the servers, temporary databases and generator processes are cleaned up.
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
 
     options = LoadOptions(
         duration=args.duration, step_duration=args.step_duration, start_rate=args.start_rate,

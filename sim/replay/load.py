@@ -438,9 +438,7 @@ class _Generators:
         for pipe in self.pipes:
             pipe.send(("phase", rate, seconds, t0, grace))
         wait = seconds + grace + 120.0
-        loop = asyncio.get_running_loop()
-        replies = await asyncio.gather(*(loop.run_in_executor(None, _receive, p, wait) for p in self.pipes))
-        return replies
+        return list(await asyncio.gather(*(_receive(p, wait) for p in self.pipes)))
 
     def close(self) -> None:
         if self.local is not None:
@@ -455,9 +453,17 @@ class _Generators:
                 proc.join(timeout=5)
 
 
-def _receive(pipe: Pipe, timeout: float) -> dict[str, Any]:
-    if not pipe.poll(timeout):
-        raise RuntimeError(f"a generator process did not report within {timeout:.0f} s")
+async def _receive(pipe: Pipe, timeout: float) -> dict[str, Any]:
+    """The next report of a generator process (waiting on the loop, so it can be cancelled)."""
+    loop = asyncio.get_running_loop()
+    ready = loop.create_future()
+    loop.add_reader(pipe.fileno(), lambda: ready.done() or ready.set_result(None))
+    try:
+        await asyncio.wait_for(ready, timeout)
+    except TimeoutError:
+        raise RuntimeError(f"a generator process did not report within {timeout:.0f} s") from None
+    finally:
+        loop.remove_reader(pipe.fileno())
     status, payload = pipe.recv()
     if status != "ok":
         raise RuntimeError(f"a generator process failed:\n{payload}")
