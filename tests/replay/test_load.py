@@ -19,9 +19,14 @@ SHORT = dict(duration=1.5, step_duration=0.5, start_rate=20, max_rate=45, ramp_f
              players=40, connections=16, timeout=5, warmup=0.2, progress=False)
 
 
+# These tests check the generator, not the shedder: with the lag shedder on, a stall of a busy
+# shared machine turns answers into 503s (test_overload_... tests shedding on its own server).
+NO_LAG_SHEDDING = {"STRIDE_SHED_LAG_MS": "0"}
+
+
 @pytest.fixture(scope="module")
 def server() -> Iterator[ServerProcess]:
-    with ServerProcess() as s:
+    with ServerProcess(env=NO_LAG_SHEDDING) as s:
         yield s
 
 
@@ -97,7 +102,7 @@ def test_overload_is_shed_with_fast_problem_json_and_no_timeouts() -> None:
 @pytest.mark.skipif(not os.environ.get("STRIDE_TEST_POSTGRES_URL"), reason="STRIDE_TEST_POSTGRES_URL is not set")
 def test_sustained_phase_on_postgres_with_two_workers_has_no_errors() -> None:
     admin = os.environ["STRIDE_TEST_POSTGRES_URL"].rsplit("/", 1)[0] + "/postgres"
-    with temporary_postgres(admin) as db, ServerProcess(db, workers=2) as s:
+    with temporary_postgres(admin) as db, ServerProcess(db, workers=2, env=NO_LAG_SHEDDING) as s:
         o = LoadOptions(players=20, connections=16, timeout=5, generators=0, progress=False)
         (raw,) = _phase(s.url, s.admin_key, o, rate=60.0, seconds=1.5)
     assert raw["statuses"] == {"201": 2 * raw["scheduled"]}, raw["problems"]
