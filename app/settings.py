@@ -27,6 +27,13 @@ class Settings(BaseSettings):
         description="NORMAL survives process crashes; FULL also survives power loss (slower).",
     )
     sqlite_busy_timeout_ms: int = Field(default=30_000, ge=0)
+    sqlite_checkpoint_s: float = Field(
+        default=1.0,
+        ge=0.0,
+        le=3600.0,
+        description="Checkpoint the SQLite WAL from a background thread every this many seconds "
+        "(0: SQLite's automatic checkpoints, which run inside a request's COMMIT).",
+    )
     db_pool_size: int = Field(default=20, ge=1, le=1000)
     db_max_overflow: int = Field(default=10, ge=0, le=1000)
     db_pre_ping: bool = Field(

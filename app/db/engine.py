@@ -11,6 +11,7 @@ writers; they all use one connection kept open for them. Read transactions use a
 
 from __future__ import annotations
 
+import logging
 import sqlite3
 import threading
 from collections.abc import Iterator
@@ -28,6 +29,8 @@ __all__ = ["Database"]
 
 _IMMEDIATE = "stride_sqlite_immediate"
 
+log = logging.getLogger("stride.db")
+
 
 class Database:
     """One engine, and the per-request transaction every route runs in."""
@@ -39,6 +42,12 @@ class Database:
         self.engine: Engine = self._make_engine(settings)
         self._write_lock = threading.Lock() if self.is_sqlite else None
         self._writer: Connection | None = None
+        self._checkpointer: _Checkpointer | None = None
+        if self.is_sqlite and settings.sqlite_checkpoint_s > 0:
+            assert self.url.database is not None
+            self._checkpointer = _Checkpointer(
+                self.url.database, settings.sqlite_checkpoint_s, settings.sqlite_busy_timeout_ms
+            )
 
     def _make_engine(self, settings: Settings) -> Engine:
         if not self.is_sqlite:
@@ -60,6 +69,10 @@ class Database:
         )
         synchronous = settings.sqlite_synchronous
         busy = settings.sqlite_busy_timeout_ms
+        # With a checkpointer thread the connections never checkpoint by themselves: an automatic
+        # checkpoint runs inside the COMMIT that crosses 1,000 WAL pages, with an fsync of the
+        # database file, and on the event loop that stalled every request for 100-300 ms.
+        autocheckpoint = 0 if settings.sqlite_checkpoint_s > 0 else 1000
 
         @event.listens_for(engine, "connect")
         def _on_connect(dbapi_connection: Any, _record: Any) -> None:
@@ -69,6 +82,7 @@ class Database:
             cur.execute(f"PRAGMA synchronous={synchronous}")
             cur.execute(f"PRAGMA busy_timeout={int(busy)}")
             cur.execute("PRAGMA foreign_keys=ON")
+            cur.execute(f"PRAGMA wal_autocheckpoint={autocheckpoint}")
             cur.close()
 
         @event.listens_for(engine, "begin")
@@ -110,9 +124,48 @@ class Database:
             yield conn
 
     def dispose(self) -> None:
+        if self._checkpointer is not None:
+            self._checkpointer.stop()
         if self._write_lock is not None:
             with self._write_lock:
                 if self._writer is not None:
                     self._writer.close()
                     self._writer = None
         self.engine.dispose()
+
+
+class _Checkpointer:
+    """Checkpoints a SQLite WAL from a thread of its own, every ``interval_s`` seconds.
+
+    ``PRAGMA wal_checkpoint(PASSIVE)`` copies committed pages back into the database file without
+    blocking readers or writers (the WAL then restarts from the beginning at a later write), so
+    the file-system syncs of a checkpoint happen here instead of inside some request's COMMIT.
+    Crash safety is unchanged: a checkpoint only moves pages that are committed in the WAL.
+    """
+
+    def __init__(self, path: str, interval_s: float, busy_timeout_ms: int) -> None:
+        self.path, self.interval_s, self.busy_timeout_ms = path, interval_s, busy_timeout_ms
+        self._stop = threading.Event()
+        self.checkpoints = 0
+        self._thread = threading.Thread(target=self._run, name="sqlite-checkpoint", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        conn: sqlite3.Connection | None = None
+        while not self._stop.wait(self.interval_s):
+            try:
+                if conn is None:
+                    conn = sqlite3.connect(self.path, timeout=self.busy_timeout_ms / 1000, isolation_level=None)
+                conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+                self.checkpoints += 1
+            except sqlite3.Error:
+                log.warning("SQLite checkpoint of %s failed; retrying", self.path, exc_info=True)
+                if conn is not None:
+                    conn.close()
+                conn = None
+        if conn is not None:
+            conn.close()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)

@@ -1,8 +1,9 @@
-"""app.db.prepared: the hot statements on the DBAPI cursor read and write what Core does."""
+"""app.db: hot statements on the DBAPI cursor read and write what Core does; the SQLite WAL checkpointer."""
 
 from __future__ import annotations
 
 import datetime as dt
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -107,3 +108,45 @@ def test_driver_errors_surface_as_sqlalchemy_errors(db: Database) -> None:
         plain_insert.rowcount(conn, row.__dict__)  # same primary key
     with db.transaction(write=False) as conn:  # and the transaction was rolled back
         assert conn.execute(select(_pl.c.id)).all() == []
+
+
+def test_sqlite_wal_is_checkpointed_by_the_background_thread(tmp_path: Path) -> None:
+    """With STRIDE_SQLITE_CHECKPOINT_S the connections do not checkpoint inside a COMMIT; the
+    thread does, so the WAL stops growing and its pages reach the database file."""
+    url = f"sqlite:///{tmp_path / 'c.db'}"
+    from app.db.migrate import upgrade_head
+
+    upgrade_head(url)
+    database = Database(url, make_settings(url, tmp_path, sqlite_checkpoint_s=0.05))
+    try:
+        with database.transaction() as conn:
+            assert conn.exec_driver_sql("PRAGMA wal_autocheckpoint").scalar_one() == 0
+            eid = _experiment(conn)
+            pid = repo.insert_player(conn, eid, "p", NOW)
+            for day in range(1, 29):
+                assert repo.insert_decision(conn, _row(pid, day))
+        checkpointer = database._checkpointer
+        assert checkpointer is not None
+        deadline = dt.datetime.now() + dt.timedelta(seconds=10)
+        start = checkpointer.checkpoints
+        while checkpointer.checkpoints < start + 2 and dt.datetime.now() < deadline:
+            threading.Event().wait(0.02)
+        assert checkpointer.checkpoints >= start + 2
+        # everything is in the main file now: a checkpoint has nothing left to copy
+        with database.transaction(write=False) as conn:
+            busy, wal_pages, copied = conn.exec_driver_sql("PRAGMA wal_checkpoint(PASSIVE)").one()
+            assert busy == 0 and wal_pages == copied
+    finally:
+        database.dispose()
+    assert not checkpointer._thread.is_alive()
+
+
+def test_sqlite_automatic_checkpoints_when_the_thread_is_off(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'c.db'}"
+    database = Database(url, make_settings(url, tmp_path, sqlite_checkpoint_s=0))
+    try:
+        assert database._checkpointer is None
+        with database.transaction() as conn:
+            assert conn.exec_driver_sql("PRAGMA wal_autocheckpoint").scalar_one() == 1000
+    finally:
+        database.dispose()
