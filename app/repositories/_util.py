@@ -18,9 +18,16 @@ def utc(value: dt.datetime | None) -> dt.datetime | None:
     return value.replace(tzinfo=dt.UTC)
 
 
+BACKENDS = ("postgresql", "sqlite")
+
+
 def insert_ignoring_conflicts(session: Connection, table: Any) -> Any:
     """``INSERT ... ON CONFLICT DO NOTHING`` for the session's backend."""
-    name = session.dialect.name
+    return insert_ignoring_conflicts_for(session.dialect.name, table)
+
+
+def insert_ignoring_conflicts_for(name: str, table: Any) -> Any:
+    """``INSERT ... ON CONFLICT DO NOTHING`` for the backend named ``name``."""
     if name == "postgresql":
         return postgresql.insert(table).on_conflict_do_nothing()
     if name == "sqlite":

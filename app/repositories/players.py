@@ -7,11 +7,10 @@ from dataclasses import dataclass
 from typing import Any, cast
 
 from sqlalchemy import Connection, Table, bindparam, delete, func, select, update
-from sqlalchemy.dialects import postgresql, sqlite
 
 from app.db.models import Decision, Player
 from app.db.prepared import Prepared
-from app.repositories._util import insert_ignoring_conflicts, utc
+from app.repositories._util import BACKENDS, insert_ignoring_conflicts, insert_ignoring_conflicts_for, utc
 
 __all__ = [
     "DecisionRow",
@@ -196,8 +195,8 @@ def decision_by_date(session: Connection, player_id: int, date: dt.date) -> Deci
 
 
 _INSERT_DECISION = {
-    name: Prepared(ins.insert(_dec).on_conflict_do_nothing().returning(_dec.c.id), column_keys=_dec.c.keys())
-    for name, ins in (("postgresql", postgresql), ("sqlite", sqlite))
+    name: Prepared(insert_ignoring_conflicts_for(name, _dec).returning(_dec.c.id), column_keys=_dec.c.keys())
+    for name in BACKENDS
 }
 
 
