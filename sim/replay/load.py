@@ -63,7 +63,7 @@ from urllib.parse import urlsplit
 import numpy as np
 
 from app.bench import Connection
-from sim.replay.client import StrideClient
+from sim.replay.client import StrideClient, percentiles
 from sim.replay.runner import experiment_body
 from sim.replay.server import ProcSample, ServerProcess, process_tree, sample_processes, temporary_postgres
 
@@ -477,8 +477,7 @@ def _pcts(values: Iterable[float], qs: Iterable[float] = (50, 95, 99)) -> dict[s
     """n, pXX and max in milliseconds of values in seconds."""
     arr = np.asarray(list(values), dtype=np.float64)
     out: dict[str, float | int | None] = {"n": int(arr.size)}
-    for q in qs:
-        out[f"p{q:g}"] = None if arr.size == 0 else round(float(np.percentile(arr, q)) * 1000.0, 3)
+    out.update(percentiles(arr, qs))
     out["max"] = None if arr.size == 0 else round(float(arr.max()) * 1000.0, 3)
     return out
 
