@@ -73,6 +73,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
+            await db.dispose_async()
             db.dispose()
 
     app = FastAPI(

@@ -43,6 +43,13 @@ class Settings(BaseSettings):
         "first request on a stale connection answers 503 database_unavailable (retryable) and the "
         "pool is recycled.",
     )
+    db_async: bool = Field(
+        default=True,
+        description="PostgreSQL: run each request's unit of work on the event loop with psycopg's "
+        "asyncio driver (SQLAlchemy's AsyncEngine.run_sync), not in a worker thread with the "
+        "blocking driver. The service code is the same either way; the event loop saves the "
+        "thread hand-offs and the GIL contention (measured in README, 'Benchmark').",
+    )
     migrate_on_startup: bool = Field(default=True, description="Run `alembic upgrade head` at start-up.")
     experiments_file: Path | None = Field(
         default=None, description="JSON or YAML file of experiments created or updated at start-up."

@@ -1,9 +1,11 @@
 """Dependencies: the request's transaction with the caller's key, shared state; Annotated aliases.
 
-One transaction per request, in one worker thread: ``RequestTx.client(work)`` /
-``RequestTx.admin(work)`` run, in a single threadpool call, BEGIN (``BEGIN IMMEDIATE`` and the
-in-process write lock on SQLite), the key lookup, ``work(session, ...)`` (a service call, which
-only flushes) and COMMIT, before the route returns. So the commit precedes the response, and the
+One transaction per request, run as one unit: ``RequestTx.client(work)`` /
+``RequestTx.admin(work)`` run BEGIN (``BEGIN IMMEDIATE`` and the in-process write lock on
+SQLite), the key lookup, ``work(session, ...)`` (a service call, which only flushes) and COMMIT,
+before the route returns. Where the unit runs: PostgreSQL, on the event loop over psycopg's
+asyncio driver (``Database.run``; or in one threadpool call with ``STRIDE_DB_ASYNC=false``);
+SQLite, client calls on the event loop, admin calls in one threadpool call. So the commit precedes the response, and the
 SQLite write lock is never held across event-loop turns: holding it across the four threadpool
 hops of a yield-dependency + sync-dependency + sync-route design serialised requests behind
 event-loop latency (measured: ~220 req/s instead of the ~1k the work costs).
@@ -77,37 +79,46 @@ class RequestTx:
         self.principals.put(self.token, principal)
         return principal
 
-    def _run_admin(self, work: Callable[[Connection], T]) -> T:
+    def _admin_work(self, session: Connection, work: Callable[[Connection], T]) -> T:
+        if self._principal(session).role != "admin":
+            raise Forbidden("this endpoint needs the admin key", code="admin_key_required")
+        return work(session)
+
+    def _client_work(self, session: Connection, work: Callable[[Connection, ClientScope], T]) -> T:
+        p = self._principal(session)
+        if p.role != "client" or p.experiment_id is None or p.current_version is None:
+            raise Forbidden(
+                "/players/... needs a client key (it names the experiment); "
+                "issue one with POST /experiments/{id}/keys",
+                code="client_key_required",
+            )
+        return work(session, ClientScope(p.experiment_id, p.current_version))
+
+    def _in_transaction(self, unit: Callable[[Connection], T]) -> T:
         with self.db.transaction(write=self.write) as session:
-            if self._principal(session).role != "admin":
-                raise Forbidden("this endpoint needs the admin key", code="admin_key_required")
-            result = work(session)
-        if self.write:  # a key revoked or an experiment version added: cached principals are stale
-            self.principals.clear()
-        return result
+            return unit(session)
 
-    def _run_client(self, work: Callable[[Connection, ClientScope], T]) -> T:
-        with self.db.transaction(write=self.write) as session:
-            p = self._principal(session)
-            if p.role != "client" or p.experiment_id is None or p.current_version is None:
-                raise Forbidden(
-                    "/players/... needs a client key (it names the experiment); "
-                    "issue one with POST /experiments/{id}/keys",
-                    code="client_key_required",
-                )
-            return work(session, ClientScope(p.experiment_id, p.current_version))
-
-    async def admin(self, work: Callable[[Connection], T]) -> T:
-        return await run_in_threadpool(self._run_admin, work)
-
-    async def client(self, work: Callable[[Connection, ClientScope], T]) -> T:
-        if self.db.is_sqlite:
+    async def _run(self, unit: Callable[[Connection], T], sqlite_on_loop: bool) -> T:
+        if self.db.async_engine is not None:
+            # PostgreSQL (STRIDE_DB_ASYNC): on the event loop, awaiting psycopg's asyncio driver.
+            return await self.db.run(unit)
+        if self.db.is_sqlite and sqlite_on_loop:
             # SQLite runs in-process and its write transactions are serialised anyway: running
             # the (sub-millisecond) unit of work on the event loop saves the thread hand-offs and
             # the GIL contention between the loop and the worker holding the write lock.
             # Measured with `python -m app.bench`: same CPU per request, p99 57 -> 43 ms.
-            return self._run_client(work)
-        return await run_in_threadpool(self._run_client, work)
+            return self._in_transaction(unit)
+        return await run_in_threadpool(self._in_transaction, unit)
+
+    async def admin(self, work: Callable[[Connection], T]) -> T:
+        # SQLite: in a worker thread (admin calls are rare and may hash keys).
+        result = await self._run(lambda session: self._admin_work(session, work), sqlite_on_loop=False)
+        if self.write:  # a key revoked or an experiment version added: cached principals are stale
+            self.principals.clear()
+        return result
+
+    async def client(self, work: Callable[[Connection, ClientScope], T]) -> T:
+        return await self._run(lambda session: self._client_work(session, work), sqlite_on_loop=True)
 
 
 async def get_tx(request: Request) -> RequestTx:

@@ -1,5 +1,9 @@
 """Engine and transactions for SQLite (embedded default) and PostgreSQL (psycopg 3).
 
+PostgreSQL: requests run their unit of work on the event loop through an ``AsyncEngine`` (see
+``Database.run``; ``STRIDE_DB_ASYNC``); start-up, migrations, probes and tools use the blocking
+engine. Both pools are sized by the same settings.
+
 SQLite: WAL, ``busy_timeout``, ``synchronous`` from the settings, foreign keys on. pysqlite's own
 transaction handling is switched off so that SQLAlchemy's "begin" emits the ``BEGIN``: a write
 transaction starts with ``BEGIN IMMEDIATE`` (it takes the write lock up front, so a transaction
@@ -15,20 +19,23 @@ import logging
 import os
 import sqlite3
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import Connection, Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import DBAPIError
+from sqlalchemy.ext.asyncio import AsyncEngine, create_async_engine
 
 from app.settings import Settings
 
 __all__ = ["Database"]
 
 _IMMEDIATE = "stride_sqlite_immediate"
+
+T = TypeVar("T")
 
 log = logging.getLogger("stride.db")
 
@@ -44,6 +51,15 @@ class Database:
         self._write_lock = threading.Lock() if self.is_sqlite else None
         self._writer: Connection | None = None
         self._checkpointer: _Checkpointer | None = None
+        self.async_engine: AsyncEngine | None = None
+        if not self.is_sqlite and settings.db_async:
+            # the same URL: SQLAlchemy picks psycopg's asyncio connection for an AsyncEngine
+            self.async_engine = create_async_engine(
+                self.url,
+                pool_size=settings.db_pool_size,
+                max_overflow=settings.db_max_overflow,
+                pool_pre_ping=settings.db_pre_ping,
+            )
         if self.is_sqlite and settings.sqlite_checkpoint_s > 0:
             assert self.url.database is not None
             self._checkpointer = _Checkpointer(
@@ -125,6 +141,21 @@ class Database:
         with self.engine.connect() as conn, conn.begin():
             yield conn
 
+    async def run(self, work: Callable[[Connection], T]) -> T:
+        """PostgreSQL with ``db_async``: ``work(conn)`` in one transaction, on the event loop.
+
+        ``work`` is the same synchronous code that ``transaction()`` runs in a worker thread:
+        SQLAlchemy's ``run_sync`` runs it in a greenlet whose database calls await psycopg's
+        asyncio connection, so other requests run while this one waits for the server.
+        """
+        assert self.async_engine is not None
+        async with self.async_engine.connect() as aconn:
+            return await aconn.run_sync(_in_transaction, work)
+
+    async def dispose_async(self) -> None:
+        if self.async_engine is not None:
+            await self.async_engine.dispose()
+
     def dispose(self) -> None:
         if self._checkpointer is not None:
             self._checkpointer.stop()
@@ -134,6 +165,11 @@ class Database:
                     self._writer.close()
                     self._writer = None
         self.engine.dispose()
+
+
+def _in_transaction(conn: Connection, work: Callable[[Connection], T]) -> T:
+    with conn.begin():
+        return work(conn)
 
 
 class _Checkpointer:
