@@ -15,9 +15,9 @@ from app.bandit.config import (
     UCB1Config,
     UCBTConfig,
 )
-from app.bandit.oracles import Estimate, MeanOracle, RegressionOracle, State
-from app.bandit.policy import ORACLES, STRATEGIES, Decision, Policy
-from app.bandit.rng import Purpose, decision_uniforms, player_keys
+from app.bandit.oracles import Estimate, MeanOracle, PlayerEstimate, PlayerState, RegressionOracle, State
+from app.bandit.policy import ORACLES, STRATEGIES, Decision, PlayerDecision, Policy
+from app.bandit.rng import Purpose, decision_uniform_pair, decision_uniforms, player_key, player_keys
 from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, student_t_critical
 
 __all__ = [
@@ -35,6 +35,9 @@ __all__ = [
     "MeanOracle",
     "MeanOracleConfig",
     "OracleConfig",
+    "PlayerDecision",
+    "PlayerEstimate",
+    "PlayerState",
     "Policy",
     "Purpose",
     "RegressionOracle",
@@ -43,7 +46,9 @@ __all__ = [
     "StrategyConfig",
     "UCB1Config",
     "UCBTConfig",
+    "decision_uniform_pair",
     "decision_uniforms",
+    "player_key",
     "player_keys",
     "student_t_critical",
 ]

@@ -16,11 +16,19 @@ oracle's small linear algebra (Cholesky factor and triangular solves) runs on on
 numbers as Python floats when the batch has one player, as the service always does: the same
 code and the same IEEE-754 operations (+, -, *, / and square root are correctly rounded in both
 numpy and Python), so the same bits, at a fraction of the cost of size-1 numpy calls.
+
+The service goes further: ``fold_one`` and ``estimate_one``, next to each batch method, are the
+single-player path, on one player's ``PlayerState`` (the keys of ``State``, values as Python
+ints, floats and lists) giving a ``PlayerEstimate`` (lists of length K). Each performs its batch
+method's operations in the batch method's order, so its numbers are the batch path's bits;
+tests/core/test_single_player.py pins every single-player method to its batch counterpart (the
+player's row in a batch of several) over random histories and configs.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,9 +37,12 @@ import numpy.typing as npt
 
 from app.bandit.config import MeanOracleConfig, RegressionOracleConfig
 
-__all__ = ["Estimate", "MeanOracle", "Oracle", "RegressionOracle", "State"]
+__all__ = ["Estimate", "MeanOracle", "Oracle", "PlayerEstimate", "PlayerState", "RegressionOracle", "State"]
 
 State = dict[str, npt.NDArray[Any]]
+# One player's state (the single-player path): the keys of State, values as Python ints, floats
+# and lists of them (per arm, per packed X'X entry, per lag).
+PlayerState = dict[str, Any]
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
@@ -51,6 +62,25 @@ class Estimate:
     stderr: FloatArray | None
     dof: IntArray | None
     count: IntArray
+
+
+@dataclass(frozen=True)
+class PlayerEstimate:
+    """One player's ``Estimate``, its row of the batch path's arrays bit for bit, as lists of
+    length K: ``value`` and ``stderr`` floats, ``dof`` and ``count`` ints."""
+
+    value: list[float]
+    stderr: list[float] | None
+    dof: list[int] | None
+    count: list[int]
+
+
+def _maximum(a: float, b: float) -> float:
+    """``np.maximum`` of two floats: NaN if either is NaN, else a if a > b, else b (so -0.0 and
+    0.0 give b, as numpy does; Python's ``max`` would give a)."""
+    if a != a or a > b:
+        return a
+    return b
 
 
 def _onehot(arms: IntArray, n_arms: int, observed: BoolArray) -> BoolArray:
@@ -98,6 +128,35 @@ class MeanOracle:
             "sumsq": np.cumsum(r * r, axis=1)[:, -1],
         }
 
+    def fold_one(self, arms: Sequence[int], rewards: Sequence[float], observed: Sequence[bool]) -> PlayerState:
+        """``fold`` for one player's history (sequences of length T), as a ``PlayerState``.
+
+        Mirrors ``fold``: each arm's sum is the same left-to-right sum of its rewards. ``fold``'s
+        cumsum also adds 0.0 on the days the arm is not hit, which changes nothing but the sign
+        of a -0.0 running sum (to +0.0, for good: a sum is -0.0 only if both terms are); so this
+        skips those additions and restores that sign at the end.
+        """
+        k = self.n_arms
+        count = [0] * k
+        total = [0.0] * k
+        sumsq = [0.0] * k
+        first = True
+        for a, r, o in zip(arms, rewards, observed, strict=True):
+            if o and 0 <= a < k:  # as _onehot: an arm outside 0..K-1 (an older config's) hits nothing
+                count[a] += 1
+                if first:  # the cumsum starts with day 0's value itself, not 0.0 + it
+                    total[a] = r
+                    sumsq[a] = r * r
+                else:
+                    total[a] = total[a] + r
+                    sumsq[a] = sumsq[a] + r * r
+            first = False
+        t = len(arms)
+        for a in range(k):
+            if count[a] < t and total[a] == 0.0:
+                total[a] = 0.0
+        return {"count": count, "sum": total, "sumsq": sumsq}
+
     def estimate(self, state: State, with_stderr: bool = False) -> Estimate:
         count = state["count"]
         seen = count > 0
@@ -110,6 +169,22 @@ class MeanOracle:
         var = np.maximum(state["sumsq"] - state["sum"] * mean, 0.0) / np.where(two, count - 1, 1)
         stderr = np.where(two, np.sqrt(var / safe_n), np.inf)
         return Estimate(value, stderr, count - 1, count)
+
+    def estimate_one(self, state: PlayerState, with_stderr: bool = False) -> PlayerEstimate:
+        """``estimate`` for one player's ``PlayerState``: the same operations on Python floats."""
+        count: list[int] = state["count"]
+        value: list[float] = []
+        stderr: list[float] = []
+        for n, total, sumsq in zip(count, state["sum"], state["sumsq"], strict=True):
+            safe_n = n if n > 0 else 1
+            mean = total / safe_n
+            value.append(mean if n > 0 else math.inf)
+            if with_stderr:
+                var = _maximum(sumsq - total * mean, 0.0) / (n - 1 if n > 1 else 1)
+                stderr.append(math.sqrt(var / safe_n) if n > 1 else math.inf)
+        if not with_stderr:
+            return PlayerEstimate(value, None, None, count)
+        return PlayerEstimate(value, stderr, [n - 1 for n in count], count)
 
 
 # The helpers below take either (n,) arrays or, for a batch of one, Python floats (see the module
@@ -206,8 +281,17 @@ class RegressionOracle:
         self._icpt = 1 if config.intercept else 0
         p = self.n_coef = self._icpt + config.lags + 1
         self._tri = [(i, j) for i in range(p) for j in range(i + 1)]
-        self._tri_i = np.array([i for i, _ in self._tri])
-        self._tri_j = np.array([j for _, j in self._tri])
+        # _gram's layout: feature f of row r at data[base[f] + step[f] * r]; f = p is y.
+        m = config.lags
+        self._data_start = start = 1 + 2 * m
+        self._data_head = np.array([1.0] + [0.0] * (2 * m))
+        base = [0] * self._icpt + [start - 2 * (1 + i) for i in range(m)] + [start + 1, start]
+        step = [0] * self._icpt + [2] * (m + 1) + [2]
+        pairs = [*self._tri, *((i, p) for i in range(p)), (p, p)]  # X'X packed, X'y, y'y
+        self._n_pairs = len(pairs)
+        self._pair_base = (np.array([base[i] for i, _ in pairs]), np.array([base[j] for _, j in pairs]))
+        self._pair_step = (np.array([step[i] for i, _ in pairs]), np.array([step[j] for _, j in pairs]))
+        self._pair_idx: tuple[IntArray, IntArray] = (np.zeros((0, len(pairs)), np.int64),) * 2
 
     @property
     def n_arms(self) -> int:
@@ -258,30 +342,82 @@ class RegressionOracle:
         return new
 
     def fold(self, arms: IntArray, rewards: FloatArray, observed: BoolArray) -> State:
-        n = arms.shape[0]
-        m = self.config.lags
+        n, m, n_xtx = arms.shape[0], self.config.lags, len(self._tri)
         state = self._mean.fold(arms, rewards, observed)
         fit = self.init(n)
         for b in range(n):
             idx = np.flatnonzero(observed[b])
             y = rewards[b, idx] / self.config.scale
             k = y.shape[0]
-            padded = np.concatenate([np.zeros(m), y])
-            # lagmat[r, i] = y[r - 1 - i], zero where that index is negative.
-            lagmat = np.stack([padded[m - 1 - i : m - 1 - i + k] for i in range(m)], axis=1).reshape(k, m)
-            x = np.stack(self._features(lagmat, self._values[arms[b, idx]]), axis=1)
-            use = np.ones(k, bool) if self.config.padding == "zero" else np.arange(k) >= m
-            xu, yu = x[use], y[use]
-            if xu.shape[0]:
-                # cumsum adds row by row, the same additions update() performs.
-                fit["xtx"][:, b] = np.cumsum(xu[:, self._tri_i] * xu[:, self._tri_j], axis=0)[-1]
-                fit["xty"][:, b] = np.cumsum(xu * yu[:, None], axis=0)[-1]
-                fit["yty"][b] = np.cumsum(yu * yu)[-1]
-            fit["rows"][b] = xu.shape[0]
-            fit["lag"][b] = padded[::-1][:m]
+            data = np.empty(self._data_start + 2 * k)
+            data[: self._data_start] = self._data_head
+            data[self._data_start :: 2] = y
+            data[self._data_start + 1 :: 2] = self._values[arms[b, idx]]
+            sums, rows = self._gram(data, k)
+            fit["xtx"][:, b] = sums[:n_xtx]
+            fit["xty"][:, b] = sums[n_xtx:-1]
+            fit["yty"][b] = sums[-1]
+            fit["rows"][b] = rows
+            fit["lag"][b] = data[self._data_start + 2 * k - 2 :: -2][:m]
             fit["filled"][b] = min(k, m)
         for key in ("xtx", "xty", "yty", "rows", "lag", "filled"):
             state[key] = fit[key]
+        return state
+
+    def _gram(self, data: FloatArray, k: int) -> tuple[FloatArray, int]:
+        """One player's sums of products over their k observations, and the number of rows fitted.
+
+        ``data`` holds the player's observations interleaved after a fixed head:
+        ``data[:S] = [1, 0, ..., 0]`` (S = 1 + 2m), ``data[S + 2r] = y_r`` (the r-th observed
+        reward, scaled) and ``data[S + 2r + 1] = O`` of its arm, so that every feature of row r
+        (1, lag i = y_{r-1-i} or a padding 0, O, and y) sits at a fixed offset plus 2r. The
+        products of every pair are taken in one gather; the result is X'X packed, then X'y, then
+        y'y (zeros when no row is fitted). ``fold`` (per player) and ``fold_one`` both use it.
+        """
+        start = self.config.lags if self.config.padding == "skip" else 0
+        if k <= start:
+            return np.zeros(self._n_pairs), 0
+        first, second = self._pair_index(k)
+        # accumulate (= cumsum) adds row by row, the same additions update() performs.
+        sums = np.add.accumulate(data[first[start:k]] * data[second[start:k]], axis=0)[-1]
+        return sums, k - start
+
+    def _pair_index(self, k: int) -> tuple[IntArray, IntArray]:
+        """Indices into ``data`` of both factors of every product, for rows 0..k-1 (or more)."""
+        got = self._pair_idx
+        if got[0].shape[0] < k:
+            rows = np.arange(max(k, 2 * got[0].shape[0], 128))[:, None]
+            got = (self._pair_base[0] + self._pair_step[0] * rows, self._pair_base[1] + self._pair_step[1] * rows)
+            self._pair_idx = got  # one assignment: a concurrent reader sees the old or the new pair
+        return got
+
+    def fold_one(self, arms: Sequence[int], rewards: Sequence[float], observed: Sequence[bool]) -> PlayerState:
+        """``fold`` for one player's history (sequences of length T), as a ``PlayerState``.
+
+        The fit's sums come from ``_gram``, the very numpy code ``fold`` runs per player (on the
+        same ``data``, built here from Python floats). A Python-float version of it would run
+        T x (p+1)(p+2)/2 products and additions in the interpreter: at 7 lags slower than
+        ``_gram``'s fixed few numpy calls from about 5 observations on, so there is none.
+        """
+        state = self._mean.fold_one(arms, rewards, observed)
+        scale, values, m = self.config.scale, self.arm_values, self.config.lags
+        data = [*self._data_head.tolist()]
+        for a, r, o in zip(arms, rewards, observed, strict=True):
+            if o:
+                data.append(r / scale)
+                data.append(values[a])
+        k = (len(data) - self._data_start) // 2
+        sums, rows = self._gram(np.array(data, dtype=np.float64), k)
+        flat = sums.tolist()
+        n_xtx = len(self._tri)
+        state.update(
+            xtx=flat[:n_xtx],
+            xty=flat[n_xtx:-1],
+            yty=flat[-1],
+            rows=rows,
+            lag=[data[self._data_start + 2 * (k - 1 - i)] for i in range(m)],
+            filled=min(k, m),
+        )
         return state
 
     def _matrix(self, state: State) -> list[list[FloatArray]]:
@@ -295,13 +431,18 @@ class RegressionOracle:
                 a[i][i] = a[i][i] + self.config.ridge
         return a
 
-    def _predict(self, beta: list[FloatArray], lag: FloatArray) -> FloatArray:
-        """Predictions for every arm, (n, K): (intercept + lag part + beta_O * O_a) * scale."""
-        shared = beta[0] if self._icpt else np.zeros(lag.shape[0])
+    def _predict_cols(self, beta: list[Vec], lags: list[Vec]) -> list[Vec]:
+        """Per-arm predictions (intercept + lag part + beta_O * O_a) * scale, one Vec per arm."""
+        shared: Vec = beta[0] if self._icpt else 0.0
         for i in range(self.config.lags):
-            shared = shared + beta[self._icpt + i] * lag[:, i]
+            shared = shared + beta[self._icpt + i] * lags[i]
         beta_o = beta[self.n_coef - 1]
-        return np.stack([(shared + beta_o * v) * self.config.scale for v in self.arm_values], axis=1)
+        return [(shared + beta_o * v) * self.config.scale for v in self.arm_values]
+
+    def _predict(self, beta: list[FloatArray], lag: FloatArray) -> FloatArray:
+        """Predictions for every arm, (n, K)."""
+        cols = self._predict_cols(beta, [lag[:, i] for i in range(self.config.lags)])
+        return np.stack(cols, axis=1)
 
     def estimate(self, state: State, with_stderr: bool = False) -> Estimate:
         p = self.n_coef
@@ -351,6 +492,60 @@ class RegressionOracle:
                 stderr = np.where(bad[:, None], mean.stderr, stderr)
                 dof = np.where(bad[:, None], mean.dof, dof)
         return Estimate(value, stderr, dof, mean.count)
+
+    def estimate_one(self, state: PlayerState, with_stderr: bool = False) -> PlayerEstimate:
+        """``estimate`` for one player's ``PlayerState``: its operations, in its order, on floats.
+
+        The minimum-norm fallback (a pseudo-inverse: no elementwise formula to mirror) runs the
+        batch code on the player's arrays.
+        """
+        p, icpt, scale = self.n_coef, self._icpt, self.config.scale
+        mean = self._mean.estimate_one(state, with_stderr)
+        a: list[list[Vec]] = [[0.0] * p for _ in range(p)]
+        for k, (i, j) in enumerate(self._tri):
+            a[i][j] = state["xtx"][k]
+        if self.config.ridge:
+            for i in range(icpt, p):
+                a[i][i] = a[i][i] + self.config.ridge
+        xty: list[Vec] = state["xty"]
+        low, ok = _cholesky(a, self.REL_TOL)
+        rows: int = state["rows"]
+        if self.config.ridge == 0.0:
+            ok = ok and rows > p
+        if not ok:
+            if self.config.underdetermined == "min_norm":
+                batch = {
+                    "xtx": np.array(state["xtx"], dtype=np.float64)[:, None],
+                    "xty": np.array(xty, dtype=np.float64)[:, None],
+                    "lag": np.array([state["lag"]], dtype=np.float64),
+                }
+                value = self._min_norm_value(batch, np.ones(1, dtype=bool))[0].tolist()
+            else:
+                value = mean.value
+            return PlayerEstimate(value, mean.stderr, mean.dof, mean.count)
+        beta = _backward(low, _forward(low, xty))
+        lag: list[float] = state["lag"]
+        value = self._predict_cols(beta, lag)
+        if not with_stderr:
+            return PlayerEstimate(value, None, None, mean.count)
+        resid_dof = rows - p
+        stderr = [math.inf] * self.n_arms
+        if resid_dof > 0:
+            rss = state["yty"] - _dot(xty, beta)  # y'y - b'beta at the solution
+            sigma2 = _maximum(rss, 0.0) / resid_dof
+            # The arms' feature vectors differ only in the last entry (O), so the first p - 1
+            # entries of z = L^-1 x, and the running sum of their squares in z'z, are the same
+            # numbers for every arm: computed once, then each arm's last entry and square.
+            z = _forward(low, [*([1.0] * icpt), *lag])
+            zz = _dot(z, z) if z else 0.0
+            last = low[p - 1]
+            for arm, v in enumerate(self.arm_values):
+                t = v
+                for x, zk in zip(last, z, strict=False):
+                    t = t - x * zk
+                t = t / last[p - 1]
+                stderr[arm] = math.sqrt(sigma2 * (zz + t * t if z else t * t)) * scale
+        return PlayerEstimate(value, stderr, [resid_dof] * self.n_arms, mean.count)
 
     def _min_norm_value(self, state: State, rows: BoolArray) -> FloatArray:
         """Minimum-norm least-squares predictions for the selected players, shape (r, K)."""

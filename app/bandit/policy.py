@@ -19,10 +19,19 @@ Decision rule, per player:
 
 The propensity of the chosen arm a is, in phase 1, its quota share; else
 ``e_t / K + (1 - e_t) * [a is a maximiser] / (number of maximisers)``.
+
+The service decides for one player per request, where numpy's per-call overhead is nearly all
+the cost; ``fold_one`` and ``decide_one`` are that single-player path, next to ``fold`` and
+``decide``: the same operations in the same order on Python ints and floats (on one player's
+``PlayerState``, with the oracles' and strategies' ``*_one`` methods and the float uniforms of
+``rng.decision_uniform_pair``), so the same bits as the player's row of a batch. Every step is
+pinned to its batch counterpart by tests/core/test_single_player.py.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,10 +47,10 @@ from app.bandit.config import (
     UCB1Config,
     UCBTConfig,
 )
-from app.bandit.oracles import MeanOracle, Oracle, RegressionOracle, State
+from app.bandit.oracles import MeanOracle, Oracle, PlayerState, RegressionOracle, State, _maximum
 from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, Strategy
 
-__all__ = ["ORACLES", "STRATEGIES", "Decision", "Policy"]
+__all__ = ["ORACLES", "STRATEGIES", "Decision", "PlayerDecision", "Policy"]
 
 STRATEGIES: dict[str, type[Strategy]] = {
     EGreedyConfig.model_fields["kind"].default: EGreedy,
@@ -68,6 +77,15 @@ class Decision:
     forced: BoolArray
 
 
+@dataclass(frozen=True)
+class PlayerDecision:
+    """One player's ``Decision``: the chosen arm, its propensity, whether it was a forced pull."""
+
+    arm: int
+    propensity: float
+    forced: bool
+
+
 def _row_sum(x: npt.NDArray[Any]) -> npt.NDArray[Any]:
     """Sum over the (short) arm axis, column by column: far faster than an axis reduction."""
     total = x[:, 0]
@@ -83,6 +101,25 @@ def _pick(weights: FloatArray, total: FloatArray, u: FloatArray) -> IntArray:
     idx = (cum <= target).astype(np.int64)
     for a in range(1, weights.shape[1] - 1):
         cum = cum + weights[:, a]
+        idx += cum <= target
+    return idx
+
+
+def _sum_one(x: list[float]) -> float:
+    """``_row_sum`` of one row: the same left-to-right additions."""
+    total = x[0]
+    for v in x[1:]:
+        total = total + v
+    return total
+
+
+def _pick_one(weights: list[float], total: float, u: float) -> int:
+    """``_pick`` for one row: the same cumulative sums and comparisons."""
+    target = u * total
+    cum = weights[0]
+    idx = int(cum <= target)
+    for a in range(1, len(weights) - 1):
+        cum = cum + weights[a]
         idx += cum <= target
     return idx
 
@@ -141,3 +178,32 @@ class Policy:
             share = quota[rows, arms] / np.where(forced, quota_total, 1.0)
             propensity = np.where(forced, share, propensity)
         return Decision(arms, propensity, forced)
+
+    def fold_one(self, arms: Sequence[int], rewards: Sequence[float], observed: Sequence[bool]) -> PlayerState:
+        """``fold`` for one player's history (sequences of length T); see the module docstring."""
+        return self.oracle.fold_one(arms, rewards, observed)
+
+    def decide_one(self, state: PlayerState, day: int, u_coin: float, u_pick: float) -> PlayerDecision:
+        """``decide`` for one player (a ``PlayerState`` and float uniforms), step by step."""
+        if day < 1:
+            raise ValueError("day is 1-based")
+        k = self.n_arms
+        est = self.oracle.estimate_one(state, with_stderr=self.strategy.needs_stderr)
+        scores = [-math.inf if s != s else s for s in self.strategy.scores_one(est, day)]
+        top = scores[0]
+        for s in scores[1:]:
+            top = _maximum(top, s)
+        best = [1.0 if s == top else 0.0 for s in scores]
+        n_best = _sum_one(best)
+        greedy = _pick_one(best, n_best, u_pick)
+
+        e = self.strategy.explore_probability(day)
+        arm = min(int(u_pick * k), k - 1) if u_coin < e else greedy
+        propensity = e / k + (1.0 - e) * best[arm] / n_best
+
+        quota = [float(max(self.forced_pulls - c, 0)) for c in state["count"]]
+        quota_total = _sum_one(quota)
+        if quota_total > 0:
+            arm = _pick_one(quota, quota_total, u_pick)
+            return PlayerDecision(arm, quota[arm] / quota_total, True)
+        return PlayerDecision(arm, propensity, False)

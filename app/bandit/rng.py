@@ -13,17 +13,19 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterable
 from enum import IntEnum
+from functools import lru_cache
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Purpose", "decision_uniforms", "player_keys"]
+__all__ = ["Purpose", "decision_uniform_pair", "decision_uniforms", "player_key", "player_keys"]
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
 _TWO_POW_M32 = 1.0 / 4294967296.0
 _LOW32 = np.uint64(0xFFFFFFFF)
+_MASK64 = (1 << 64) - 1
 
 
 class Purpose(IntEnum):
@@ -38,20 +40,29 @@ def _mix(z: npt.NDArray[np.uint64]) -> npt.NDArray[np.uint64]:
     return z ^ (z >> np.uint64(31))
 
 
+def _key(prefix: bytes, player_id: str) -> int:
+    return int.from_bytes(hashlib.blake2b(prefix + player_id.encode(), digest_size=8).digest(), "little")
+
+
+def _seed_prefix(seed: int) -> bytes:
+    if not 0 <= seed < 2**63:
+        raise ValueError("seed must be in [0, 2**63)")
+    return seed.to_bytes(8, "little")
+
+
 def player_keys(seed: int, player_ids: Iterable[str]) -> npt.NDArray[np.uint64]:
     """Per-player 64-bit keys, shape (n_players,).
 
     ``seed`` is a non-negative integer below 2**63; a player id is any string (the simulation
     engine names run i ``str(i)``).
     """
-    if not 0 <= seed < 2**63:
-        raise ValueError("seed must be in [0, 2**63)")
-    prefix = seed.to_bytes(8, "little")
-    keys = [
-        int.from_bytes(hashlib.blake2b(prefix + pid.encode(), digest_size=8).digest(), "little")
-        for pid in player_ids
-    ]
-    return np.array(keys, dtype=np.uint64)
+    prefix = _seed_prefix(seed)
+    return np.array([_key(prefix, pid) for pid in player_ids], dtype=np.uint64)
+
+
+def player_key(seed: int, player_id: str) -> int:
+    """One player's key as a Python int: ``int(player_keys(seed, [player_id])[0])``."""
+    return _key(_seed_prefix(seed), player_id)
 
 
 def decision_uniforms(
@@ -71,3 +82,35 @@ def decision_uniforms(
     u_coin = (h >> np.uint64(32)).astype(np.float64) * _TWO_POW_M32
     u_pick = (h & _LOW32).astype(np.float64) * _TWO_POW_M32
     return u_coin, u_pick
+
+
+# --- one player on Python ints -----------------------------------------------------------------
+# SplitMix64 on Python ints reduced mod 2**64 is exactly numpy's wrapping uint64 arithmetic, and
+# a 32-bit integer times 2**-32 is exact in both; tests/core/test_single_player.py pins
+# decision_uniform_pair to decision_uniforms.
+
+
+def _mix_int(z: int) -> int:
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & _MASK64
+    return z ^ (z >> 31)
+
+
+@lru_cache(maxsize=4096)
+def _counter(day: int, purpose: int) -> int:
+    """The (day, purpose) counter both paths mix the key with; the same for every player."""
+    base = (day << 8) | purpose
+    if base > _MASK64:
+        raise OverflowError("day too large for a uint64 counter")  # as numpy refuses it
+    return _mix_int((base * 0x9E3779B97F4A7C15) & _MASK64)
+
+
+def decision_uniform_pair(key: int, day: int, purpose: Purpose = Purpose.DECISION) -> tuple[float, float]:
+    """``decision_uniforms`` for one player whose key is the int ``key``: (u_coin, u_pick) floats.
+
+    Mirrors ``decision_uniforms`` bit for bit (see above) at a fraction of its cost.
+    """
+    if day < 0:
+        raise ValueError("day must be >= 0")
+    h = _mix_int(key ^ _counter(day, int(purpose)))
+    return (h >> 32) * _TWO_POW_M32, (h & 0xFFFFFFFF) * _TWO_POW_M32

@@ -3,6 +3,9 @@
 A strategy gives, for study day t (1-based), a probability of exploring (choosing an arm
 uniformly at random) and a score per arm; otherwise the arm with the highest score is chosen
 (ties broken uniformly at random). Forced exploration is applied by the policy before either.
+
+``scores_one`` is ``scores`` for one player's ``PlayerEstimate`` (the service's single-player
+path): the same operations on Python floats, the same bits (tests/core/test_single_player.py).
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import numpy.typing as npt
 from scipy import stats
 
 from app.bandit.config import EDecrConfig, EGreedyConfig, UCB1Config, UCBTConfig
-from app.bandit.oracles import Estimate
+from app.bandit.oracles import Estimate, PlayerEstimate
 
 __all__ = ["UCB1", "UCBT", "EDecr", "EGreedy", "Strategy", "student_t_critical"]
 
@@ -37,6 +40,9 @@ class EGreedy:
     def scores(self, est: Estimate, day: int) -> FloatArray:
         return est.value
 
+    def scores_one(self, est: PlayerEstimate, day: int) -> list[float]:
+        return est.value
+
 
 class EDecr:
     """Explore with probability 1 / t**epsilon (t the 1-based day); else the best estimate."""
@@ -51,6 +57,9 @@ class EDecr:
         return min(1.0, 1.0 / float(day) ** self.config.epsilon)
 
     def scores(self, est: Estimate, day: int) -> FloatArray:
+        return est.value
+
+    def scores_one(self, est: PlayerEstimate, day: int) -> list[float]:
         return est.value
 
 
@@ -72,6 +81,14 @@ class UCB1:
         bonus = self.config.c * np.sqrt(two_ln_t / np.where(seen, est.count, 1))
         return est.value + np.where(seen, bonus, np.inf)
 
+    def scores_one(self, est: PlayerEstimate, day: int) -> list[float]:
+        two_ln_t = 2.0 * math.log(day)
+        c = self.config.c
+        return [
+            v + (c * math.sqrt(two_ln_t / n) if n > 0 else math.inf)
+            for v, n in zip(est.value, est.count, strict=True)
+        ]
+
 
 @lru_cache(maxsize=64)
 def _t_table(confidence: float, normal_beyond_df: int) -> FloatArray:
@@ -83,6 +100,12 @@ def _t_table(confidence: float, normal_beyond_df: int) -> FloatArray:
     table[-1] = stats.norm.ppf(confidence)
     table.flags.writeable = False
     return table
+
+
+@lru_cache(maxsize=64)
+def _t_list(confidence: float, normal_beyond_df: int) -> list[float]:
+    """``_t_table`` as Python floats (the same values: the single-player path looks them up)."""
+    return [float(v) for v in _t_table(confidence, normal_beyond_df)]
 
 
 def student_t_critical(dof: npt.NDArray[np.int64], confidence: float = 0.99, normal_beyond_df: int = 200) -> FloatArray:
@@ -110,6 +133,15 @@ class UCBT:
         assert est.stderr is not None and est.dof is not None
         crit = student_t_critical(est.dof, self.config.confidence, self.config.normal_beyond_df)
         return est.value + crit * est.stderr
+
+    def scores_one(self, est: PlayerEstimate, day: int) -> list[float]:
+        assert est.stderr is not None and est.dof is not None
+        table = _t_list(self.config.confidence, self.config.normal_beyond_df)
+        top = len(table) - 1
+        return [
+            v + table[min(max(dof, 0), top)] * se
+            for v, se, dof in zip(est.value, est.stderr, est.dof, strict=True)
+        ]
 
 
 Strategy = EGreedy | EDecr | UCB1 | UCBT

@@ -11,10 +11,9 @@ import datetime as dt
 import uuid
 from dataclasses import dataclass
 
-import numpy as np
 from sqlalchemy import Connection
 
-from app.bandit import decision_uniforms, player_keys
+from app.bandit import decision_uniform_pair, player_key
 from app.repositories import players as repo
 from app.repositories.players import DecisionRow, LogRow
 from app.schemas.players import ArmRef, ArmStats, DecisionOut, HistoryPage, PlayerSummary, RewardOut
@@ -59,22 +58,23 @@ class Computed:
 
 
 def compute_decision(compiled: CompiledVersion, player_id: str, log: list[LogRow]) -> Computed:
-    """The core's decision for day ``len(log) + 1`` given the player's log (ordered by day)."""
+    """The core's decision for day ``len(log) + 1`` given the player's log (ordered by day).
+
+    Uses the core's single-player path (``Policy.fold_one``, ``decision_uniform_pair``,
+    ``Policy.decide_one``): bit for bit the batch path's decision for this player (pinned by
+    tests/core/test_single_player.py), without numpy's per-call overhead on a batch of one.
+    """
     policy = compiled.policy
-    t_prev = len(log)
-    arms = np.fromiter((r.arm_index for r in log), dtype=np.int64, count=t_prev).reshape(1, t_prev)
-    rewards = np.fromiter(
-        (0.0 if r.steps is None else float(r.steps) for r in log), dtype=np.float64, count=t_prev
-    ).reshape(1, t_prev)
-    observed = np.fromiter((r.steps is not None for r in log), dtype=np.bool_, count=t_prev).reshape(
-        1, t_prev
+    steps = [r.steps for r in log]
+    state = policy.fold_one(
+        [r.arm_index for r in log],
+        [0.0 if s is None else float(s) for s in steps],
+        [s is not None for s in steps],
     )
-    state = policy.fold(arms, rewards, observed)
-    day = t_prev + 1
-    keys = player_keys(compiled.config.seed, [player_id])
-    u_coin, u_pick = decision_uniforms(keys, day)
-    d = policy.decide(state, day, u_coin, u_pick)
-    return Computed(int(d.arms[0]), float(d.propensity[0]), bool(d.forced[0]))
+    day = len(log) + 1
+    u_coin, u_pick = decision_uniform_pair(player_key(compiled.config.seed, player_id), day)
+    d = policy.decide_one(state, day, u_coin, u_pick)
+    return Computed(d.arm, d.propensity, d.forced)
 
 
 def _arm_name(compiled: CompiledVersion, index: int) -> str:
