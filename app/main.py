@@ -98,6 +98,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         rate_per_s=settings.rate_limit_per_s,
         burst=settings.rate_limit_burst,
         max_lag_s=settings.shed_lag_ms / 1000,
+        max_queue=settings.max_queue,
+        max_wait_s=settings.max_queue_wait_ms / 1000,
     )
     app.add_middleware(MetricsMiddleware, metrics=app.state.metrics)
     # The hot client routes first: routes are matched in order.

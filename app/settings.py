@@ -71,6 +71,20 @@ class Settings(BaseSettings):
         description="Shed new requests with 503 while the event loop lags more than this (sustained "
         "overload); 0 turns it off.",
     )
+    max_queue: int = Field(
+        default=64,
+        ge=0,
+        le=100_000,
+        description="Requests waiting for the event loop to run them; one more is shed with 503 at "
+        "once, before any work runs (0 turns the queue bound off).",
+    )
+    max_queue_wait_ms: float = Field(
+        default=0.0,
+        ge=0.0,
+        le=60_000.0,
+        description="A request that waited longer than this for the event loop to run it is shed "
+        "with 503 instead of processed; 0 turns it off.",
+    )
     opentelemetry: bool = Field(
         default=False,
         description="FastAPI's native OpenTelemetry spans, metrics and logs (for a deployment that "

@@ -3,12 +3,26 @@
 - Body size: a request body over ``max_body_bytes`` is refused with 413 before the application
   sees it; the body is read at most ``max_body_bytes + 1`` bytes far, so an oversized upload
   cannot grow the server's memory.
-- Load shedding: at most ``max_inflight`` requests are handled at once per process; one more is
-  answered at once with 503 and ``Retry-After`` instead of queueing until it times out. And
-  while the event loop lags more than ``max_lag_s`` behind (sustained overload: work that runs
-  on the loop, such as SQLite units of work, keeps the in-flight count low while requests queue
-  in front of it), new requests are shed the same way. The lag is measured by a 10 ms ticker;
-  a burst handled within one loop iteration is not shed, only overload that persists.
+- Load shedding, answered at once with 503 ``overloaded`` and ``Retry-After`` instead of
+  queueing until the client times out:
+
+  * Queue bound (``max_queue``). Work that runs on the event loop without yielding (SQLite
+    units of work) keeps the in-flight count at ~1 while requests wait for the loop, and a
+    request could only be refused once the loop reached it, after the backlog. So requests
+    take turns: one that finds the loop free in this iteration starts at once (the cheap path);
+    the others register in a FIFO, and a pump gives one waiting request its turn per loop
+    iteration. Between two turns the loop polls its sockets again, so a request that finds
+    ``max_queue`` others waiting is refused within about one request's time, before any work
+    of its own; an admitted request waits for at most ``max_queue`` others.
+  * Queue-wait deadline (``max_wait_s``, 0 = off): a request that waited longer than this for
+    its turn is refused instead of processed.
+  * In-flight cap (``max_inflight``): at most this many requests are handled at once (work
+    that awaits a thread pool, such as PostgreSQL units of work).
+  * Loop lag (``max_lag_s``): while the event loop lags more than this behind (a 10 ms ticker
+    measures it), new requests are shed; only overload that persists, not a burst.
+
+  The 503 body is pre-rendered (the same RFC 9457 problem+json as ``problem()`` builds, with
+  the request's path as ``instance``), so refusing costs little of the loop it protects.
 - Rate limit: a token bucket per API key (``rate_per_s`` tokens a second, ``burst`` deep; off
   when ``rate_per_s`` is 0); a request beyond it gets 429 with ``Retry-After``. Buckets are keyed
   by a digest of the key, never the key itself, and are per process.
@@ -22,9 +36,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hashlib
+import json
 import math
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Awaitable, Callable, MutableMapping
 from typing import Any
 
@@ -54,6 +69,49 @@ async def send_problem(
     """Answer with the service's problem+json (the same builder as every other error)."""
     response = problem(Request(scope), status, code, detail, title=title, headers=headers)
     await response(scope, receive, send)
+
+
+def _json(value: Any) -> str:
+    """As starlette's JSONResponse renders it."""
+    return json.dumps(value, ensure_ascii=False, allow_nan=False, indent=None, separators=(",", ":"))
+
+
+# The body problem() renders for this refusal, split around "instance" (the request's path).
+_OVERLOADED_HEAD, _OVERLOADED_TAIL = (
+    part.encode()
+    for part in _json(
+        {
+            "type": "urn:stride:problem:overloaded",
+            "title": "Service overloaded",
+            "status": 503,
+            "detail": "too many requests in progress; retry shortly",
+            "instance": "\0",
+            "code": "overloaded",
+        }
+    ).split('"\\u0000"')
+)
+
+
+def _instance(scope: Scope) -> str:
+    """The path as starlette's ``Request.url.path`` gives it (``problem()``'s ``instance``)."""
+    return str(scope.get("path", "")).replace("?", "%3F").replace("#", "%23").replace("\\", "%5C")
+
+
+async def send_overloaded(scope: Scope, send: Send) -> None:
+    """The 503 ``overloaded`` problem+json, without building a Request or a Response."""
+    body = _OVERLOADED_HEAD + _json(_instance(scope)).encode() + _OVERLOADED_TAIL
+    await send(
+        {
+            "type": "http.response.start",
+            "status": 503,
+            "headers": [
+                (b"content-length", str(len(body)).encode()),
+                (b"content-type", b"application/problem+json"),
+                (b"retry-after", b"1"),
+            ],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})
 
 
 class TokenBuckets:
@@ -95,6 +153,8 @@ class LimitsMiddleware:
         rate_per_s: float = 0.0,
         burst: int = 1,
         max_lag_s: float = 0.0,
+        max_queue: int = 0,
+        max_wait_s: float = 0.0,
         exempt_paths: frozenset[str] = frozenset({"/healthz", "/readyz", "/metrics"}),
     ) -> None:
         self.app = app
@@ -102,8 +162,15 @@ class LimitsMiddleware:
         self.max_inflight = max_inflight
         self.buckets = TokenBuckets(rate_per_s, burst) if rate_per_s > 0 else None
         self.max_lag_s = max_lag_s
+        self.max_queue = max_queue
+        self.max_wait_s = max_wait_s
         self.exempt_paths = exempt_paths
         self.inflight = 0
+        # Requests registered and waiting for their turn (a future each, and when they came).
+        self._waiting: deque[tuple[asyncio.Future[bool], float]] = deque()
+        self._pump_loop: asyncio.AbstractEventLoop | None = None
+        self._pumping = False
+        self._started = False  # a request started without waiting in this loop iteration
         self.lag_s = 0.0
         self._ticker: asyncio.Task[None] | None = None
 
@@ -130,6 +197,61 @@ class LimitsMiddleware:
                     ticker.cancel()
         return self.lag_s > self.max_lag_s
 
+    @property
+    def queued(self) -> int:
+        return len(self._waiting)
+
+    async def _turn(self) -> bool:
+        """Waits for this request's turn; False if it is to be refused instead."""
+        if self.max_queue > 0 and len(self._waiting) >= self.max_queue:
+            return False
+        loop = asyncio.get_running_loop()
+        if self._pump_loop is not loop:  # a new event loop (tests): nothing of the old one is left
+            self._waiting.clear()
+            self._pump_loop, self._pumping, self._started = loop, False, False
+        if not self._waiting and not self._started:
+            # Nobody waits and nothing started in this iteration yet: go at once (the cheap path
+            # of a loop that keeps up); the requests read with this one will wait their turn.
+            self._started = True
+            loop.call_soon(self._next_iteration)
+            return True
+        turn: asyncio.Future[bool] = loop.create_future()
+        entry = (turn, time.monotonic())
+        self._waiting.append(entry)
+        if not self._pumping:
+            self._pumping = True
+            loop.call_soon(self._pump)
+        try:
+            return await turn
+        finally:
+            if turn.cancelled():
+                with contextlib.suppress(ValueError):
+                    self._waiting.remove(entry)
+
+    def _next_iteration(self) -> None:
+        self._started = False
+
+    def _pump(self) -> None:
+        """Gives the next waiting request its turn, one per loop iteration.
+
+        So between two requests the loop polls its sockets again: requests that came meanwhile
+        register (or are refused) within about one request's time, however long the queue."""
+        waiting = self._waiting
+        now = time.monotonic()
+        while waiting:
+            turn, since = waiting.popleft()
+            if turn.done():
+                continue
+            if self.max_wait_s > 0 and now - since > self.max_wait_s:
+                turn.set_result(False)  # waited too long: refused (cheap), the next one too
+                continue
+            turn.set_result(True)
+            break
+        if waiting:
+            asyncio.get_running_loop().call_soon(self._pump)
+        else:
+            self._pumping = False
+
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
@@ -137,17 +259,11 @@ class LimitsMiddleware:
         if scope.get("path", "") in self.exempt_paths:
             await self.app(scope, receive, send)
             return
+        if (self.max_queue > 0 or self.max_wait_s > 0) and not await self._turn():
+            await send_overloaded(scope, send)
+            return
         if self._overloaded():
-            await send_problem(
-                scope,
-                receive,
-                send,
-                503,
-                "overloaded",
-                "Service overloaded",
-                "too many requests in progress; retry shortly",
-                {"Retry-After": "1"},
-            )
+            await send_overloaded(scope, send)
             return
         if self.buckets is not None:
             key = _bearer_digest(scope)

@@ -152,3 +152,166 @@ def test_lag_shedding_off_by_zero() -> None:
             return await asyncio.gather(*(c.get("/block") for _ in range(15)))
 
     assert [r.status_code for r in asyncio.run(run())] == [200] * 15
+
+
+def _timed(c: httpx.AsyncClient, path: str, t0: float):
+    async def one():
+        r = await c.get(path)
+        return r, time.monotonic() - t0
+
+    return one()
+
+
+def test_queue_bound_sheds_the_excess_at_once_before_any_blocking_work() -> None:
+    # Each /block holds the loop 30 ms without yielding, as a SQLite unit of work does: the
+    # in-flight count stays at 1, so only the queue bound can refuse before the work runs.
+    app, _, _ = _app(max_body_bytes=1000, max_inflight=1000, max_queue=3)
+
+    async def run():
+        async with _client(app) as c:
+            t0 = time.monotonic()
+            answers = await asyncio.gather(*(_timed(c, "/block", t0) for _ in range(20)))
+            after = await c.get("/block")
+            return answers, after
+
+    answers, after = asyncio.run(run())
+    codes = [r.status_code for r, _ in answers]
+    # One starts at once; 3 wait their turn (max_queue); the other 16 are refused.
+    assert codes.count(200) == 4 and codes.count(503) == 16, codes
+    second_ok = sorted(t for r, t in answers if r.status_code == 200)[1]
+    for r, t in answers:
+        if r.status_code == 503:
+            # Refused while the first request held the loop, before the second one ran: not
+            # after the backlog (without the bound, all 20 are served, the last after 600 ms).
+            assert t < second_ok, (t, second_ok)
+            assert r.headers["content-type"] == "application/problem+json"
+            assert r.headers["retry-after"] == "1"
+            assert r.json()["code"] == "overloaded"
+    assert after.status_code == 200
+    assert app.queued == 0 and app.inflight == 0
+
+
+def test_without_the_queue_bound_a_burst_on_a_blocked_loop_is_all_served() -> None:
+    app, _, _ = _app(max_body_bytes=1000, max_inflight=3)
+
+    async def run():
+        async with _client(app) as c:
+            return await asyncio.gather(*(c.get("/block") for _ in range(8)))
+
+    # max_inflight alone never trips: each request runs to its end without yielding.
+    assert [r.status_code for r in asyncio.run(run())] == [200] * 8
+
+
+def test_queue_wait_deadline_refuses_what_waited_too_long() -> None:
+    app, _, _ = _app(max_body_bytes=1000, max_inflight=1000, max_wait_s=0.045)
+
+    async def run():
+        t0 = time.monotonic()
+        answers = await asyncio.gather(*(_asgi_get(app, "/block", t0) for _ in range(10)))
+        after = await _asgi_get(app, "/block", time.monotonic())
+        return answers, after
+
+    answers, after = asyncio.run(run())
+    codes = [code for code, _ in answers]
+    # The first starts at once; the others register once it is done (they run on the loop after
+    # it). The second gets its turn after 0 ms of waiting, the third after 30 ms; the fourth
+    # would after 60 ms, past the deadline: it and every later one are refused at that moment.
+    assert codes[:2] == [200, 200] and codes.count(200) <= 3 and codes.count(503) >= 7, codes
+    assert 200 not in codes[codes.index(503):], codes
+    refused = [t for code, t in answers if code == 503]
+    assert max(refused) - min(refused) < 0.01, refused  # all in one turn, none after the work
+    assert after[0] == 200 and app.queued == 0
+
+
+def test_probes_are_exempt_from_the_queue_bound() -> None:
+    app, _, _ = _app(max_body_bytes=1000, max_inflight=1000, max_queue=1, max_wait_s=0.001)
+
+    async def run():
+        async with _client(app) as c:
+            return await asyncio.gather(*(c.get(p) for p in ["/block"] * 6 + ["/healthz"] * 3))
+
+    codes = [r.status_code for r in asyncio.run(run())]
+    assert codes[-3:] == [200, 200, 200] and 503 in codes[:6], codes
+
+
+def test_the_pre_rendered_503_is_what_problem_renders() -> None:
+    from starlette.requests import Request as StarletteRequest
+
+    from app.api.limits import send_overloaded
+    from app.api.problems import problem
+
+    for path in ["/players/p1/next-arm", "/x/ä b?#\\\"q"]:
+        scope = {"type": "http", "path": path, "headers": [(b"host", b"t")], "query_string": b""}
+        sent: list[dict] = []
+
+        async def send(message, sent=sent):
+            sent.append(message)
+
+        asyncio.run(send_overloaded(scope, send))
+        expected = problem(
+            StarletteRequest(scope),
+            503,
+            "overloaded",
+            "too many requests in progress; retry shortly",
+            title="Service overloaded",
+            headers={"Retry-After": "1"},
+        )
+        assert sent[0]["status"] == 503
+        assert sent[1]["body"] == expected.body
+        assert sorted(sent[0]["headers"]) == sorted(expected.raw_headers)
+
+
+def test_body_cap_and_rate_limit_unchanged_with_the_queue_bound() -> None:
+    app, release, seen = _app(max_body_bytes=1000, max_inflight=10, rate_per_s=0.5, burst=2, max_queue=64)
+    release.set()
+
+    async def run():
+        async with _client(app) as c:
+            big = await c.post("/echo", content=b"x" * 1001)
+            a = [await c.get("/slow", headers={"Authorization": "Bearer key-a"}) for _ in range(3)]
+            return big, a
+
+    big, a = asyncio.run(run())
+    assert big.status_code == 413 and big.json()["code"] == "payload_too_large" and seen == []
+    assert [r.status_code for r in a] == [200, 200, 429]
+    assert a[2].json()["code"] == "rate_limited" and int(a[2].headers["retry-after"]) == 2
+
+
+async def _asgi_get(app, path: str, t0: float) -> tuple[int, float]:
+    """One GET straight through the ASGI interface (no client in between): status and time."""
+    scope = {"type": "http", "method": "GET", "path": path, "raw_path": path.encode(), "root_path": "",
+             "query_string": b"", "headers": [(b"host", b"t")], "scheme": "http", "http_version": "1.1",
+             "server": ("t", 80), "client": ("c", 1)}
+    status: list[int] = []
+
+    async def receive():
+        return {"type": "http.request", "body": b"", "more_body": False}
+
+    async def send(message):
+        if message["type"] == "http.response.start":
+            status.append(message["status"])
+
+    await app(scope, receive, send)
+    return status[0], time.monotonic() - t0
+
+
+def test_requests_take_turns_so_one_that_comes_while_the_queue_drains_is_refused_quickly() -> None:
+    # The queue gets one turn per loop iteration, so the loop reads (and refuses) new requests
+    # between two turns, not only after the whole backlog has run.
+    app, _, _ = _app(max_body_bytes=1000, max_inflight=1000, max_queue=3)
+
+    async def run():
+        t0 = time.monotonic()
+        first = [asyncio.create_task(_asgi_get(app, "/block", t0)) for _ in range(4)]  # 1 runs, 3 wait
+        await asyncio.sleep(0)  # the first has run, 3 wait: the next iteration gives one a turn
+        second = [asyncio.create_task(_asgi_get(app, "/block", t0)) for _ in range(4)]
+        return await asyncio.gather(*first), await asyncio.gather(*second)
+
+    first, second = asyncio.run(run())
+    assert [code for code, _ in first] == [200] * 4
+    last_of_first = max(t for _, t in first)
+    refused = [t for code, t in second if code == 503]
+    # The second wave comes as the second request gets its turn: 2 still wait, so 1 more fits
+    # and 3 are refused at once, while 3 of the first wave (30 ms each) are still to run.
+    assert len(refused) == 3 and max(refused) < last_of_first - 0.05, (second, last_of_first)
+    assert app.queued == 0
