@@ -28,8 +28,9 @@ player's row in a batch of several) over random histories and configs.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -248,6 +249,60 @@ def _backward(low: list[list[Vec]], z: list[Vec]) -> list[Vec]:
     return x
 
 
+@lru_cache(maxsize=256)
+def _unrolled_solver(p: int, icpt: int, ridge: bool, features: bool) -> Callable[..., Any]:
+    """The single-player form of ``_matrix`` + ``_cholesky`` + ``_forward`` + ``_backward``.
+
+    Returns ``solve(xtx, b, f, ridge, rel_tol) -> (ok, x, w, last)``: the factor L of X'X
+    (packed ``xtx``, plus ``ridge`` on the diagonal from ``icpt`` on when ``ridge`` is set),
+    ``x`` solving L L' x = b, and when ``features``, ``w`` solving the leading p - 1 rows of
+    L w = f and ``last`` the last row of L. It is those functions' statements for Python floats
+    with the loops unrolled and every index resolved when the source is built (one function per
+    shape, compiled once), which runs the same IEEE operations in the same order at a third of
+    the interpreter's cost; tests/core/test_single_player.py pins it to the batch path.
+    """
+
+    def lo(i: int, j: int) -> str:
+        return f"l{i}_{j}"
+
+    def minus(pairs: list[tuple[str, str]]) -> str:  # "- u * v - ..." left to right, as s = s - u * v
+        return "".join(f" - {u} * {v}" for u, v in pairs)
+
+    tri = [(i, j) for i in range(p) for j in range(i + 1)]
+    out = ["def solve(xtx, b, f, ridge, rel_tol):"]
+    out.append(f"    ({''.join(f'a{i}_{j}, ' for i, j in tri)}) = xtx")
+    if ridge:
+        out += [f"    a{i}_{i} = a{i}_{i} + ridge" for i in range(icpt, p)]
+    out.append("    ok = True")
+    for j in range(p):  # _cholesky, column by column
+        out.append(f"    s = a{j}_{j}{minus([(lo(j, k), lo(j, k)) for k in range(j)])}")
+        out.append(f"    good = s > rel_tol * a{j}_{j}")
+        out.append("    ok = ok & good")
+        out.append(f"    {lo(j, j)} = sqrt(s) if good else 1.0")  # _pivot
+        for i in range(j + 1, p):
+            out.append(f"    {lo(i, j)} = (a{i}_{j}{minus([(lo(i, k), lo(j, k)) for k in range(j)])}) / {lo(j, j)}")
+    out.append(f"    ({''.join(f'b{i}, ' for i in range(p))}) = b")
+    for i in range(p):  # _forward
+        out.append(f"    z{i} = (b{i}{minus([(lo(i, k), f'z{k}') for k in range(i)])}) / {lo(i, i)}")
+    for i in reversed(range(p)):  # _backward
+        out.append(f"    x{i} = (z{i}{minus([(lo(k, i), f'x{k}') for k in range(i + 1, p)])}) / {lo(i, i)}")
+    xs = "".join(f"x{i}, " for i in range(p))
+    if not features:
+        out.append(f"    return ok, [{xs}], None, None")
+    else:
+        if p > 1:
+            out.append(f"    ({''.join(f'f{i}, ' for i in range(p - 1))}) = f")
+        for i in range(p - 1):  # _forward on the leading rows
+            out.append(f"    w{i} = (f{i}{minus([(lo(i, k), f'w{k}') for k in range(i)])}) / {lo(i, i)}")
+        ws = "".join(f"w{i}, " for i in range(p - 1))
+        last = "".join(f"{lo(p - 1, k)}, " for k in range(p))
+        out.append(f"    return ok, [{xs}], [{ws}], [{last}]")
+    namespace: dict[str, Any] = {"sqrt": math.sqrt}
+    exec(compile("\n".join(out), f"<unrolled solver p={p}>", "exec"), namespace)
+    solve: Callable[..., Any] = namespace["solve"]
+    return solve
+
+
 def _dot(a: list[Vec], b: list[Vec]) -> Vec:
     total = a[0] * b[0]
     for i in range(1, len(a)):
@@ -347,22 +402,27 @@ class RegressionOracle:
         fit = self.init(n)
         for b in range(n):
             idx = np.flatnonzero(observed[b])
-            y = rewards[b, idx] / self.config.scale
-            k = y.shape[0]
-            data = np.empty(self._data_start + 2 * k)
-            data[: self._data_start] = self._data_head
-            data[self._data_start :: 2] = y
-            data[self._data_start + 1 :: 2] = self._values[arms[b, idx]]
+            k = idx.shape[0]
+            data = self._gram_data(rewards[b, idx], arms[b, idx])
             sums, rows = self._gram(data, k)
             fit["xtx"][:, b] = sums[:n_xtx]
             fit["xty"][:, b] = sums[n_xtx:-1]
             fit["yty"][b] = sums[-1]
             fit["rows"][b] = rows
-            fit["lag"][b] = data[self._data_start + 2 * k - 2 :: -2][:m]
+            fit["lag"][b] = data[self._data_start + 2 * k - 2 :: -2][:m]  # the last m, newest first
             fit["filled"][b] = min(k, m)
         for key in ("xtx", "xty", "yty", "rows", "lag", "filled"):
             state[key] = fit[key]
         return state
+
+    def _gram_data(self, rewards: FloatArray, arms: IntArray) -> FloatArray:
+        """``_gram``'s ``data`` for one player's observed rewards (unscaled) and their arms."""
+        start = self._data_start
+        data = np.empty(start + 2 * rewards.shape[0])
+        data[:start] = self._data_head
+        data[start::2] = rewards / self.config.scale
+        data[start + 1 :: 2] = self._values[arms]
+        return data
 
     def _gram(self, data: FloatArray, k: int) -> tuple[FloatArray, int]:
         """One player's sums of products over their k observations, and the number of rows fitted.
@@ -379,7 +439,7 @@ class RegressionOracle:
             return np.zeros(self._n_pairs), 0
         first, second = self._pair_index(k)
         # accumulate (= cumsum) adds row by row, the same additions update() performs.
-        sums = np.add.accumulate(data[first[start:k]] * data[second[start:k]], axis=0)[-1]
+        sums = np.add.accumulate(data.take(first[start:k]) * data.take(second[start:k]), axis=0)[-1]
         return sums, k - start
 
     def _pair_index(self, k: int) -> tuple[IntArray, IntArray]:
@@ -394,14 +454,18 @@ class RegressionOracle:
     def fold_one(self, arms: Sequence[int], rewards: Sequence[float], observed: Sequence[bool]) -> PlayerState:
         """``fold`` for one player's history (sequences of length T), as a ``PlayerState``.
 
-        The fit's sums come from ``_gram``, the very numpy code ``fold`` runs per player (on the
-        same ``data``, built here from Python floats). A Python-float version of it would run
-        T x (p+1)(p+2)/2 products and additions in the interpreter: at 7 lags slower than
-        ``_gram``'s fixed few numpy calls from about 5 observations on, so there is none.
+        The fit's sums come from ``_gram``, the very numpy code ``fold`` runs per player, so
+        there is nothing to mirror. A Python-float version would run
+        (p+1)(p+2)/2 products and additions per observation in the interpreter (55 at 7 lags,
+        measured ~0.25 us each on the service machine, i.e. ~14 us per observation) against
+        ``_gram``'s ~10 us at 5 observations and ~35 us at 70: slower from the first observation
+        or two on, so there is none.
         """
         state = self._mean.fold_one(arms, rewards, observed)
         scale, values, m = self.config.scale, self.arm_values, self.config.lags
-        data = [*self._data_head.tolist()]
+        # _gram_data's array, built in Python (faster than from numpy arrays up to a few
+        # hundred days, measured): the same r / scale and arm values.
+        data = self._data_head.tolist()
         for a, r, o in zip(arms, rewards, observed, strict=True):
             if o:
                 data.append(r / scale)
@@ -410,12 +474,13 @@ class RegressionOracle:
         sums, rows = self._gram(np.array(data, dtype=np.float64), k)
         flat = sums.tolist()
         n_xtx = len(self._tri)
+        y_last = [data[self._data_start + 2 * (k - 1 - i)] for i in range(m)]  # padding 0 below k = m
         state.update(
             xtx=flat[:n_xtx],
             xty=flat[n_xtx:-1],
             yty=flat[-1],
             rows=rows,
-            lag=[data[self._data_start + 2 * (k - 1 - i)] for i in range(m)],
+            lag=y_last,
             filled=min(k, m),
         )
         return state
@@ -499,53 +564,49 @@ class RegressionOracle:
         The minimum-norm fallback (a pseudo-inverse: no elementwise formula to mirror) runs the
         batch code on the player's arrays.
         """
-        p, icpt, scale = self.n_coef, self._icpt, self.config.scale
-        mean = self._mean.estimate_one(state, with_stderr)
-        a: list[list[Vec]] = [[0.0] * p for _ in range(p)]
-        for k, (i, j) in enumerate(self._tri):
-            a[i][j] = state["xtx"][k]
-        if self.config.ridge:
-            for i in range(icpt, p):
-                a[i][i] = a[i][i] + self.config.ridge
-        xty: list[Vec] = state["xty"]
-        low, ok = _cholesky(a, self.REL_TOL)
+        p, icpt, scale, ridge = self.n_coef, self._icpt, self.config.scale, self.config.ridge
         rows: int = state["rows"]
-        if self.config.ridge == 0.0:
-            ok = ok and rows > p
+        lag: list[float] = state["lag"]
+        xty: list[float] = state["xty"]
+        # Without a penalty the fit needs more rows than coefficients whatever the factor says,
+        # so then (as the batch path discards it) the factor is not computed.
+        ok = ridge != 0.0 or rows > p
+        if ok:
+            solve = _unrolled_solver(p, icpt, ridge != 0.0, with_stderr)
+            ok, beta, w, last = solve(state["xtx"], xty, [*([1.0] * icpt), *lag], ridge, self.REL_TOL)
         if not ok:
+            mean = self._mean.estimate_one(state, with_stderr)
             if self.config.underdetermined == "min_norm":
                 batch = {
                     "xtx": np.array(state["xtx"], dtype=np.float64)[:, None],
                     "xty": np.array(xty, dtype=np.float64)[:, None],
-                    "lag": np.array([state["lag"]], dtype=np.float64),
+                    "lag": np.array([lag], dtype=np.float64),
                 }
                 value = self._min_norm_value(batch, np.ones(1, dtype=bool))[0].tolist()
             else:
                 value = mean.value
             return PlayerEstimate(value, mean.stderr, mean.dof, mean.count)
-        beta = _backward(low, _forward(low, xty))
-        lag: list[float] = state["lag"]
+        count: list[int] = state["count"]
         value = self._predict_cols(beta, lag)
         if not with_stderr:
-            return PlayerEstimate(value, None, None, mean.count)
+            return PlayerEstimate(value, None, None, count)
         resid_dof = rows - p
         stderr = [math.inf] * self.n_arms
         if resid_dof > 0:
             rss = state["yty"] - _dot(xty, beta)  # y'y - b'beta at the solution
             sigma2 = _maximum(rss, 0.0) / resid_dof
             # The arms' feature vectors differ only in the last entry (O), so the first p - 1
-            # entries of z = L^-1 x, and the running sum of their squares in z'z, are the same
-            # numbers for every arm: computed once, then each arm's last entry and square.
-            z = _forward(low, [*([1.0] * icpt), *lag])
-            zz = _dot(z, z) if z else 0.0
-            last = low[p - 1]
+            # entries of z = L^-1 x (w), and the running sum of their squares in z'z, are the
+            # same numbers for every arm: computed once, then each arm's last entry and square.
+            ww = _dot(w, w) if w else 0.0
+            d = last[p - 1]
             for arm, v in enumerate(self.arm_values):
                 t = v
-                for x, zk in zip(last, z, strict=False):
-                    t = t - x * zk
-                t = t / last[p - 1]
-                stderr[arm] = math.sqrt(sigma2 * (zz + t * t if z else t * t)) * scale
-        return PlayerEstimate(value, stderr, [resid_dof] * self.n_arms, mean.count)
+                for k in range(p - 1):
+                    t = t - last[k] * w[k]
+                t = t / d
+                stderr[arm] = math.sqrt(sigma2 * (ww + t * t if w else t * t)) * scale
+        return PlayerEstimate(value, stderr, [resid_dof] * self.n_arms, count)
 
     def _min_norm_value(self, state: State, rows: BoolArray) -> FloatArray:
         """Minimum-norm least-squares predictions for the selected players, shape (r, K)."""
