@@ -184,10 +184,20 @@ class Policy:
         return self.oracle.fold_one(arms, rewards, observed)
 
     def decide_one(self, state: PlayerState, day: int, u_coin: float, u_pick: float) -> PlayerDecision:
-        """``decide`` for one player (a ``PlayerState`` and float uniforms), step by step."""
+        """``decide`` for one player (a ``PlayerState`` and float uniforms), step by step.
+
+        During forced exploration the batch path's estimate and greedy choice are discarded, so
+        they are not computed.
+        """
         if day < 1:
             raise ValueError("day is 1-based")
         k = self.n_arms
+        quota = [float(max(self.forced_pulls - c, 0)) for c in state["count"]]
+        quota_total = _sum_one(quota)
+        if quota_total > 0:  # the batch path's forced pull overrides whatever it chose otherwise
+            arm = _pick_one(quota, quota_total, u_pick)
+            return PlayerDecision(arm, quota[arm] / quota_total, True)
+
         est = self.oracle.estimate_one(state, with_stderr=self.strategy.needs_stderr)
         scores = [-math.inf if s != s else s for s in self.strategy.scores_one(est, day)]
         top = scores[0]
@@ -195,15 +205,6 @@ class Policy:
             top = _maximum(top, s)
         best = [1.0 if s == top else 0.0 for s in scores]
         n_best = _sum_one(best)
-        greedy = _pick_one(best, n_best, u_pick)
-
         e = self.strategy.explore_probability(day)
-        arm = min(int(u_pick * k), k - 1) if u_coin < e else greedy
-        propensity = e / k + (1.0 - e) * best[arm] / n_best
-
-        quota = [float(max(self.forced_pulls - c, 0)) for c in state["count"]]
-        quota_total = _sum_one(quota)
-        if quota_total > 0:
-            arm = _pick_one(quota, quota_total, u_pick)
-            return PlayerDecision(arm, quota[arm] / quota_total, True)
-        return PlayerDecision(arm, propensity, False)
+        arm = min(int(u_pick * k), k - 1) if u_coin < e else _pick_one(best, n_best, u_pick)
+        return PlayerDecision(arm, e / k + (1.0 - e) * best[arm] / n_best, False)
