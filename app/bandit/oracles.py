@@ -456,15 +456,16 @@ class RegressionOracle:
 
         The fit's sums come from ``_gram``, the very numpy code ``fold`` runs per player, so
         there is nothing to mirror. A Python-float version would run
-        (p+1)(p+2)/2 products and additions per observation in the interpreter (55 at 7 lags,
-        measured ~0.25 us each on the service machine, i.e. ~14 us per observation) against
+        (p+1)(p+2)/2 products and additions per observation in the interpreter (55 at 7 lags;
+        ~0.25 us each in a loop on the service machine, i.e. ~14 us per observation) against
         ``_gram``'s ~10 us at 5 observations and ~35 us at 70: slower from the first observation
         or two on, so there is none.
         """
         state = self._mean.fold_one(arms, rewards, observed)
         scale, values, m = self.config.scale, self.arm_values, self.config.lags
-        # _gram_data's array, built in Python (faster than from numpy arrays up to a few
-        # hundred days, measured): the same r / scale and arm values.
+        # _gram_data's array built in Python, the same r / scale and arm values: faster than
+        # from numpy arrays at usual history lengths (fold_one measured 32 vs 43 us at 5 days,
+        # 85 vs 90 at 70; at 1,000 days 795 vs 667).
         data = self._data_head.tolist()
         for a, r, o in zip(arms, rewards, observed, strict=True):
             if o:
