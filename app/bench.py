@@ -315,28 +315,32 @@ def _migrated(url: str) -> Iterator[str]:
 # --- the bandit computation alone --------------------------------------------------------------
 
 
+# Every strategy over every oracle, with Table 5's stationary-simulator parameters.
+PAIRS: list[tuple[dict[str, Any], dict[str, Any]]] = [
+    (strategy, oracle)
+    for oracle in ({"kind": "mean"}, {"kind": "regression", "lags": 7})
+    for strategy in (
+        {"kind": "egreedy", "epsilon": 0.11},
+        {"kind": "edecr", "epsilon": 0.7},
+        {"kind": "ucb1", "c": 2500},
+        {"kind": "ucbt"},
+    )
+]
+
+
 def bandit_cpu(days: int = 1000, calls: int = 30) -> dict[str, dict[str, float]]:
     """CPU time (thread time) of one decision's bandit work (fold + decide) at ``days`` of history."""
     from app.repositories.players import LogRow
     from app.services.experiments import compile_version
     from app.services.players import compute_decision
 
-    combos: list[tuple[dict[str, Any], dict[str, Any]]] = [
-        ({"kind": "egreedy", "epsilon": 0.11}, {"kind": "mean"}),
-        ({"kind": "edecr", "epsilon": 0.7}, {"kind": "mean"}),
-        ({"kind": "ucb1", "c": 2500}, {"kind": "mean"}),
-        ({"kind": "ucbt"}, {"kind": "mean"}),
-        ({"kind": "egreedy", "epsilon": 0.11}, {"kind": "regression", "lags": 7}),
-        ({"kind": "edecr", "epsilon": 0.7}, {"kind": "regression", "lags": 7}),
-        ({"kind": "ucbt"}, {"kind": "regression", "lags": 7}),
-    ]
     start = dt.date(2020, 1, 1)
     log = [
         LogRow(t, start + dt.timedelta(days=t - 1), t % 3, None if t % 9 == 0 else 5000 + (t * 7919) % 3000)
         for t in range(1, days + 1)
     ]
     out: dict[str, dict[str, float]] = {}
-    for strategy, oracle in combos:
+    for strategy, oracle in PAIRS:
         compiled = compile_version(
             1,
             1,

@@ -15,25 +15,16 @@ import argparse
 import datetime as dt
 import statistics
 import time
-from typing import Any
 
 import numpy as np
 
 from app.bandit import decision_uniforms, player_keys
+from app.bench import PAIRS
 from app.repositories.players import LogRow
 from app.services.experiments import CompiledVersion, compile_version
 from app.services.players import compute_decision
 
-COMBOS: list[tuple[dict[str, Any], dict[str, Any]]] = [
-    ({"kind": "egreedy", "epsilon": 0.11}, {"kind": "mean"}),
-    ({"kind": "edecr", "epsilon": 0.7}, {"kind": "mean"}),
-    ({"kind": "ucb1", "c": 2500}, {"kind": "mean"}),
-    ({"kind": "ucbt"}, {"kind": "mean"}),
-    ({"kind": "egreedy", "epsilon": 0.11}, {"kind": "regression", "lags": 7}),
-    ({"kind": "edecr", "epsilon": 0.7}, {"kind": "regression", "lags": 7}),
-    ({"kind": "ucb1", "c": 2500}, {"kind": "regression", "lags": 7}),
-    ({"kind": "ucbt"}, {"kind": "regression", "lags": 7}),
-]
+COMBOS = PAIRS  # every strategy over every oracle, as the service benchmark times them
 
 
 def batch_decision(compiled: CompiledVersion, player_id: str, log: list[LogRow]) -> tuple[int, float, bool]:
