@@ -75,14 +75,15 @@ class Settings(BaseSettings):
         default=64,
         ge=0,
         le=100_000,
-        description="Requests waiting for the event loop to run them; one more is shed with 503 at "
-        "once, before any work runs (0 turns the queue bound off).",
+        description="Requests take turns on the event loop (one per loop iteration); one that finds "
+        "this many others waiting is shed with 503 at once, before any work of its own (0 turns "
+        "turns and the bound off).",
     )
     max_queue_wait_ms: float = Field(
         default=0.0,
         ge=0.0,
         le=60_000.0,
-        description="A request that waited longer than this for the event loop to run it is shed "
+        description="A request that waited longer than this for its turn on the event loop is shed "
         "with 503 instead of processed; 0 turns it off.",
     )
     opentelemetry: bool = Field(

@@ -10,10 +10,11 @@
     units of work) keeps the in-flight count at ~1 while requests wait for the loop, and a
     request could only be refused once the loop reached it, after the backlog. So requests
     take turns: one that finds the loop free in this iteration starts at once (the cheap path);
-    the others register in a FIFO, and a pump gives one waiting request its turn per loop
-    iteration. Between two turns the loop polls its sockets again, so a request that finds
-    ``max_queue`` others waiting is refused within about one request's time, before any work
-    of its own; an admitted request waits for at most ``max_queue`` others.
+    the others register in a FIFO, and a pump gives ``TURNS_PER_ITERATION`` (1) waiting
+    request(s) their turn per loop iteration. Between two iterations the loop polls its sockets
+    again, so a request that finds ``max_queue`` others waiting is refused within a few
+    requests' time, before any work of its own; an admitted request waits for at most
+    ``max_queue`` others.
   * Queue-wait deadline (``max_wait_s``, 0 = off): a request that waited longer than this for
     its turn is refused instead of processed.
   * In-flight cap (``max_inflight``): at most this many requests are handled at once (work
@@ -175,6 +176,10 @@ class LimitsMiddleware:
         self._ticker: asyncio.Task[None] | None = None
 
     TICK_S = 0.01
+    # Turns given per loop iteration. 1 polls the sockets after every request: shed p99 <= 52 ms
+    # in 16 overload steps. 4 cost less at saturation (app.bench ratio -2 % instead of -4 %, both
+    # within its noise) but one run had a shed p99 of 604 ms (docs/load.md, "Fast shedding").
+    TURNS_PER_ITERATION = 1
 
     async def _tick(self) -> None:
         """Measures how late the event loop runs a 10 ms sleep: its lag behind ready work."""
@@ -206,7 +211,10 @@ class LimitsMiddleware:
         if self.max_queue > 0 and len(self._waiting) >= self.max_queue:
             return False
         loop = asyncio.get_running_loop()
-        if self._pump_loop is not loop:  # a new event loop (tests): nothing of the old one is left
+        if self._pump_loop is not loop:  # another event loop than the last one (tests)
+            old = self._pump_loop
+            if old is not None and old.is_running() and (self._waiting or self._pumping):
+                return True  # that loop, in another thread, has requests taking turns: no turns here
             self._waiting.clear()
             self._pump_loop, self._pumping, self._started = loop, False, False
         if not self._waiting and not self._started:
@@ -232,13 +240,14 @@ class LimitsMiddleware:
         self._started = False
 
     def _pump(self) -> None:
-        """Gives the next waiting request its turn, one per loop iteration.
+        """Gives the next ``TURNS_PER_ITERATION`` waiting requests their turn, once per iteration.
 
-        So between two requests the loop polls its sockets again: requests that came meanwhile
-        register (or are refused) within about one request's time, however long the queue."""
+        So between two groups of turns the loop polls its sockets again: requests that came
+        meanwhile register (or are refused) within a few requests' time, however long the queue."""
         waiting = self._waiting
         now = time.monotonic()
-        while waiting:
+        granted = 0
+        while waiting and granted < self.TURNS_PER_ITERATION:
             turn, since = waiting.popleft()
             if turn.done():
                 continue
@@ -246,7 +255,7 @@ class LimitsMiddleware:
                 turn.set_result(False)  # waited too long: refused (cheap), the next one too
                 continue
             turn.set_result(True)
-            break
+            granted += 1
         if waiting:
             asyncio.get_running_loop().call_soon(self._pump)
         else:

@@ -203,23 +203,23 @@ def test_without_the_queue_bound_a_burst_on_a_blocked_loop_is_all_served() -> No
 
 
 def test_queue_wait_deadline_refuses_what_waited_too_long() -> None:
-    app, _, _ = _app(max_body_bytes=1000, max_inflight=1000, max_wait_s=0.045)
+    app, _, _ = _app(max_body_bytes=1000, max_inflight=1000, max_wait_s=0.02)
+    turns = LimitsMiddleware.TURNS_PER_ITERATION
 
     async def run():
         t0 = time.monotonic()
-        answers = await asyncio.gather(*(_asgi_get(app, "/block", t0) for _ in range(10)))
+        answers = await asyncio.gather(*(_asgi_get(app, "/block", t0) for _ in range(turns + 6)))
         after = await _asgi_get(app, "/block", time.monotonic())
         return answers, after
 
     answers, after = asyncio.run(run())
     codes = [code for code, _ in answers]
     # The first starts at once; the others register once it is done (they run on the loop after
-    # it). The second gets its turn after 0 ms of waiting, the third after 30 ms; the fourth
-    # would after 60 ms, past the deadline: it and every later one are refused at that moment.
-    assert codes[:2] == [200, 200] and codes.count(200) <= 3 and codes.count(503) >= 7, codes
-    assert 200 not in codes[codes.index(503):], codes
+    # it). The next iteration gives `turns` of them their turn after ~0 ms of waiting; the rest
+    # get theirs after those ran (30 ms each), past the deadline: all refused at that moment.
+    assert codes == [200] * (1 + turns) + [503] * 5, codes
     refused = [t for code, t in answers if code == 503]
-    assert max(refused) - min(refused) < 0.01, refused  # all in one turn, none after the work
+    assert max(refused) - min(refused) < 0.01, refused  # all in one go, none after more work
     assert after[0] == 200 and app.queued == 0
 
 
@@ -296,22 +296,37 @@ async def _asgi_get(app, path: str, t0: float) -> tuple[int, float]:
 
 
 def test_requests_take_turns_so_one_that_comes_while_the_queue_drains_is_refused_quickly() -> None:
-    # The queue gets one turn per loop iteration, so the loop reads (and refuses) new requests
-    # between two turns, not only after the whole backlog has run.
-    app, _, _ = _app(max_body_bytes=1000, max_inflight=1000, max_queue=3)
+    # The queue gets a few turns per loop iteration, so the loop reads (and refuses) new
+    # requests between them, not only after the whole backlog has run.
+    turns = LimitsMiddleware.TURNS_PER_ITERATION
+    app, _, _ = _app(max_body_bytes=1000, max_inflight=1000, max_queue=2 * turns)
 
     async def run():
         t0 = time.monotonic()
-        first = [asyncio.create_task(_asgi_get(app, "/block", t0)) for _ in range(4)]  # 1 runs, 3 wait
-        await asyncio.sleep(0)  # the first has run, 3 wait: the next iteration gives one a turn
-        second = [asyncio.create_task(_asgi_get(app, "/block", t0)) for _ in range(4)]
+        first = [asyncio.create_task(_asgi_get(app, "/block", t0)) for _ in range(1 + 2 * turns)]
+        await asyncio.sleep(0)  # the first has run, 2 x turns wait: the next iteration gives turns
+        second = [asyncio.create_task(_asgi_get(app, "/block", t0)) for _ in range(2 * turns)]
         return await asyncio.gather(*first), await asyncio.gather(*second)
 
     first, second = asyncio.run(run())
-    assert [code for code, _ in first] == [200] * 4
+    assert [code for code, _ in first] == [200] * (1 + 2 * turns)
     last_of_first = max(t for _, t in first)
     refused = [t for code, t in second if code == 503]
-    # The second wave comes as the second request gets its turn: 2 still wait, so 1 more fits
-    # and 3 are refused at once, while 3 of the first wave (30 ms each) are still to run.
-    assert len(refused) == 3 and max(refused) < last_of_first - 0.05, (second, last_of_first)
+    # The second wave comes as `turns` of the first get theirs: `turns` still wait, so `turns`
+    # more fit and `turns` are refused at once, while 2 x turns of the first (30 ms each) are
+    # still to run.
+    assert len(refused) == turns and max(refused) < last_of_first - 0.05, (second, last_of_first)
     assert app.queued == 0
+
+
+def test_turns_start_afresh_on_a_new_event_loop() -> None:
+    app, _, _ = _app(max_body_bytes=1000, max_inflight=1000, max_queue=3)
+
+    async def burst():
+        t0 = time.monotonic()
+        return [code for code, _ in await asyncio.gather(*(_asgi_get(app, "/block", t0) for _ in range(8)))]
+
+    for _ in range(2):  # the second asyncio.run is another loop: nothing of the first is left
+        codes = asyncio.run(burst())
+        assert codes.count(200) == 4 and codes.count(503) == 4, codes
+        assert app.queued == 0
