@@ -250,8 +250,16 @@ def _uvicorn(target: str, env: dict[str, str], workers: int = 1) -> Iterator[int
             os.killpg(proc.pid, signal.SIGKILL)
 
 
-def _service_env(database_url: str, admin_key: str, data_dir: Path) -> dict[str, str]:
+def _service_env(
+    database_url: str, admin_key: str, data_dir: Path, settings: list[str] | None = None
+) -> dict[str, str]:
+    """The service's environment: this one without STRIDE_ settings, plus ``settings`` (K=V)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("STRIDE_")}
+    for item in settings or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--setting expects NAME=VALUE, got {item!r}")
+        env["STRIDE_" + key.upper().removeprefix("STRIDE_")] = value
     env.update(STRIDE_DATABASE_URL=database_url, STRIDE_ADMIN_KEY=admin_key, STRIDE_DATA_DIR=str(data_dir))
     return env
 
@@ -384,7 +392,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 with (
                     _database(backend, args.postgres_url, workdir) as url,
                     _migrated(url) as url,
-                    _uvicorn("app.main:app", _service_env(url, admin_key, workdir / backend), args.workers) as port,
+                    _uvicorn("app.main:app", _service_env(url, admin_key, workdir / backend, args.setting), args.workers) as port,
                 ):
                     client_key = asyncio.run(_setup_experiment(port, admin_key))
                     load = CycleLoad(args.players, args.connections)
@@ -449,6 +457,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes of the service (baseline: 1)")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
+    p.add_argument(
+        "--setting",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a service setting, e.g. --setting MAX_QUEUE=0 (STRIDE_MAX_QUEUE); repeatable",
+    )
     args = p.parse_args(argv)
     results = run(args)
     print("\nmedians over repeats:")
