@@ -285,3 +285,40 @@ def test_errors_never_leak_internals(api: Api, monkeypatch: pytest.MonkeyPatch) 
 
 def test_admin_endpoints_see_no_player_routes_without_client_key(api: Api) -> None:
     assert_problem(api.c.get("/players/p", headers=ADMIN), 403, "client_key_required")
+
+
+@pytest.mark.postgres
+def test_postgres_event_loop_and_thread_paths_decide_and_store_alike(pg_url: str, tmp_path: Any) -> None:
+    """STRIDE_DB_ASYNC on (the default: the asyncio driver) and off (a worker thread) run the same
+    service code: the same decisions, the same stored history, the same errors."""
+    from app.main import create_app
+    from tests.service.conftest import make_settings
+
+    seen = {}
+    for db_async in (True, False):
+        app = create_app(make_settings(pg_url, tmp_path, db_async=db_async))
+        with TestClient(app) as c:
+            assert (app.state.db.async_engine is not None) is db_async
+            api = Api(c)
+            _, key = api.experiment_with_key(name=f"paths-{db_async}")  # same config and seed
+            decisions = []
+            for day in range(12):
+                date = (dt.date(2024, 1, 1) + dt.timedelta(days=day)).isoformat()
+                r = api.next_arm(key, "walker", date)
+                assert r.status_code == 201, r.text
+                d = r.json()
+                again = api.next_arm(key, "walker", date)
+                assert again.status_code == 200 and again.json()["decision_id"] == d["decision_id"]
+                if day % 4 != 3:  # every fourth day without a reward
+                    steps = 4000 + 700 * d["arm"]["index"] + 13 * day
+                    assert api.reward(key, "walker", d["decision_id"], steps).status_code == 201
+                decisions.append((d["day"], d["arm"]["index"], d["propensity"], d["forced"]))
+            first = c.get("/players/walker/history", headers=key).json()["items"][0]
+            conflict = api.reward(key, "walker", first["decision_id"], first["steps"] + 1)
+            assert_problem(conflict, 409, "reward_conflict")
+            before = api.next_arm(key, "walker", "2023-12-31")
+            assert_problem(before, 409, "date_before_latest")
+            items = c.get("/players/walker/history", headers=key).json()["items"]
+            seen[db_async] = (decisions, [(i["day"], i["arm"]["index"], i["steps"]) for i in items])
+    assert seen[True] == seen[False]
+    assert len(seen[True][1]) == 12 and sum(s is None for _, _, s in seen[True][1]) == 3
