@@ -11,15 +11,12 @@ is the batch of players or runs):
 - ``estimate(state, with_stderr) -> Estimate``: per-arm value and its uncertainty, shape (n, K).
 
 Arithmetic is elementwise over the batch (no BLAS, no reductions across the batch), so a player
-computed alone gets exactly the numbers it gets inside a batch of a million. The regression
-oracle's small linear algebra (Cholesky factor and triangular solves) runs on one player's
-numbers as Python floats when the batch has one player, as the service always does: the same
-code and the same IEEE-754 operations (+, -, *, / and square root are correctly rounded in both
-numpy and Python), so the same bits, at a fraction of the cost of size-1 numpy calls.
+computed alone gets exactly the numbers it gets inside a batch of a million.
 
-The service goes further: ``fold_one`` and ``estimate_one``, next to each batch method, are the
-single-player path, on one player's ``PlayerState`` (the keys of ``State``, values as Python
-ints, floats and lists) giving a ``PlayerEstimate`` (lists of length K). Each performs its batch
+The service decides one player per request, where size-1 numpy calls would cost nearly all the
+time: ``fold_one`` and ``estimate_one``, next to each batch method, are the single-player path,
+on one player's ``PlayerState`` (the keys of ``State``, values as Python ints, floats and lists)
+giving a ``PlayerEstimate`` (lists of length K). Each performs its batch
 method's operations in the batch method's order, so its numbers are the batch path's bits;
 tests/core/test_single_player.py pins every single-player method to its batch counterpart (the
 player's row in a batch of several) over random histories and configs.
@@ -188,15 +185,13 @@ class MeanOracle:
         return PlayerEstimate(value, stderr, [n - 1 for n in count], count)
 
 
-# The helpers below take either (n,) arrays or, for a batch of one, Python floats (see the module
-# docstring); ``Vec`` is either.
+# The batch helpers below work on (n,) arrays; ``_dot`` and ``_predict_cols`` also serve the
+# single-player path on Python floats. ``Vec`` is either.
 Vec = Any
 
 
-def _pivot(good: Vec, s: Vec) -> Vec:
+def _pivot(good: BoolArray, s: FloatArray) -> FloatArray:
     """sqrt(s) where ``good``, else 1."""
-    if isinstance(s, float):
-        return math.sqrt(s) if good else 1.0
     return np.sqrt(np.where(good, s, 1.0))
 
 
@@ -209,7 +204,7 @@ def _cholesky(a: list[list[Vec]], rel_tol: float) -> tuple[list[list[Vec]], Vec]
     """
     p = len(a)
     low: list[list[Vec]] = [[0.0] * p for _ in range(p)]
-    ok: Vec = True if isinstance(a[0][0], float) else np.ones(a[0][0].shape[0], dtype=bool)
+    ok: BoolArray = np.ones(a[0][0].shape[0], dtype=bool)
     for j in range(p):
         s = a[j][j]
         for k in range(j):
@@ -513,23 +508,12 @@ class RegressionOracle:
     def estimate(self, state: State, with_stderr: bool = False) -> Estimate:
         p = self.n_coef
         mean = self._mean.estimate(state, with_stderr)
-        # One player (the service): the same arithmetic on Python floats, see the module docstring.
-        one = state["yty"].shape[0] == 1
-        a: list[list[Vec]] = self._matrix(state)
-        xty: list[Vec] = list(state["xty"])
-        if one:
-            a = [[float(v[0]) if j <= i else 0.0 for j, v in enumerate(row)] for i, row in enumerate(a)]
-            xty = [float(v[0]) for v in xty]
-        low, ok = _cholesky(a, self.REL_TOL)
+        xty: list[FloatArray] = list(state["xty"])
+        low, ok = _cholesky(self._matrix(state), self.REL_TOL)
         beta = _backward(low, _forward(low, xty))
-        if one:
-            ok = np.array([ok])
-            beta_arrays = [np.array([b]) for b in beta]
-        else:
-            beta_arrays = beta
         if self.config.ridge == 0.0:
             ok &= state["rows"] > p
-        value = self._predict(beta_arrays, state["lag"])
+        value = self._predict(beta, state["lag"])
         stderr: FloatArray | None = None
         dof: IntArray | None = None
         if with_stderr:
@@ -539,10 +523,7 @@ class RegressionOracle:
             lag = state["lag"]
             cols = []
             for v in self.arm_values:
-                features: list[Vec] = self._features(lag, np.full(lag.shape[0], v))
-                if one:
-                    features = [float(f[0]) for f in features]
-                z = _forward(low, features)
+                z = _forward(low, self._features(lag, np.full(lag.shape[0], v)))
                 cols.append(np.sqrt(sigma2 * _dot(z, z)) * self.config.scale)
             stderr = np.where((resid_dof > 0)[:, None], np.stack(cols, axis=1), np.inf)
             dof = np.repeat(resid_dof[:, None], self.n_arms, axis=1)
