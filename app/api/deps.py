@@ -5,8 +5,8 @@ One transaction per request, run as one unit: ``RequestTx.client(work)`` /
 SQLite), the key lookup, ``work(session, ...)`` (a service call, which only flushes) and COMMIT,
 before the route returns. Where the unit runs: PostgreSQL, on the event loop over psycopg's
 asyncio driver (``Database.run``; or in one threadpool call with ``STRIDE_DB_ASYNC=false``);
-SQLite, client calls on the event loop, admin calls in one threadpool call. So the commit precedes the response, and the
-SQLite write lock is never held across event-loop turns: holding it across the four threadpool
+SQLite, client calls on the event loop, admin calls in one threadpool call. So the commit
+precedes the response, and the SQLite write lock is never held across event-loop turns: holding it across the four threadpool
 hops of a yield-dependency + sync-dependency + sync-route design serialised requests behind
 event-loop latency (measured: ~220 req/s instead of the ~1k the work costs).
 """

@@ -54,12 +54,7 @@ class Database:
         self.async_engine: AsyncEngine | None = None
         if not self.is_sqlite and settings.db_async:
             # the same URL: SQLAlchemy picks psycopg's asyncio connection for an AsyncEngine
-            self.async_engine = create_async_engine(
-                self.url,
-                pool_size=settings.db_pool_size,
-                max_overflow=settings.db_max_overflow,
-                pool_pre_ping=settings.db_pre_ping,
-            )
+            self.async_engine = create_async_engine(self.url, **_pool_options(settings))
         if self.is_sqlite and settings.sqlite_checkpoint_s > 0:
             assert self.url.database is not None
             self._checkpointer = _Checkpointer(
@@ -68,12 +63,7 @@ class Database:
 
     def _make_engine(self, settings: Settings) -> Engine:
         if not self.is_sqlite:
-            return create_engine(
-                self.url,
-                pool_size=settings.db_pool_size,
-                max_overflow=settings.db_max_overflow,
-                pool_pre_ping=settings.db_pre_ping,
-            )
+            return create_engine(self.url, **_pool_options(settings))
         database = self.url.database
         if not database or database == ":memory:":
             raise ValueError("SQLite needs a file database (sqlite:///path/to/file.db)")
@@ -165,6 +155,15 @@ class Database:
                     self._writer.close()
                     self._writer = None
         self.engine.dispose()
+
+
+def _pool_options(settings: Settings) -> dict[str, Any]:
+    """PostgreSQL's pool settings, the same for the blocking and the asyncio engine."""
+    return {
+        "pool_size": settings.db_pool_size,
+        "max_overflow": settings.db_max_overflow,
+        "pool_pre_ping": settings.db_pre_ping,
+    }
 
 
 def _in_transaction(conn: Connection, work: Callable[[Connection], T]) -> T:
