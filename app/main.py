@@ -11,6 +11,7 @@ from fastapi import FastAPI
 from fastapi.telemetry import TelemetryConfig
 from starlette.concurrency import run_in_threadpool
 
+from app.api.deps import authorize_invalid_request
 from app.api.limits import LimitsMiddleware
 from app.api.problems import install_problem_handlers, install_problem_openapi
 from app.api.routes import experiments, health, players
@@ -87,7 +88,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.versions = VersionCache()
     app.state.metrics = Metrics()
     app.state.principals = PrincipalCache(settings.auth_cache_seconds)
-    install_problem_handlers(app)
+    install_problem_handlers(app, authorize=authorize_invalid_request)
     install_problem_openapi(app)
     # Body cap (413), load shedding (503) and the per-key rate limit (429 + Retry-After), inside
     # the metrics so that refusals are counted too.

@@ -36,6 +36,7 @@ __all__ = [
     "SettingsDep",
     "TxDep",
     "VersionsDep",
+    "authorize_invalid_request",
 ]
 
 T = TypeVar("T")
@@ -119,6 +120,32 @@ class RequestTx:
 
     async def client(self, work: Callable[[Connection, ClientScope], T]) -> T:
         return await self._run(lambda session: self._client_work(session, work), sqlite_on_loop=True)
+
+    async def authorize(self, role: str) -> None:
+        """Only the key check of ``admin`` / ``client`` (401 / 403), in a read transaction."""
+        check = self._admin_work if role == "admin" else self._client_work
+        await self._run(lambda session: check(session, lambda *_: None), sqlite_on_loop=False)
+
+
+# The key each part of the API needs (the routers' prefixes); the probes need none.
+_ROLE_BY_PREFIX = (("/players", "client"), ("/experiments", "admin"))
+
+
+async def authorize_invalid_request(request: Request) -> None:
+    """For a request that failed validation: raise the 401 / 403 its endpoint would have raised.
+
+    FastAPI validates parameters and bodies before the endpoint runs, and the key is checked in
+    the endpoint's unit of work, so without this a caller without a valid key would learn how
+    its request is invalid (422) before being told it may not ask (401). Only error responses
+    pay for it: a cached key costs nothing, an unknown one a read transaction.
+    """
+    path = request.url.path
+    role = next((r for prefix, r in _ROLE_BY_PREFIX if path == prefix or path.startswith(prefix + "/")), None)
+    if role is None:
+        return
+    tx = await get_tx(request)
+    tx.write = False  # a key lookup only (no write lock on SQLite)
+    await tx.authorize(role)
 
 
 async def get_tx(request: Request) -> RequestTx:

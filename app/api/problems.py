@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Awaitable, Callable, Mapping
 from http import HTTPStatus
 from typing import Any
 
@@ -113,9 +113,21 @@ def validation_problem(request: Request, errors: list[Mapping[str, Any]]) -> Pro
     )
 
 
-def _validation_error(request: Request, exc: Exception) -> ProblemResponse:
-    assert isinstance(exc, RequestValidationError)
-    return validation_problem(request, list(exc.errors()))
+def _validation_error_handler(
+    authorize: Callable[[Request], Awaitable[None]] | None,
+) -> Callable[[Request, Exception], Awaitable[ProblemResponse]]:
+    async def handler(request: Request, exc: Exception) -> ProblemResponse:
+        assert isinstance(exc, RequestValidationError)
+        if authorize is not None:
+            try:  # 401 / 403 come before 422: no key, no word on what is wrong with the request
+                await authorize(request)
+            except ServiceError as denied:
+                return _service_error(request, denied)
+            except DBAPIError as db_error:  # the key lookup could not run: 503, as for any request
+                return _database_error(request, db_error)
+        return validation_problem(request, list(exc.errors()))
+
+    return handler
 
 
 def _http_error(request: Request, exc: Exception) -> ProblemResponse:
@@ -151,9 +163,12 @@ def _unexpected(request: Request, exc: Exception) -> ProblemResponse:
     return problem(request, 500, "internal_error", "An unexpected error occurred; it was logged.")
 
 
-def install_problem_handlers(app: FastAPI) -> None:
+def install_problem_handlers(
+    app: FastAPI, authorize: Callable[[Request], Awaitable[None]] | None = None
+) -> None:
+    """``authorize(request)``: raises the request's 401 / 403 (a ServiceError), run before a 422."""
     app.add_exception_handler(ServiceError, _service_error)
-    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(RequestValidationError, _validation_error_handler(authorize))
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(DBAPIError, _database_error)
     app.add_exception_handler(Exception, _unexpected)

@@ -156,6 +156,33 @@ def test_client_key_cannot_administer_and_admin_cannot_play(api: Api) -> None:
     assert_problem(api.c.post("/players/p/next-arm", headers=ADMIN), 403, "client_key_required")
 
 
+def test_key_is_checked_before_the_request_is_validated(api: Api) -> None:
+    """401 / 403 come before 422: a caller without the right key learns nothing of its request."""
+    exp_id, key = api.experiment_with_key()
+    bad_patch = {"name": "", "unknown": 1}
+    bad_reward = {"decision_id": "", "steps": -1}
+    nobody: dict[str, str] = {}
+    forged = {"Authorization": "Bearer stc_000000000000_forged"}
+    for headers, code in ((nobody, "unauthorized"), (forged, "invalid_key")):
+        assert_problem(api.c.patch(f"/experiments/{exp_id}", json=bad_patch, headers=headers), 401, code)
+        json_headers = headers | {"Content-Type": "application/json"}
+        assert_problem(api.c.post("/experiments", content=b"{not json", headers=json_headers), 401, code)
+        assert_problem(api.c.get("/experiments?limit=0", headers=headers), 401, code)
+        assert_problem(api.c.post("/players/p/rewards", json=bad_reward, headers=headers), 401, code)
+        assert_problem(api.c.post("/players/p/next-arm", json={"date": "yesterday"}, headers=headers), 401, code)
+        assert_problem(api.c.get("/players/" + "x" * 200, headers=headers), 401, code)
+    # the wrong kind of key: 403, still before 422
+    assert_problem(api.c.patch(f"/experiments/{exp_id}", json=bad_patch, headers=key), 403, "admin_key_required")
+    assert_problem(api.c.post("/players/p/rewards", json=bad_reward, headers=ADMIN), 403, "client_key_required")
+    # the right key: the validation error itself, and nothing changed
+    assert_problem(api.c.patch(f"/experiments/{exp_id}", json=bad_patch, headers=ADMIN), 422, "validation_error")
+    as_json = {"Content-Type": "application/json"}
+    assert_problem(api.c.post("/experiments", content=b"{not json", headers=ADMIN | as_json), 422, "malformed_json")
+    assert_problem(api.c.post("/players/p/rewards", json=bad_reward, headers=key), 422, "validation_error")
+    assert api.c.get(f"/experiments/{exp_id}", headers=ADMIN).json()["version"] == 1
+    assert_problem(api.c.get("/players/p", headers=key), 404, "player_not_found")
+
+
 def test_keys_issue_list_revoke(api: Api) -> None:
     exp_id = api.create_experiment()["id"]
     r = api.c.post(f"/experiments/{exp_id}/keys", json={"label": "game build 7"}, headers=ADMIN)
