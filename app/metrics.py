@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -51,6 +52,9 @@ class MetricsMiddleware:
     def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
         self.app = app
         self.metrics = metrics
+        # the labelled series by label values (``labels()`` validates and locks on every call)
+        self._counts: dict[tuple[str, str, int], Any] = {}
+        self._times: dict[tuple[str, str], Any] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -71,5 +75,13 @@ class MetricsMiddleware:
             route = scope.get("route")
             template = getattr(route, "path", None) or "unmatched"
             method = scope["method"]
-            self.metrics.requests.labels(method, template, str(status)).inc()
-            self.metrics.latency.labels(method, template).observe(time.perf_counter() - start)
+            count = self._counts.get((method, template, status))
+            if count is None:
+                count = self._counts[(method, template, status)] = self.metrics.requests.labels(
+                    method, template, str(status)
+                )
+            timing = self._times.get((method, template))
+            if timing is None:
+                timing = self._times[(method, template)] = self.metrics.latency.labels(method, template)
+            count.inc()
+            timing.observe(time.perf_counter() - start)

@@ -38,6 +38,19 @@ def _now() -> dt.datetime:
     return dt.datetime.now(dt.UTC)
 
 
+def _json(model: DecisionOut | RewardOut, created: bool) -> Response:
+    """The answer of the two hot routes, serialised once by the model's own pydantic serializer.
+
+    Returning a ``Response`` skips FastAPI's re-validation of a model the service has just built
+    (``response_model`` still documents it); the bytes are those FastAPI would send.
+    """
+    return Response(
+        model.__pydantic_serializer__.to_json(model),
+        status.HTTP_201_CREATED if created else status.HTTP_200_OK,
+        media_type="application/json",
+    )
+
+
 @router.post(
     "/{player_id}/next-arm",
     response_model=DecisionOut,
@@ -54,10 +67,9 @@ def _now() -> dt.datetime:
 )
 async def next_arm(
     player_id: PlayerIdPath,
-    response: Response,
     tx: TxDep,
     body: Annotated[NextArmRequest | None, Body()] = None,
-) -> DecisionOut:
+) -> Response:
     now = _now()
     date = body.date if body is not None and body.date is not None else now.date()
     result = await tx.client(
@@ -67,9 +79,7 @@ async def next_arm(
     )
     if result.created:
         tx.metrics.decisions.labels(str(result.experiment_id), result.decision.arm.name).inc()
-    else:
-        response.status_code = status.HTTP_200_OK
-    return result.decision
+    return _json(result.decision, result.created)
 
 
 @router.post(
@@ -87,9 +97,8 @@ async def next_arm(
 async def post_reward(
     player_id: PlayerIdPath,
     body: RewardRequest,
-    response: Response,
     tx: TxDep,
-) -> RewardOut:
+) -> Response:
     if body.steps > tx.settings.max_steps:
         raise RequestValidationError(
             [
@@ -106,10 +115,8 @@ async def post_reward(
             s, c.experiment_id, player_id, body.decision_id, body.steps, body.replace, now
         )
     )
-    if not result.created:
-        response.status_code = status.HTTP_200_OK
     tx.metrics.rewards.labels(str(result.experiment_id), result.reward.status).inc()
-    return result.reward
+    return _json(result.reward, result.created)
 
 
 @router.get(
