@@ -6,6 +6,7 @@ import datetime as dt
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
 from fastapi.telemetry import TelemetryConfig
@@ -24,7 +25,7 @@ from app.services.experiments import VersionCache
 from app.services.keys import PrincipalCache
 from app.settings import Settings, get_settings
 
-__all__ = ["app", "create_app", "telemetry_config"]
+__all__ = ["app", "create_app", "document_settings", "telemetry_config"]
 
 log = logging.getLogger("stride")
 
@@ -63,6 +64,28 @@ def telemetry_config(enabled: bool) -> TelemetryConfig:
     return {"tracing": enabled, "metrics": enabled, "logs": enabled, "operation_spans": enabled}
 
 
+def document_settings(app: FastAPI, settings: Settings) -> None:
+    """Put this deployment's configurable maxima into its OpenAPI document, so the document is
+    the exact contract: the history page cap (``STRIDE_HISTORY_PAGE_MAX``) and the largest step
+    count (``STRIDE_MAX_STEPS``), which the routes check against the settings."""
+    base = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        doc = base()
+        history = doc["paths"]["/players/{player_id}/history"]["get"]
+        for param in history["parameters"]:
+            if param["name"] == "limit":
+                param["schema"]["maximum"] = settings.history_page_max
+        steps = doc["components"]["schemas"]["RewardRequest"]["properties"]["steps"]
+        steps["maximum"] = settings.max_steps
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
 
@@ -90,6 +113,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.principals = PrincipalCache(settings.auth_cache_seconds)
     install_problem_handlers(app, authorize=authorize_invalid_request)
     install_problem_openapi(app)
+    document_settings(app, settings)
     # Body cap (413), load shedding (503) and the per-key rate limit (429 + Retry-After), inside
     # the metrics so that refusals are counted too.
     app.add_middleware(

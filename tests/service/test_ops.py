@@ -104,3 +104,18 @@ def test_openapi_documents_every_endpoint(api: Api) -> None:
 def test_admin_key_from_environment_only_when_set(tmp_path: Path, db_url: str) -> None:
     with TestClient(create_app(make_settings(db_url, tmp_path, admin_key=None))) as c:
         assert_problem(c.get("/experiments", headers=ADMIN), 401, "invalid_key")
+
+
+def test_openapi_carries_the_configured_maxima(make_client: Any) -> None:
+    """The document is this deployment's contract: what it says is valid is accepted, one more is 422."""
+    api = Api(make_client(history_page_max=7, max_steps=1234))
+    doc: dict[str, Any] = api.c.get("/openapi.json").json()
+    (limit,) = [p for p in doc["paths"]["/players/{player_id}/history"]["get"]["parameters"] if p["name"] == "limit"]
+    assert limit["schema"]["maximum"] == 7
+    assert doc["components"]["schemas"]["RewardRequest"]["properties"]["steps"]["maximum"] == 1234
+    _, key = api.experiment_with_key()
+    decision = api.next_arm(key, "p", "2024-01-01").json()
+    assert_problem(api.reward(key, "p", decision["decision_id"], 1235), 422, "validation_error")
+    assert api.reward(key, "p", decision["decision_id"], 1234).status_code == 201
+    assert api.c.get("/players/p/history?limit=7", headers=key).status_code == 200
+    assert_problem(api.c.get("/players/p/history?limit=8", headers=key), 422, "validation_error")
