@@ -338,15 +338,15 @@ PAIRS: list[tuple[dict[str, Any], dict[str, Any]]] = [
 
 def bandit_cpu(days: int = 1000, calls: int = 30) -> dict[str, dict[str, float]]:
     """CPU time (thread time) of one decision's bandit work (fold + decide) at ``days`` of history."""
-    from app.repositories.players import LogRow
+    from app.repositories.players import LogRow, PlayerLog
     from app.services.experiments import compile_version
     from app.services.players import compute_decision
 
     start = dt.date(2020, 1, 1)
-    log = [
+    log = PlayerLog.of(
         LogRow(t, start + dt.timedelta(days=t - 1), t % 3, None if t % 9 == 0 else 5000 + (t * 7919) % 3000)
         for t in range(1, days + 1)
-    ]
+    )
     out: dict[str, dict[str, float]] = {}
     for strategy, oracle in PAIRS:
         compiled = compile_version(

@@ -42,7 +42,7 @@ class _Compiled:
 
 
 class Prepared:
-    """``Prepared(stmt, column_keys=...)``; ``rows(conn, params)`` / ``rowcount(conn, params)``.
+    """``Prepared(stmt, column_keys=...)``; ``rows`` / ``raw_rows`` / ``rowcount(conn, params)``.
 
     ``column_keys``: for an INSERT whose values come with the parameters, the inserted columns
     (as ``Connection.execute(insert, params)`` would infer them).
@@ -109,6 +109,19 @@ class Prepared:
                     values[i] = p(values[i])
             out.append(tuple(values))
         return out
+
+    def raw_rows(
+        self, conn: Connection, params: Mapping[str, Any]
+    ) -> tuple[list[tuple[Any, ...]], tuple[Processor, ...]]:
+        """The driver's rows as they come, and each column's result processor (None: as is).
+
+        For a caller that converts only the values it reads (``rows`` converts every one).
+        """
+        cursor, c = self._run(conn, params)
+        try:
+            return cursor.fetchall(), c.results
+        finally:
+            cursor.close()
 
     def rowcount(self, conn: Connection, params: Mapping[str, Any]) -> int:
         cursor, _ = self._run(conn, params)

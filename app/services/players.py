@@ -15,7 +15,7 @@ from sqlalchemy import Connection
 
 from app.bandit import decision_uniform_pair, player_key
 from app.repositories import players as repo
-from app.repositories.players import DecisionRow, LogRow
+from app.repositories.players import DecisionRow, PlayerLog
 from app.schemas.players import ArmRef, ArmStats, DecisionOut, HistoryPage, PlayerSummary, RewardOut
 from app.services import experiments as experiments_service
 from app.services.errors import Conflict, NotFound
@@ -57,7 +57,7 @@ class Computed:
     forced: bool
 
 
-def compute_decision(compiled: CompiledVersion, player_id: str, log: list[LogRow]) -> Computed:
+def compute_decision(compiled: CompiledVersion, player_id: str, log: PlayerLog) -> Computed:
     """The core's decision for day ``len(log) + 1`` given the player's log (ordered by day).
 
     Uses the core's single-player path (``Policy.fold_one``, ``decision_uniform_pair``,
@@ -65,9 +65,9 @@ def compute_decision(compiled: CompiledVersion, player_id: str, log: list[LogRow
     tests/core/test_single_player.py), without numpy's per-call overhead on a batch of one.
     """
     policy = compiled.policy
-    steps = [r.steps for r in log]
+    steps = log.steps
     state = policy.fold_one(
-        [r.arm_index for r in log],
+        log.arms,
         [0.0 if s is None else float(s) for s in steps],
         [s is not None for s in steps],
     )
@@ -124,20 +124,21 @@ def next_arm(
     for attempt in range(_MAX_ATTEMPTS):
         if attempt:
             log = repo.log(session, pid)
-        for r in reversed(log):
-            if r.date == date:
-                existing = repo.decision_by_date(session, pid, date)
-                assert existing is not None
-                return NextArm(
-                    _decision_out(session, versions, experiment_id, existing, player_id), False, experiment_id
-                )
-        if log and date < log[-1].date:
+        latest = log.date(-1) if log else None
+        if latest is not None and date <= latest:  # a date decided already, or refused
+            for i in reversed(range(len(log))):
+                if log.date(i) == date:
+                    existing = repo.decision_by_date(session, pid, date)
+                    assert existing is not None
+                    return NextArm(
+                        _decision_out(session, versions, experiment_id, existing, player_id), False, experiment_id
+                    )
             raise Conflict(
-                f"date {date.isoformat()} is before the player's latest decision ({log[-1].date.isoformat()}, "
-                f"day {log[-1].day}); decisions are made in calendar order",
+                f"date {date.isoformat()} is before the player's latest decision ({latest.isoformat()}, "
+                f"day {log.days[-1]}); decisions are made in calendar order",
                 code="date_before_latest",
-                latest_date=log[-1].date.isoformat(),
-                latest_day=log[-1].day,
+                latest_date=latest.isoformat(),
+                latest_day=log.days[-1],
             )
         compiled = versions.get(session, experiment_id, current_version)
         computed = compute_decision(compiled, player_id, log)

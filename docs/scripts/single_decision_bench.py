@@ -20,14 +20,14 @@ import numpy as np
 
 from app.bandit import decision_uniforms, player_keys
 from app.bench import PAIRS
-from app.repositories.players import LogRow
+from app.repositories.players import LogRow, PlayerLog
 from app.services.experiments import CompiledVersion, compile_version
 from app.services.players import compute_decision
 
 COMBOS = PAIRS  # every strategy over every oracle, as the service benchmark times them
 
 
-def batch_decision(compiled: CompiledVersion, player_id: str, log: list[LogRow]) -> tuple[int, float, bool]:
+def batch_decision(compiled: CompiledVersion, player_id: str, log: PlayerLog) -> tuple[int, float, bool]:
     """compute_decision as it was: the batch path with a batch of one."""
     policy = compiled.policy
     t_prev = len(log)
@@ -66,10 +66,10 @@ def main() -> None:
             },
         )
         for days in args.days:
-            log = [
+            log = PlayerLog.of(
                 LogRow(t, start + dt.timedelta(days=t - 1), t % 3, None if t % 9 == 0 else 5000 + (t * 7919) % 3000)
                 for t in range(1, days + 1)
-            ]
+            )
             new = compute_decision(compiled, "p", log)
             assert (new.arm, new.propensity, new.forced) == batch_decision(compiled, "p", log)
             calls = args.calls if days <= 100 else max(30, args.calls // 10)

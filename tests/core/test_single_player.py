@@ -25,7 +25,7 @@ from app.bandit import (
     player_keys,
 )
 from app.bandit.oracles import PlayerEstimate, State
-from app.repositories.players import LogRow
+from app.repositories.players import LogRow, PlayerLog
 from app.services.experiments import CompiledVersion, ExperimentConfig
 from app.services.players import compute_decision
 
@@ -212,9 +212,9 @@ def test_compute_decision_equals_batch_row(case: Any, player_id: str, seed: int)
         return
     start = dt.date(2024, 1, 1)
     a, r, o = hist[player]
-    log = [
+    log = PlayerLog.of(
         LogRow(day + 1, start + dt.timedelta(days=day), a[day], int(r[day]) if o[day] else None) for day in range(t)
-    ]
+    )
     got = compute_decision(compiled, player_id, log)
     ref = policy.decide(policy.fold(arms, rewards, observed), t + 1, *decision_uniforms(player_keys(seed, ids), t + 1))
     assert (got.arm, _bits(got.propensity), got.forced) == (

@@ -72,6 +72,9 @@ def test_written_rows_read_back_through_core_and_prepared_alike(db: Database) ->
             repo.LogRow(3, dt.date(2025, 1, 3), 0, None),
         ]
         assert repo.player_log(conn, eid, "nobody") == (None, [])
+        # columns as the bandit folds them; dates converted only when read, slices as lists
+        assert list(log.arms) == [1, 2, 0] and list(log.steps) == [None, 4321, None]
+        assert log.date(-1) == dt.date(2025, 1, 3) and log[1:] == list(log)[1:] and len(log) == 3
 
 
 def test_prepared_and_core_store_identical_values(db: Database) -> None:

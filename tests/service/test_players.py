@@ -55,6 +55,20 @@ def test_date_before_latest_is_refused(api: Api) -> None:
     assert api.next_arm(key, "p", "2024-05-10").status_code == 200  # the existing one is still served
 
 
+def test_an_earlier_decided_date_is_served_and_an_undecided_one_refused(api: Api) -> None:
+    """Replays of any earlier date return its decision; a date between decided ones is refused."""
+    _, key = api.experiment_with_key()
+    made = {date: api.next_arm(key, "p", date).json() for date in ("2024-05-01", "2024-05-03", "2024-05-10")}
+    assert [d["day"] for d in made.values()] == [1, 2, 3]
+    for date in ("2024-05-03", "2024-05-01", "2024-05-10"):
+        r = api.next_arm(key, "p", date)
+        assert r.status_code == 200 and r.json() == made[date], date
+    for date in ("2024-05-02", "2024-04-30", "2024-05-09"):
+        body = assert_problem(api.next_arm(key, "p", date), 409, "date_before_latest")
+        assert body["latest_date"] == "2024-05-10" and body["latest_day"] == 3
+    assert api.next_arm(key, "p", "2024-05-11").json()["day"] == 4
+
+
 @pytest.mark.parametrize(
     "body",
     [
