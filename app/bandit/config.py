@@ -8,7 +8,7 @@ the field.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -29,10 +29,17 @@ class _Config(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
+def _kind_required(schema: dict[str, Any]) -> None:
+    """``kind`` is the unions' discriminator: a request must send it (OpenAPI: the discriminator's
+    property is required), though a config built in code may leave it to its default."""
+    if "kind" in schema.get("properties", {}):
+        schema["required"] = ["kind", *(r for r in schema.get("required", []) if r != "kind")]
+
+
 class _StrictConfig(_Config):
     """Strategy and oracle parameters: no coercion (``true`` is not 1, ``"0.1"`` is not 0.1)."""
 
-    model_config = ConfigDict(strict=True)
+    model_config = ConfigDict(strict=True, json_schema_extra=_kind_required)
 
 
 # --- strategies -------------------------------------------------------------------------------

@@ -97,6 +97,9 @@ def test_openapi_documents_every_endpoint(api: Api) -> None:
     assert {"200", "201", "409"} <= set(next_arm["responses"])
     decision = doc["components"]["schemas"]["DecisionOut"]["properties"]
     assert {"decision_id", "arm", "day", "propensity", "config_version"} <= set(decision)
+    for name in ("MeanOracleConfig", "RegressionOracleConfig", "EGreedyConfig", "EDecrConfig", "UCB1Config",
+                 "UCBTConfig"):  # the unions' discriminator must be sent, as validation requires
+        assert doc["components"]["schemas"][name]["required"][0] == "kind", name
     create = doc["components"]["schemas"]["ExperimentCreate"]["properties"]
     assert "discriminator" in create["strategy"] or "oneOf" in create["strategy"]
 
