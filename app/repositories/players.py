@@ -242,7 +242,10 @@ def log(session: Connection, player_id: int) -> PlayerLog:
         .where(_dec.c.player_id == player_id)
         .order_by(_dec.c.day)
     ).all()
-    return PlayerLog.of(LogRow(r[0], r[1], r[2], r[3]) for r in rows)
+    if not rows:
+        return _EMPTY_LOG
+    days, dates, arms, steps = zip(*rows, strict=True)
+    return PlayerLog(days, dates, arms, steps)
 
 
 def lock_player(session: Connection, player_id: int) -> None:
