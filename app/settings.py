@@ -48,7 +48,7 @@ class Settings(BaseSettings):
         description="PostgreSQL: run each request's unit of work on the event loop with psycopg's "
         "asyncio driver (SQLAlchemy's AsyncEngine.run_sync), not in a worker thread with the "
         "blocking driver. The service code is the same either way; the event loop saves the "
-        "thread hand-offs and the GIL contention (measured in README, 'Benchmark').",
+        "thread hand-offs and the GIL contention (docs/benchmarks.md).",
     )
     migrate_on_startup: bool = Field(default=True, description="Run `alembic upgrade head` at start-up.")
     experiments_file: Path | None = Field(

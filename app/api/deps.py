@@ -6,9 +6,9 @@ SQLite), the key lookup, ``work(session, ...)`` (a service call, which only flus
 before the route returns. Where the unit runs: PostgreSQL, on the event loop over psycopg's
 asyncio driver (``Database.run``; or in one threadpool call with ``STRIDE_DB_ASYNC=false``);
 SQLite, client calls on the event loop, admin calls in one threadpool call. So the commit
-precedes the response, and the SQLite write lock is never held across event-loop turns: holding it across the four threadpool
-hops of a yield-dependency + sync-dependency + sync-route design serialised requests behind
-event-loop latency (measured: ~220 req/s instead of the ~1k the work costs).
+precedes the response, and the SQLite write lock is never held across event-loop turns: held
+across several threadpool hops (separate dependencies and route), it would serialise requests
+behind event-loop latency (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -106,8 +106,8 @@ class RequestTx:
         if self.db.is_sqlite and sqlite_on_loop:
             # SQLite runs in-process and its write transactions are serialised anyway: running
             # the (sub-millisecond) unit of work on the event loop saves the thread hand-offs and
-            # the GIL contention between the loop and the worker holding the write lock.
-            # Measured with `python -m app.bench`: same CPU per request, p99 57 -> 43 ms.
+            # the GIL contention between the loop and the worker holding the write lock
+            # (a lower p99 at the same CPU per request: docs/benchmarks.md).
             return self._in_transaction(unit)
         return await run_in_threadpool(self._in_transaction, unit)
 
@@ -149,8 +149,8 @@ async def authorize_invalid_request(request: Request) -> None:
 
 
 async def get_tx(request: Request) -> RequestTx:
-    # The bearer token parsed as fastapi.security.HTTPBearer does, without its sub-dependency
-    # (~15 us a request); the security scheme is added to the OpenAPI document by
+    # The bearer token parsed as fastapi.security.HTTPBearer does, without the cost of its
+    # sub-dependency; the security scheme is added to the OpenAPI document by
     # app.api.problems.install_problem_openapi.
     scheme, token = get_authorization_scheme_param(request.headers.get("authorization"))
     state = request.app.state

@@ -1,9 +1,9 @@
 """Hot-path statements: a Core statement compiled once per backend, run on the DBAPI cursor.
 
 The per-request statements (a player's log, a new decision, a reward) are SQLAlchemy Core
-statements like every other, but executing them through ``Connection.execute`` costs about 50 µs
-each in SQLAlchemy's execution context against about 5 µs on the driver's cursor (measured with
-SQLite on this project's benchmark machine), a large share of a request. ``Prepared`` keeps the
+statements like every other, but executing them through ``Connection.execute`` costs far more in
+SQLAlchemy's execution context than on the driver's cursor, a large share of a request
+(docs/benchmarks.md). ``Prepared`` keeps the
 statement as the single definition and skips that layer only:
 
 - the SQL text and parameter order come from ``stmt.compile(dialect=...)``;

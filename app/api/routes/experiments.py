@@ -26,7 +26,7 @@ from app.services import keys as keys_service
 router = APIRouter(prefix="/experiments", tags=["experiments (admin)"])
 
 # Ids and versions beyond the columns' range (BIGINT ids, INTEGER versions) are refused with 422
-# instead of reaching the database, where they overflowed into a 500.
+# instead of reaching the database, where they would overflow into a 500.
 ExperimentId = Annotated[int, Path(ge=1, le=2**63 - 1)]
 VersionNo = Annotated[int, Path(ge=1, le=2**31 - 1)]
 
