@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
+from pydantic import TypeAdapter
+
+from app.bandit import STRATEGIES as CORE_STRATEGIES
 from app.bandit import (
     BanditConfig,
-    EDecrConfig,
-    EGreedyConfig,
     MeanOracleConfig,
     OracleConfig,
     RegressionOracleConfig,
     StrategyConfig,
-    UCB1Config,
-    UCBTConfig,
 )
 from sim.engine import Cell
 from sim.simulators import ARM_VALUES, Reading, Simulator, SimulatorName
@@ -22,12 +21,18 @@ __all__ = [
     "SIMULATORS",
     "STRATEGIES",
     "TABLE5",
+    "TUNED_PARAMETER",
     "cell",
     "paper_cells",
     "simulator",
 ]
 
+# The paper's cell names: a core strategy kind (app.bandit.STRATEGIES), with "_reg" over the
+# regression oracle, else over the mean oracle.
 STRATEGIES = ("ucb1", "ucbt", "egreedy", "edecr", "egreedy_reg", "edecr_reg")
+# The one tuned parameter of a core strategy (Table 5 gives its value per simulator); a strategy
+# kind that is absent here takes none.
+TUNED_PARAMETER = {"ucb1": "c", "egreedy": "epsilon", "edecr": "epsilon"}
 SIMULATORS: tuple[SimulatorName, ...] = ("stationary", "pattern")
 # Section IV-B: "no forced exploration" is one pull per arm, "forced" four.
 FORCED_PULLS = {False: 1, True: 4}
@@ -44,19 +49,20 @@ def simulator(name: SimulatorName, reading: Reading = "window", integer: bool = 
     return Simulator(name, reading if name == "pattern" else "window", integer)
 
 
+_STRATEGY_CONFIG: TypeAdapter[StrategyConfig] = TypeAdapter(StrategyConfig)
+
+
 def strategy_config(strategy: str, param: float | None) -> StrategyConfig:
-    base = strategy.removesuffix("_reg")
-    if base == "ucbt":
-        return UCBTConfig.model_validate({})
+    """The core's config of cell name ``strategy`` (a core strategy kind, "_reg" dropped)."""
+    kind = strategy.removesuffix("_reg")
+    if kind not in CORE_STRATEGIES:
+        raise ValueError(f"unknown strategy {strategy!r}")
+    name = TUNED_PARAMETER.get(kind)
+    if name is None:
+        return _STRATEGY_CONFIG.validate_python({"kind": kind})
     if param is None:
         raise ValueError(f"{strategy} needs a parameter")
-    if base == "ucb1":
-        return UCB1Config(c=param)
-    if base == "egreedy":
-        return EGreedyConfig(epsilon=param)
-    if base == "edecr":
-        return EDecrConfig(epsilon=param)
-    raise ValueError(f"unknown strategy {strategy!r}")
+    return _STRATEGY_CONFIG.validate_python({"kind": kind, name: param})
 
 
 def cell(
@@ -69,7 +75,7 @@ def cell(
 ) -> Cell:
     """A cell of ``strategy`` (one of STRATEGIES) in ``sim``; ``param`` defaults to Table 5's."""
     base = strategy.removesuffix("_reg")
-    if param is None and base != "ucbt":
+    if param is None and base in TUNED_PARAMETER:
         param = TABLE5[sim.name][base]
     oracle: OracleConfig = (regression or RegressionOracleConfig.model_validate({})) if strategy.endswith("_reg") else MeanOracleConfig.model_validate({})
     config = BanditConfig(arm_values=ARM_VALUES, strategy=strategy_config(strategy, param), oracle=oracle,
