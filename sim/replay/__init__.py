@@ -1,11 +1,12 @@
-"""Virtual players replayed through the live Stride API, and a load generator for it.
+"""Virtual players replayed through the live Stride API.
 
 - ``StrideClient``: the async HTTP client (bounded concurrency, retries, latency records);
 - ``replay_cell`` / ``run_replay``: one cell / many cells of the paper, day by day on a virtual
   calendar, with the history read back and checked, and the engine comparison;
 - ``Faults``: skipped days, dropped and late rewards, retried next-arm, duplicate rewards;
-- ``ServerProcess``: a uvicorn server on a free loopback port (SQLite in a temporary folder);
-- ``sim.replay.load``: the open-loop load generator (``python -m sim load``).
+
+The server they run against is started by ``sim.harness.server``; the open-loop load generator
+is ``sim.load`` (``python -m sim load``).
 """
 
 from sim.replay.client import ApiError, Recorder, StrideClient, percentiles

@@ -157,10 +157,10 @@ def _cells(args: argparse.Namespace) -> list[Any]:
 
 
 def replay_command(args: argparse.Namespace) -> int:
+    from sim.harness.server import ServerProcess
     from sim.replay.client import ApiError, StrideClient
     from sim.replay.faults import Faults
     from sim.replay.run import run_replay
-    from sim.replay.server import ServerProcess
 
     faults = Faults(skip=args.skip_rate, drop=args.drop_rate, late=args.late_rate, retry=args.retry_rate,
                     duplicate=args.duplicate_rate)
@@ -213,7 +213,7 @@ def replay_command(args: argparse.Namespace) -> int:
 def load_command(args: argparse.Namespace) -> int:
     import signal
 
-    from sim.replay.load import LoadOptions, run_load_suite
+    from sim.load import LoadOptions, run_load_suite
 
     # SIGTERM like Ctrl-C: the servers, temporary databases and generator processes are cleaned up.
     signal.signal(signal.SIGTERM, signal.default_int_handler)

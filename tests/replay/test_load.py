@@ -10,10 +10,11 @@ from collections.abc import Iterator
 
 import pytest
 
+from sim.harness.postgres import temporary_database
+from sim.harness.server import ServerProcess
+from sim.load import LoadOptions, LoadWorker, run_load
 from sim.replay.client import StrideClient
-from sim.replay.load import LoadOptions, LoadWorker, run_load
 from sim.replay.runner import experiment_body
-from sim.replay.server import ServerProcess, temporary_postgres
 
 SHORT = dict(duration=1.5, step_duration=0.5, start_rate=20, max_rate=45, ramp_factor=1.5, refine=1,
              players=40, connections=16, timeout=5, warmup=0.2, progress=False)
@@ -54,10 +55,10 @@ def test_short_ramp_with_a_generator_process_reports_ceiling_resources_and_overl
 
 
 async def _client_key(url: str, admin_key: str) -> str:
-    from sim.replay.load import _experiment_config
+    from sim.load.phases import experiment_config
 
     async with StrideClient(url, key=admin_key, concurrency=2) as admin:
-        exp = await admin.create_experiment(experiment_body(f"t{time.monotonic_ns()}", _experiment_config(), seed=1))
+        exp = await admin.create_experiment(experiment_body(f"t{time.monotonic_ns()}", experiment_config(), seed=1))
         return await admin.create_key(int(exp["id"]), label="load-test")
 
 
@@ -101,8 +102,7 @@ def test_overload_is_shed_with_fast_problem_json_and_no_timeouts() -> None:
 
 @pytest.mark.skipif(not os.environ.get("STRIDE_TEST_POSTGRES_URL"), reason="STRIDE_TEST_POSTGRES_URL is not set")
 def test_sustained_phase_on_postgres_with_two_workers_has_no_errors() -> None:
-    admin = os.environ["STRIDE_TEST_POSTGRES_URL"].rsplit("/", 1)[0] + "/postgres"
-    with temporary_postgres(admin) as db, ServerProcess(db, workers=2, env=NO_LAG_SHEDDING) as s:
+    with temporary_database(os.environ["STRIDE_TEST_POSTGRES_URL"], "stride_load") as db, ServerProcess(db, workers=2, env=NO_LAG_SHEDDING) as s:
         o = LoadOptions(players=20, connections=16, timeout=5, generators=0, progress=False)
         (raw,) = _phase(s.url, s.admin_key, o, rate=60.0, seconds=1.5)
     assert raw["statuses"] == {"201": 2 * raw["scheduled"]}, raw["problems"]

@@ -16,7 +16,7 @@ import random
 
 import pytest
 
-from sim.replay.load import HORIZON, START, LoadOptions, Schedule
+from sim.load import HORIZON, START, LoadOptions, Schedule
 
 
 def _service_409s(arrivals: list[tuple[float, str, str]]) -> int:

@@ -13,12 +13,12 @@ from pathlib import Path
 import pytest
 
 from sim.experiments import cell, simulator
+from sim.harness.server import ServerProcess
+from sim.load import LoadOptions, run_load
 from sim.replay import cli
 from sim.replay.client import StrideClient
 from sim.replay.faults import Faults
-from sim.replay.load import LoadOptions, run_load
 from sim.replay.run import run_replay
-from sim.replay.server import ServerProcess
 
 ROOT = Path(__file__).resolve().parents[2]
 
