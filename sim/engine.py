@@ -30,7 +30,8 @@ from tqdm import tqdm
 from app.bandit import BanditConfig, Decision, Policy, decision_uniforms, player_keys
 from sim.simulators import BLOCK, Simulator
 
-__all__ = ["DEFAULT_CHUNK", "LAST_DAYS", "Cell", "CellResult", "Trajectories", "run", "trajectories"]
+__all__ = ["DEFAULT_CHUNK", "LAST_DAYS", "Cell", "CellResult", "Shared", "Trajectories", "play", "run", "shared_streams",
+           "trajectories"]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -117,6 +118,13 @@ def _play(cell: Cell, shared: _Shared) -> Iterator[tuple[Decision, FloatArray]]:
         rewards = cell.simulator.rewards(steps[t - 1], adjust[t - 1], d.arms)
         state = policy.update(state, d.arms, rewards)
         yield d, rewards
+
+
+# The engine's shared streams and day loop, for tools that check a re-implementation against it
+# bit for bit (docs/scripts/epsilon_readings.py).
+Shared = _Shared
+shared_streams = _shared
+play = _play
 
 
 def _block_partials(rewards: FloatArray) -> tuple[FloatArray, FloatArray]:

@@ -1,7 +1,7 @@
 """Alternative readings of the stationary epsilon-greedy / epsilon-decreasing cells (docs/reproduction.md).
 
 A record of a measurement, not part of the engine: a re-implementation of the mean-oracle epsilon
-decision rule with a switch per reading, checked bit for bit against the engine (``sim.engine._play``)
+decision rule with a switch per reading, checked bit for bit against the engine (``sim.engine.play``)
 on the default reading before anything is measured. Every variant plays the same runs on the same
 base-step, adjustment and decision streams as the engine (common random numbers), so each variant's
 difference from the default comes with a paired standard error.
@@ -19,7 +19,8 @@ import time
 import numpy as np
 
 from app.bandit import Policy
-from sim.engine import _play, _shared
+from sim.engine import play as engine_play
+from sim.engine import shared_streams
 from sim.experiments import cell, simulator
 from sim.simulators import ARM_HIGH, ARM_LOW, BLOCK, Simulator
 
@@ -172,7 +173,7 @@ t0 = time.time()
 for first in range(0, RUNS, CHUNK):
     n = min(CHUNK, RUNS - first)
     ids = np.arange(first, first + n)
-    sh = _shared([cell("egreedy", sim70, False)], SEED, ids)
+    sh = shared_streams([cell("egreedy", sim70, False)], SEED, ids)
     steps, adjust = sh.streams[sim70]
     prng = np.random.default_rng(np.random.SeedSequence([SEED, 777, first]))
     pc, pp = prng.random(sh.u_coin.shape), prng.random(sh.u_coin.shape)
@@ -182,7 +183,7 @@ for first in range(0, RUNS, CHUNK):
         for strat in ("egreedy", "edecr"):
             for forced in (False, True):
                 c = cell(strat, sim70, forced)
-                eng = np.stack([r for _, r in _play(c, sh)])
+                eng = np.stack([r for _, r in engine_play(c, sh)])
                 mine = play(steps, adjust, sh.u_coin, sh.u_pick, strat, 4 if forced else 1)
                 assert np.array_equal(eng, mine), (strat, forced)
         print("re-implementation == engine on the first chunk", flush=True)
@@ -203,7 +204,7 @@ for first in range(0, RUNS, CHUNK):
             hh = 70 + 3 * forced
             if hh not in long_cache:
                 s2 = Simulator("stationary", horizon=hh)
-                sh2 = _shared([cell("egreedy", s2, False)], SEED, ids)
+                sh2 = shared_streams([cell("egreedy", s2, False)], SEED, ids)
                 long_cache[hh] = (sh2.streams[s2], sh2.u_coin, sh2.u_pick)
             (st, ad), uc, up = long_cache[hh]
             skip = 3 * forced

@@ -6,7 +6,7 @@ For every strategy/oracle pair and history length it times ``compute_decision`` 
 single-player path) and the batch path it replaces (``policy.fold`` on (1, T) arrays,
 ``player_keys``, ``decision_uniforms``, ``policy.decide``), interleaved call by call so machine
 noise hits both alike, checks they agree, and prints perf_counter medians and their ratio.
-The history is app.bench's (arms cycling, every ninth reward missing); arms -0.2, -0.1, 0.0.
+The history is sim.bench's (arms cycling, every ninth reward missing); arms -0.2, -0.1, 0.0.
 """
 
 from __future__ import annotations
@@ -19,10 +19,10 @@ import time
 import numpy as np
 
 from app.bandit import decision_uniforms, player_keys
-from app.bench import PAIRS
 from app.repositories.players import LogRow, PlayerLog
 from app.services.experiments import CompiledVersion, compile_version
 from app.services.players import compute_decision
+from sim.bench.bandit_cpu import PAIRS
 
 COMBOS = PAIRS  # every strategy over every oracle, as the service benchmark times them
 

@@ -1,4 +1,4 @@
-"""The full-size reliability runs of issue 5 (docs/reliability.md), with their figures.
+"""The full-size reliability runs (docs/reliability.md), with their figures.
 
     bash scripts/reliability/run_full.sh [--only crash,outage,...] [--out results.json]
 
@@ -25,26 +25,20 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from tests.reliability.crash import run_pg_outage, run_sqlite_crash, seeded_sequences  # noqa: E402
-from tests.reliability.fuzz import run_schemathesis  # noqa: E402
-from tests.reliability.harness import (  # noqa: E402
-    START_DATE,
-    ServerProcess,
-    create_experiment,
-    create_pg_database,
-    egreedy_experiment,
-    pg_available,
-    sqlite_backend,
-)
-from tests.reliability.replay import Replay  # noqa: E402
+from sim.harness.api import START_DATE, LiveServer, create_experiment, egreedy_experiment  # noqa: E402
+from sim.harness.backends import postgres_backend, sqlite_backend  # noqa: E402
+from sim.harness.crash import run_pg_outage, run_sqlite_crash, seeded_sequences  # noqa: E402
+from sim.harness.fault_replay import Replay  # noqa: E402
+from sim.harness.fuzz import run_schemathesis  # noqa: E402
+from sim.harness.postgres import unavailable  # noqa: E402
 
 ALL = ("fuzz", "model", "concurrency", "crash", "outage", "durability", "pytest", "determinism")
 
 
 def _backends(tmp: Path, tag: str) -> list[Any]:
     out = [sqlite_backend(Path(tempfile.mkdtemp(prefix=f"{tag}_", dir=tmp)))]
-    if pg_available() is None:
-        out.append(create_pg_database(f"rel_full_{tag}"))
+    if unavailable() is None:
+        out.append(postgres_backend(f"rel_full_{tag}"))
     return out
 
 
@@ -90,7 +84,7 @@ def crash(tmp: Path) -> dict[str, Any]:
     ref_work = Path(tempfile.mkdtemp(prefix="crashref_", dir=tmp))
     ref_db = sqlite_backend(ref_work)
     try:
-        with ServerProcess(ref_db.url, ref_work / "server.log") as server:
+        with LiveServer(ref_db.url, ref_work / "server.log") as server:
             import httpx
 
             with httpx.Client(base_url=server.base_url, timeout=30) as c:
@@ -114,7 +108,7 @@ def durability(tmp: Path) -> dict[str, Any]:
     for mode in ("NORMAL", "FULL"):
         work = Path(tempfile.mkdtemp(prefix=f"dur_{mode}_", dir=tmp))
         b = sqlite_backend(work)
-        with ServerProcess(b.url, work / "server.log", env={"STRIDE_SQLITE_SYNCHRONOUS": mode}) as server:
+        with LiveServer(b.url, work / "server.log", env={"STRIDE_SQLITE_SYNCHRONOUS": mode}) as server:
             import httpx
 
             with httpx.Client(base_url=server.base_url, timeout=30) as c:

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The full-size reliability runs (issue 5); figures to stdout and to reliability-full.json.
+# The full-size reliability runs; figures to stdout and to reliability-full.json.
 # Usage: bash scripts/reliability/run_full.sh [--only crash,outage] [--out FILE]
 set -euo pipefail
 cd "$(dirname "$0")/../.."

@@ -9,22 +9,18 @@ from collections.abc import Iterator
 import httpx
 import pytest
 
-from tests.reliability.harness import (
-    Backend,
-    ServerProcess,
-    create_pg_database,
-    pg_available,
-    sqlite_backend,
-)
+from sim.harness.api import LiveServer
+from sim.harness.backends import Backend, postgres_backend, sqlite_backend
+from sim.harness.postgres import unavailable
 
 
 def make_backend(kind: str, tmp_path_factory: pytest.TempPathFactory, prefix: str) -> Backend:
     if kind == "sqlite":
         return sqlite_backend(tmp_path_factory.mktemp(prefix))
-    reason = pg_available()
+    reason = unavailable()
     if reason is not None:
         pytest.skip(reason)
-    return create_pg_database(prefix)
+    return postgres_backend(prefix)
 
 
 @pytest.fixture(scope="module", params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
@@ -45,9 +41,9 @@ def server_env() -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def server(backend: Backend, server_env: dict[str, str], tmp_path_factory: pytest.TempPathFactory
-           ) -> Iterator[ServerProcess]:
+           ) -> Iterator[LiveServer]:
     logdir = tmp_path_factory.mktemp("server")
-    s = ServerProcess(backend.url, logdir / "server.log", env=server_env)
+    s = LiveServer(backend.url, logdir / "server.log", env=server_env)
     s.start()
     try:
         yield s
@@ -56,6 +52,6 @@ def server(backend: Backend, server_env: dict[str, str], tmp_path_factory: pytes
 
 
 @pytest.fixture
-def api(server: ServerProcess) -> Iterator[httpx.Client]:
+def api(server: LiveServer) -> Iterator[httpx.Client]:
     with httpx.Client(base_url=server.base_url, timeout=30) as c:
         yield c

@@ -16,20 +16,13 @@ from collections import Counter
 import httpx
 import pytest
 
-from tests.reliability.harness import (
-    START_DATE,
-    ServerProcess,
-    bearer,
-    create_experiment,
-    egreedy_experiment,
-    history,
-)
+from sim.harness.api import START_DATE, LiveServer, bearer, create_experiment, egreedy_experiment, history
 
 ROUNDS = int(os.environ.get("STRIDE_RELIABILITY_ROUNDS", "6"))  # the full run repeats more
 
 
 @pytest.fixture(scope="module")
-def key(server: ServerProcess) -> str:
+def key(server: LiveServer) -> str:
     with httpx.Client(base_url=server.base_url, timeout=30) as api:
         return create_experiment(api, egreedy_experiment("concurrency"))[1]
 
@@ -64,7 +57,7 @@ class Callers:
         return await asyncio.gather(*tasks)
 
 
-def test_64_simultaneous_next_arm_calls_make_one_decision(server: ServerProcess, key: str) -> None:
+def test_64_simultaneous_next_arm_calls_make_one_decision(server: LiveServer, key: str) -> None:
     async def main() -> None:
         async with Callers(server.base_url, key, 64) as callers:
             for rnd in range(ROUNDS):
@@ -84,7 +77,7 @@ def test_64_simultaneous_next_arm_calls_make_one_decision(server: ServerProcess,
     asyncio.run(main())
 
 
-def test_32_simultaneous_rewards(server: ServerProcess, key: str) -> None:
+def test_32_simultaneous_rewards(server: LiveServer, key: str) -> None:
     async def main(api: httpx.Client) -> None:
         async with Callers(server.base_url, key, 32) as callers:
             for rnd in range(ROUNDS):
@@ -119,7 +112,7 @@ def test_32_simultaneous_rewards(server: ServerProcess, key: str) -> None:
         asyncio.run(main(api))
 
 
-def test_simultaneous_different_dates_keep_days_in_date_order(server: ServerProcess, key: str) -> None:
+def test_simultaneous_different_dates_keep_days_in_date_order(server: LiveServer, key: str) -> None:
     async def main(api: httpx.Client) -> None:
         async with Callers(server.base_url, key, 16) as callers:
             for rnd in range(3):

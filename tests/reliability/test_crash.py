@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.reliability.crash import run_pg_outage, run_sqlite_crash
-from tests.reliability.harness import PrivateCluster
+from sim.harness.crash import run_pg_outage, run_sqlite_crash
+from sim.harness.postgres import PrivateCluster
 
 ZERO = ("lost_decisions", "changed_decisions", "duplicate_decisions", "unacknowledged_extra_decisions",
         "day_sequence_gaps", "lost_rewards", "changed_rewards", "server_errors_5xx_non_503")

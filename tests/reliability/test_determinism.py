@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import pytest
 
-from tests.reliability.crash import seeded_sequences
-from tests.reliability.harness import create_pg_database, pg_available, sqlite_backend
+from sim.harness.backends import postgres_backend, sqlite_backend
+from sim.harness.crash import seeded_sequences
+from sim.harness.postgres import unavailable
 
 PLAYERS, DAYS, SEED = 10, 14, 20260101
 STRATEGIES = ("egreedy", "ucbt")
@@ -16,7 +17,7 @@ def _run(kind: str, tmp_path_factory: pytest.TempPathFactory, tag: str) -> dict:
     if kind == "sqlite":
         backend = sqlite_backend(tmp_path_factory.mktemp(f"det{tag}"))
     else:
-        backend = create_pg_database(f"rel_det{tag}")
+        backend = postgres_backend(f"rel_det{tag}")
     try:
         return seeded_sequences(backend.url, tmp_path_factory.mktemp(f"detlog{tag}"), players=PLAYERS, days=DAYS,
                                 seed=SEED, strategies=STRATEGIES, tag=tag)
@@ -27,7 +28,7 @@ def _run(kind: str, tmp_path_factory: pytest.TempPathFactory, tag: str) -> dict:
 @pytest.mark.slow
 def test_same_seed_same_decisions_twice_and_on_both_databases(tmp_path_factory: pytest.TempPathFactory) -> None:
     runs = {"sqlite-1": _run("sqlite", tmp_path_factory, "s1"), "sqlite-2": _run("sqlite", tmp_path_factory, "s2")}
-    reason = pg_available()
+    reason = unavailable()
     if reason is None:
         runs["postgres-1"] = _run("postgres", tmp_path_factory, "p1")
         runs["postgres-2"] = _run("postgres", tmp_path_factory, "p2")

@@ -13,7 +13,8 @@ from sqlalchemy import text
 
 from app.main import create_app
 from app.settings import Settings
-from tests.reliability.harness import ADMIN_KEY, egreedy_experiment, sqlite_backend
+from sim.harness.api import ADMIN_KEY, egreedy_experiment
+from sim.harness.backends import sqlite_backend
 
 LEVEL = {"NORMAL": 1, "FULL": 2}
 

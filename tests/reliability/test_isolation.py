@@ -15,11 +15,10 @@ import subprocess
 import httpx
 import pytest
 
-from tests.reliability.harness import (
+from sim.harness.api import (
     ADMIN_KEY,
     START_DATE,
-    Backend,
-    ServerProcess,
+    LiveServer,
     admin_headers,
     bearer,
     create_experiment,
@@ -27,6 +26,7 @@ from tests.reliability.harness import (
     history,
     is_problem,
 )
+from sim.harness.backends import Backend
 
 
 def _play(api: httpx.Client, key: str, player: str, days: int, base_steps: int) -> list[dict]:
@@ -44,7 +44,7 @@ def _play(api: httpx.Client, key: str, player: str, days: int, base_steps: int) 
 
 
 @pytest.fixture(scope="module")
-def world(server: ServerProcess) -> dict:
+def world(server: LiveServer) -> dict:
     with httpx.Client(base_url=server.base_url, timeout=30) as api:
         a_id, ka, ka_id = create_experiment(api, egreedy_experiment("iso-A", seed=1))
         b_id, kb, kb_id = create_experiment(api, egreedy_experiment("iso-B", seed=2))
@@ -204,7 +204,7 @@ def _dump(backend: Backend) -> str:
 
 
 def test_keys_are_not_in_plaintext_in_the_database_or_the_log(
-    api: httpx.Client, world: dict, backend: Backend, server: ServerProcess
+    api: httpx.Client, world: dict, backend: Backend, server: LiveServer
 ) -> None:
     _, ka, _ = world["a"]
     _, kb, _ = world["b"]

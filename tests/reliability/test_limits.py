@@ -12,15 +12,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.reliability.harness import (
-    START_DATE,
-    Backend,
-    ServerProcess,
-    bearer,
-    create_experiment,
-    egreedy_experiment,
-    is_problem,
-)
+from sim.harness.api import START_DATE, LiveServer, bearer, create_experiment, egreedy_experiment, is_problem
+from sim.harness.backends import Backend
 
 MAX_BODY = 4096
 PAGE_MAX = 5
@@ -32,7 +25,7 @@ def server_env() -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def exp(server: ServerProcess) -> tuple[int, str]:
+def exp(server: LiveServer) -> tuple[int, str]:
     with httpx.Client(base_url=server.base_url, timeout=30) as api:
         exp_id, key, _ = create_experiment(api, egreedy_experiment("limits"))
     return exp_id, key
@@ -58,7 +51,7 @@ def _raw_oversized(port: int, path: str, key: str, size: int) -> tuple[bytes, in
             return b"", sent
 
 
-def test_oversized_bodies_are_413_and_memory_does_not_grow(server: ServerProcess, exp: tuple[int, str]) -> None:
+def test_oversized_bodies_are_413_and_memory_does_not_grow(server: LiveServer, exp: tuple[int, str]) -> None:
     _, key = exp
     with httpx.Client(base_url=server.base_url, timeout=30) as api:
         # Exactly at the limit is read (and judged on content); one byte over is refused.
@@ -109,7 +102,7 @@ def test_oversized_bodies_are_413_and_memory_does_not_grow(server: ServerProcess
     assert grown_mib < 16, f"server peak memory grew by {grown_mib:.1f} MiB after refused bodies"
 
 
-def test_history_pages_are_capped(server: ServerProcess, exp: tuple[int, str]) -> None:
+def test_history_pages_are_capped(server: LiveServer, exp: tuple[int, str]) -> None:
     _, key = exp
     with httpx.Client(base_url=server.base_url, timeout=30) as api:
         for d in range(12):
@@ -142,7 +135,7 @@ def test_history_pages_are_capped(server: ServerProcess, exp: tuple[int, str]) -
 
 def test_per_key_rate_limit_answers_429_with_retry_after(backend: Backend, tmp_path: Path) -> None:
     env = {"STRIDE_RATE_LIMIT_PER_S": "0.5", "STRIDE_RATE_LIMIT_BURST": "8"}  # slow refill: robust to a slow host
-    with ServerProcess(backend.url, tmp_path / "server.log", env=env) as server, \
+    with LiveServer(backend.url, tmp_path / "server.log", env=env) as server, \
             httpx.Client(base_url=server.base_url, timeout=30) as api:
         _, ka, _ = create_experiment(api, egreedy_experiment(f"rate-{backend.name}-{time.time_ns()}"))
         _, kb, _ = create_experiment(api, egreedy_experiment(f"rate2-{backend.name}-{time.time_ns()}"))

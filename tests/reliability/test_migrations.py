@@ -20,8 +20,8 @@ from sqlalchemy import create_engine, inspect, text
 
 from app.db.migrate import alembic_config, head_revision
 from app.db.models import Base
+from sim.harness.api import START_DATE, LiveServer, bearer, create_experiment, egreedy_experiment
 from tests.reliability.conftest import make_backend
-from tests.reliability.harness import START_DATE, ServerProcess, bearer, create_experiment, egreedy_experiment
 
 TABLES = ("experiments", "experiment_versions", "api_keys", "players", "decisions")
 
@@ -46,7 +46,7 @@ def _drift(url: str) -> list:
         engine.dispose()
 
 
-def _populate(server: ServerProcess, tag: str, players: int = 3, days: int = 4) -> None:
+def _populate(server: LiveServer, tag: str, players: int = 3, days: int = 4) -> None:
     with httpx.Client(base_url=server.base_url, timeout=30) as api:
         _, key, _ = create_experiment(api, egreedy_experiment(f"mig-{tag}"))
         for p in range(players):
@@ -70,7 +70,7 @@ def test_downgrade_and_upgrade_every_step_with_data_present(
         url = backend.url
         assert _drift(url) == []
         env = {"STRIDE_MIGRATE_ON_STARTUP": "false"}  # the schema comes only from the steps below
-        with ServerProcess(url, tmp_path / "server.log", env=env) as server:
+        with LiveServer(url, tmp_path / "server.log", env=env) as server:
             _populate(server, "before")
         before = _counts(url)
         assert before["decisions"] == 12 and before["players"] == 3
@@ -92,7 +92,7 @@ def test_downgrade_and_upgrade_every_step_with_data_present(
                 for table, n in after_down.items():
                     assert survived[table] >= n, (rev, table, n, survived[table])
         # The re-created schema serves again, data can be written and read.
-        with ServerProcess(url, tmp_path / "server2.log", env=env) as server:
+        with LiveServer(url, tmp_path / "server2.log", env=env) as server:
             _populate(server, "after")
         engine = create_engine(url)
         with engine.connect() as conn:
@@ -106,9 +106,9 @@ def test_service_refuses_to_serve_an_unmigrated_database(tmp_path: Path) -> None
     """readyz says so (503 migrations_pending) when the schema is not at head and start-up
     migration is off; with start-up migration on, the service migrates an empty file itself."""
     url = f"sqlite:///{tmp_path / 'empty.db'}"
-    with ServerProcess(url, tmp_path / "s1.log", env={"STRIDE_MIGRATE_ON_STARTUP": "false"}) as server:
+    with LiveServer(url, tmp_path / "s1.log", env={"STRIDE_MIGRATE_ON_STARTUP": "false"}) as server:
         r = httpx.get(server.base_url + "/readyz")
         assert r.status_code == 503 and r.headers["content-type"].startswith("application/problem+json")
-    with ServerProcess(url, tmp_path / "s2.log", env={"STRIDE_MIGRATE_ON_STARTUP": "true"}) as server:
+    with LiveServer(url, tmp_path / "s2.log", env={"STRIDE_MIGRATE_ON_STARTUP": "true"}) as server:
         assert httpx.get(server.base_url + "/readyz").status_code == 200
     assert _drift(url) == []

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.reliability.fuzz import run_schemathesis
-from tests.reliability.harness import Backend
+from sim.harness.backends import Backend
+from sim.harness.fuzz import run_schemathesis
 
 pytest.importorskip("schemathesis")
 

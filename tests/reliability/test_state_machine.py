@@ -25,14 +25,7 @@ from hypothesis.stateful import (
     run_state_machine_as_test,
 )
 
-from tests.reliability.harness import (
-    START_DATE,
-    ServerProcess,
-    admin_headers,
-    bearer,
-    egreedy_experiment,
-    is_problem,
-)
+from sim.harness.api import START_DATE, LiveServer, admin_headers, bearer, egreedy_experiment, is_problem
 
 FULL = os.environ.get("STRIDE_RELIABILITY_FULL") == "1"
 PLAYERS = ["p1", "p2", "p3"]
@@ -224,7 +217,7 @@ class ServiceModel(RuleBasedStateMachine):
                 self._check_history(e, player)
 
 
-def test_service_matches_the_model(server: ServerProcess) -> None:
+def test_service_matches_the_model(server: LiveServer) -> None:
     ServiceModel.base_url = server.base_url
     run_state_machine_as_test(
         ServiceModel,

@@ -3,16 +3,12 @@ real PostgreSQL server (skipped, with the reason shown, where none is reachable)
 
 from __future__ import annotations
 
-import os
 import shutil
-import socket
 import uuid
 from collections.abc import Callable, Iterator
-from contextlib import closing, contextmanager
 from pathlib import Path
 from typing import Any
 
-import psycopg
 import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
@@ -21,6 +17,7 @@ from sqlalchemy.engine import make_url
 from app.db.migrate import upgrade_head
 from app.main import create_app
 from app.settings import Settings
+from sim.harness.postgres import env_url, temporary_database, unavailable
 
 ADMIN_KEY = "test-admin-key"
 ADMIN = {"Authorization": f"Bearer {ADMIN_KEY}"}
@@ -45,66 +42,35 @@ def experiment_body(name: str | None = None, **overrides: Any) -> dict[str, Any]
 # --- PostgreSQL ---------------------------------------------------------------------------------
 
 
-def _pg_base_url() -> str | None:
-    return os.environ.get("STRIDE_TEST_POSTGRES_URL")
-
-
-def _pg_conninfo(url: str, database: str | None = None) -> str:
-    u = make_url(url)
-    return psycopg.conninfo.make_conninfo(
-        host=u.host or "127.0.0.1",
-        port=u.port or 5432,
-        user=u.username or "postgres",
-        password=u.password or None,
-        dbname=database or u.database or "postgres",
-    )
-
-
-def _pg_admin(sql: str) -> None:
-    url = _pg_base_url()
+def _pg_url() -> str:
+    url = env_url()
     assert url is not None
-    with psycopg.connect(_pg_conninfo(url), autocommit=True, connect_timeout=3) as conn:
-        conn.execute(sql)  # type: ignore[arg-type]
-
-
-@contextmanager
-def _pg_database(prefix: str, template: str | None = None) -> Iterator[str]:
-    """A uniquely named database (a copy of ``template`` if given), dropped afterwards; yields its URL."""
-    url = _pg_base_url()
-    assert url is not None
-    name = f"{prefix}_{uuid.uuid4().hex[:12]}"
-    _pg_admin(f'CREATE DATABASE "{name}"' + (f' TEMPLATE "{template}"' if template else ""))
-    try:
-        yield make_url(url).set(database=name).render_as_string(hide_password=False)
-    finally:
-        _pg_admin(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+    return url
 
 
 @pytest.fixture(scope="session")
 def pg_template() -> Iterator[str]:
     """A database migrated to head once per session; each test gets a copy of it."""
-    url = _pg_base_url()
-    if not url:
+    if not env_url():
         pytest.skip("PostgreSQL tests need STRIDE_TEST_POSTGRES_URL (scripts/test.sh sets it)")
-    try:
-        _pg_admin("SELECT 1")
-    except psycopg.OperationalError as exc:
-        pytest.skip(f"PostgreSQL server unreachable at {make_url(url).render_as_string(hide_password=True)}: {exc}")
-    with _pg_database("stride_tmpl") as template_url:
+    reason = unavailable()
+    if reason is not None:
+        pytest.skip(reason)
+    with temporary_database(_pg_url(), "stride_tmpl") as template_url:
         upgrade_head(template_url)
         yield make_url(template_url).database or ""
 
 
 @pytest.fixture
 def pg_url(pg_template: str) -> Iterator[str]:
-    with _pg_database("stride_t", template=pg_template) as url:
+    with temporary_database(_pg_url(), "stride_t", template=pg_template) as url:
         yield url
 
 
 @pytest.fixture
 def pg_empty_url(pg_template: str) -> Iterator[str]:
     """A fresh database without any table (for the migration tests)."""
-    with _pg_database("stride_e") as url:
+    with temporary_database(_pg_url(), "stride_e") as url:
         yield url
 
 
@@ -204,12 +170,6 @@ class Api:
 @pytest.fixture
 def api(client: TestClient) -> Api:
     return Api(client)
-
-
-def free_port() -> int:
-    with closing(socket.socket(socket.AF_INET, socket.SOCK_STREAM)) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def assert_problem(r: Any, status: int, code: str) -> dict[str, Any]:

@@ -15,7 +15,8 @@ import uvicorn
 from sqlalchemy import create_engine, text
 
 from app.main import create_app
-from tests.service.conftest import ADMIN, experiment_body, free_port, make_settings
+from sim.harness.server import free_port
+from tests.service.conftest import ADMIN, experiment_body, make_settings
 
 N_THREADS = 24
 

@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from app.db.migrate import ROOT
-from tests.service.conftest import free_port
+from sim.harness.server import free_port
 
 VENV_BIN = Path(sys.executable).parent
 

@@ -1,6 +1,7 @@
-"""Item 4: the crash replay on SQLite (SIGKILL + restart) and the PostgreSQL outage replay
-(private cluster stopped in immediate mode mid-replay and started again). Shared by the bounded
-tests and scripts/reliability/run_full.py; every function returns its figures as a dict."""
+"""The crash replay on SQLite (SIGKILL + restart), the PostgreSQL outage replay (a private
+cluster stopped in immediate mode mid-replay and started again) and the seeded determinism
+replay. Run small by tests/reliability and full-size by scripts/reliability/run_full.sh; every
+function returns its figures as a dict."""
 
 from __future__ import annotations
 
@@ -12,19 +13,12 @@ from typing import Any
 
 import httpx
 
-from tests.reliability.harness import (
-    PrivateCluster,
-    ServerProcess,
-    create_experiment,
-    create_pg_database,
-    egreedy_experiment,
-    integrity_check,
-    is_problem,
-    sqlite_backend,
-)
-from tests.reliability.replay import Replay
+from sim.harness.api import LiveServer, create_experiment, egreedy_experiment, is_problem
+from sim.harness.backends import integrity_check, postgres_backend, sqlite_backend
+from sim.harness.fault_replay import Replay
+from sim.harness.postgres import PrivateCluster
 
-__all__ = ["run_pg_outage", "run_sqlite_crash"]
+__all__ = ["STRATEGIES", "run_pg_outage", "run_sqlite_crash", "seeded_sequences"]
 
 
 def run_sqlite_crash(
@@ -33,7 +27,7 @@ def run_sqlite_crash(
 ) -> dict[str, Any]:
     backend = sqlite_backend(workdir, "crash.db")
     assert backend.sqlite_path is not None
-    server = ServerProcess(backend.url, workdir / "server.log", env={"STRIDE_SQLITE_SYNCHRONOUS": synchronous})
+    server = LiveServer(backend.url, workdir / "server.log", env={"STRIDE_SQLITE_SYNCHRONOUS": synchronous})
     server.start()
     integrity: list[str] = []
     downtimes: list[float] = []
@@ -94,13 +88,13 @@ def run_pg_outage(
     is never restarted. Returns latency figures of the answers given during the outages."""
     cluster = PrivateCluster()
     cluster.start()
-    server: ServerProcess | None = None
+    server: LiveServer | None = None
     backend = None
     recoveries: list[float] = []
     probes: list[tuple[str, int, float, bool]] = []
     try:
-        backend = create_pg_database("rel_outage", base_url=cluster.url)
-        server = ServerProcess(backend.url, workdir / "server-pg.log",
+        backend = postgres_backend("rel_outage", base_url=cluster.url)
+        server = LiveServer(backend.url, workdir / "server-pg.log",
                                env={"STRIDE_DB_POOL_SIZE": "10", "STRIDE_DB_MAX_OVERFLOW": "5"})
         server.start()
         with httpx.Client(base_url=server.base_url, timeout=30) as c:
@@ -207,7 +201,7 @@ def seeded_sequences(
 ) -> dict[str, list[tuple[str, str, int, int, float]]]:
     """Per strategy, the decision sequence of a fault-free seeded replay on a fresh database."""
     out: dict[str, list[tuple[str, str, int, int, float]]] = {}
-    with ServerProcess(db_url, workdir / f"server-det{tag}.log") as server:
+    with LiveServer(db_url, workdir / f"server-det{tag}.log") as server:
         for name in strategies:
             with httpx.Client(base_url=server.base_url, timeout=30) as c:
                 _, key, _ = create_experiment(

@@ -1,4 +1,4 @@
-"""Item 1: schemathesis (CLI, 4.x) against the live server's OpenAPI document: examples, coverage,
+"""Schemathesis (CLI, 4.x) against the live server's OpenAPI document: examples, coverage,
 fuzzing and stateful phases, positive and negative data. Admin operations run with the admin key,
 /players operations with a client key (each key can use only its own half of the API)."""
 
@@ -14,11 +14,12 @@ from typing import Any
 
 import httpx
 
-from tests.reliability.harness import ADMIN_KEY, ROOT, ServerProcess, create_experiment, egreedy_experiment
+from sim.harness.api import ADMIN_KEY, LiveServer, create_experiment, egreedy_experiment
+from sim.harness.server import ROOT
 
 __all__ = ["STRICT_CHECKS", "run_schemathesis"]
 
-# What item 1 demands, strictly (plus the custom problem+json check, always on).
+# The checks that must pass, strictly (plus the custom problem+json check, always on).
 STRICT_CHECKS = ("not_a_server_error,status_code_conformance,content_type_conformance,"
                  "response_schema_conformance,response_headers_conformance")
 SCOPES = {
@@ -33,12 +34,12 @@ def _cli() -> str:
 
 def run_schemathesis(db_url: str, workdir: Path, *, max_examples: int, checks: str = STRICT_CHECKS,
                      seed: int = 1, env: dict[str, str] | None = None,
-                     hooks: str = "tests.reliability.st_hooks") -> dict[str, Any]:
+                     hooks: str = "sim.harness.st_hooks") -> dict[str, Any]:
     """Run both scopes; returns per scope the exit code, test cases, failures and the tail of
     the output (the failure reports)."""
     checks = checks + ",problem_json_errors"  # a custom check runs only when named (schemathesis 4)
     out: dict[str, Any] = {"max_examples": max_examples, "checks": checks}
-    with ServerProcess(db_url, workdir / "server-fuzz.log", env=env) as server:
+    with LiveServer(db_url, workdir / "server-fuzz.log", env=env) as server:
         with httpx.Client(base_url=server.base_url, timeout=30) as c:
             _, client_key, _ = create_experiment(c, egreedy_experiment(f"fuzz-{time.time_ns()}"))
         for scope, regex in SCOPES.items():

@@ -1,8 +1,8 @@
 """The PostgreSQL floor of the service benchmark: the database round trips alone, no HTTP, no service.
 
-    python docs/scripts/pg_floor.py [--seconds 8] [--repeat 3] [--connections 16]
+    python -m sim.bench.pg_floor [--seconds 8] [--repeat 3] [--connections 16]
 
-``python -m app.bench`` compares the service's next-arm + reward requests with a bare FastAPI
+``python -m sim.bench`` compares the service's next-arm + reward requests with a bare FastAPI
 endpoint on the same machine. This script measures, in the same run, what the PostgreSQL part of
 those requests costs by itself: 16 asyncio psycopg connections (the service's driver) run the
 service's round-trip pattern per cycle against a table shaped like ``decisions``,
@@ -25,16 +25,14 @@ import contextlib
 import os
 import statistics
 import subprocess
-import sys
 import time
 import uuid
-from pathlib import Path
 
 import psycopg
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-
-from app import bench  # the baseline app, its server and its client: the same as app.bench's
+from sim.bench.cli import FAST_UVICORN
+from sim.bench.loop import baseline_work, closed_loop
+from sim.harness.server import UvicornProcess
 
 
 def _proc_cpu(pid: int) -> float:
@@ -109,7 +107,7 @@ async def _floor(dsn: str, connections: int, seconds: float) -> dict[str, float]
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m sim.bench.pg_floor", description=(__doc__ or "").split("\n\n")[0])
     p.add_argument("--dsn", default="host=127.0.0.1 port=5432 user=postgres dbname=test")
     p.add_argument("--seconds", type=float, default=8.0)
     p.add_argument("--repeat", type=int, default=3)
@@ -117,9 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--target", type=float, default=0.25, help="the issue's ratio target")
     args = p.parse_args(argv)
     rows = []
-    with bench._uvicorn("app.bench:baseline_app", dict(os.environ)) as port:
+    with UvicornProcess("sim.bench.baseline:app", ready_path=None, uvicorn_args=FAST_UVICORN) as baseline:
         for k in range(args.repeat):
-            base = asyncio.run(bench._closed_loop(port, None, args.connections, args.seconds, 1.0, bench._baseline_work))
+            base = asyncio.run(closed_loop(baseline.port, None, args.connections, args.seconds, 1.0, baseline_work))
             floor = asyncio.run(_floor(args.dsn, args.connections, args.seconds))
             need = args.target * base["rps"]
             cores = need * (floor["server_cpu_ms"] + floor["driver_cpu_ms"]) / 1000

@@ -1,4 +1,4 @@
-"""Schemathesis hooks (loaded with SCHEMATHESIS_HOOKS=tests.reliability.st_hooks): every error
+"""Schemathesis hooks (loaded with SCHEMATHESIS_HOOKS=sim.harness.st_hooks): every error
 answer must be an RFC 9457 problem (application/problem+json, its status, a string code)."""
 
 from __future__ import annotations

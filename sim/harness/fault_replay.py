@@ -22,7 +22,7 @@ from typing import Any
 
 import httpx
 
-from tests.reliability.harness import START_DATE, bearer, history, is_problem, steps_for
+from sim.harness.api import START_DATE, bearer, history, is_problem, steps_for
 
 __all__ = ["Replay", "ReplayStats"]
 
