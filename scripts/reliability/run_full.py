@@ -50,7 +50,7 @@ def fuzz(tmp: Path) -> dict[str, Any]:
             res[b.name] = {s: {k: v for k, v in r[s].items() if k != "report_tail" or (v and r[s]["exit_code"])}
                            for s in ("client", "admin")}
             res[b.name]["server_log_5xx"] = r["server_log_5xx"]
-            # Every check schemathesis has (informational: findings beyond item 1's three demands).
+            # Every check schemathesis has (informational: findings beyond the strict checks).
             r_all = run_schemathesis(b.url, tmp, max_examples=50, checks="all")
             res[b.name]["all_checks_informational"] = {
                 s: {"unique_failures": r_all[s]["unique_failures"], "test_cases": r_all[s]["test_cases"],
@@ -74,7 +74,7 @@ def model(tmp: Path) -> dict[str, Any]:
 
 
 def concurrency(tmp: Path) -> dict[str, Any]:
-    return _pytest(["tests/reliability/test_concurrency.py"], {"STRIDE_RELIABILITY_ROUNDS": "40"})
+    return _pytest(["tests/concurrency/test_live_server.py"], {"STRIDE_RELIABILITY_ROUNDS": "40"})
 
 
 def crash(tmp: Path) -> dict[str, Any]:
@@ -132,8 +132,8 @@ def durability(tmp: Path) -> dict[str, Any]:
 
 
 def pytest_items(tmp: Path) -> dict[str, Any]:
-    return _pytest(["tests/reliability/test_isolation.py", "tests/reliability/test_limits.py",
-                    "tests/reliability/test_migrations.py", "tests/reliability/test_durability.py"])
+    return _pytest(["tests/reliability/test_isolation.py", "tests/limits/test_live_limits.py",
+                    "tests/migrations/test_live_migrations.py", "tests/reliability/test_durability.py"])
 
 
 def determinism(tmp: Path) -> dict[str, Any]:

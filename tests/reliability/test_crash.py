@@ -1,4 +1,4 @@
-"""Item 4, bounded: kill -9 the server mid-replay on SQLite; stop PostgreSQL (immediate) mid-replay.
+"""Kill -9 the server mid-replay on SQLite; stop PostgreSQL (immediate) mid-replay.
 The full-size runs (>= 10,000 requests, >= 20 kills) are scripts/reliability/run_full.sh."""
 
 from __future__ import annotations

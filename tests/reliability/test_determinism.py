@@ -1,4 +1,4 @@
-"""Item 9: the same seeded replay twice, and on both databases, gives identical decision sequences
+"""The same seeded replay twice, and on both databases, gives identical decision sequences
 (player, date, day, arm, propensity), for a randomised and a deterministic strategy."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Item 5: the SQLite durability setting. STRIDE_SQLITE_SYNCHRONOUS=NORMAL (default) or FULL is
+"""The SQLite durability setting. STRIDE_SQLITE_SYNCHRONOUS=NORMAL (default) or FULL is
 applied to every connection of the app's engine, in WAL mode; anything else is refused at start-up.
 (What each mode survives is in docs/reliability.md; the crash replay shows NORMAL survives SIGKILL.)"""
 

@@ -1,4 +1,4 @@
-"""Item 6: isolation of experiments, and keys never stored or logged in plaintext.
+"""Isolation of experiments, and keys never stored or logged in plaintext.
 
 Two experiments A and B with their own client keys and data. With A's key, every /players
 endpoint is called with every id of B (players, decisions) and with random ids: each answer must be

@@ -1,4 +1,4 @@
-"""Item 1, bounded: schemathesis with all four phases (stateful on), positive and negative data, on
+"""Schemathesis with all four phases (stateful on), positive and negative data, on
 both databases: zero server errors, every non-2xx is problem+json, every response matches the
 schema. The full run (200+ examples per operation) is scripts/reliability/run_full.sh."""
 

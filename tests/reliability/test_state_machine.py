@@ -1,4 +1,4 @@
-"""Item 2: a stateful model test (hypothesis RuleBasedStateMachine) of next-arm, rewards,
+"""A stateful model test (hypothesis RuleBasedStateMachine) of next-arm, rewards,
 duplicates, conflicts, new days, erasure and access from another experiment, against an in-memory
 model of what the service promises, through the live server on both databases.
 

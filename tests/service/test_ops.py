@@ -9,7 +9,8 @@ from typing import Any
 from fastapi.testclient import TestClient
 
 from app.main import create_app
-from tests.service.conftest import ADMIN, Api, assert_problem, free_port, make_settings
+from sim.harness.server import free_port
+from tests.service.conftest import ADMIN, Api, assert_problem, make_settings
 
 
 def test_healthz_and_readyz(api: Api) -> None:

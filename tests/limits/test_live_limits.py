@@ -1,4 +1,4 @@
-"""Item 7: oversized bodies are refused (413) without the server's memory growing; history pages are
+"""Oversized bodies are refused (413) without the server's memory growing; history pages are
 capped; a configurable per-key rate limit answers 429 with Retry-After."""
 
 from __future__ import annotations

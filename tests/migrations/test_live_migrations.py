@@ -1,4 +1,4 @@
-"""Item 8: migrations with data present, on both databases.
+"""Migrations with data present, on both databases.
 
 Upgrade from empty to head; put data in through the API; then for every revision step from the
 head down to base: downgrade one step with the data present, check the schema, upgrade back to
@@ -21,7 +21,7 @@ from sqlalchemy import create_engine, inspect, text
 from app.db.migrate import alembic_config, head_revision
 from app.db.models import Base
 from sim.harness.api import START_DATE, LiveServer, bearer, create_experiment, egreedy_experiment
-from tests.reliability.conftest import make_backend
+from tests.live import make_backend
 
 TABLES = ("experiments", "experiment_versions", "api_keys", "players", "decisions")
 

@@ -1,4 +1,4 @@
-"""Item 3: simultaneous calls for one player-day.
+"""Simultaneous calls for one player-day.
 
 64 simultaneous next-arm calls for one player and date, repeated: exactly one decision each time
 and every caller gets it. 32 simultaneous rewards for one decision with identical values: one

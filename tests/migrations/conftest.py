@@ -1,0 +1,4 @@
+"""Migrations: the schema they build (test_schema.py, on empty SQLite and PostgreSQL databases)
+and every step with data present and a live server (test_live_migrations.py)."""
+
+from tests.service.conftest import pg_empty_url, pg_template  # noqa: F401
