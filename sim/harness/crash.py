@@ -15,7 +15,7 @@ import httpx
 
 from sim.harness.api import LiveServer, create_experiment, egreedy_experiment, is_problem
 from sim.harness.backends import integrity_check, postgres_backend, sqlite_backend
-from sim.harness.fault_replay import Replay
+from sim.harness.fault_replay import Replay, ReplayStats
 from sim.harness.postgres import PrivateCluster
 
 __all__ = ["STRATEGIES", "run_pg_outage", "run_sqlite_crash", "seeded_sequences"]
@@ -95,7 +95,7 @@ def run_pg_outage(
     try:
         backend = postgres_backend("rel_outage", base_url=cluster.url)
         server = LiveServer(backend.url, workdir / "server-pg.log",
-                               env={"STRIDE_DB_POOL_SIZE": "10", "STRIDE_DB_MAX_OVERFLOW": "5"})
+                            env={"STRIDE_DB_POOL_SIZE": "10", "STRIDE_DB_MAX_OVERFLOW": "5"})
         server.start()
         with httpx.Client(base_url=server.base_url, timeout=30) as c:
             _, key, _ = create_experiment(c, egreedy_experiment(f"outage-{seed}", seed=seed))
@@ -142,6 +142,13 @@ def run_pg_outage(
         if backend is not None:
             backend.close()
         cluster.destroy()
+    return _outage_figures(stats, counts, probes, recoveries, server, players=players, days=days, outage_s=outage_s)
+
+
+def _outage_figures(stats: ReplayStats, counts: dict[str, Any], probes: list[tuple[str, int, float, bool]],
+                    recoveries: list[float], server: LiveServer | None, *, players: int, days: int,
+                    outage_s: float) -> dict[str, Any]:
+    """The outage run's figures: what was answered while the database was down, and after."""
     during = stats.during_fault
     during_lat = sorted(s for _, s, _ in during) + sorted(p[2] for p in probes)
     return {

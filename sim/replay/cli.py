@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from sim.experiments import STRATEGIES, TABLE5, cell, paper_cells, simulator
+from sim.harness.postgres import DEFAULT_URL
 
 __all__ = ["add_replay_commands", "main", "write_json"]
 
@@ -63,6 +64,12 @@ def write_json(path: Path, doc: dict[str, Any]) -> None:
 
 
 def add_replay_commands(subparsers: Any) -> None:
+    """The ``replay`` and ``load`` commands of ``python -m sim``."""
+    _add_replay(subparsers)
+    _add_load(subparsers)
+
+
+def _add_replay(subparsers: Any) -> None:
     rp = subparsers.add_parser(
         "replay",
         help="replay virtual players through a running (or self-started) Stride server",
@@ -101,6 +108,8 @@ def add_replay_commands(subparsers: Any) -> None:
     rp.add_argument("--no-progress", action="store_true")
     rp.set_defaults(func=replay_command)
 
+
+def _add_load(subparsers: Any) -> None:
     lp = subparsers.add_parser(
         "load",
         help="open-loop load test of next-arm + reward cycles (ramp to the ceiling, then sustained)",
@@ -114,7 +123,7 @@ def add_replay_commands(subparsers: Any) -> None:
     lp.add_argument("--admin-key", default=os.environ.get("STRIDE_ADMIN_KEY"))
     lp.add_argument("--backends", default="sqlite,postgres:1,postgres:2",
                     help="comma list of sqlite[:workers] / postgres[:workers] (default: %(default)s)")
-    lp.add_argument("--postgres-url", default="postgresql+psycopg://postgres@127.0.0.1:5432/test",
+    lp.add_argument("--postgres-url", default=DEFAULT_URL,
                     help="a PostgreSQL server (a fresh database stride_load_<random> is created and dropped)")
     lp.add_argument("--duration", type=float, default=30.0, help="seconds of the sustained phase")
     lp.add_argument("--step-duration", type=float, default=3.0, help="seconds per ramp step")

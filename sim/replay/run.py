@@ -14,6 +14,7 @@ import datetime as dt
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any
 
 from tqdm import tqdm
@@ -24,6 +25,7 @@ from sim.replay.equivalence import Equivalence, compare_with_engine
 from sim.replay.faults import Faults
 from sim.replay.runner import (
     DEFAULT_START,
+    CellReplay,
     ReplayCheckError,
     cell_label,
     core_check,
@@ -40,6 +42,66 @@ def _horizon(cells: Sequence[Cell]) -> int:
     if len(horizons) != 1:
         raise ValueError("all cells must share one horizon")
     return horizons.pop()
+
+
+@dataclass
+class _Tally:
+    """What the cells' replays add up to: failures, the core and engine checks, the faults."""
+
+    compare: bool
+    failures: list[str] = field(default_factory=list)
+    engine_eq: Equivalence = field(default_factory=Equivalence)
+    core_total: int = 0
+    core_bad: int = 0
+    fault_checks: dict[str, int] = field(default_factory=dict)
+    fault_counts: dict[str, int] = field(default_factory=dict)
+
+    def add(self, result: CellReplay, row: dict[str, Any]) -> None:
+        row.update(summarize(result.rewards_by_calendar_day()))
+        row["experiment_id"] = result.experiment_id
+        row["decisions"] = result.decisions
+        total, bad = core_check(result)
+        self.core_total += total
+        self.core_bad += len(bad)
+        self.failures += [f"core recomputation differs: {b}" for b in bad[:10]]
+        for k, v in result.checks.items():
+            self.fault_checks[k] = self.fault_checks.get(k, 0) + v
+        for k, v in result.faults.items():
+            self.fault_counts[k] = self.fault_counts.get(k, 0) + v
+        if self.compare:
+            eq = compare_with_engine(result)
+            row["equivalence"] = eq.as_dict()
+            self.engine_eq.add(eq)
+            self.failures += [f"engine differs: {d}" for d in eq.details]
+
+
+def _document(tally: _Tally, rows: list[dict[str, Any]], perf: dict[str, Any], faults: Faults, *,
+              n_players: int, seed: int, horizon: int, start: dt.date) -> dict[str, Any]:
+    engine_eq, failures = tally.engine_eq, tally.failures
+    doc: dict[str, Any] = {
+        "runs": n_players,
+        "seed": seed,
+        "horizon": horizon,
+        "start_date": start.isoformat(),
+        "cells": rows,
+        "equivalence": engine_eq.as_dict() if tally.compare else None,
+        "core_check": {"decisions": tally.core_total, "mismatches": tally.core_bad},
+        "faults": {
+            "rates": {k: getattr(faults, k) for k in ("skip", "drop", "late", "retry", "duplicate")},
+            "planned": tally.fault_counts,
+            "exercised": tally.fault_checks,
+        },
+        "requests": perf["requests"],
+        "elapsed_s": perf["elapsed_s"],
+        "throughput_rps": perf["throughput_rps"],
+        "latency_ms": perf["latency_ms"],
+        "retries": perf["retries"],
+        "operations": perf["operations"],
+        "failures": failures,
+    }
+    if tally.compare and engine_eq.mismatches + engine_eq.propensity_mismatches + engine_eq.reward_mismatches:
+        failures.insert(0, f"engine equivalence failed: {engine_eq.as_dict()}")
+    return doc
 
 
 async def run_replay(
@@ -63,12 +125,7 @@ async def run_replay(
     bar = tqdm(total=len(cells) * horizon * n_players, unit="player-day", unit_scale=True, file=sys.stderr,
                disable=not progress, desc="replay")
     rows: list[dict[str, Any]] = []
-    failures: list[str] = []
-    engine_eq = Equivalence()
-    core_total = core_bad = 0
-    fault_checks: dict[str, int] = {}
-    fault_counts: dict[str, int] = {}
-    compare = equivalence and not faults.changes_decisions
+    tally = _Tally(compare=equivalence and not faults.changes_decisions)
     started = time.perf_counter()
     client.recorder.started = started
     try:
@@ -82,51 +139,12 @@ async def run_replay(
                 result = await replay_cell(client, cell, n_players=n_players, seed=seed, faults=faults,
                                            start=start, progress=bar.update)
             except ReplayCheckError as exc:
-                failures.append(str(exc))
+                tally.failures.append(str(exc))
                 rows.append({**row, "error": str(exc).splitlines()[0]})
                 continue
-            row.update(summarize(result.rewards_by_calendar_day()))
-            row["experiment_id"] = result.experiment_id
-            row["decisions"] = result.decisions
-            total, bad = core_check(result)
-            core_total += total
-            core_bad += len(bad)
-            failures += [f"core recomputation differs: {b}" for b in bad[:10]]
-            for k, v in result.checks.items():
-                fault_checks[k] = fault_checks.get(k, 0) + v
-            for k, v in result.faults.items():
-                fault_counts[k] = fault_counts.get(k, 0) + v
-            if compare:
-                eq = compare_with_engine(result)
-                row["equivalence"] = eq.as_dict()
-                engine_eq.add(eq)
-                failures += [f"engine differs: {d}" for d in eq.details]
+            tally.add(result, row)
             rows.append(row)
     finally:
         bar.close()
-    elapsed = time.perf_counter() - started
-    perf = client.recorder.summary(elapsed)
-    doc: dict[str, Any] = {
-        "runs": n_players,
-        "seed": seed,
-        "horizon": horizon,
-        "start_date": start.isoformat(),
-        "cells": rows,
-        "equivalence": engine_eq.as_dict() if compare else None,
-        "core_check": {"decisions": core_total, "mismatches": core_bad},
-        "faults": {
-            "rates": {k: getattr(faults, k) for k in ("skip", "drop", "late", "retry", "duplicate")},
-            "planned": fault_counts,
-            "exercised": fault_checks,
-        },
-        "requests": perf["requests"],
-        "elapsed_s": perf["elapsed_s"],
-        "throughput_rps": perf["throughput_rps"],
-        "latency_ms": perf["latency_ms"],
-        "retries": perf["retries"],
-        "operations": perf["operations"],
-        "failures": failures,
-    }
-    if compare and engine_eq.mismatches + engine_eq.propensity_mismatches + engine_eq.reward_mismatches:
-        failures.insert(0, f"engine equivalence failed: {engine_eq.as_dict()}")
-    return doc
+    perf = client.recorder.summary(time.perf_counter() - started)
+    return _document(tally, rows, perf, faults, n_players=n_players, seed=seed, horizon=horizon, start=start)

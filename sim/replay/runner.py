@@ -28,8 +28,8 @@ from app.bandit import BanditConfig, Policy, decision_uniforms, player_keys
 from sim.engine import Cell
 from sim.experiments import FORCED_PULLS
 from sim.replay.client import ApiError, StrideClient
-from sim.replay.faults import Faults
-from sim.simulators import ARM_NAMES
+from sim.replay.faults import FaultPlan, Faults
+from sim.simulators import ARM_NAMES, Simulator
 
 __all__ = [
     "CellReplay",
@@ -143,6 +143,91 @@ def _same_decision(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return all(a.get(k) == b.get(k) for k in keys) and a["arm"]["index"] == b["arm"]["index"]
 
 
+class _CellRun:
+    """One cell's replay in progress: each player's sent decisions, the late rewards held back,
+    the problems found and the fault counts."""
+
+    def __init__(self, client: StrideClient, key: str, ids: list[int], plan: FaultPlan, start: dt.date) -> None:
+        self.client, self.key, self.ids, self.plan, self.start = client, key, ids, plan, start
+        n = len(ids)
+        self.logs: list[list[SentDecision]] = [[] for _ in range(n)]
+        self.pending: list[SentDecision | None] = [None] * n
+        self.problems: list[str] = []
+        self.checks = {"retried_next_arm": 0, "duplicate_rewards": 0, "late_rewards": 0, "dropped_rewards": 0,
+                       "skipped_days": 0}
+
+    async def ask(self, j: int, d: int) -> SentDecision | None:
+        """Player ``j``'s next-arm on calendar day ``d`` (unless skipped; retried if planned)."""
+        client, key, plan, problems = self.client, self.key, self.plan, self.problems
+        if plan.skip[d - 1, j]:
+            self.checks["skipped_days"] += 1
+            return None
+        pid = str(self.ids[j])
+        date = self.start + dt.timedelta(days=d - 1)
+        out = await client.next_arm(pid, date, key=key)
+        if plan.retry[d - 1, j]:
+            again = await client.next_arm(pid, date, key=key)
+            self.checks["retried_next_arm"] += 1
+            if not _same_decision(out, again):
+                problems.append(f"player {pid} {date}: retried next-arm gave {again} after {out}")
+        log = self.logs[j]
+        expected_day = len(log) + 1
+        if out["day"] != expected_day or out.get("date", date.isoformat()) != date.isoformat():
+            problems.append(f"player {pid} {date}: day {out['day']} date {out.get('date')}, expected day {expected_day}")
+        sent = SentDecision(
+            calendar_day=d, date=date, day=int(out["day"]), decision_id=str(out["decision_id"]),
+            arm=int(out["arm"]["index"]), propensity=float(out["propensity"]), forced=bool(out.get("forced", False)),
+            config_version=int(out["config_version"]), known_before=tuple(x.sent for x in log),
+        )
+        log.append(sent)
+        return sent
+
+    async def post(self, j: int, dec: SentDecision, duplicate: bool) -> None:
+        """Post ``dec``'s reward (twice if ``duplicate``: the second must change nothing)."""
+        client, key, problems = self.client, self.key, self.problems
+        pid = str(self.ids[j])
+        assert dec.steps is not None
+        status, body = await client.post_reward(pid, dec.decision_id, dec.steps, key=key)
+        dec.sent = True
+        if status != 201 or body.get("status") != "stored":
+            problems.append(f"player {pid} day {dec.day}: first reward post answered {status} {body}")
+        if duplicate:
+            self.checks["duplicate_rewards"] += 1
+            status, body = await client.post_reward(pid, dec.decision_id, dec.steps, key=key)
+            if status != 200 or body.get("status") != "unchanged":
+                problems.append(f"player {pid} day {dec.day}: duplicate reward post answered {status} {body}")
+
+    async def reward(self, j: int, d: int, dec: SentDecision | None) -> None:
+        """Post a reward held back from an earlier day, then day ``d``'s (dropped, held or sent)."""
+        plan = self.plan
+        late = self.pending[j]
+        if late is not None:
+            self.pending[j] = None
+            self.checks["late_rewards"] += 1
+            await self.post(j, late, bool(plan.duplicate[late.calendar_day - 1, j]))
+        if dec is None:
+            return
+        if plan.drop[d - 1, j]:
+            self.checks["dropped_rewards"] += 1
+        elif plan.late[d - 1, j]:
+            self.pending[j] = dec
+        else:
+            await self.post(j, dec, bool(plan.duplicate[d - 1, j]))
+
+    async def day(self, d: int, simulator: Simulator, base: FloatArray, adjust: FloatArray) -> None:
+        """Every player's next-arm for day ``d``, the simulator's steps for the arms, the rewards."""
+        n = len(self.ids)
+        decisions = await asyncio.gather(*(self.ask(j, d) for j in range(n)))
+        present = [j for j in range(n) if decisions[j] is not None]
+        if present:
+            cols = np.array(present)
+            arms = np.array([decisions[j].arm for j in present], dtype=np.int64)  # type: ignore[union-attr]
+            steps = simulator.rewards(base[d - 1, cols], adjust[d - 1, cols], arms)
+            for j, s in zip(present, steps, strict=True):
+                decisions[j].steps = int(s)  # type: ignore[union-attr]
+        await asyncio.gather(*(self.reward(j, d, decisions[j]) for j in range(n)))
+
+
 async def replay_cell(
     client: StrideClient,
     cell: Cell,
@@ -175,79 +260,16 @@ async def replay_cell(
     exp_id = int(experiment["id"])
     key = await client.create_key(exp_id, label="replay")
 
-    logs: list[list[SentDecision]] = [[] for _ in range(n)]
-    pending: list[SentDecision | None] = [None] * n
-    problems: list[str] = []
-    checks = {"retried_next_arm": 0, "duplicate_rewards": 0, "late_rewards": 0, "dropped_rewards": 0, "skipped_days": 0}
-
-    async def ask(j: int, d: int) -> SentDecision | None:
-        if plan.skip[d - 1, j]:
-            checks["skipped_days"] += 1
-            return None
-        pid = str(ids[j])
-        date = start + dt.timedelta(days=d - 1)
-        out = await client.next_arm(pid, date, key=key)
-        if plan.retry[d - 1, j]:
-            again = await client.next_arm(pid, date, key=key)
-            checks["retried_next_arm"] += 1
-            if not _same_decision(out, again):
-                problems.append(f"player {pid} {date}: retried next-arm gave {again} after {out}")
-        log = logs[j]
-        expected_day = len(log) + 1
-        if out["day"] != expected_day or out.get("date", date.isoformat()) != date.isoformat():
-            problems.append(f"player {pid} {date}: day {out['day']} date {out.get('date')}, expected day {expected_day}")
-        sent = SentDecision(
-            calendar_day=d, date=date, day=int(out["day"]), decision_id=str(out["decision_id"]),
-            arm=int(out["arm"]["index"]), propensity=float(out["propensity"]), forced=bool(out.get("forced", False)),
-            config_version=int(out["config_version"]), known_before=tuple(x.sent for x in log),
-        )
-        log.append(sent)
-        return sent
-
-    async def post(j: int, dec: SentDecision, duplicate: bool) -> None:
-        pid = str(ids[j])
-        assert dec.steps is not None
-        status, body = await client.post_reward(pid, dec.decision_id, dec.steps, key=key)
-        dec.sent = True
-        if status != 201 or body.get("status") != "stored":
-            problems.append(f"player {pid} day {dec.day}: first reward post answered {status} {body}")
-        if duplicate:
-            checks["duplicate_rewards"] += 1
-            status, body = await client.post_reward(pid, dec.decision_id, dec.steps, key=key)
-            if status != 200 or body.get("status") != "unchanged":
-                problems.append(f"player {pid} day {dec.day}: duplicate reward post answered {status} {body}")
-
-    async def reward(j: int, d: int, dec: SentDecision | None) -> None:
-        late = pending[j]
-        if late is not None:
-            pending[j] = None
-            checks["late_rewards"] += 1
-            await post(j, late, bool(plan.duplicate[late.calendar_day - 1, j]))
-        if dec is None:
-            return
-        if plan.drop[d - 1, j]:
-            checks["dropped_rewards"] += 1
-        elif plan.late[d - 1, j]:
-            pending[j] = dec
-        else:
-            await post(j, dec, bool(plan.duplicate[d - 1, j]))
-
+    run = _CellRun(client, key, ids, plan, start)
     for d in range(1, horizon + 1):
-        decisions = await asyncio.gather(*(ask(j, d) for j in range(n)))
-        present = [j for j in range(n) if decisions[j] is not None]
-        if present:
-            cols = np.array(present)
-            arms = np.array([decisions[j].arm for j in present], dtype=np.int64)  # type: ignore[union-attr]
-            steps = simulator.rewards(base[d - 1, cols], adjust[d - 1, cols], arms)
-            for j, s in zip(present, steps, strict=True):
-                decisions[j].steps = int(s)  # type: ignore[union-attr]
-        await asyncio.gather(*(reward(j, d, decisions[j]) for j in range(n)))
+        await run.day(d, simulator, base, adjust)
         if progress is not None:
             progress(n)
     # The last day's late rewards arrive after it.
-    await asyncio.gather(*(reward(j, horizon + 1, None) for j in range(n) if pending[j] is not None))
+    await asyncio.gather(*(run.reward(j, horizon + 1, None) for j in range(n) if run.pending[j] is not None))
 
-    result = CellReplay(cell, ids, seed, horizon, exp_id, logs, plan.counts(), checks)
+    result = CellReplay(cell, ids, seed, horizon, exp_id, run.logs, plan.counts(), run.checks)
+    problems = run.problems
     if check_history:
         problems += await read_back(client, result, key)
     if problems:

@@ -6,19 +6,22 @@ import datetime as dt
 import threading
 from collections.abc import Iterator
 from pathlib import Path
+from typing import cast
 
 import pytest
-from sqlalchemy import Connection, select
+from sqlalchemy import Connection, Table, select
 from sqlalchemy.exc import IntegrityError
 
 from app.db import Database
+from app.db.models import Decision, Player
 from app.db.prepared import Prepared
 from app.repositories import players as repo
-from app.repositories._util import insert_ignoring_conflicts, utc
-from app.repositories.players import DecisionRow, _dec, _pl
+from app.repositories.players import DecisionRow, insert_ignoring_conflicts, utc
 from tests.service.conftest import make_settings
 
 NOW = dt.datetime(2025, 3, 4, 5, 6, 7, 891011, tzinfo=dt.UTC)
+_dec = cast(Table, Decision.__table__)
+_pl = cast(Table, Player.__table__)
 
 
 def _experiment(conn: Connection) -> int:
@@ -57,7 +60,7 @@ def test_written_rows_read_back_through_core_and_prepared_alike(db: Database) ->
         assert not repo.set_steps_if_unset(conn, eid, "p", "dec_1_2", 99, NOW)  # already set
         assert not repo.set_steps_if_unset(conn, eid + 1, "p", "dec_1_3", 99, NOW)  # other experiment
     with db.transaction(write=False) as conn:
-        core = conn.execute(select(*repo._DECISION_COLUMNS).order_by(_dec.c.day)).all()
+        core = conn.execute(select(_dec).order_by(_dec.c.day)).all()
         assert [r.id for r in core] == ["dec_1_1", "dec_1_2", "dec_1_3"]
         assert [r.date for r in core] == [dt.date(2025, 1, d) for d in (1, 2, 3)]
         assert [r.steps for r in core] == [None, 4321, None]
