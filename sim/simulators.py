@@ -64,11 +64,10 @@ PATTERN_BETA = (0.2599, 0.0984, 0.0851, 0.1337, 0.0, 0.1300, 0.1833)  # lags 1..
 PATTERN_NOISE_SHAPE = 1.1
 PATTERN_NOISE_SCALE = 3500.0
 
-# Days of the AR process discarded before a run's first day under the "window" reading. Measured
-# (docs/reproduction.md, `python -m sim burnin`): started from Gamma(2.8, 3100) primes, the mean of
-# a run's 70-day window is within one standard error (about 6 steps at 400k runs) of the stationary
-# one from 50 burn-in days on, and the autocorrelation of S is 0.015 at lag 100; 150 days leave a
-# margin of 3x for about 5.6 ms of CPU per 1,000 runs.
+# Days of the AR process discarded before a run's first day under the "window" reading: started
+# from Gamma(2.8, 3100) primes, a run's 70-day window reaches the stationary mean within one
+# standard error after 50 burn-in days (docs/reproduction.md, `python -m sim burnin`); 150 leave a
+# margin of 3x at a small CPU cost.
 BURN_IN = 150
 
 SimulatorName = Literal["stationary", "pattern"]

@@ -107,7 +107,7 @@ class RequestTx:
             # SQLite runs in-process and its write transactions are serialised anyway: running
             # the (sub-millisecond) unit of work on the event loop saves the thread hand-offs and
             # the GIL contention between the loop and the worker holding the write lock.
-            # Measured with `python -m app.bench`: same CPU per request, p99 57 -> 43 ms.
+            # The same CPU per request and a lower tail latency (docs/benchmarks.md).
             return self._in_transaction(unit)
         return await run_in_threadpool(self._in_transaction, unit)
 
@@ -149,8 +149,8 @@ async def authorize_invalid_request(request: Request) -> None:
 
 
 async def get_tx(request: Request) -> RequestTx:
-    # The bearer token parsed as fastapi.security.HTTPBearer does, without its sub-dependency
-    # (~15 us a request); the security scheme is added to the OpenAPI document by
+    # The bearer token parsed as fastapi.security.HTTPBearer does, without the cost of its
+    # sub-dependency on every request; the security scheme is added to the OpenAPI document by
     # app.api.problems.install_problem_openapi.
     scheme, token = get_authorization_scheme_param(request.headers.get("authorization"))
     state = request.app.state

@@ -176,9 +176,9 @@ class LimitsMiddleware:
         self._ticker: asyncio.Task[None] | None = None
 
     TICK_S = 0.01
-    # Turns given per loop iteration. 1 polls the sockets after every request: shed p99 <= 52 ms
-    # in 16 overload steps. 4 cost less at saturation (app.bench ratio -2 % instead of -4 %, both
-    # within its noise) but one run had a shed p99 of 604 ms (docs/load.md, "Fast shedding").
+    # Turns given per loop iteration. 1 polls the sockets after every request, so a request that
+    # must be shed is answered quickly; more turns save little at saturation and can leave shed
+    # answers waiting behind a queue of work (docs/load.md, "Fast shedding").
     TURNS_PER_ITERATION = 1
 
     async def _tick(self) -> None:

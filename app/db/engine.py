@@ -78,8 +78,8 @@ class Database:
         busy = settings.sqlite_busy_timeout_ms
         # With a checkpointer thread the connections never checkpoint by themselves: an automatic
         # checkpoint runs inside the COMMIT that crosses 1,000 WAL pages, with an fsync of the
-        # database file, on the event loop, in front of every request waiting there (commit
-        # p99.9 5.4 ms against 0.3 ms without, in a micro-benchmark on this project's machine).
+        # database file, on the event loop, in front of every request waiting there (a tail of
+        # slow commits; docs/benchmarks.md).
         autocheckpoint = 0 if settings.sqlite_checkpoint_s > 0 else 1000
 
         @event.listens_for(engine, "connect")
@@ -96,7 +96,8 @@ class Database:
         @event.listens_for(engine, "begin")
         def _on_begin(conn: Any) -> None:
             sql = "BEGIN IMMEDIATE" if conn.get_execution_options().get(_IMMEDIATE, False) else "BEGIN"
-            # On the driver connection: exec_driver_sql's execution context cost ~15 us a request.
+            # On the driver connection: exec_driver_sql's execution context is a noticeable share
+            # of a short request.
             try:
                 conn.connection.dbapi_connection.execute(sql)
             except sqlite3.Error as exc:  # as exec_driver_sql would raise it (503 for "locked")
@@ -113,7 +114,7 @@ class Database:
         """
         if self._write_lock is not None and write:
             # SQLite writes: one at a time (the lock), on one connection kept for them, which
-            # saves the pool's checkout and check-in (~10 us a request).
+            # saves the pool's checkout and check-in on every request.
             with self._write_lock:
                 conn = self._writer
                 if conn is None or conn.closed or conn.invalidated:

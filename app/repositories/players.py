@@ -76,8 +76,8 @@ class PlayerLog(Sequence[LogRow]):
 
     ``log[i]`` is a ``LogRow``; ``arms`` and ``steps`` are the columns the bandit folds, with no
     object per row, and a date is converted from the driver's value only when it is read (the
-    service reads the latest one; the rest only for a replayed earlier date). At 40 days this
-    cut the log's handling from ~56 to ~3 us a decision, against a row object per decision.
+    service reads the latest one; the rest only for a replayed earlier date), so handling the
+    log costs far less than a row object per decision would (docs/benchmarks.md).
     """
 
     __slots__ = ("_dates", "_to_date", "arms", "days", "steps")

@@ -8,11 +8,10 @@ avoiding coordinated omission).
 Players (``Schedule``): a cycle takes the player that has waited longest among those with no
 cycle in flight, and the player's date advances one day per visit; after 70 days a fresh player
 id takes the slot, so histories stay study-sized. A player therefore never has two cycles in
-flight, and its dates are sent in calendar order. (The earlier rotation ``slot = i % players``
-sent day d + 1 on schedule even while day d was still in flight; whenever latency exceeded
-``players / rate``, or two requests were reordered on their way, the later date was decided
-first and the earlier one was refused with 409 ``date_before_latest``: the service's documented
-answer, not a defect. See tests/replay/test_load_schedule.py.) A player whose cycle ended with
+flight, and its dates are sent in calendar order. (Rotating slots by cycle index would send day
+d + 1 while day d is still in flight whenever latency exceeds ``players / rate``; the later date
+would be decided first and the earlier one refused with 409 ``date_before_latest``, the service's
+documented answer. See tests/replay/test_load_schedule.py.) A player whose cycle ended with
 no answer (time-out, broken connection, cut off at the end of a phase) is retired: the server may
 still act on the lost request, so a fresh id takes its slot. If every player is busy, a new slot
 is added (bounded by ``max_in_flight``).
