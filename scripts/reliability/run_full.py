@@ -74,7 +74,7 @@ def model(tmp: Path) -> dict[str, Any]:
 
 
 def concurrency(tmp: Path) -> dict[str, Any]:
-    return _pytest(["tests/concurrency/test_live_server.py"], {"STRIDE_RELIABILITY_ROUNDS": "40"})
+    return _pytest(["tests/concurrency/test_async_bursts.py"], {"STRIDE_RELIABILITY_ROUNDS": "40"})
 
 
 def crash(tmp: Path) -> dict[str, Any]:

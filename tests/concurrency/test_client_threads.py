@@ -1,54 +1,28 @@
-"""Real concurrent transactions: a uvicorn server on loopback, many client threads at once."""
+"""Real concurrent transactions: the service in a uvicorn process on loopback, many client threads
+at once."""
 
 from __future__ import annotations
 
 import threading
-import time
 from collections import Counter
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 from sqlalchemy import create_engine, text
 
-from app.main import create_app
-from sim.harness.server import free_port
-from tests.service.conftest import ADMIN, experiment_body, make_settings
+from sim.harness.server import ServerProcess
+from tests.service.conftest import ADMIN, ADMIN_KEY, experiment_body
 
 N_THREADS = 24
 
 
-class Server:
-    def __init__(self, db_url: str, tmp_path: Path) -> None:
-        self.port = free_port()
-        app = create_app(make_settings(db_url, tmp_path))
-        config = uvicorn.Config(
-            app, host="127.0.0.1", port=self.port, log_level="warning", ws="none", lifespan="on",
-            limit_concurrency=None, timeout_keep_alive=30,
-        )
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.base = f"http://127.0.0.1:{self.port}"
-
-    def __enter__(self) -> Server:
-        self.thread.start()
-        deadline = time.monotonic() + 30
-        while not self.server.started:
-            assert time.monotonic() < deadline and self.thread.is_alive(), "server did not start"
-            time.sleep(0.05)
-        return self
-
-    def __exit__(self, *_: Any) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=30)
-
-
 @pytest.fixture
-def server(db_url: str, tmp_path: Path) -> Iterator[Server]:
-    with Server(db_url, tmp_path) as s:
+def server(db_url: str) -> Iterator[ServerProcess]:
+    """The service in a uvicorn process on the test's database (migrated by the fixture), with
+    the event-loop-lag shedder off as in the in-process tests (make_settings)."""
+    with ServerProcess(db_url, admin_key=ADMIN_KEY, migrate=False, env={"STRIDE_SHED_LAG_MS": "0"}) as s:
         yield s
 
 
@@ -89,10 +63,10 @@ def _scalar(db_url: str, sql: str) -> Any:
     return value
 
 
-def test_simultaneous_next_arm_for_one_player_day_gives_one_decision(server: Server, db_url: str) -> None:
-    key = _setup(server.base)
+def test_simultaneous_next_arm_for_one_player_day_gives_one_decision(server: ServerProcess, db_url: str) -> None:
+    key = _setup(server.url)
     results = _all_at_once(
-        N_THREADS, lambda i, c: c.post("/players/p1/next-arm", json={"date": "2024-06-01"}, headers=key), server.base
+        N_THREADS, lambda i, c: c.post("/players/p1/next-arm", json={"date": "2024-06-01"}, headers=key), server.url
     )
     assert all(isinstance(r, httpx.Response) for r in results), results
     statuses = Counter(r.status_code for r in results)
@@ -103,17 +77,17 @@ def test_simultaneous_next_arm_for_one_player_day_gives_one_decision(server: Ser
     assert _scalar(db_url, "SELECT count(*) FROM players") == 1
 
 
-def test_simultaneous_next_arm_for_many_dates_keeps_days_consistent(server: Server, db_url: str) -> None:
+def test_simultaneous_next_arm_for_many_dates_keeps_days_consistent(server: ServerProcess, db_url: str) -> None:
     """16 dates at once for one new player, three times: each request gets its date's decision or
     409 date_before_latest, never a 5xx (a deadlock or exhausted retries showed up here 1 in 3
     on PostgreSQL before the losers of a race took the player's row lock)."""
-    key = _setup(server.base)
+    key = _setup(server.url)
     dates = [f"2024-07-{d:02d}" for d in range(1, 17)]
     for player in ("p0", "p1", "p2"):
         results = _all_at_once(
             len(dates),
             lambda i, c, player=player: c.post(f"/players/{player}/next-arm", json={"date": dates[i]}, headers=key),
-            server.base,
+            server.url,
         )
         assert all(isinstance(r, httpx.Response) for r in results), results
         ok = [r.json() for r in results if r.status_code in (200, 201)]
@@ -122,23 +96,23 @@ def test_simultaneous_next_arm_for_many_dates_keeps_days_consistent(server: Serv
         assert all(r.status_code == 409 and r.json()["code"] == "date_before_latest" for r in refused), [
             r.text for r in refused if r.status_code != 409 or r.json()["code"] != "date_before_latest"
         ]
-        with httpx.Client(base_url=server.base) as c:
+        with httpx.Client(base_url=server.url) as c:
             hist = c.get(f"/players/{player}/history?limit=100", headers=key).json()["items"]
         assert [h["day"] for h in hist] == list(range(1, len(hist) + 1))
         assert [h["date"] for h in hist] == sorted(h["date"] for h in hist)  # day order == calendar order
         assert {d["decision_id"] for d in ok} == {h["decision_id"] for h in hist}
 
 
-def test_simultaneous_different_rewards_have_one_winner(server: Server, db_url: str) -> None:
-    key = _setup(server.base)
-    with httpx.Client(base_url=server.base) as c:
+def test_simultaneous_different_rewards_have_one_winner(server: ServerProcess, db_url: str) -> None:
+    key = _setup(server.url)
+    with httpx.Client(base_url=server.url) as c:
         d = c.post("/players/p/next-arm", json={"date": "2024-06-01"}, headers=key).json()
     results = _all_at_once(
         N_THREADS,
         lambda i, c: c.post(
             "/players/p/rewards", json={"decision_id": d["decision_id"], "steps": 1000 + i}, headers=key
         ),
-        server.base,
+        server.url,
     )
     assert all(isinstance(r, httpx.Response) for r in results), results
     statuses = Counter(r.status_code for r in results)
@@ -148,21 +122,21 @@ def test_simultaneous_different_rewards_have_one_winner(server: Server, db_url: 
     assert _scalar(db_url, "SELECT steps FROM decisions") == winner
 
 
-def test_simultaneous_same_reward_is_idempotent(server: Server) -> None:
-    key = _setup(server.base)
-    with httpx.Client(base_url=server.base) as c:
+def test_simultaneous_same_reward_is_idempotent(server: ServerProcess) -> None:
+    key = _setup(server.url)
+    with httpx.Client(base_url=server.url) as c:
         d = c.post("/players/p/next-arm", json={"date": "2024-06-01"}, headers=key).json()
     results = _all_at_once(
         N_THREADS,
         lambda i, c: c.post("/players/p/rewards", json={"decision_id": d["decision_id"], "steps": 777}, headers=key),
-        server.base,
+        server.url,
     )
     statuses = Counter(r.status_code for r in results)
     assert statuses == {201: 1, 200: N_THREADS - 1}, statuses
 
 
-def test_mixed_load_has_no_errors(server: Server, db_url: str) -> None:
-    key = _setup(server.base, strategy={"kind": "ucbt"}, oracle={"kind": "mean"})
+def test_mixed_load_has_no_errors(server: ServerProcess, db_url: str) -> None:
+    key = _setup(server.url, strategy={"kind": "ucbt"}, oracle={"kind": "mean"})
     days = 12
 
     def cycle(i: int, c: httpx.Client) -> list[int]:
@@ -178,7 +152,7 @@ def test_mixed_load_has_no_errors(server: Server, db_url: str) -> None:
                 codes.append(r2.status_code)
         return codes
 
-    results = _all_at_once(16, cycle, server.base)
+    results = _all_at_once(16, cycle, server.url)
     assert all(isinstance(r, list) for r in results), results
     assert Counter(code for r in results for code in r) == {201: 16 * days * 2}
     assert _scalar(db_url, "SELECT count(*) FROM decisions WHERE steps IS NOT NULL") == 16 * days
