@@ -1,4 +1,4 @@
-"""Item 4, bounded: kill -9 the server mid-replay on SQLite; stop PostgreSQL (immediate) mid-replay.
+"""Kill -9 the server mid-replay on SQLite; stop PostgreSQL (immediate) mid-replay.
 The full-size runs (>= 10,000 requests, >= 20 kills) are scripts/reliability/run_full.sh."""
 
 from __future__ import annotations
@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.reliability.crash import run_pg_outage, run_sqlite_crash
-from tests.reliability.harness import PrivateCluster
+from sim.harness.crash import run_pg_outage, run_sqlite_crash
+from sim.harness.postgres import PrivateCluster
 
 ZERO = ("lost_decisions", "changed_decisions", "duplicate_decisions", "unacknowledged_extra_decisions",
         "day_sequence_gaps", "lost_rewards", "changed_rewards", "server_errors_5xx_non_503")

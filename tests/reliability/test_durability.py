@@ -1,4 +1,4 @@
-"""Item 5: the SQLite durability setting. STRIDE_SQLITE_SYNCHRONOUS=NORMAL (default) or FULL is
+"""The SQLite durability setting. STRIDE_SQLITE_SYNCHRONOUS=NORMAL (default) or FULL is
 applied to every connection of the app's engine, in WAL mode; anything else is refused at start-up.
 (What each mode survives is in docs/reliability.md; the crash replay shows NORMAL survives SIGKILL.)"""
 
@@ -13,7 +13,8 @@ from sqlalchemy import text
 
 from app.main import create_app
 from app.settings import Settings
-from tests.reliability.harness import ADMIN_KEY, egreedy_experiment, sqlite_backend
+from sim.harness.api import ADMIN_KEY, egreedy_experiment
+from sim.harness.backends import sqlite_backend
 
 LEVEL = {"NORMAL": 1, "FULL": 2}
 
