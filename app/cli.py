@@ -1,9 +1,10 @@
-"""Command line: ``python -m app.cli {migrate,create-admin-key,revoke-key,load-experiments,bootstrap-demo}``."""
+"""Command line: ``python -m app.cli {migrate,create-admin-key,revoke-key,load-experiments,bootstrap-demo,openapi}``."""
 
 from __future__ import annotations
 
 import argparse
 import datetime as dt
+import json
 import os
 import shlex
 import sys
@@ -133,6 +134,23 @@ def cmd_bootstrap_demo(settings: Settings, args: argparse.Namespace) -> int:
     return 0
 
 
+def openapi_text(settings: Settings) -> str:
+    """The OpenAPI document the app serves at /openapi.json, as written to docs/openapi.json."""
+    from app.main import create_app
+
+    return json.dumps(create_app(settings).openapi(), indent=2, ensure_ascii=False) + "\n"
+
+
+def cmd_openapi(settings: Settings, args: argparse.Namespace) -> int:
+    text = openapi_text(settings)
+    if args.output == "-":
+        sys.stdout.write(text)
+    else:
+        Path(args.output).write_text(text, encoding="utf-8")
+        print(f"wrote {args.output}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m app.cli", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -149,6 +167,9 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("bootstrap-demo", help="migrate, ensure the demo experiment, print keys and a curl example")
     p.add_argument("--base-url", default="http://127.0.0.1:8000")
     p.set_defaults(func=cmd_bootstrap_demo)
+    p = sub.add_parser("openapi", help="write the OpenAPI document the app serves (default: docs/openapi.json)")
+    p.add_argument("--output", default="docs/openapi.json", help="a file, or - for standard output")
+    p.set_defaults(func=cmd_openapi)
     args = parser.parse_args(argv)
     return int(args.func(get_settings(), args))
 

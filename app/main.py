@@ -14,6 +14,7 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import authorize_invalid_request
 from app.api.limits import LimitsMiddleware
+from app.api.openapi import install_client_openapi, operation_id
 from app.api.problems import install_problem_handlers, install_problem_openapi
 from app.api.routes import experiments, health, players
 from app.db import Database
@@ -106,6 +107,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description=DESCRIPTION,
         lifespan=lifespan,
         telemetry=telemetry_config(settings.opentelemetry),
+        generate_unique_id_function=operation_id,
     )
     app.state.settings = settings
     app.state.versions = VersionCache()
@@ -114,6 +116,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_problem_handlers(app, authorize=authorize_invalid_request)
     install_problem_openapi(app)
     document_settings(app, settings)
+    install_client_openapi(app)
     # Body cap (413), load shedding (503) and the per-key rate limit (429 + Retry-After), inside
     # the metrics so that refusals are counted too.
     app.add_middleware(

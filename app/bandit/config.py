@@ -13,6 +13,10 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 __all__ = [
+    "MAX_ABS_ARM_VALUE",
+    "MAX_ARMS",
+    "MAX_FORCED_PULLS",
+    "MIN_ARMS",
     "BanditConfig",
     "EDecrConfig",
     "EGreedyConfig",
@@ -23,6 +27,12 @@ __all__ = [
     "UCB1Config",
     "UCBTConfig",
 ]
+
+
+# A bandit's limits, declared here only; the API's schemas (app.schemas.experiments) use them.
+MIN_ARMS, MAX_ARMS = 2, 64
+MAX_ABS_ARM_VALUE = 1e9
+MAX_FORCED_PULLS = 1000
 
 
 class _Config(BaseModel):
@@ -140,15 +150,15 @@ class BanditConfig(_Config):
     before the strategy engages; 1 is the paper's "no forced exploration", 4 its "forced".
     """
 
-    arm_values: tuple[Annotated[float, Field(strict=True)], ...] = Field(min_length=2, max_length=64)
+    arm_values: tuple[Annotated[float, Field(strict=True)], ...] = Field(min_length=MIN_ARMS, max_length=MAX_ARMS)
     strategy: StrategyConfig
     oracle: OracleConfig = MeanOracleConfig()
-    forced_pulls: int = Field(1, ge=0, le=1000, strict=True)
+    forced_pulls: int = Field(1, ge=0, le=MAX_FORCED_PULLS, strict=True)
 
     @model_validator(mode="after")
     def _finite_values(self) -> BanditConfig:
-        if any(abs(v) > 1e9 for v in self.arm_values):
-            raise ValueError("arm_values must lie within [-1e9, 1e9]")
+        if any(abs(v) > MAX_ABS_ARM_VALUE for v in self.arm_values):
+            raise ValueError(f"arm_values must lie within [-{MAX_ABS_ARM_VALUE:g}, {MAX_ABS_ARM_VALUE:g}]")
         return self
 
     @property

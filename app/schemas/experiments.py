@@ -7,7 +7,8 @@ from typing import Annotated, Literal
 
 from pydantic import Field, StrictBool, StrictInt, model_validator
 
-from app.bandit import BanditConfig, MeanOracleConfig, OracleConfig, StrategyConfig
+from app.bandit import BanditConfig, OracleConfig, StrategyConfig
+from app.bandit.config import MAX_ABS_ARM_VALUE, MAX_ARMS, MAX_FORCED_PULLS, MIN_ARMS
 from app.schemas.common import RequestModel, ResponseModel
 
 __all__ = [
@@ -27,17 +28,24 @@ Name = Annotated[str, Field(min_length=1, max_length=200)]
 Seed = Annotated[StrictInt, Field(ge=0, lt=2**63, description="Seed of the decision randomness.")]
 ForcedPulls = Annotated[
     StrictInt,
-    Field(ge=0, le=1000, description="Pulls of every arm (in random order) before the strategy engages."),
+    Field(ge=0, le=MAX_FORCED_PULLS, description="Pulls of every arm (in random order) before the strategy engages."),
 ]
 
 
 class Arm(RequestModel):
     name: Annotated[str, Field(min_length=1, max_length=100)]
-    value: Annotated[float, Field(ge=-1e9, le=1e9, description="The arm value O_a (regression feature).")]
+    value: Annotated[
+        float,
+        Field(
+            ge=-MAX_ABS_ARM_VALUE, le=MAX_ABS_ARM_VALUE, description="The arm value O_a (regression feature)."
+        ),
+    ]
     description: Annotated[str | None, Field(max_length=2000)] = None
 
 
-ArmList = Annotated[list[Arm], Field(min_length=2, max_length=64)]
+ArmList = Annotated[list[Arm], Field(min_length=MIN_ARMS, max_length=MAX_ARMS)]
+# The core's defaults, so that an experiment and a BanditConfig built without them agree.
+_CORE_DEFAULTS = {name: field.default for name, field in BanditConfig.model_fields.items()}
 
 
 def _unique_arm_names(arms: list[Arm] | None) -> None:
@@ -50,8 +58,8 @@ class ExperimentConfig(RequestModel):
 
     arms: ArmList
     strategy: StrategyConfig
-    oracle: OracleConfig = MeanOracleConfig()
-    forced_pulls: ForcedPulls = 1
+    oracle: OracleConfig = _CORE_DEFAULTS["oracle"]
+    forced_pulls: ForcedPulls = _CORE_DEFAULTS["forced_pulls"]
     seed: Seed = 0
 
     @model_validator(mode="after")
