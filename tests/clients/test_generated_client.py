@@ -2,7 +2,7 @@
 operation and schema without a warning, and its client alone drives the live service over
 loopback HTTP (no hand-written request); errors are read through its generated Problem model.
 A second generator (datamodel-code-generator) builds models of every schema that accept the
-live service's answers."""
+live service's answers, and openapi-generator's own validation finds no issue."""
 
 from __future__ import annotations
 
@@ -10,6 +10,9 @@ import datetime as dt
 import importlib
 import json
 import pkgutil
+import shutil
+import subprocess
+import sys
 from http import HTTPStatus
 from pathlib import Path
 from types import ModuleType
@@ -22,7 +25,8 @@ from sim.replay.server import ServerProcess
 START = dt.date(2026, 3, 2)
 DAYS = 70
 PLAYERS = ("runner-1", "walker-2")
-DOCUMENT = json.loads((Path(__file__).resolve().parents[2] / "docs" / "openapi.json").read_text())
+DOCUMENT_PATH = Path(__file__).resolve().parents[2] / "docs" / "openapi.json"
+DOCUMENT = json.loads(DOCUMENT_PATH.read_text())
 
 
 def _steps(player: int, day: int, arm: int) -> int:
@@ -205,3 +209,15 @@ def test_second_generators_models_accept_the_live_answers(
          "strategy": {"kind": "ucbt", "confidence": 0.95}}
     )
     assert request.oracle is None and isinstance(request.strategy, dm.UCBTConfig)
+
+
+@pytest.mark.skipif(shutil.which("java") is None, reason="openapi-generator needs a Java runtime (17+)")
+def test_openapi_generator_finds_no_issue() -> None:
+    """openapi-generator (the jar bundled by the openapi-generator-cli package) validates the document."""
+    result = subprocess.run(
+        [str(Path(sys.executable).with_name("openapi-generator-cli")), "validate", "-i", str(DOCUMENT_PATH)],
+        capture_output=True, text=True, timeout=300, check=False,
+    )
+    lines = [line for line in (result.stdout + result.stderr).splitlines() if line.strip()]
+    assert result.returncode == 0, lines
+    assert lines == [f"Validating spec ({DOCUMENT_PATH})", "No validation issues detected."], lines
