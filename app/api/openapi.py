@@ -1,7 +1,7 @@
 """The OpenAPI document in the form client generators consume (openapi-python-client,
 openapi-generator, ...), without changing what the API accepts or answers.
 
-Three rules, applied to the whole document, so that fields and routes added later follow them:
+Rules applied to the whole document, so that fields and routes added later follow them:
 
 - A ``default`` only on a property with a scalar type and a scalar value. Generators refuse a
   default on a union or a model (openapi-python-client drops the whole schema and every
@@ -13,6 +13,8 @@ Three rules, applied to the whole document, so that fields and routes added late
 - Every operation that takes a key declares the refusals every such request can meet, 429
   (rate limit) and 503 (overloaded, database unavailable), as problem+json, so generated
   clients have an error model for them.
+- Each operationId is the route function's name (``create_key``), so generated methods are named
+  by it rather than by FastAPI's path-derived id; FastAPI warns about a duplicate.
 """
 
 from __future__ import annotations
@@ -24,17 +26,17 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.routing import APIRoute
 
+from app.api.problems import MEDIA_TYPE
+
 __all__ = [
     "OPTIONAL_BODY_NOTE",
     "install_client_openapi",
     "misplaced_defaults",
     "operation_id",
-    "server_default_note",
 ]
 
 _SCALAR_TYPES = frozenset({"string", "integer", "number", "boolean"})
 _PROBLEM_REF = "#/components/schemas/Problem"
-_MEDIA_TYPE = "application/problem+json"
 _REFUSALS = {
     "429": "Rate limit of the key exceeded (code: rate_limited); retry after Retry-After seconds.",
     "503": "Overloaded or database unavailable (codes: overloaded, database_unavailable); retry "
@@ -48,7 +50,7 @@ def operation_id(route: APIRoute) -> str:
     return route.name
 
 
-def server_default_note(default: Any) -> str:
+def _server_default_note(default: Any) -> str:
     return f"Default when omitted (applied by the server): `{json.dumps(default, sort_keys=True)}`."
 
 
@@ -89,7 +91,7 @@ def _move_defaults(doc: dict[str, Any]) -> None:
         if "default" in schema and not _scalar_default(schema):
             default = schema.pop("default")
             if default is not None:  # an omitted optional property is null anyway
-                note = server_default_note(default)
+                note = _server_default_note(default)
                 schema["description"] = f"{schema['description']} {note}" if schema.get("description") else note
 
 
@@ -120,7 +122,7 @@ def _declare_refusals(doc: dict[str, Any]) -> None:
             for status, description in _REFUSALS.items():
                 op["responses"].setdefault(
                     status,
-                    {"description": description, "content": {_MEDIA_TYPE: {"schema": {"$ref": _PROBLEM_REF}}}},
+                    {"description": description, "content": {MEDIA_TYPE: {"schema": {"$ref": _PROBLEM_REF}}}},
                 )
 
 
