@@ -13,6 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 from openapi_spec_validator import OpenAPIV31SpecValidator, validate
 
+from app import cli
 from app.api.openapi import OPTIONAL_BODY_NOTE, misplaced_defaults
 from app.main import create_app
 from app.settings import Settings
@@ -40,6 +41,12 @@ def _ref(doc: dict[str, Any], schema: dict[str, Any]) -> dict[str, Any]:
 def test_committed_document_is_the_served_one(served: dict[str, Any]) -> None:
     committed = json.loads(COMMITTED.read_text(encoding="utf-8"))
     assert committed == served, f"docs/openapi.json is out of date: regenerate it with `{REGENERATE}`"
+
+
+def test_regenerate_command_writes_the_served_document(served: dict[str, Any], tmp_path: Path) -> None:
+    out = tmp_path / "openapi.json"
+    assert cli.main(["openapi", "--output", str(out)]) == 0
+    assert json.loads(out.read_text(encoding="utf-8")) == served
 
 
 def test_document_is_valid_openapi_3_1(served: dict[str, Any]) -> None:
