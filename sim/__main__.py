@@ -15,6 +15,7 @@ from typing import Any
 
 from app.bandit import RegressionOracleConfig
 from sim.analysis import backward_elimination, burn_in_profile
+from sim.cluster import ClusterError, add_scheduler_option
 from sim.engine import DEFAULT_CHUNK, CellResult, run
 from sim.experiments import SIMULATORS, STRATEGIES, TABLE5, cell, fig5_cells, paper_cells, simulator
 from sim.paper import TABLE1
@@ -37,6 +38,7 @@ def _engine_args(p: argparse.ArgumentParser, runs: int) -> None:
     p.add_argument("--runs", type=int, default=runs)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=DEFAULT_WORKERS)
+    add_scheduler_option(p)
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help=f"runs per chunk, a multiple of {BLOCK}")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--continuous", action="store_true", help="real-valued rewards instead of integer steps")
@@ -61,7 +63,7 @@ def _regression(a: argparse.Namespace) -> RegressionOracleConfig:
 
 
 def _run(cells: Sequence[Any], a: argparse.Namespace, **kw: Any) -> list[CellResult]:
-    return run(cells, a.seed, a.runs, workers=a.workers, chunk=a.chunk,
+    return run(cells, a.seed, a.runs, workers=a.workers, chunk=a.chunk, scheduler=a.scheduler,
                progress=False if a.no_progress else None, **kw)
 
 
@@ -94,7 +96,7 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
         "pattern reading": a.simulator_reading, "rewards": "continuous" if a.continuous else "integer steps",
         "regression oracle": f"intercept={reg.intercept}, padding={reg.padding}, "
                              f"underdetermined={reg.underdetermined}, ridge={reg.ridge:g}",
-        "workers": a.workers, "chunk": a.chunk,
+        "workers": f"Dask cluster at {a.scheduler}" if a.scheduler else a.workers, "chunk": a.chunk,
         "engine time": f"{elapsed:.1f} s for {len(results)} cells ({a.runs * 70 * len(results) / elapsed / 1e6:.1f} M decisions/s)",
     }
     write_report(out / "report.md", main, fig5, a.runs, a.seed, settings, figures)
@@ -157,14 +159,16 @@ def cmd_tune(a: argparse.Namespace) -> int:
 def cmd_bench(a: argparse.Namespace) -> int:
     sim = simulator("stationary", integer=not a.continuous)
     rates: dict[str, float] = {}
-    print(f"{a.runs:,} runs x 70 days, stationary simulator, no forced exploration, {a.workers} workers, "
+    where = f"the Dask cluster at {a.scheduler}" if a.scheduler else f"{a.workers} workers"
+    print(f"{a.runs:,} runs x 70 days, stationary simulator, no forced exploration, {where}, "
           f"median of {a.repeat}; wall-clock decisions/s (decisions per CPU-second in brackets)")
     for s in a.strategies:
         walls, cpus = [], []
         for _ in range(a.repeat):
             c0 = _cpu()
             t0 = time.perf_counter()
-            run([cell(s, sim, False)], a.seed, a.runs, workers=a.workers, chunk=a.chunk, progress=False)
+            run([cell(s, sim, False)], a.seed, a.runs, workers=a.workers, chunk=a.chunk, progress=False,
+                scheduler=a.scheduler)
             walls.append(time.perf_counter() - t0)
             cpus.append(_cpu() - c0)
         decisions = a.runs * sim.horizon
@@ -235,7 +239,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_replay_commands(sub)  # replay, load: sim/replay/cli.py
 
     a = parser.parse_args(argv)
-    return int(a.func(a))
+    try:
+        return int(a.func(a))
+    except ClusterError as e:
+        print(f"python -m sim {a.command}: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import math
 import multiprocessing as mp
 import sys
 from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -167,6 +168,31 @@ def _worker_chunk(span: tuple[int, int]) -> _ChunkOut:
     return _chunk(*_WORKER, *span)
 
 
+@contextmanager
+def _chunks(
+    cells: list[Cell], seed: int, keep_arms: bool, spans: list[tuple[int, int]], workers: int, scheduler: str | None
+) -> Iterator[Iterator[tuple[int, _ChunkOut]]]:
+    """``(i, partials of spans[i])`` for every span, in any order: on the Dask cluster or locally."""
+    if scheduler is not None:
+        from sim.cluster import dask_chunks
+
+        with dask_chunks(scheduler, _chunk, (cells, seed, keep_arms), spans) as results:
+            yield results
+    elif workers > 1 and len(spans) > 1:
+        # fork: workers inherit the imported modules and the caller needs no __main__ guard. The
+        # pool is made before the progress bar so that no thread exists at fork time.
+        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+        pool = mp.get_context(method).Pool(min(workers, len(spans)), _worker_init, (cells, seed, keep_arms))
+        try:
+            yield enumerate(pool.imap(_worker_chunk, spans))
+            pool.close()
+            pool.join()
+        finally:
+            pool.terminate()
+    else:
+        yield ((i, _chunk(cells, seed, keep_arms, *s)) for i, s in enumerate(spans))
+
+
 def _mean_se(s1: float, s2: float, n: int) -> tuple[float, float]:
     mean = s1 / n
     var = max(s2 - s1 * mean, 0.0) / (n - 1) if n > 1 else math.nan
@@ -182,11 +208,13 @@ def run(
     chunk: int = DEFAULT_CHUNK,
     keep_arms: bool = False,
     progress: bool | None = None,
+    scheduler: str | None = None,
 ) -> list[CellResult]:
     """Play ``runs`` runs (ids 0..runs-1) of every cell; results in the order of ``cells``.
 
-    ``chunk`` (a multiple of ``BLOCK``) bounds memory; ``workers`` processes share the chunks.
-    Neither changes any result. ``progress``: a tqdm bar on stderr (None: when stderr is a
+    ``chunk`` (a multiple of ``BLOCK``) bounds memory; ``workers`` local processes share the chunks;
+    ``scheduler``: the address of a Dask scheduler whose cluster plays the chunks instead
+    (``sim.cluster``). None of these changes any result. ``progress``: a tqdm bar on stderr (None: when stderr is a
     terminal and there is more than one chunk). ``keep_arms`` keeps every chosen arm (runs x h
     bytes per cell): for small ``runs``.
     """
@@ -198,29 +226,13 @@ def run(
     spans = [(first, min(chunk, runs - first)) for first in range(0, runs, chunk)]
     if progress is None:
         progress = len(spans) > 1 and sys.stderr.isatty()
-    pool = None
-    if workers > 1 and len(spans) > 1:
-        # fork: workers inherit the imported modules and the caller needs no __main__ guard. The
-        # pool is made before the progress bar so that no thread exists at fork time.
-        method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-        pool = mp.get_context(method).Pool(min(workers, len(spans)), _worker_init, (list(cells), seed, keep_arms))
-    outs: list[_ChunkOut] = []
-    try:
-        if pool is None:
-            results: Iterator[_ChunkOut] = (_chunk(cells, seed, keep_arms, *s) for s in spans)
-        else:
-            results = pool.imap(_worker_chunk, spans)
-        with tqdm(total=runs, unit="run", unit_scale=True, file=sys.stderr, disable=not progress,
-                  desc=f"{len(cells)} cells") as bar:
-            for span, out in zip(spans, results, strict=True):
-                outs.append(out)
-                bar.update(span[1])
-        if pool is not None:
-            pool.close()
-            pool.join()
-    finally:
-        if pool is not None:
-            pool.terminate()
+    outs: list[_ChunkOut] = [[] for _ in spans]
+    with _chunks(list(cells), seed, keep_arms, spans, workers, scheduler) as results, tqdm(
+            total=runs, unit="run", unit_scale=True, file=sys.stderr, disable=not progress,
+            desc=f"{len(cells)} cells") as bar:
+        for i, out in results:
+            outs[i] = out
+            bar.update(spans[i][1])
     return [_combine(cell, [o[k] for o in outs], runs) for k, cell in enumerate(cells)]
 
 
