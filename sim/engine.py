@@ -212,9 +212,9 @@ def run(
 ) -> list[CellResult]:
     """Play ``runs`` runs (ids 0..runs-1) of every cell; results in the order of ``cells``.
 
-    ``chunk`` (a multiple of ``BLOCK``) bounds memory; ``workers`` local processes share the chunks;
-    ``scheduler``: the address of a Dask scheduler whose cluster plays the chunks instead
-    (``sim.cluster``). None of these changes any result. ``progress``: a tqdm bar on stderr (None: when stderr is a
+    ``chunk`` (a multiple of ``BLOCK``) bounds memory; ``workers`` local processes share the
+    chunks, or the Dask cluster whose scheduler is at ``scheduler`` plays them (``sim.cluster``).
+    None of these changes any result. ``progress``: a tqdm bar on stderr (None: when stderr is a
     terminal and there is more than one chunk). ``keep_arms`` keeps every chosen arm (runs x h
     bytes per cell): for small ``runs``.
     """

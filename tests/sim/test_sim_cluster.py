@@ -99,10 +99,16 @@ def test_workers_with_other_versions_are_refused(
     assert not (tmp_path / "results.json").exists()
 
 
-def test_an_unreachable_scheduler_is_a_clear_error(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+@pytest.mark.parametrize("command", ["reproduce", "tune", "bench"])
+def test_an_unreachable_scheduler_is_a_clear_error(
+    command: str, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    args = {"reproduce": [*REPRODUCE, "--out", str(tmp_path)], "tune": TUNE,
+            "bench": ["bench", "--runs", "8192", "--repeat", "1", "--strategies", "ucb1"]}[command]
     with dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
-        assert main([*REPRODUCE, "--scheduler", "tcp://127.0.0.1:9", "--out", str(tmp_path)]) == 1
-    assert "cannot reach the Dask scheduler at tcp://127.0.0.1:9" in capsys.readouterr().err
+        assert main([*args, "--scheduler", "tcp://127.0.0.1:9"]) == 1
+    assert capsys.readouterr().err.startswith(
+        f"python -m sim {command}: cannot reach the Dask scheduler at tcp://127.0.0.1:9")
 
 
 def test_a_lost_scheduler_ends_the_command_with_an_error(tmp_path: Path) -> None:
