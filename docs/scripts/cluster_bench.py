@@ -43,13 +43,18 @@ def _bench(
            "--strategies", strategy, "--workers", str(workers), "--json", str(out)]
     if address:
         cmd += ["--scheduler", address]
-    before = _cpu(cluster or [])
+    before = [_cpu([p]) for p in cluster or []]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, check=True)
-    cluster_cpu = _cpu(cluster or []) - before
+    used = [_cpu([p]) - b for p, b in zip(cluster or [], before, strict=True)]
+    cluster_cpu = sum(used)
     rate = json.loads(out.read_text())["decisions_per_s"][strategy]
     rss = re.search(r"peak RSS (\d+) MB", done.stdout)
     per_cpu = re.search(r"\(([\d.]+) M/CPU-s\)", done.stdout)
     assert rss and per_cpu, done.stdout
+    if cluster:
+        client = runs * 70 / (float(per_cpu.group(1)) * 1e6)
+        print(f"      CPU s: client {client:.1f}, scheduler {used[0]:.1f}, workers "
+              f"{', '.join(f'{u:.1f}' for u in used[1:])}", flush=True)
     return runs * 70 / rate, runs * 70 / (float(per_cpu.group(1)) * 1e6) + cluster_cpu, float(rss.group(1))
 
 
@@ -61,7 +66,7 @@ def _start_cluster(tmp: Path, workers: int) -> tuple[str, list[subprocess.Popen[
     """A scheduler and ``workers`` single-threaded workers, each its own process (no nanny)."""
     addr_file = tmp / "scheduler.json"
     procs = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", "0",
-                               "--no-dashboard", "--scheduler-file", str(addr_file)],
+                               "--no-dashboard", "--dashboard-address", "127.0.0.1:0", "--scheduler-file", str(addr_file)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp)]
     while not addr_file.exists() or "address" not in addr_file.read_text():
         time.sleep(0.1)
@@ -112,7 +117,11 @@ def main() -> None:
             # The first chunks on fresh workers import the project there: measured apart, then warm.
             cold = _bench(a.chunk * a.workers, a.chunk, a.strategy, a.workers, cluster, address, tmp / "b.json")
             print(f"  cold start ({a.workers} chunks on fresh workers, imports included): wall {cold[0]:.1f} s, "
-                  f"CPU {cold[1]:.1f} s")
+                  f"CPU {cold[1]:.1f} s", flush=True)
+            c0, t0 = _cpu(cluster), time.perf_counter()
+            time.sleep(10)
+            print(f"  idle cluster (scheduler and workers): {(_cpu(cluster) - c0) / (time.perf_counter() - t0):.3f} "
+                  f"CPU-s per wall-second", flush=True)
             for runs in (int(x) for x in a.runs.split(",")):
                 pool: list[tuple[float, float, float]] = []
                 on: list[tuple[float, float, float]] = []

@@ -27,7 +27,7 @@ TUNE = ["tune", "--runs", "8692", "--chunk", "4096", "--seed", "5", "--no-progre
 @pytest.fixture(scope="module")
 def cluster() -> Iterator[LocalCluster]:
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      scheduler_port=0, dashboard_address=None) as lc:
+                      scheduler_port=0, dashboard_address="127.0.0.1:0") as lc:
         yield lc
 
 
@@ -117,7 +117,7 @@ def test_a_lost_scheduler_ends_the_command_with_an_error(tmp_path: Path) -> None
     with log.open("w") as log_out:
         scheduler = subprocess.Popen(
             [sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-             "--scheduler-file", str(addr_file)], stdout=log_out, stderr=subprocess.STDOUT, cwd=tmp_path)
+             "--dashboard-address", "127.0.0.1:0", "--scheduler-file", str(addr_file)], stdout=log_out, stderr=subprocess.STDOUT, cwd=tmp_path)
     worker = None
     try:
         _wait_for(addr_file.exists)
