@@ -71,7 +71,9 @@ def test_a_killed_worker_does_not_change_the_result(
         command.join(timeout=120)
         assert not command.is_alive() and rc == [0]
         # The chunk the killed worker held was put back and computed again.
-        assert sum(t[2] == "processing" for t in cluster.scheduler.story(key)) >= 2
+        scheduler = cluster.scheduler
+        assert scheduler is not None
+        assert sum(t[2] == "processing" for t in scheduler.story(key)) >= 2
         client.wait_for_workers(2, timeout=60)
     _same_files(local_reproduce, tmp_path)
 
