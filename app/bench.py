@@ -274,6 +274,7 @@ async def _setup_experiment(port: int, admin_key: str) -> str:
             "oracle": {"kind": "regression", "lags": 7},
             "forced_pulls": 1,
             "seed": 0,
+            "calendar": "virtual",  # its players walk through made-up dates
         }
         status, raw = await conn.request("POST", "/experiments", json.dumps(body).encode())
         assert status == 201, raw

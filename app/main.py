@@ -12,10 +12,10 @@ from fastapi import FastAPI
 from fastapi.telemetry import TelemetryConfig
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import authorize_invalid_request
+from app.api.deps import Clock, authorize_invalid_request, utc_now
 from app.api.limits import LimitsMiddleware
 from app.api.problems import install_problem_handlers, install_problem_openapi
-from app.api.routes import experiments, health, players
+from app.api.routes import experiments, health, players, voids
 from app.db import Database
 from app.db.migrate import upgrade_head
 from app.metrics import Metrics, MetricsMiddleware
@@ -66,8 +66,9 @@ def telemetry_config(enabled: bool) -> TelemetryConfig:
 
 def document_settings(app: FastAPI, settings: Settings) -> None:
     """Put this deployment's configurable maxima into its OpenAPI document, so the document is
-    the exact contract: the history page cap (``STRIDE_HISTORY_PAGE_MAX``) and the largest step
-    count (``STRIDE_MAX_STEPS``), which the routes check against the settings."""
+    the exact contract: the history page cap (``STRIDE_HISTORY_PAGE_MAX``), the largest step
+    count (``STRIDE_MAX_STEPS``), which the routes check against the settings, and next-arm's
+    default date window (``STRIDE_MAX_DAYS_AHEAD`` / ``STRIDE_MAX_DAYS_BEHIND``)."""
     base = app.openapi
 
     def openapi() -> dict[str, Any]:
@@ -80,13 +81,19 @@ def document_settings(app: FastAPI, settings: Settings) -> None:
                 param["schema"]["maximum"] = settings.history_page_max
         steps = doc["components"]["schemas"]["RewardRequest"]["properties"]["steps"]
         steps["maximum"] = settings.max_steps
+        next_arm = doc["paths"]["/players/{player_id}/next-arm"]["post"]
+        next_arm["description"] += (
+            f" This deployment's defaults: max_days_ahead {settings.max_days_ahead}, "
+            f"max_days_behind {settings.max_days_behind}."
+        )
         app.openapi_schema = doc
         return doc
 
     app.openapi = openapi  # type: ignore[method-assign]
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> FastAPI:
+    """``clock``: the service's now (timezone-aware), for decisions' dates and timestamps."""
     settings = settings or get_settings()
 
     @asynccontextmanager
@@ -108,6 +115,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         telemetry=telemetry_config(settings.opentelemetry),
     )
     app.state.settings = settings
+    app.state.clock = clock
     app.state.versions = VersionCache()
     app.state.metrics = Metrics()
     app.state.principals = PrincipalCache(settings.auth_cache_seconds)
@@ -130,6 +138,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # The hot client routes first: routes are matched in order.
     app.include_router(players.router)
     app.include_router(experiments.router)
+    app.include_router(voids.router)
     app.include_router(health.router)
     return app
 

@@ -100,6 +100,22 @@ class Settings(BaseSettings):
         "Admin writes clear it in their process; other processes see a revocation or a new "
         "experiment version within this time.",
     )
+    max_days_ahead: int = Field(
+        default=1,
+        ge=0,
+        le=3660,
+        description="next-arm refuses (422 date_out_of_range) a date more than this many days after "
+        "today in UTC, for experiments on the real calendar (1: every time zone's today is accepted). "
+        "An experiment's max_days_ahead overrides it.",
+    )
+    max_days_behind: int = Field(
+        default=7,
+        ge=0,
+        le=3660,
+        description="next-arm refuses (422 date_out_of_range) a date more than this many days before "
+        "the experiment's creation date (UTC), for experiments on the real calendar. An experiment's "
+        "max_days_behind overrides it.",
+    )
     recent_history: int = Field(
         default=14, ge=0, le=1000, description="Decisions shown by GET /players/{id}."
     )

@@ -13,6 +13,7 @@ event-loop latency (measured: ~220 req/s instead of the ~1k the work costs).
 
 from __future__ import annotations
 
+import datetime as dt
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, TypeVar
@@ -25,12 +26,14 @@ from starlette.concurrency import run_in_threadpool
 from app.db import Database
 from app.metrics import Metrics
 from app.services import keys as keys_service
+from app.services.dates import DateRule
 from app.services.errors import Forbidden, Unauthorized
 from app.services.experiments import VersionCache
 from app.settings import Settings
 
 __all__ = [
     "ClientScope",
+    "Clock",
     "MetricsDep",
     "RequestTx",
     "SettingsDep",
@@ -43,13 +46,21 @@ T = TypeVar("T")
 
 _SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
+Clock = Callable[[], dt.datetime]  # now, timezone-aware (app.state.clock; tests pass their own)
+
+
+def utc_now() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
 
 @dataclass(frozen=True)
 class ClientScope:
-    """The client key's experiment (it scopes every /players/... call) and its current version."""
+    """The client key's experiment (it scopes every /players/... call), its current version and
+    its date rule."""
 
     experiment_id: int
     current_version: int
+    dates: DateRule
 
 
 class RequestTx:
@@ -64,8 +75,9 @@ class RequestTx:
         principals: keys_service.PrincipalCache,
         write: bool,
         token: str | None,
+        clock: Clock = utc_now,
     ) -> None:
-        self.db, self.settings, self.write, self.token = db, settings, write, token
+        self.db, self.settings, self.write, self.token, self.clock = db, settings, write, token, clock
         # shared state, so routes need no more dependencies
         self.versions, self.metrics, self.principals = versions, metrics, principals
 
@@ -80,20 +92,25 @@ class RequestTx:
         self.principals.put(self.token, principal)
         return principal
 
-    def _admin_work(self, session: Connection, work: Callable[[Connection], T]) -> T:
-        if self._principal(session).role != "admin":
+    def _admin_principal(self, session: Connection) -> keys_service.Principal:
+        p = self._principal(session)
+        if p.role != "admin":
             raise Forbidden("this endpoint needs the admin key", code="admin_key_required")
+        return p
+
+    def _admin_work(self, session: Connection, work: Callable[[Connection], T]) -> T:
+        self._admin_principal(session)
         return work(session)
 
     def _client_work(self, session: Connection, work: Callable[[Connection, ClientScope], T]) -> T:
         p = self._principal(session)
-        if p.role != "client" or p.experiment_id is None or p.current_version is None:
+        if p.role != "client" or p.experiment_id is None or p.current_version is None or p.dates is None:
             raise Forbidden(
                 "/players/... needs a client key (it names the experiment); "
                 "issue one with POST /experiments/{id}/keys",
                 code="client_key_required",
             )
-        return work(session, ClientScope(p.experiment_id, p.current_version))
+        return work(session, ClientScope(p.experiment_id, p.current_version, p.dates))
 
     def _in_transaction(self, unit: Callable[[Connection], T]) -> T:
         with self.db.transaction(write=self.write) as session:
@@ -115,6 +132,13 @@ class RequestTx:
         # SQLite: in a worker thread (admin calls are rare and may hash keys).
         result = await self._run(lambda session: self._admin_work(session, work), sqlite_on_loop=False)
         if self.write:  # a key revoked or an experiment version added: cached principals are stale
+            self.principals.clear()
+        return result
+
+    async def admin_as(self, work: Callable[[Connection, keys_service.Principal], T]) -> T:
+        """``admin`` for work that needs to know which admin key asks (e.g. for an audit record)."""
+        result = await self._run(lambda s: work(s, self._admin_principal(s)), sqlite_on_loop=False)
+        if self.write:
             self.principals.clear()
         return result
 
@@ -162,6 +186,7 @@ async def get_tx(request: Request) -> RequestTx:
         state.principals,
         request.method not in _SAFE_METHODS,
         token if scheme.lower() == "bearer" and token else None,
+        state.clock,
     )
 
 

@@ -26,7 +26,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-__all__ = ["ApiKey", "Base", "Decision", "Experiment", "ExperimentVersion", "Player"]
+__all__ = ["ApiKey", "Base", "Decision", "Experiment", "ExperimentVersion", "Player", "VoidedDecision"]
 
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
@@ -46,7 +46,11 @@ class Base(DeclarativeBase):
 
 
 class Experiment(Base):
+    """An experiment; ``calendar`` and ``max_days_*`` (NULL: the deployment's setting) bound the
+    dates next-arm accepts. They are not versioned: they do not change any decision."""
+
     __tablename__ = "experiments"
+    __table_args__ = (CheckConstraint("calendar IN ('real', 'virtual')", name="calendar"),)
 
     id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
@@ -54,6 +58,9 @@ class Experiment(Base):
     current_version: Mapped[int] = mapped_column(Integer)
     created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
     updated_at: Mapped[dt.datetime] = mapped_column(Timestamp)
+    calendar: Mapped[str] = mapped_column(String(16), server_default="real")
+    max_days_ahead: Mapped[int | None] = mapped_column(Integer)
+    max_days_behind: Mapped[int | None] = mapped_column(Integer)
 
 
 class ExperimentVersion(Base):
@@ -125,3 +132,27 @@ class Decision(Base):
     steps: Mapped[int | None] = mapped_column(BigInteger)
     created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
     rewarded_at: Mapped[dt.datetime | None] = mapped_column(Timestamp)
+
+
+class VoidedDecision(Base):
+    """A decision an admin took out of its player's log (it had no reward and was the latest),
+    kept for audit: every column of ``decisions`` as it was, plus when, by which admin key and why."""
+
+    __tablename__ = "voided_decisions"
+
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    player_id: Mapped[int] = mapped_column(
+        BigId, ForeignKey("players.id", ondelete="CASCADE"), index=True
+    )
+    day: Mapped[int] = mapped_column(Integer)
+    date: Mapped[dt.date] = mapped_column(Date)
+    arm_index: Mapped[int] = mapped_column(Integer)
+    propensity: Mapped[float] = mapped_column(Double)
+    forced: Mapped[bool] = mapped_column(Boolean)
+    config_version: Mapped[int] = mapped_column(Integer)
+    steps: Mapped[int | None] = mapped_column(BigInteger)
+    created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
+    rewarded_at: Mapped[dt.datetime | None] = mapped_column(Timestamp)
+    voided_at: Mapped[dt.datetime] = mapped_column(Timestamp)
+    voided_by: Mapped[str] = mapped_column(String(64))
+    void_reason: Mapped[str | None] = mapped_column(Text)

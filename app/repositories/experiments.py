@@ -46,6 +46,9 @@ class ExperimentRow:
     created_at: dt.datetime
     updated_at: dt.datetime
     config: dict[str, Any]
+    calendar: str = "real"
+    max_days_ahead: int | None = None
+    max_days_behind: int | None = None
 
 
 @dataclass(frozen=True)
@@ -77,6 +80,9 @@ def _experiment_query() -> Any:
         _exp.c.created_at,
         _exp.c.updated_at,
         _ver.c.config,
+        _exp.c.calendar,
+        _exp.c.max_days_ahead,
+        _exp.c.max_days_behind,
     ).join(_ver, (_ver.c.experiment_id == _exp.c.id) & (_ver.c.version == _exp.c.current_version))
 
 
@@ -89,13 +95,19 @@ def _experiment(row: Any) -> ExperimentRow:
         utc(row.created_at),
         utc(row.updated_at),
         row.config,  # type: ignore[arg-type]
+        row.calendar,
+        row.max_days_ahead,
+        row.max_days_behind,
     )
 
 
-def insert_experiment(session: Connection, name: str, description: str | None, now: dt.datetime) -> int:
+def insert_experiment(
+    session: Connection, name: str, description: str | None, now: dt.datetime, **dates: Any
+) -> int:
+    """``dates``: calendar, max_days_ahead, max_days_behind (the columns' defaults if absent)."""
     stmt = (
         _exp.insert()
-        .values(name=name, description=description, current_version=1, created_at=now, updated_at=now)
+        .values(name=name, description=description, current_version=1, created_at=now, updated_at=now, **dates)
         .returning(_exp.c.id)
     )
     return int(session.execute(stmt).scalar_one())
@@ -204,7 +216,8 @@ def insert_key(
 
 @dataclass(frozen=True)
 class AuthRow:
-    """What authenticating a request needs: the key and its experiment's current version."""
+    """What authenticating a request needs: the key, its experiment's current version and the
+    experiment's date rule (creation time, calendar, day limits)."""
 
     id: str
     key_hash: str
@@ -212,6 +225,10 @@ class AuthRow:
     experiment_id: int | None
     revoked: bool
     current_version: int | None
+    experiment_created_at: dt.datetime | None = None
+    calendar: str | None = None
+    max_days_ahead: int | None = None
+    max_days_behind: int | None = None
 
 
 _FIND_KEY = (
@@ -222,6 +239,10 @@ _FIND_KEY = (
         _key.c.experiment_id,
         _key.c.revoked_at,
         _exp.c.current_version,
+        _exp.c.created_at,
+        _exp.c.calendar,
+        _exp.c.max_days_ahead,
+        _exp.c.max_days_behind,
     )
     .select_from(_key.outerjoin(_exp, _exp.c.id == _key.c.experiment_id))
     .where(_key.c.prefix == bindparam("prefix"))
@@ -232,7 +253,7 @@ def find_key(session: Connection, prefix: str) -> AuthRow | None:
     row = session.execute(_FIND_KEY, {"prefix": prefix}).first()
     if row is None:
         return None
-    return AuthRow(row[0], row[1], row[2], row[3], row[4] is not None, row[5])
+    return AuthRow(row[0], row[1], row[2], row[3], row[4] is not None, row[5], utc(row[6]), *row[7:10])
 
 
 def find_key_by_hash(session: Connection, key_hash: str) -> KeyRow | None:

@@ -7,9 +7,9 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, cast, overload
 
-from sqlalchemy import Connection, Table, bindparam, delete, func, select, update
+from sqlalchemy import Connection, Table, bindparam, delete, exists, func, literal_column, select, update
 
-from app.db.models import Decision, Player
+from app.db.models import Decision, Player, VoidedDecision
 from app.db.prepared import Prepared
 from app.repositories._util import BACKENDS, insert_ignoring_conflicts, insert_ignoring_conflicts_for, utc
 
@@ -36,6 +36,7 @@ __all__ = [
 
 _pl = cast(Table, Player.__table__)
 _dec = cast(Table, Decision.__table__)
+_void = cast(Table, VoidedDecision.__table__)
 
 
 @dataclass(frozen=True)
@@ -190,6 +191,7 @@ def ensure_player(session: Connection, experiment_id: int, external_id: str, now
 
 
 def delete_player(session: Connection, player_id: int) -> None:
+    session.execute(delete(_void).where(_void.c.player_id == player_id))
     session.execute(delete(_dec).where(_dec.c.player_id == player_id))
     session.execute(delete(_pl).where(_pl.c.id == player_id))
 
@@ -268,17 +270,36 @@ def decision_by_date(session: Connection, player_id: int, date: dt.date) -> Deci
     return _decision(row) if row else None
 
 
+# The new row's values, inserted only if the player's previous day is still there (or day is 1),
+# with that row locked FOR KEY SHARE on PostgreSQL: a void deletes the latest decision, and this
+# keeps a decision computed from the log before the void from landing after it (the void's
+# DELETE waits for this transaction and then sees the new day; or this waits for the void and
+# then finds no previous day). SQLite ignores the lock: its write transactions are serialized.
+_NEW_VALUES = {c.name: bindparam(c.name, type_=c.type) for c in _dec.c}
+_PREVIOUS_DAY = (
+    select(literal_column("1"))
+    .select_from(_dec)
+    .where((_dec.c.player_id == _NEW_VALUES["player_id"]) & (_dec.c.day == _NEW_VALUES["day"] - literal_column("1")))
+    .with_for_update(read=True, key_share=True)
+)
+_NEW_DECISION = select(*_NEW_VALUES.values()).where(
+    (_NEW_VALUES["day"] == literal_column("1")) | exists(_PREVIOUS_DAY)
+)
 _INSERT_DECISION = {
-    name: Prepared(insert_ignoring_conflicts_for(name, _dec).returning(_dec.c.id), column_keys=_dec.c.keys())
+    name: Prepared(
+        insert_ignoring_conflicts_for(name, _dec).from_select(list(_NEW_VALUES), _NEW_DECISION).returning(_dec.c.id)
+    )
     for name in BACKENDS
 }
 
 
 def insert_decision(session: Connection, row: DecisionRow) -> bool:
-    """Insert unless (player, day) or (player, date) exists; True if this call inserted it.
+    """Insert unless (player, day) or (player, date) exists, or day - 1 does not (a concurrent
+    void); True if this call inserted it.
 
-    ``INSERT ... ON CONFLICT DO NOTHING RETURNING id``: no row comes back when the conflict clause
-    skipped the insert (rowcount is not reliable for it on every driver).
+    ``INSERT ... SELECT ... ON CONFLICT DO NOTHING RETURNING id``: no row comes back when the
+    conflict clause or the condition skipped the insert (rowcount is not reliable for it on
+    every driver).
     """
     stmt = _INSERT_DECISION.get(session.dialect.name)
     if stmt is None:

@@ -31,6 +31,36 @@ ForcedPulls = Annotated[
 ]
 
 
+CalendarKind = Annotated[
+    Literal["real", "virtual"],
+    Field(
+        description="Which dates next-arm accepts for a new decision. real: between the experiment's "
+        "creation date (UTC) minus max_days_behind and today in UTC plus max_days_ahead (others: 422 "
+        "date_out_of_range). virtual: every date (simulations, replays, load tests on made-up dates)."
+    ),
+]
+DaysAhead = Annotated[
+    StrictInt,
+    Field(
+        ge=0,
+        le=3660,
+        description="Real calendar: next-arm refuses a new decision's date more than this many days "
+        "after today in UTC. null: the deployment's STRIDE_MAX_DAYS_AHEAD (default 1, so every time "
+        "zone's today is accepted).",
+    ),
+]
+DaysBehind = Annotated[
+    StrictInt,
+    Field(
+        ge=0,
+        le=3660,
+        description="Real calendar: next-arm refuses a new decision's date more than this many days "
+        "before the experiment's creation date (UTC). null: the deployment's STRIDE_MAX_DAYS_BEHIND "
+        "(default 7).",
+    ),
+]
+
+
 class Arm(RequestModel):
     name: Annotated[str, Field(min_length=1, max_length=100)]
     value: Annotated[float, Field(ge=-1e9, le=1e9, description="The arm value O_a (regression feature).")]
@@ -72,11 +102,16 @@ class ExperimentConfig(RequestModel):
 class ExperimentCreate(ExperimentConfig):
     name: Name
     description: Annotated[str | None, Field(max_length=10_000)] = None
+    # Not versioned (they change no decision): the experiment's own fields, editable by PATCH.
+    calendar: CalendarKind = "real"
+    max_days_ahead: DaysAhead | None = None
+    max_days_behind: DaysBehind | None = None
 
 
 class ExperimentUpdate(RequestModel):
     """Fields to change. Changing arms, strategy, oracle, forced_pulls or seed creates a new version;
-    arms may be renamed, revalued or appended, never removed (history refers to them by index)."""
+    arms may be renamed, revalued or appended, never removed (history refers to them by index).
+    calendar and max_days_* apply at once, without a new version; max_days_* null: the deployment's."""
 
     name: Name | None = None
     description: Annotated[str | None, Field(max_length=10_000)] = None
@@ -85,6 +120,9 @@ class ExperimentUpdate(RequestModel):
     oracle: OracleConfig | None = None
     forced_pulls: ForcedPulls | None = None
     seed: Seed | None = None
+    calendar: CalendarKind | None = None
+    max_days_ahead: DaysAhead | None = None
+    max_days_behind: DaysBehind | None = None
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentUpdate:
@@ -109,6 +147,13 @@ class ExperimentOut(ResponseModel):
     oracle: OracleConfig
     forced_pulls: int
     seed: int
+    calendar: CalendarKind
+    max_days_ahead: int | None = Field(
+        description="The experiment's own limit; null: the deployment's STRIDE_MAX_DAYS_AHEAD."
+    )
+    max_days_behind: int | None = Field(
+        description="The experiment's own limit; null: the deployment's STRIDE_MAX_DAYS_BEHIND."
+    )
     created_at: dt.datetime
     updated_at: dt.datetime
 

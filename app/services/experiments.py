@@ -41,6 +41,9 @@ __all__ = [
 ]
 
 _VERSIONED = ("arms", "strategy", "oracle", "forced_pulls", "seed")
+# The experiment's date rule (app.services.dates): its own columns, not versioned, since no
+# decision depends on them; the client keys' cached principals carry them.
+_DATE_RULE = ("calendar", "max_days_ahead", "max_days_behind")
 
 
 @dataclass(frozen=True)
@@ -103,6 +106,9 @@ def _out(row: repo.ExperimentRow) -> ExperimentOut:
         oracle=cfg.oracle,
         forced_pulls=cfg.forced_pulls,
         seed=cfg.seed,
+        calendar=row.calendar,  # type: ignore[arg-type]
+        max_days_ahead=row.max_days_ahead,
+        max_days_behind=row.max_days_behind,
         created_at=row.created_at,
         updated_at=row.updated_at,
     )
@@ -118,7 +124,9 @@ def create_experiment(session: Connection, body: ExperimentCreate, now: dt.datet
     cfg = ExperimentConfig.model_validate(body.model_dump(include=set(_VERSIONED)))
     try:
         with session.begin_nested():
-            exp_id = repo.insert_experiment(session, body.name, body.description, now)
+            exp_id = repo.insert_experiment(
+                session, body.name, body.description, now, **body.model_dump(include=set(_DATE_RULE))
+            )
     except IntegrityError:
         raise Conflict(f"an experiment named {body.name!r} exists", code="experiment_exists") from None
     repo.insert_version(session, exp_id, 1, _stored(cfg), now)
@@ -185,6 +193,11 @@ def update_experiment(
         meta["description"] = body.description
     if "name" in given and body.name is None:
         raise Invalid("name cannot be null", code="validation_error")
+    if "calendar" in given and body.calendar is None:
+        raise Invalid("calendar cannot be null", code="validation_error")
+    for field in _DATE_RULE:
+        if field in given and getattr(body, field) != getattr(row, field):
+            meta[field] = getattr(body, field)
 
     old = ExperimentConfig.model_validate(row.config)
     merged = old.model_dump()

@@ -17,6 +17,7 @@ from sqlalchemy import Connection
 
 from app.repositories import experiments as repo
 from app.schemas.experiments import ApiKeyCreated, ApiKeyOut
+from app.services.dates import DateRule
 from app.services.errors import NotFound, Unauthorized
 
 __all__ = [
@@ -40,13 +41,14 @@ class Principal:
     key_id: str | None  # None for the admin key from the environment
     experiment_id: int | None
     current_version: int | None = None  # of the client key's experiment, read with the key
+    dates: DateRule | None = None  # the client key's experiment's date rule, read with the key
 
 
 class PrincipalCache:
     """Authenticated principals by key digest, for ``ttl_s`` seconds (0 turns it off).
 
-    Per process. Any admin write in this process clears it, so a revoked key or a new experiment
-    version takes effect here at once; in other processes it takes effect within ``ttl_s``.
+    Per process. Any admin write in this process clears it, so a revoked key, a new experiment
+    version or a changed date rule takes effect here at once; in other processes within ``ttl_s``.
     Only successful authentications are cached, keyed by the SHA-256 of the key, never the key.
     """
 
@@ -157,7 +159,10 @@ def authenticate(session: Connection, token: str, env_admin_key: str | None) -> 
         raise Unauthorized("unknown API key", code="invalid_key")
     if row.revoked:
         raise Unauthorized("this API key was revoked", code="revoked_key")
-    return Principal(row.role, row.id, row.experiment_id, row.current_version)  # type: ignore[arg-type]
+    dates = None
+    if row.experiment_created_at is not None and row.calendar is not None:
+        dates = DateRule.of(row.calendar, row.experiment_created_at, row.max_days_ahead, row.max_days_behind)
+    return Principal(row.role, row.id, row.experiment_id, row.current_version, dates)  # type: ignore[arg-type]
 
 
 def list_client_keys(session: Connection, experiment_id: int) -> list[ApiKeyOut]:

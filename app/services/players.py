@@ -18,6 +18,7 @@ from app.repositories import players as repo
 from app.repositories.players import DecisionRow, PlayerLog
 from app.schemas.players import ArmRef, ArmStats, DecisionOut, HistoryPage, PlayerSummary, RewardOut
 from app.services import experiments as experiments_service
+from app.services.dates import DateWindow
 from app.services.errors import Conflict, NotFound
 from app.services.experiments import CompiledVersion, VersionCache
 
@@ -111,13 +112,17 @@ def next_arm(
     player_id: str,
     date: dt.date,
     now: dt.datetime,
+    window: DateWindow | None = None,
 ) -> NextArm:
     """Get or create the player's decision for ``date`` (idempotent per player and date).
 
     ``current_version`` is the experiment's version read in this transaction; a new decision
-    uses it, an existing one keeps its own.
+    uses it, an existing one keeps its own. ``window``: the dates accepted for a new decision
+    (None: all); a date already decided is answered whatever the window, so retries keep working.
     """
     pid, log = repo.player_log(session, experiment_id, player_id)
+    if window is not None and date not in window and not _decided(log, date):
+        raise window.refusal(date)  # before anything is written
     if pid is None:
         pid = repo.insert_player(session, experiment_id, player_id, now)
         log = repo.log(session, pid)  # empty unless a concurrent request created the player first
@@ -168,6 +173,10 @@ def next_arm(
             )
         repo.lock_player(session, pid)
     raise Conflict("too many concurrent decisions for this player; retry", code="concurrent_decision")
+
+
+def _decided(log: PlayerLog, date: dt.date) -> bool:
+    return any(log.date(i) == date for i in reversed(range(len(log))))
 
 
 def post_reward(

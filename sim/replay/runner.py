@@ -125,7 +125,8 @@ class CellReplay:
 
 
 def experiment_body(name: str, config: BanditConfig, seed: int, arm_names: Sequence[str] = ARM_NAMES) -> dict[str, Any]:
-    """The POST /experiments body for a core config (the API takes the core's configs as-is)."""
+    """The POST /experiments body for a core config (the API takes the core's configs as-is), on the
+    virtual calendar: simulated players live on made-up dates."""
     if len(arm_names) != config.n_arms:
         raise ValueError("one name per arm")
     return {
@@ -135,6 +136,7 @@ def experiment_body(name: str, config: BanditConfig, seed: int, arm_names: Seque
         "oracle": config.oracle.model_dump(mode="json"),
         "forced_pulls": config.forced_pulls,
         "seed": seed,
+        "calendar": "virtual",
     }
 
 

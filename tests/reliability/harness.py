@@ -359,6 +359,7 @@ def egreedy_experiment(name: str, seed: int = 0, n_arms: int = 3, strategy: Mapp
         "oracle": {"kind": "mean"},
         "forced_pulls": forced_pulls,
         "seed": seed,
+        "calendar": "virtual",  # the harness's players start on START_DATE, whatever today is
     }
 
 

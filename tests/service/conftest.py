@@ -3,6 +3,7 @@ real PostgreSQL server (skipped, with the reason shown, where none is reachable)
 
 from __future__ import annotations
 
+import datetime as dt
 import os
 import shutil
 import socket
@@ -18,6 +19,7 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from sqlalchemy.engine import make_url
 
+from app.api.deps import utc_now
 from app.db.migrate import upgrade_head
 from app.main import create_app
 from app.settings import Settings
@@ -37,6 +39,8 @@ def experiment_body(name: str | None = None, **overrides: Any) -> dict[str, Any]
         "oracle": {"kind": "regression", "lags": 7},
         "forced_pulls": 1,
         "seed": 0,
+        # These tests use fixed dates (2024-...); tests/service/test_dates.py tests the real calendar.
+        "calendar": "virtual",
     }
     body.update(overrides)
     return body
@@ -151,11 +155,12 @@ def make_settings(db_url: str, tmp_path: Path, **overrides: Any) -> Settings:
 
 @pytest.fixture
 def make_client(db_url: str, tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
-    """Start an app (lifespan included) with settings overrides; all are closed after the test."""
+    """Start an app (lifespan included) with settings overrides (and ``clock``, the app's now);
+    all are closed after the test."""
     opened: list[TestClient] = []
 
-    def factory(**overrides: Any) -> TestClient:
-        app: FastAPI = create_app(make_settings(db_url, tmp_path, **overrides))
+    def factory(clock: Callable[[], dt.datetime] = utc_now, **overrides: Any) -> TestClient:
+        app: FastAPI = create_app(make_settings(db_url, tmp_path, **overrides), clock=clock)
         client = TestClient(app)
         client.__enter__()
         opened.append(client)

@@ -18,7 +18,7 @@ import httpx
 import pytest
 import yaml
 
-from app.db.migrate import ROOT
+from app.db.migrate import ROOT, head_revision
 from tests.service.conftest import free_port
 
 VENV_BIN = Path(sys.executable).parent
@@ -117,7 +117,7 @@ def test_alembic_cli_upgrade_head(tmp_path: Path) -> None:
     out = subprocess.run(
         ["alembic", "current"], cwd=ROOT, env=_env(STRIDE_DATABASE_URL=url), capture_output=True, text=True
     )
-    assert "0001_initial (head)" in out.stdout, out.stdout + out.stderr
+    assert f"{head_revision()} (head)" in out.stdout, out.stdout + out.stderr
 
 
 def test_run_sh_prints_keys_and_a_working_curl(tmp_path: Path) -> None:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import datetime as dt
 from typing import Annotated
 
 from fastapi import APIRouter, Body, Path, Query, Response, status
@@ -31,10 +30,6 @@ ExperimentId = Annotated[int, Path(ge=1, le=2**63 - 1)]
 VersionNo = Annotated[int, Path(ge=1, le=2**31 - 1)]
 
 
-def _now() -> dt.datetime:
-    return dt.datetime.now(dt.UTC)
-
-
 @router.post(
     "",
     status_code=status.HTTP_201_CREATED,
@@ -43,7 +38,7 @@ def _now() -> dt.datetime:
     summary="Create an experiment (version 1)",
 )
 async def create_experiment(body: ExperimentCreate, tx: TxDep) -> ExperimentOut:
-    now = _now()
+    now = tx.clock()
     return await tx.admin(lambda s: service.create_experiment(s, body, now))
 
 
@@ -77,7 +72,7 @@ async def get_experiment(experiment_id: ExperimentId, tx: TxDep) -> ExperimentOu
     "renamed, revalued or appended but not removed (code arms_removed).",
 )
 async def update_experiment(experiment_id: ExperimentId, body: ExperimentUpdate, tx: TxDep) -> ExperimentOut:
-    now = _now()
+    now = tx.clock()
     return await tx.admin(lambda s: service.update_experiment(s, experiment_id, body, now))
 
 
@@ -101,7 +96,7 @@ async def get_version(experiment_id: ExperimentId, version: VersionNo, tx: TxDep
 async def create_key(
     experiment_id: ExperimentId, tx: TxDep, body: Annotated[ApiKeyCreate | None, Body()] = None
 ) -> ApiKeyCreated:
-    now, label = _now(), body.label if body else None
+    now, label = tx.clock(), body.label if body else None
 
     def work(session: Connection) -> ApiKeyCreated:
         service.require_experiment(session, experiment_id)
@@ -131,6 +126,6 @@ async def list_keys(experiment_id: ExperimentId, tx: TxDep) -> list[ApiKeyOut]:
     summary="Revoke a client key (idempotent)",
 )
 async def revoke_key(experiment_id: ExperimentId, key_id: str, tx: TxDep) -> Response:
-    now = _now()
+    now = tx.clock()
     await tx.admin(lambda s: keys_service.revoke_client_key(s, experiment_id, key_id, now))
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -34,10 +34,6 @@ PlayerIdPath = Annotated[
 ]
 
 
-def _now() -> dt.datetime:
-    return dt.datetime.now(dt.UTC)
-
-
 def _json(model: DecisionOut | RewardOut, created: bool) -> Response:
     """The answer of the two hot routes, serialised once by the model's own pydantic serializer.
 
@@ -51,30 +47,47 @@ def _json(model: DecisionOut | RewardOut, created: bool) -> Response:
     )
 
 
+_NEXT_ARM_ERRORS = problem_responses(401, 403, 409, 413, 422)
+_NEXT_ARM_ERRORS[422] = {
+    **_NEXT_ARM_ERRORS[422],
+    "description": "Invalid request (validation_error, malformed_json: e.g. a date that is not a "
+    "calendar date YYYY-MM-DD), or a new decision's date outside the experiment's accepted dates "
+    "(date_out_of_range; the problem's earliest_date and latest_date give the range). Nothing is written.",
+}
+
+
 @router.post(
     "/{player_id}/next-arm",
     response_model=DecisionOut,
     status_code=status.HTTP_201_CREATED,
     responses={
         200: {"model": DecisionOut, "description": "The decision already made for this player and date."},
-        **problem_responses(401, 403, 409, 413, 422),
+        **_NEXT_ARM_ERRORS,
     },
     summary="The player's intervention for a day (get or create; idempotent per player and date)",
     description="Creates the player on first use. 201 with a new decision, 200 with the one already "
     "made for this date (also under concurrent calls). A date before the player's latest decision "
     "is refused with 409 date_before_latest. The study day t is 1 + the number of the player's "
-    "earlier decisions.",
+    "earlier decisions. On an experiment with the real calendar (the default) a new decision's date "
+    "must lie between the experiment's creation date (UTC) minus max_days_behind and today in UTC "
+    "plus max_days_ahead (the experiment's values, else the deployment's STRIDE_MAX_DAYS_BEHIND and "
+    "STRIDE_MAX_DAYS_AHEAD); any other date is refused with 422 date_out_of_range and nothing is "
+    "written. A date already decided is answered as before even if it is now outside that range. "
+    "An experiment with the virtual calendar accepts every date.",
 )
 async def next_arm(
     player_id: PlayerIdPath,
     tx: TxDep,
     body: Annotated[NextArmRequest | None, Body()] = None,
 ) -> Response:
-    now = _now()
-    date = body.date if body is not None and body.date is not None else now.date()
+    now = tx.clock()
+    today = now.astimezone(dt.UTC).date()
+    date = body.date if body is not None and body.date is not None else today
+    ahead, behind = tx.settings.max_days_ahead, tx.settings.max_days_behind
     result = await tx.client(
         lambda s, c: service.next_arm(
-            s, tx.versions, c.experiment_id, c.current_version, player_id, date, now
+            s, tx.versions, c.experiment_id, c.current_version, player_id, date, now,
+            c.dates.window(today, ahead, behind),
         )
     )
     if result.created:
@@ -109,7 +122,7 @@ async def post_reward(
                 }
             ]
         )
-    now = _now()
+    now = tx.clock()
     result = await tx.client(
         lambda s, c: service.post_reward(
             s, c.experiment_id, player_id, body.decision_id, body.steps, body.replace, now
