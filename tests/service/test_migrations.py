@@ -8,12 +8,12 @@ import pytest
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-from sqlalchemy import create_engine, inspect
+from sqlalchemy import create_engine, inspect, text
 
 from app.db.migrate import alembic_config, head_revision
 from app.db.models import Base
 
-TABLES = {"experiments", "experiment_versions", "api_keys", "players", "decisions"}
+TABLES = {"experiments", "experiment_versions", "api_keys", "players", "decisions", "voided_decisions"}
 
 
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
@@ -62,3 +62,40 @@ def test_constraint_names_follow_the_convention(empty_url: str) -> None:
     uniques = {u["name"] for u in insp.get_unique_constraints("decisions")}
     engine.dispose()
     assert {"uq_decisions_player_id_day", "uq_decisions_player_id_date"} <= uniques
+
+
+def test_voided_decisions_keep_every_column_of_a_decision(empty_url: str) -> None:
+    """A void copies the whole decision row: a column added to decisions needs its twin here."""
+    command.upgrade(alembic_config(empty_url), "head")
+    engine = create_engine(empty_url)
+    insp = inspect(engine)
+    decision_cols = {c["name"]: str(c["type"]) for c in insp.get_columns("decisions")}
+    voided_cols = {c["name"]: str(c["type"]) for c in insp.get_columns("voided_decisions")}
+    engine.dispose()
+    assert decision_cols.items() <= voided_cols.items()
+    assert set(voided_cols) - set(decision_cols) == {"voided_at", "voided_by", "void_reason"}
+
+
+def test_date_window_migration_keeps_existing_experiments(empty_url: str) -> None:
+    """Upgrading a database with experiments puts them on the real calendar with the deployment's
+    limits; the downgrade drops the columns and the audit table and keeps the experiments."""
+    cfg = alembic_config(empty_url)
+    command.upgrade(cfg, "0001_initial")
+    engine = create_engine(empty_url)
+    with engine.begin() as conn:
+        conn.execute(text(
+            "INSERT INTO experiments (name, current_version, created_at, updated_at) "
+            "VALUES ('old', 1, '2025-01-01 00:00:00+00', '2025-01-01 00:00:00+00')"
+        ))
+    command.upgrade(cfg, "0002_date_window_voids")
+    with engine.connect() as conn:
+        row = conn.execute(text("SELECT calendar, max_days_ahead, max_days_behind FROM experiments")).one()
+    assert tuple(row) == ("real", None, None)
+    command.downgrade(cfg, "0001_initial")
+    insp = inspect(engine)
+    assert "voided_decisions" not in insp.get_table_names()
+    assert {c["name"] for c in insp.get_columns("experiments")} >= {"name", "current_version"}
+    assert "calendar" not in {c["name"] for c in insp.get_columns("experiments")}
+    with engine.connect() as conn:
+        assert conn.execute(text("SELECT name FROM experiments")).scalar_one() == "old"
+    engine.dispose()
