@@ -81,7 +81,7 @@ class PlayerLog(Sequence[LogRow]):
     cut the log's handling from ~56 to ~3 us a decision, against a row object per decision.
     """
 
-    __slots__ = ("_dates", "_to_date", "arms", "days", "steps")
+    __slots__ = ("_dates", "_to_date", "arms", "days", "ids", "steps")
 
     def __init__(
         self,
@@ -90,9 +90,15 @@ class PlayerLog(Sequence[LogRow]):
         arms: Sequence[int],
         steps: Sequence[int | None],
         to_date: Any = None,
+        ids: Sequence[str] = (),
     ) -> None:
         self.days, self._dates, self.arms, self.steps = days, dates, arms, steps
         self._to_date = to_date  # the driver value -> dt.date processor, None if already dates
+        self.ids = ids  # the decisions' ids (where read): the last one guards the next insert
+
+    @property
+    def last_id(self) -> str | None:
+        return self.ids[-1] if self.ids else None
 
     @classmethod
     def of(cls, rows: Iterable[LogRow]) -> PlayerLog:
@@ -197,7 +203,7 @@ def delete_player(session: Connection, player_id: int) -> None:
 
 
 _PLAYER_LOG = (
-    select(_pl.c.id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps)
+    select(_pl.c.id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id)
     .select_from(_pl.outerjoin(_dec, _dec.c.player_id == _pl.c.id))
     .where(
         (_pl.c.experiment_id == bindparam("experiment_id")) & (_pl.c.external_id == bindparam("external_id"))
@@ -216,9 +222,9 @@ def player_log(session: Connection, experiment_id: int, external_id: str) -> tup
         return None, _EMPTY_LOG
     if rows[0][1] is None:  # the outer join's one row of a player without decisions
         return rows[0][0], _EMPTY_LOG
-    _, days, dates, arms, steps = zip(*rows, strict=True)
+    _, days, dates, arms, steps, ids = zip(*rows, strict=True)
     return rows[0][0], PlayerLog(
-        _converted(days, procs[1]), dates, _converted(arms, procs[3]), _converted(steps, procs[4]), procs[2]
+        _converted(days, procs[1]), dates, _converted(arms, procs[3]), _converted(steps, procs[4]), procs[2], ids
     )
 
 
@@ -240,14 +246,14 @@ def insert_player(session: Connection, experiment_id: int, external_id: str, now
 def log(session: Connection, player_id: int) -> PlayerLog:
     """The player's decisions ordered by study day."""
     rows = session.execute(
-        select(_dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps)
+        select(_dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id)
         .where(_dec.c.player_id == player_id)
         .order_by(_dec.c.day)
     ).all()
     if not rows:
         return _EMPTY_LOG
-    days, dates, arms, steps = zip(*rows, strict=True)
-    return PlayerLog(days, dates, arms, steps)
+    days, dates, arms, steps, ids = zip(*rows, strict=True)
+    return PlayerLog(days, dates, arms, steps, ids=ids)
 
 
 def lock_player(session: Connection, player_id: int) -> None:
@@ -270,16 +276,23 @@ def decision_by_date(session: Connection, player_id: int, date: dt.date) -> Deci
     return _decision(row) if row else None
 
 
-# The new row's values, inserted only if the player's previous day is still there (or day is 1),
-# with that row locked FOR KEY SHARE on PostgreSQL: a void deletes the latest decision, and this
-# keeps a decision computed from the log before the void from landing after it (the void's
-# DELETE waits for this transaction and then sees the new day; or this waits for the void and
-# then finds no previous day). SQLite ignores the lock: its write transactions are serialized.
+# The new row's values, inserted only if the decision the log ended with is still the previous
+# day (or day is 1), with that row locked FOR KEY SHARE on PostgreSQL. A void deletes the latest
+# decision; this keeps a decision computed from the log before a void from landing after it (the
+# void's DELETE waits for this transaction and then sees the new day; or this waits for the void
+# and then finds that decision gone). Only the latest decision can be voided and ids never come
+# back, so the last id standing means the whole log is the one read. SQLite ignores the lock:
+# its write transactions are serialized.
 _NEW_VALUES = {c.name: bindparam(c.name, type_=c.type) for c in _dec.c}
+_PREVIOUS_ID = bindparam("previous_id", type_=_dec.c.id.type)
 _PREVIOUS_DAY = (
     select(literal_column("1"))
     .select_from(_dec)
-    .where((_dec.c.player_id == _NEW_VALUES["player_id"]) & (_dec.c.day == _NEW_VALUES["day"] - literal_column("1")))
+    .where(
+        (_dec.c.player_id == _NEW_VALUES["player_id"])
+        & (_dec.c.day == _NEW_VALUES["day"] - literal_column("1"))
+        & (_PREVIOUS_ID.is_(None) | (_dec.c.id == _PREVIOUS_ID))
+    )
     .with_for_update(read=True, key_share=True)
 )
 _NEW_DECISION = select(*_NEW_VALUES.values()).where(
@@ -293,9 +306,9 @@ _INSERT_DECISION = {
 }
 
 
-def insert_decision(session: Connection, row: DecisionRow) -> bool:
-    """Insert unless (player, day) or (player, date) exists, or day - 1 does not (a concurrent
-    void); True if this call inserted it.
+def insert_decision(session: Connection, row: DecisionRow, previous_id: str | None = None) -> bool:
+    """Insert unless (player, day) or (player, date) exists, or day - 1 does not or is not
+    ``previous_id`` (if given; a concurrent void); True if this call inserted it.
 
     ``INSERT ... SELECT ... ON CONFLICT DO NOTHING RETURNING id``: no row comes back when the
     conflict clause or the condition skipped the insert (rowcount is not reliable for it on
@@ -319,6 +332,7 @@ def insert_decision(session: Connection, row: DecisionRow) -> bool:
                 "steps": None,
                 "created_at": row.created_at,
                 "rewarded_at": None,
+                "previous_id": previous_id,
             },
         )
     )

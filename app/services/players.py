@@ -160,7 +160,7 @@ def next_arm(
             created_at=now,
             rewarded_at=None,
         )
-        if repo.insert_decision(session, row):
+        if repo.insert_decision(session, row, log.last_id):
             return NextArm(_out(row, player_id, compiled), True, experiment_id)
         # Lost a race: the winner for this date is the answer; a winner for another date took
         # this day, so decide again on the longer log. From here on hold the player's row lock:

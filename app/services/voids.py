@@ -55,7 +55,6 @@ def void_decision(
     player = players_repo.get_player(session, experiment_id, player_id)
     if player is None:
         raise NotFound(f"no player {player_id!r}", code="player_not_found")
-    players_repo.lock_player(session, player.id)  # one void or retried next-arm of a player at a time
     row = repo.decision(session, player.id, decision_id)
     if row is None:
         done = repo.get_voided(session, player.id, decision_id)
@@ -67,12 +66,17 @@ def void_decision(
     latest = repo.latest_day(session, player.id)
     if latest is not None and latest > row.day:
         raise _not_latest(decision_id, row.day, latest)
-    # The delete waits for a concurrent reward of this decision (PostgreSQL) or for a next-arm
-    # that holds this day as its previous one (players.insert_decision); check both afterwards.
+    # No lock on the player (a next-arm retrying under it would hold this decision's lock and wait
+    # for ours: a deadlock). The delete waits for a concurrent reward of this decision or for a
+    # next-arm that holds it as its previous day (players.insert_decision), on PostgreSQL; both
+    # are checked afterwards. On SQLite write transactions are serialized.
     deleted = repo.delete_unrewarded(session, player.id, decision_id)
     if deleted is None:
         now_row = repo.decision(session, player.id, decision_id)
-        if now_row is None:  # the player was erased meanwhile
+        if now_row is None:  # voided by a concurrent void (then answer its record), or erased
+            done = repo.get_voided(session, player.id, decision_id)
+            if done is not None:
+                return _voided_out(session, versions, experiment_id, player_id, done)
             raise NotFound(f"player {player_id!r} has no decision {decision_id!r}", code="decision_not_found")
         raise _rewarded(decision_id, now_row.steps)
     latest = repo.latest_day(session, player.id)
