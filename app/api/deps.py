@@ -129,16 +129,13 @@ class RequestTx:
         return await run_in_threadpool(self._in_transaction, unit)
 
     async def admin(self, work: Callable[[Connection], T]) -> T:
-        # SQLite: in a worker thread (admin calls are rare and may hash keys).
-        result = await self._run(lambda session: self._admin_work(session, work), sqlite_on_loop=False)
-        if self.write:  # a key revoked or an experiment version added: cached principals are stale
-            self.principals.clear()
-        return result
+        return await self.admin_as(lambda session, _: work(session))
 
     async def admin_as(self, work: Callable[[Connection, keys_service.Principal], T]) -> T:
         """``admin`` for work that needs to know which admin key asks (e.g. for an audit record)."""
+        # SQLite: in a worker thread (admin calls are rare and may hash keys).
         result = await self._run(lambda s: work(s, self._admin_principal(s)), sqlite_on_loop=False)
-        if self.write:
+        if self.write:  # a key revoked, an experiment changed: cached principals are stale
             self.principals.clear()
         return result
 

@@ -285,7 +285,7 @@ def decision_by_date(session: Connection, player_id: int, date: dt.date) -> Deci
 # its write transactions are serialized.
 _NEW_VALUES = {c.name: bindparam(c.name, type_=c.type) for c in _dec.c}
 _PREVIOUS_ID = bindparam("previous_id", type_=_dec.c.id.type)
-_PREVIOUS_DAY = (
+_PREVIOUS_DAY: Any = (
     select(literal_column("1"))
     .select_from(_dec)
     .where(

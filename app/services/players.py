@@ -163,7 +163,7 @@ def next_arm(
         if repo.insert_decision(session, row, log.last_id):
             return NextArm(_out(row, player_id, compiled), True, experiment_id)
         # Lost a race: the winner for this date is the answer; a winner for another date took
-        # this day, so decide again on the longer log. From here on hold the player's row lock:
+        # this day, or a void took the log's last decision, so decide again on the new log. From here on hold the player's row lock:
         # the losers of a burst then decide one after another instead of racing again (without
         # it, 16 simultaneous dates for one new player could exhaust the attempts).
         winner = repo.decision_by_date(session, pid, date)

@@ -77,6 +77,7 @@ def test_openapi_documents_every_endpoint(api: Api) -> None:
         ("patch", "/experiments/{experiment_id}"), ("get", "/experiments/{experiment_id}/versions/{version}"),
         ("post", "/experiments/{experiment_id}/keys"), ("get", "/experiments/{experiment_id}/keys"),
         ("delete", "/experiments/{experiment_id}/keys/{key_id}"),
+        ("post", "/experiments/{experiment_id}/players/{player_id}/decisions/{decision_id}/void"),
         ("post", "/players/{player_id}/next-arm"), ("post", "/players/{player_id}/rewards"),
         ("get", "/players/{player_id}"), ("get", "/players/{player_id}/history"),
         ("delete", "/players/{player_id}"), ("get", "/healthz"), ("get", "/readyz"), ("get", "/metrics"),
