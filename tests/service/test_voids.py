@@ -173,3 +173,32 @@ def test_the_openapi_document_describes_voiding(api: Api) -> None:
     assert {"200", "401", "403", "404", "409", "422"} <= set(op["responses"])
     assert "decision_rewarded" in op["responses"]["409"]["description"]
     assert "decision_not_latest" in op["description"] and op["security"]
+
+
+def test_a_decision_is_inserted_only_on_the_log_it_was_computed_from(db_url: str, tmp_path: Path) -> None:
+    """The insert's guard against a concurrent void: day t lands only if the decision the log
+    ended with is still day t - 1."""
+    from app.repositories import players as repo
+    from app.repositories.players import DecisionRow
+
+    def row(pid: int, day: int) -> DecisionRow:
+        return DecisionRow(f"dec_{day}_{pid}", pid, day, dt.date(2024, 1, day), 0, 0.5, False, 1, None, NOW, None)
+
+    database = Database(db_url, make_settings(db_url, tmp_path))
+    try:
+        with database.transaction() as conn:
+            conn.exec_driver_sql(
+                "INSERT INTO experiments (name, current_version, created_at, updated_at) "
+                "VALUES ('e', 1, '2025-01-01 00:00:00+00', '2025-01-01 00:00:00+00')"
+            )
+            eid = int(conn.exec_driver_sql("SELECT id FROM experiments").scalar_one())
+            pid = repo.insert_player(conn, eid, "p", NOW)
+            assert repo.insert_decision(conn, row(pid, 1), None)
+            assert not repo.insert_decision(conn, row(pid, 2), "dec_voided")  # not the log's last decision
+            assert not repo.insert_decision(conn, row(pid, 3), f"dec_1_{pid}")  # not day t - 1
+            assert repo.insert_decision(conn, row(pid, 2), f"dec_1_{pid}")
+            conn.exec_driver_sql(f"DELETE FROM decisions WHERE id = 'dec_2_{pid}'")  # a void
+            assert not repo.insert_decision(conn, row(pid, 3), f"dec_2_{pid}")
+            assert repo.log(conn, pid).ids == (f"dec_1_{pid}",)
+    finally:
+        database.dispose()
