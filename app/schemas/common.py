@@ -31,6 +31,10 @@ IsoDate = Annotated[
     Field(description="A calendar date YYYY-MM-DD.", json_schema_extra={"format": "date", "type": "string"}),
 ]
 
+# Decision ids are visible ASCII (the service makes "dec_" + 32 hex digits); anything else, e.g.
+# a NUL that PostgreSQL cannot even compare, is a 422 rather than a lookup.
+DECISION_ID_PATTERN = r"^[!-~]{1,64}$"
+
 PLAYER_ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:@\-]{0,127}$"
 PlayerId = Annotated[
     str,

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, StrictBool, StrictInt
 
-from app.schemas.common import IsoDate, RequestModel, ResponseModel
+from app.schemas.common import DECISION_ID_PATTERN, IsoDate, RequestModel, ResponseModel
 
 __all__ = [
     "ArmRef",
@@ -28,7 +28,7 @@ class NextArmRequest(RequestModel):
 
 
 class RewardRequest(RequestModel):
-    decision_id: Annotated[str, Field(min_length=1, max_length=64)]
+    decision_id: Annotated[str, Field(min_length=1, max_length=64, pattern=DECISION_ID_PATTERN)]
     steps: Annotated[
         StrictInt,
         Field(

@@ -138,6 +138,8 @@ def test_void_refusals_change_nothing(api: Api, db_url: str) -> None:
     assert_problem(_void(api, exp_id, "q", q1["decision_id"], headers={}), 401, "unauthorized")
     assert_problem(_void(api, exp_id, "q", q1["decision_id"], reason="x" * 2001), 422, "validation_error")
     assert_problem(_void(api, exp_id, "bad id!", q1["decision_id"]), 422, "validation_error")
+    assert_problem(_void(api, exp_id, "p", "dec%00x"), 422, "validation_error")  # NUL: PostgreSQL cannot compare it
+    assert_problem(api.reward(key, "p", "dec\u0000x", 1), 422, "validation_error")
 
     assert _history(api, key, "p") == before
     assert [d["decision_id"] for d in _history(api, key, "q")] == [q1["decision_id"]]

@@ -10,6 +10,7 @@ from app.api.deps import TxDep
 from app.api.problems import problem_responses
 from app.api.routes.experiments import ExperimentId
 from app.api.routes.players import PlayerIdPath
+from app.schemas.common import DECISION_ID_PATTERN
 from app.schemas.voids import VoidedDecisionOut, VoidRequest
 from app.services import voids as service
 
@@ -22,7 +23,9 @@ _ERRORS[409] = {
     "decision exists (decision_not_latest). Nothing is changed.",
 }
 
-DecisionIdPath = Annotated[str, Path(min_length=1, max_length=64, description="The decision's decision_id.")]
+DecisionIdPath = Annotated[
+    str, Path(min_length=1, max_length=64, pattern=DECISION_ID_PATTERN, description="The decision's decision_id.")
+]
 
 
 @router.post(
