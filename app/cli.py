@@ -19,7 +19,8 @@ from app.settings import Settings, get_settings
 
 DEMO_EXPERIMENT = {
     "name": "demo",
-    "description": "The paper's three interventions; epsilon-greedy over the regression oracle.",
+    "description": "The paper's three interventions; epsilon-greedy over the regression oracle. "
+    "Virtual calendar: any dates are accepted, so a 70-day study can be walked through at once.",
     "arms": [
         {"name": "A", "value": -0.2, "description": "intervention A"},
         {"name": "B", "value": -0.1, "description": "intervention B"},
@@ -29,6 +30,7 @@ DEMO_EXPERIMENT = {
     "oracle": {"kind": "regression", "lags": 7},
     "forced_pulls": 1,
     "seed": 0,
+    "calendar": "virtual",
 }
 
 

@@ -70,6 +70,7 @@ def experiment(stride_client: ModuleType, admin: Any) -> Any:
         strategy=m.EGreedyConfig(epsilon=0.11),
         oracle=m.RegressionOracleConfig(lags=7),
         seed=5,
+        calendar=m.ExperimentCreateCalendar.VIRTUAL,  # 70 study days on made-up dates
     )
     r = _api(stride_client, "create_experiment").sync_detailed(client=admin, body=body)
     assert r.status_code == HTTPStatus.CREATED, r.content

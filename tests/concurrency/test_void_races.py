@@ -7,7 +7,6 @@ import itertools
 import threading
 import time
 from collections import Counter
-from pathlib import Path
 from typing import Any
 
 import httpx
@@ -16,8 +15,8 @@ import pytest
 from app.repositories.players import LogRow, PlayerLog
 from app.services.experiments import compile_version
 from app.services.players import compute_decision
-from tests.service.conftest import ADMIN, experiment_body
-from tests.service.test_concurrency import Server
+from sim.harness.server import ServerProcess
+from tests.service.conftest import ADMIN, ADMIN_KEY, experiment_body
 
 START = dt.date(2024, 1, 1)
 DECISIONS = 120  # next-arm calls in all
@@ -91,12 +90,13 @@ def _run(base: str, key: dict[str, str], exp_id: int, rewards: bool) -> tuple[se
 
 
 @pytest.mark.parametrize("rewards", [False, True], ids=["voids", "voids+rewards"])
-def test_voids_racing_next_arms_keep_the_log_whole(db_url: str, tmp_path: Path, rewards: bool) -> None:
+def test_voids_racing_next_arms_keep_the_log_whole(db_url: str, rewards: bool) -> None:
     body = experiment_body()
-    with Server(db_url, tmp_path) as server, httpx.Client(base_url=server.base, timeout=60) as c:
+    server_cm = ServerProcess(db_url, admin_key=ADMIN_KEY, migrate=False, env={"STRIDE_SHED_LAG_MS": "0"})
+    with server_cm as server, httpx.Client(base_url=server.url, timeout=60) as c:
         exp_id = c.post("/experiments", json=body, headers=ADMIN).json()["id"]
         key = {"Authorization": "Bearer " + c.post(f"/experiments/{exp_id}/keys", headers=ADMIN).json()["key"]}
-        created, seen = _run(server.base, key, exp_id, rewards)
+        created, seen = _run(server.url, key, exp_id, rewards)
         history = c.get("/players/p/history", params={"limit": 500}, headers=key).json()["items"]
         kept = {d["decision_id"] for d in history}
         voided = {}
