@@ -72,12 +72,16 @@ class CellResult:
 
 @dataclass(frozen=True)
 class Trajectories:
-    """Decision-by-decision record of some runs of one cell, shapes (n_runs, h)."""
+    """Decision-by-decision record of some runs of one cell, shapes (n_runs, h); ``probabilities``
+    (n_runs, h, K) every arm's probability at each decision, ``reason`` indices into
+    ``app.bandit.REASONS``."""
 
     arms: IntArray
     rewards: FloatArray
     propensity: FloatArray
     forced: npt.NDArray[np.bool_]
+    probabilities: FloatArray
+    reason: npt.NDArray[np.int8]
 
 
 @dataclass(frozen=True)
@@ -251,4 +255,6 @@ def trajectories(cell: Cell, seed: int, run_ids: Sequence[int] | IntArray) -> Tr
         rewards=np.stack([r for _, r in days], axis=1),
         propensity=np.stack([d.propensity for d, _ in days], axis=1),
         forced=np.stack([d.forced for d, _ in days], axis=1),
+        probabilities=np.stack([d.probabilities for d, _ in days], axis=1),
+        reason=np.stack([d.reason for d, _ in days], axis=1),
     )

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 __all__ = [
     "BanditConfig",
@@ -138,12 +138,24 @@ class BanditConfig(_Config):
     ``arm_values`` are the O_a of the arms (their count is the number of arms).
     ``forced_pulls``: every arm is pulled this many times (observed rewards), in random order,
     before the strategy engages; 1 is the paper's "no forced exploration", 4 its "forced".
+    ``min_propensity`` f, 0 <= f <= 1/K: every decision gives every arm a probability of at least
+    f, the policy's own distribution p being mixed as ``f + (1 - K f) p`` (the forced phase
+    included); 0 leaves every decision as the strategy alone makes it.
     """
 
     arm_values: tuple[Annotated[float, Field(strict=True)], ...] = Field(min_length=2, max_length=64)
     strategy: StrategyConfig
     oracle: OracleConfig = MeanOracleConfig()
     forced_pulls: int = Field(1, ge=0, le=1000, strict=True)
+    min_propensity: float = Field(0.0, ge=0.0, le=0.5, strict=True)
+
+    @field_validator("min_propensity")
+    @classmethod
+    def _floor_at_most_uniform(cls, value: float, info: ValidationInfo) -> float:
+        arms = info.data.get("arm_values")
+        if arms and value > 1.0 / len(arms):
+            raise ValueError(f"min_propensity must be at most 1/K = 1/{len(arms)} (K arms)")
+        return value
 
     @model_validator(mode="after")
     def _finite_values(self) -> BanditConfig:

@@ -8,17 +8,24 @@ registries below and exposes the pure steps the service and the simulation engin
 - ``decide(state, day, u_coin, u_pick) -> Decision``: the arm for study day ``day`` (1-based)
   and the probability the policy had of choosing it.
 
-Decision rule, per player:
+Decision rule, per player (``reason`` names the branch, see ``REASONS``):
 
+0. With a floor f = ``min_propensity`` > 0: if ``u_coin < K f``, a uniform arm ("floor"); else
+   the rule below with ``u_coin`` replaced by ``(u_coin - K f) / (1 - K f)`` (uniform again).
+   So every arm's probability is ``f + (1 - K f) p_a``, p the rule's distribution. With f = 0
+   nothing is rescaled: the decisions are those of the rule alone, bit for bit.
 1. Forced exploration: while some arm has fewer than ``k = max(forced_pulls,
    strategy.min_pulls)`` observed rewards, choose arm a with probability
    ``(k - n_a)+ / sum_b (k - n_b)+`` (drawing without replacement from the remaining quota, i.e.
-   a uniformly random order of the k pulls per arm when every reward arrives).
-2. Otherwise explore with the strategy's probability e_t (``u_coin < e_t``): a uniform arm.
-3. Otherwise the arm with the highest score, ties broken uniformly.
+   a uniformly random order of the k pulls per arm when every reward arrives): "forced".
+2. Otherwise explore with the strategy's probability e_t (``u_coin < e_t``): a uniform arm
+   ("explore").
+3. Otherwise the arm with the highest score, ties broken uniformly ("exploit").
 
-The propensity of the chosen arm a is, in phase 1, its quota share; else
-``e_t / K + (1 - e_t) * [a is a maximiser] / (number of maximisers)``.
+The rule's distribution p is, in phase 1, the quota shares; else
+``p_a = e_t / K + (1 - e_t) * [a is a maximiser] / (number of maximisers)``. ``probabilities``
+holds every arm's ``f + (1 - K f) p_a`` (just p_a when f = 0) and ``propensity`` the chosen arm's
+entry (the same float).
 
 The service decides for one player per request, where numpy's per-call overhead is nearly all
 the cost; ``fold_one`` and ``decide_one`` are that single-player path, next to ``fold`` and
@@ -50,7 +57,7 @@ from app.bandit.config import (
 from app.bandit.oracles import MeanOracle, Oracle, PlayerState, RegressionOracle, State, _maximum
 from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, Strategy
 
-__all__ = ["ORACLES", "STRATEGIES", "Decision", "PlayerDecision", "Policy"]
+__all__ = ["ORACLES", "REASONS", "STRATEGIES", "Decision", "PlayerDecision", "Policy"]
 
 STRATEGIES: dict[str, type[Strategy]] = {
     EGreedyConfig.model_fields["kind"].default: EGreedy,
@@ -68,22 +75,41 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 
+# Which branch of the decision rule chose the arm; ``Decision.reason`` holds indices into it.
+REASONS: tuple[str, ...] = (
+    "forced",  # the forced-exploration phase's quota draw
+    "explore",  # the strategy's uniform exploration (epsilon-greedy / -decreasing)
+    "exploit",  # the highest score, ties shared uniformly
+    "sample",  # a draw from the strategy's own distribution (Thompson sampling)
+    "floor",  # the min_propensity floor's uniform draw
+)
+FORCED, EXPLORE, EXPLOIT, SAMPLE, FLOOR = range(len(REASONS))
+
+
 @dataclass(frozen=True)
 class Decision:
-    """Shapes (n,): the chosen arm, its propensity, and whether it was a forced pull."""
+    """A batch of decisions. Shapes (n,): the chosen arm, its propensity (== its entry of
+    ``probabilities``, the same float), whether the forced-exploration phase was on, and the
+    ``reason`` (int8 index into ``REASONS``); ``probabilities`` (n, K): every arm's probability
+    under the policy at that decision, the floor applied."""
 
     arms: IntArray
     propensity: FloatArray
     forced: BoolArray
+    probabilities: FloatArray
+    reason: npt.NDArray[np.int8]
 
 
 @dataclass(frozen=True)
 class PlayerDecision:
-    """One player's ``Decision``: the chosen arm, its propensity, whether it was a forced pull."""
+    """One player's ``Decision``: the chosen arm, its propensity, whether the forced phase was
+    on, every arm's probability and the reason's name (an entry of ``REASONS``)."""
 
     arm: int
     propensity: float
     forced: bool
+    probabilities: tuple[float, ...]
+    reason: str
 
 
 def _row_sum(x: npt.NDArray[Any]) -> npt.NDArray[Any]:
@@ -152,6 +178,11 @@ class Policy:
         if day < 1:
             raise ValueError("day is 1-based")
         k = self.n_arms
+        floor = self.config.min_propensity
+        if floor:  # u_coin < K f: the floor's uniform arm; else the rule below on u_coin rescaled
+            kf = k * floor
+            floored = u_coin < kf
+            u_coin = (u_coin - kf) / (1.0 - kf) if kf < 1.0 else np.zeros_like(u_coin)
         est = self.oracle.estimate(state, with_stderr=self.strategy.needs_stderr)
         scores = self.strategy.scores(est, day)
         scores = np.where(np.isnan(scores), -np.inf, scores)
@@ -166,8 +197,8 @@ class Policy:
         explore = u_coin < e
         uniform = np.minimum((u_pick * k).astype(np.int64), k - 1)
         arms = np.where(explore, uniform, greedy)
-        rows = np.arange(arms.shape[0])
-        propensity = e / k + (1.0 - e) * best[rows, arms] / n_best
+        probabilities = e / k + (1.0 - e) * best / n_best[:, None]
+        reason = np.where(explore, np.int8(EXPLORE), np.int8(EXPLOIT))
 
         quota = np.maximum(self.forced_pulls - state["count"], 0).astype(np.float64)
         quota_total = _row_sum(quota)
@@ -175,9 +206,15 @@ class Policy:
         if forced.any():
             forced_arm = _pick(quota, quota_total, u_pick)
             arms = np.where(forced, forced_arm, arms)
-            share = quota[rows, arms] / np.where(forced, quota_total, 1.0)
-            propensity = np.where(forced, share, propensity)
-        return Decision(arms, propensity, forced)
+            share = quota / np.where(forced, quota_total, 1.0)[:, None]
+            probabilities = np.where(forced[:, None], share, probabilities)
+            reason = np.where(forced, np.int8(FORCED), reason)
+        if floor:
+            arms = np.where(floored, uniform, arms)
+            probabilities = floor + (1.0 - kf) * probabilities
+            reason = np.where(floored, np.int8(FLOOR), reason)
+        propensity = probabilities[np.arange(arms.shape[0]), arms]
+        return Decision(arms, propensity, forced, probabilities, reason)
 
     def fold_one(self, arms: Sequence[int], rewards: Sequence[float], observed: Sequence[bool]) -> PlayerState:
         """``fold`` for one player's history (sequences of length T); see the module docstring."""
@@ -192,19 +229,32 @@ class Policy:
         if day < 1:
             raise ValueError("day is 1-based")
         k = self.n_arms
+        floor = self.config.min_propensity
+        kf = k * floor
+        uniform = min(int(u_pick * k), k - 1)
         quota = [float(max(self.forced_pulls - c, 0)) for c in state["count"]]
         quota_total = _sum_one(quota)
-        if quota_total > 0:  # the batch path's forced pull overrides whatever it chose otherwise
-            arm = _pick_one(quota, quota_total, u_pick)
-            return PlayerDecision(arm, quota[arm] / quota_total, True)
-
-        est = self.oracle.estimate_one(state, with_stderr=self.strategy.needs_stderr)
-        scores = [-math.inf if s != s else s for s in self.strategy.scores_one(est, day)]
-        top = scores[0]
-        for s in scores[1:]:
-            top = _maximum(top, s)
-        best = [1.0 if s == top else 0.0 for s in scores]
-        n_best = _sum_one(best)
-        e = self.strategy.explore_probability(day)
-        arm = min(int(u_pick * k), k - 1) if u_coin < e else _pick_one(best, n_best, u_pick)
-        return PlayerDecision(arm, e / k + (1.0 - e) * best[arm] / n_best, False)
+        forced = quota_total > 0
+        if forced:  # the batch path's forced pull overrides whatever it chose otherwise
+            arm, reason = _pick_one(quota, quota_total, u_pick), "forced"
+            probabilities = [q / quota_total for q in quota]
+        else:
+            est = self.oracle.estimate_one(state, with_stderr=self.strategy.needs_stderr)
+            scores = [-math.inf if s != s else s for s in self.strategy.scores_one(est, day)]
+            top = scores[0]
+            for s in scores[1:]:
+                top = _maximum(top, s)
+            best = [1.0 if s == top else 0.0 for s in scores]
+            n_best = _sum_one(best)
+            e = self.strategy.explore_probability(day)
+            coin = u_coin if not floor else (u_coin - kf) / (1.0 - kf) if kf < 1.0 else 0.0
+            if coin < e:
+                arm, reason = uniform, "explore"
+            else:
+                arm, reason = _pick_one(best, n_best, u_pick), "exploit"
+            probabilities = [e / k + (1.0 - e) * b / n_best for b in best]
+        if floor:
+            if u_coin < kf:
+                arm, reason = uniform, "floor"
+            probabilities = [floor + (1.0 - kf) * p for p in probabilities]
+        return PlayerDecision(arm, probabilities[arm], forced, tuple(probabilities), reason)

@@ -17,6 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from app.bandit import (
+    REASONS,
     BanditConfig,
     Policy,
     decision_uniform_pair,
@@ -65,11 +66,13 @@ REWARD = st.one_of(st.integers(0, 20_000).map(float), st.sampled_from([0.0, -0.0
 
 
 def _config(draw: st.DrawFn) -> BanditConfig:
+    arm_values = draw(ARM_VALUES)
     return BanditConfig(
-        arm_values=draw(ARM_VALUES),
+        arm_values=arm_values,
         strategy=draw(STRATEGIES),
         oracle=draw(ORACLES),
         forced_pulls=draw(st.integers(0, 3)),
+        min_propensity=draw(st.sampled_from([0.0, 0.0, 0.01, 0.05, 1.0 / len(arm_values)])),
     )
 
 
@@ -146,6 +149,9 @@ def _check(cfg: BanditConfig, player: int, hist: list[tuple[list[int], list[floa
         bool(d.forced[player]),
     )
     assert type(got.arm) is int and type(got.propensity) is float and type(got.forced) is bool
+    assert _bits(got.probabilities) == d.probabilities[player].tobytes()
+    assert got.reason == REASONS[d.reason[player]]
+    assert all(type(p) is float for p in got.probabilities)
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

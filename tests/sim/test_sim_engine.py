@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from app.bandit import RegressionOracleConfig
-from sim.engine import CellResult, run, trajectories
+from app.bandit import REASONS, RegressionOracleConfig
+from sim.engine import Cell, CellResult, run, trajectories
 from sim.experiments import cell, paper_cells, simulator
 from sim.simulators import ARM_HIGH, ARM_LOW, BLOCK
 
@@ -103,3 +103,17 @@ def test_regression_options_reach_the_core() -> None:
 def test_bad_chunks_are_refused() -> None:
     with pytest.raises(ValueError, match="multiple of BLOCK"):
         run(CELLS[:1], 1, 10, chunk=BLOCK + 1)
+
+
+def test_trajectories_keep_the_distribution_and_reason() -> None:
+    base = cell("ucbt", simulator("stationary"), False)
+    floored = Cell("ucbt_f", base.simulator, base.config.model_copy(update={"min_propensity": 0.05}))
+    for c in (base, floored):
+        tr = trajectories(c, 2, np.arange(200))
+        assert tr.probabilities.shape == (200, 70, 3) and tr.reason.shape == (200, 70)
+        np.testing.assert_allclose(tr.probabilities.sum(axis=2), 1.0, atol=1e-12)
+        chosen = np.take_along_axis(tr.probabilities, tr.arms[:, :, None], axis=2)[:, :, 0]
+        assert chosen.tobytes() == tr.propensity.tobytes()
+        assert (tr.probabilities >= c.config.min_propensity).all()
+        names = {REASONS[r] for r in np.unique(tr.reason)}
+        assert {"forced", "exploit"} <= names and ("floor" in names) == (c is floored)
