@@ -125,3 +125,7 @@ class Decision(Base):
     steps: Mapped[int | None] = mapped_column(BigInteger)
     created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
     rewarded_at: Mapped[dt.datetime | None] = mapped_column(Timestamp)
+    # The policy's distribution over the arms (JSON text of K floats: exact round trip) and the
+    # branch that chose the arm (app.bandit.REASONS); NULL for decisions made before they were logged.
+    probabilities: Mapped[list[float] | None] = mapped_column(JSON(none_as_null=True))
+    reason: Mapped[str | None] = mapped_column(String(16))

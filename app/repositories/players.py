@@ -59,6 +59,8 @@ class DecisionRow:
     steps: int | None
     created_at: dt.datetime
     rewarded_at: dt.datetime | None
+    probabilities: tuple[float, ...] | None = None  # None: made before the distribution was logged
+    reason: str | None = None
 
 
 @dataclass(frozen=True)
@@ -142,6 +144,8 @@ _DECISION_COLUMNS = (
     _dec.c.steps,
     _dec.c.created_at,
     _dec.c.rewarded_at,
+    _dec.c.probabilities,
+    _dec.c.reason,
 )
 
 
@@ -158,6 +162,8 @@ def _decision(row: Any) -> DecisionRow:
         row.steps,
         utc(row.created_at),
         utc(row.rewarded_at),  # type: ignore[arg-type]
+        None if row.probabilities is None else tuple(row.probabilities),
+        row.reason,
     )
 
 
@@ -298,6 +304,8 @@ def insert_decision(session: Connection, row: DecisionRow) -> bool:
                 "steps": None,
                 "created_at": row.created_at,
                 "rewarded_at": None,
+                "probabilities": None if row.probabilities is None else list(row.probabilities),
+                "reason": row.reason,
             },
         )
     )

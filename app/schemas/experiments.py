@@ -30,6 +30,18 @@ ForcedPulls = Annotated[
     Field(ge=0, le=1000, description="Pulls of every arm (in random order) before the strategy engages."),
 ]
 
+MinPropensity = Annotated[
+    float,
+    Field(
+        strict=True,
+        ge=0.0,
+        le=0.5,
+        description="The probability floor f: every decision gives every arm a probability of at least f "
+        "(the strategy's distribution p is mixed as f + (1 - K f) p, in forced exploration too). "
+        "0 <= f <= 1/K for K arms; 0 (the default) leaves every strategy's own distribution unchanged.",
+    ),
+]
+
 
 class Arm(RequestModel):
     name: Annotated[str, Field(min_length=1, max_length=100)]
@@ -53,6 +65,7 @@ class ExperimentConfig(RequestModel):
     oracle: OracleConfig = MeanOracleConfig()
     forced_pulls: ForcedPulls = 1
     seed: Seed = 0
+    min_propensity: MinPropensity = 0.0
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentConfig:
@@ -66,6 +79,7 @@ class ExperimentConfig(RequestModel):
             strategy=self.strategy,
             oracle=self.oracle,
             forced_pulls=self.forced_pulls,
+            min_propensity=self.min_propensity,
         )
 
 
@@ -75,8 +89,9 @@ class ExperimentCreate(ExperimentConfig):
 
 
 class ExperimentUpdate(RequestModel):
-    """Fields to change. Changing arms, strategy, oracle, forced_pulls or seed creates a new version;
-    arms may be renamed, revalued or appended, never removed (history refers to them by index)."""
+    """Fields to change. Changing arms, strategy, oracle, forced_pulls, seed or min_propensity creates
+    a new version; arms may be renamed, revalued or appended, never removed (history refers to them
+    by index)."""
 
     name: Name | None = None
     description: Annotated[str | None, Field(max_length=10_000)] = None
@@ -85,6 +100,7 @@ class ExperimentUpdate(RequestModel):
     oracle: OracleConfig | None = None
     forced_pulls: ForcedPulls | None = None
     seed: Seed | None = None
+    min_propensity: MinPropensity | None = None
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentUpdate:
@@ -109,6 +125,7 @@ class ExperimentOut(ResponseModel):
     oracle: OracleConfig
     forced_pulls: int
     seed: int
+    min_propensity: float = Field(description="The probability floor every decision gives every arm.")
     created_at: dt.datetime
     updated_at: dt.datetime
 
@@ -128,6 +145,7 @@ class ExperimentVersionOut(ResponseModel):
     oracle: OracleConfig
     forced_pulls: int
     seed: int
+    min_propensity: float = Field(description="The probability floor every decision gives every arm.")
     created_at: dt.datetime
 
 

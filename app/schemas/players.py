@@ -54,6 +54,18 @@ class DecisionOut(ResponseModel):
     day: int = Field(description="Study day t: 1 + the number of the player's earlier decisions.")
     date: dt.date
     propensity: float = Field(description="Probability the policy had of choosing this arm.")
+    probabilities: list[float] | None = Field(
+        None,
+        description="The probability the policy gave each arm, in arm-index order (K floats summing to 1; "
+        "the chosen arm's entry equals propensity); null for decisions made before the distribution was logged.",
+    )
+    reason: str | None = Field(
+        None,
+        description="Which branch of the policy chose the arm: forced (forced exploration's quota draw), "
+        "explore (the strategy's uniform exploration), exploit (the highest score, ties shared), sample (a "
+        "draw from the strategy's posterior, Thompson sampling), floor (the min_propensity floor's uniform "
+        "draw); null for decisions made before the reason was logged.",
+    )
     forced: bool = Field(description="Chosen by forced exploration.")
     config_version: int
     steps: int | None = Field(None, description="The day's reward, once posted.")

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import TypeAdapter
+from pydantic import TypeAdapter, ValidationError
 from sqlalchemy import Connection
 from sqlalchemy.exc import IntegrityError
 
@@ -40,7 +40,7 @@ __all__ = [
     "upsert_experiment",
 ]
 
-_VERSIONED = ("arms", "strategy", "oracle", "forced_pulls", "seed")
+_VERSIONED = ("arms", "strategy", "oracle", "forced_pulls", "seed", "min_propensity")
 
 
 @dataclass(frozen=True)
@@ -103,6 +103,7 @@ def _out(row: repo.ExperimentRow) -> ExperimentOut:
         oracle=cfg.oracle,
         forced_pulls=cfg.forced_pulls,
         seed=cfg.seed,
+        min_propensity=cfg.min_propensity,
         created_at=row.created_at,
         updated_at=row.updated_at,
     )
@@ -165,6 +166,7 @@ def get_version(session: Connection, experiment_id: int, version: int) -> Experi
         oracle=cfg.oracle,
         forced_pulls=cfg.forced_pulls,
         seed=cfg.seed,
+        min_propensity=cfg.min_propensity,
         created_at=row.created_at,
     )
 
@@ -195,7 +197,7 @@ def update_experiment(
                 raise Invalid(f"{field} cannot be null", code="validation_error")
             merged[field] = value.model_dump() if hasattr(value, "model_dump") else value
     merged["arms"] = [a.model_dump() if hasattr(a, "model_dump") else a for a in merged["arms"]]
-    new = ExperimentConfig.model_validate(merged)
+    new = _merged_config(merged)
     if len(new.arms) < len(old.arms):
         raise Invalid(
             f"arms cannot be removed (the history refers to arms 0..{len(old.arms) - 1} by index); "
@@ -209,6 +211,20 @@ def update_experiment(
             raise Conflict("the experiment was updated concurrently; retry", code="concurrent_update")
         repo.insert_version(session, experiment_id, row.current_version + 1, _stored(new), now)
     return _out(_require(session, experiment_id))
+
+
+def _merged_config(merged: dict[str, Any]) -> ExperimentConfig:
+    """The updated config; one that is invalid only as a whole (e.g. a min_propensity above 1/K for
+    the new number of arms) is a 422 naming the field, like a body that fails validation."""
+    try:
+        return ExperimentConfig.model_validate(merged)
+    except ValidationError as exc:
+        errors = [
+            {"loc": ["body", *e["loc"]], "msg": e["msg"], "type": e["type"]}
+            for e in exc.errors(include_url=False, include_input=False)
+        ]
+        where = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in errors[:5])
+        raise Invalid(f"The updated config is invalid: {where}", code="validation_error", errors=errors) from None
 
 
 def upsert_experiment(

@@ -55,6 +55,8 @@ class Computed:
     arm: int
     propensity: float
     forced: bool
+    probabilities: tuple[float, ...]
+    reason: str
 
 
 def compute_decision(compiled: CompiledVersion, player_id: str, log: PlayerLog) -> Computed:
@@ -74,7 +76,7 @@ def compute_decision(compiled: CompiledVersion, player_id: str, log: PlayerLog) 
     day = len(log) + 1
     u_coin, u_pick = decision_uniform_pair(player_key(compiled.config.seed, player_id), day)
     d = policy.decide_one(state, day, u_coin, u_pick)
-    return Computed(d.arm, d.propensity, d.forced)
+    return Computed(d.arm, d.propensity, d.forced, d.probabilities, d.reason)
 
 
 def _arm_name(compiled: CompiledVersion, index: int) -> str:
@@ -89,6 +91,8 @@ def _out(row: DecisionRow, player_id: str, compiled: CompiledVersion) -> Decisio
         day=row.day,
         date=row.date,
         propensity=row.propensity,
+        probabilities=None if row.probabilities is None else list(row.probabilities),
+        reason=row.reason,
         forced=row.forced,
         config_version=row.config_version,
         steps=row.steps,
@@ -154,6 +158,8 @@ def next_arm(
             steps=None,
             created_at=now,
             rewarded_at=None,
+            probabilities=computed.probabilities,
+            reason=computed.reason,
         )
         if repo.insert_decision(session, row):
             return NextArm(_out(row, player_id, compiled), True, experiment_id)

@@ -2,7 +2,8 @@
 
 The engine (``sim.engine.trajectories``) plays the same cell for the same run ids and seed; run i
 is the player named ``str(i)``, so both draw the same decision uniforms and see the same simulator
-streams. Without faults they must agree on every arm, propensity and reward.
+streams. Without faults they must agree on every arm, propensity, distribution over the arms
+(``probabilities``, every entry bit for bit), reason and reward.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from app.bandit import REASONS
 from sim.engine import trajectories
 from sim.replay.runner import CellReplay, cell_label
 
@@ -21,32 +23,33 @@ _MAX_DETAILS = 10
 
 @dataclass
 class Equivalence:
-    """Counts over the compared decisions; ``mismatches`` counts differing arms."""
+    """Counts over the compared decisions; ``mismatches`` counts differing arms,
+    ``probability_mismatches`` decisions whose distribution differs in any entry (or is missing)."""
 
     decisions: int = 0
     mismatches: int = 0
     propensity_mismatches: int = 0
+    probability_mismatches: int = 0
+    reason_mismatches: int = 0
     reward_mismatches: int = 0
     details: list[str] = field(default_factory=list)
 
+    _COUNTS = (
+        "mismatches", "propensity_mismatches", "probability_mismatches", "reason_mismatches", "reward_mismatches",
+    )
+
     def add(self, other: Equivalence) -> None:
         self.decisions += other.decisions
-        self.mismatches += other.mismatches
-        self.propensity_mismatches += other.propensity_mismatches
-        self.reward_mismatches += other.reward_mismatches
+        for name in self._COUNTS:
+            setattr(self, name, getattr(self, name) + getattr(other, name))
         self.details += other.details[: max(0, _MAX_DETAILS - len(self.details))]
 
     @property
     def ok(self) -> bool:
-        return not (self.mismatches or self.propensity_mismatches or self.reward_mismatches)
+        return not any(getattr(self, name) for name in self._COUNTS)
 
     def as_dict(self) -> dict[str, object]:
-        return {
-            "decisions": self.decisions,
-            "mismatches": self.mismatches,
-            "propensity_mismatches": self.propensity_mismatches,
-            "reward_mismatches": self.reward_mismatches,
-        }
+        return {"decisions": self.decisions, **{name: getattr(self, name) for name in self._COUNTS}}
 
 
 def compare_with_engine(result: CellReplay) -> Equivalence:
@@ -54,25 +57,39 @@ def compare_with_engine(result: CellReplay) -> Equivalence:
     h, n = result.horizon, len(result.run_ids)
     if any(len(log) != h or any(not d.sent for d in log) for log in result.logs):
         raise ValueError("the engine comparison needs a fault-free replay (every day decided and rewarded)")
-    engine = trajectories(result.cell, result.seed, result.run_ids)  # shapes (n, h)
+    engine = trajectories(result.cell, result.seed, result.run_ids)  # shapes (n, h), (n, h, K)
+    k = result.cell.config.n_arms
     arms = result.arms_by_day().T
     propensity = np.array([[d.propensity for d in log] for log in result.logs]).reshape(n, h)
     rewards = np.array([[float(d.steps) for d in log] for log in result.logs]).reshape(n, h)  # type: ignore[arg-type]
+    # NaN where the service sent no distribution (or one of another length): never equal.
+    probabilities = np.array(
+        [[d.probabilities if d.probabilities is not None and len(d.probabilities) == k else (np.nan,) * k
+          for d in log] for log in result.logs]
+    ).reshape(n, h, k)
+    reasons = np.array([[d.reason for d in log] for log in result.logs], dtype=object).reshape(n, h)
+    engine_reasons = np.array(REASONS, dtype=object)[engine.reason]
     eq = Equivalence(decisions=h * n)
     arm_diff = arms != engine.arms
-    # The service stores the propensity as a float64 and sends it as JSON (shortest round-trip
-    # repr), so it must come back bit for bit.
+    # The service stores the propensity as a float64 and the distribution as JSON text, and sends
+    # both as JSON (shortest round-trip repr), so they must come back bit for bit.
     p_diff = propensity != engine.propensity
+    dist_diff = (probabilities != engine.probabilities).any(axis=2)
+    reason_diff = reasons != engine_reasons
     r_diff = rewards != engine.rewards
     eq.mismatches = int(arm_diff.sum())
     eq.propensity_mismatches = int(p_diff.sum())
+    eq.probability_mismatches = int(dist_diff.sum())
+    eq.reason_mismatches = int(reason_diff.sum())
     eq.reward_mismatches = int(r_diff.sum())
-    for j, t in zip(*np.nonzero(arm_diff | p_diff | r_diff), strict=True):
+    for j, t in zip(*np.nonzero(arm_diff | p_diff | dist_diff | reason_diff | r_diff), strict=True):
         if len(eq.details) >= _MAX_DETAILS:
             break
         eq.details.append(
             f"{cell_label(result.cell)} player {result.run_ids[j]} day {t + 1}: service arm {arms[j, t]} "
-            f"p={propensity[j, t]!r} steps={rewards[j, t]:g}; engine arm {engine.arms[j, t]} "
-            f"p={engine.propensity[j, t]!r} steps={engine.rewards[j, t]:g}"
+            f"p={propensity[j, t]!r} probabilities={probabilities[j, t].tolist()!r} reason={reasons[j, t]} "
+            f"steps={rewards[j, t]:g}; engine arm {engine.arms[j, t]} p={engine.propensity[j, t]!r} "
+            f"probabilities={engine.probabilities[j, t].tolist()!r} reason={engine_reasons[j, t]} "
+            f"steps={engine.rewards[j, t]:g}"
         )
     return eq

@@ -2,7 +2,7 @@
 
 ``run_replay`` replays the cells one after another through one client (its concurrency bounds the
 requests in flight), compares each fault-free cell with the in-process engine decision by
-decision, recomputes every decision with the core from what the service knew (also with faults),
+decision (arm, propensity, every arm's probability, reason, reward), recomputes every decision with the core from what the service knew (also with faults),
 and returns the results document (the shape of ``sim reproduce``'s, plus equivalence, fault,
 latency and throughput sections). Any difference is collected into ``failures``; the caller
 decides how loudly to fail (the CLI exits non-zero).
@@ -127,6 +127,6 @@ async def run_replay(
         "operations": perf["operations"],
         "failures": failures,
     }
-    if compare and engine_eq.mismatches + engine_eq.propensity_mismatches + engine_eq.reward_mismatches:
+    if compare and not engine_eq.ok:
         failures.insert(0, f"engine equivalence failed: {engine_eq.as_dict()}")
     return doc

@@ -9,7 +9,8 @@ phases: every player's next-arm, then every reward. A player's own requests are 
 Everything sent and received is logged per player. Afterwards every player's history is read
 back and must equal what was sent (``ReplayCheckError`` otherwise); every decision is also
 recomputed with the core from exactly the rewards the service had when it was asked
-(``core_check``), which holds with faults too.
+(``core_check``: arm, propensity, every arm's probability and the reason), which holds with
+faults too.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.bandit import BanditConfig, Policy, decision_uniforms, player_keys
+from app.bandit import REASONS, BanditConfig, Policy, decision_uniforms, player_keys
 from sim.engine import Cell
 from sim.experiments import FORCED_PULLS
 from sim.replay.client import ApiError, StrideClient
@@ -84,6 +85,8 @@ class SentDecision:
     propensity: float
     forced: bool
     config_version: int
+    probabilities: tuple[float, ...] | None = None  # every arm's probability, as the service sent it
+    reason: str | None = None
     steps: int | None = None  # the reward the simulator gave (sent or not)
     sent: bool = False  # whether it was posted (so the server must have it)
     known_before: tuple[bool, ...] = ()  # which earlier decisions' rewards were posted before it
@@ -135,12 +138,17 @@ def experiment_body(name: str, config: BanditConfig, seed: int, arm_names: Seque
         "oracle": config.oracle.model_dump(mode="json"),
         "forced_pulls": config.forced_pulls,
         "seed": seed,
+        "min_propensity": config.min_propensity,
     }
 
 
 def _same_decision(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    keys = ("decision_id", "day", "date", "propensity", "config_version", "forced")
+    keys = ("decision_id", "day", "date", "propensity", "probabilities", "reason", "config_version", "forced")
     return all(a.get(k) == b.get(k) for k in keys) and a["arm"]["index"] == b["arm"]["index"]
+
+
+def _floats(values: Sequence[Any] | None) -> tuple[float, ...] | None:
+    return None if values is None else tuple(float(v) for v in values)
 
 
 async def replay_cell(
@@ -199,7 +207,8 @@ async def replay_cell(
         sent = SentDecision(
             calendar_day=d, date=date, day=int(out["day"]), decision_id=str(out["decision_id"]),
             arm=int(out["arm"]["index"]), propensity=float(out["propensity"]), forced=bool(out.get("forced", False)),
-            config_version=int(out["config_version"]), known_before=tuple(x.sent for x in log),
+            config_version=int(out["config_version"]), probabilities=_floats(out.get("probabilities")),
+            reason=out.get("reason"), known_before=tuple(x.sent for x in log),
         )
         log.append(sent)
         return sent
@@ -278,10 +287,12 @@ async def read_back(client: StrideClient, result: CellReplay, key: str) -> list[
             want = {
                 "decision_id": exp.decision_id, "day": exp.day, "date": exp.date.isoformat(), "arm": exp.arm,
                 "steps": exp.steps if exp.sent else None, "propensity": exp.propensity,
+                "probabilities": exp.probabilities, "reason": exp.reason,
                 "config_version": exp.config_version, "forced": exp.forced,
             }
             have = {k: got.get(k) for k in want}
             have["arm"] = got["arm"]["index"]
+            have["probabilities"] = _floats(have["probabilities"])
             if have != want:
                 diff = {k: (have[k], want[k]) for k in want if have[k] != want[k]}
                 problems.append(f"player {pid} day {exp.day}: stored != sent (stored, sent): {diff}")
@@ -302,7 +313,9 @@ def core_check(result: CellReplay) -> tuple[int, list[str]]:
 
     The state for study day t is the core's ``fold`` of the player's earlier decisions with the
     rewards the client had posted before asking (``known_before``); the draws are
-    ``decision_uniforms(player_keys(seed, [player]), t)``. Returns (decisions, mismatches).
+    ``decision_uniforms(player_keys(seed, [player]), t)``. A decision matches when the arm, the
+    propensity, every arm's probability (bit for bit) and the reason agree. Returns (decisions,
+    mismatches).
     """
     policy = Policy(result.cell.config)
     mismatches: list[str] = []
@@ -319,10 +332,18 @@ def core_check(result: CellReplay) -> tuple[int, list[str]]:
             u_coin, u_pick = decision_uniforms(keys, t + 1)
             want = policy.decide(state, t + 1, u_coin, u_pick)
             total += 1
-            if int(want.arms[0]) != dec.arm or not np.isclose(float(want.propensity[0]), dec.propensity, rtol=1e-12, atol=0):
+            probabilities = tuple(want.probabilities[0].tolist())
+            reason = REASONS[int(want.reason[0])]
+            if (
+                int(want.arms[0]) != dec.arm
+                or not np.isclose(float(want.propensity[0]), dec.propensity, rtol=1e-12, atol=0)
+                or dec.probabilities != probabilities  # every entry bit for bit
+                or dec.reason != reason
+            ):
                 mismatches.append(
-                    f"player {pid} day {t + 1}: service arm {dec.arm} p={dec.propensity}, "
-                    f"core arm {int(want.arms[0])} p={float(want.propensity[0])}"
+                    f"player {pid} day {t + 1}: service arm {dec.arm} p={dec.propensity} "
+                    f"probabilities={dec.probabilities} reason={dec.reason}, core arm {int(want.arms[0])} "
+                    f"p={float(want.propensity[0])} probabilities={probabilities} reason={reason}"
                 )
     return total, mismatches
 

@@ -32,7 +32,8 @@ def test_replay_equals_engine_for_every_strategy(inprocess, sim_name: str, force
     doc = inprocess(go)
     assert doc["failures"] == []
     assert doc["equivalence"] == {
-        "decisions": len(cells) * N_PLAYERS * 70, "mismatches": 0, "propensity_mismatches": 0, "reward_mismatches": 0,
+        "decisions": len(cells) * N_PLAYERS * 70, "mismatches": 0, "propensity_mismatches": 0,
+        "probability_mismatches": 0, "reason_mismatches": 0, "reward_mismatches": 0,
     }
     assert doc["core_check"] == {"decisions": len(cells) * N_PLAYERS * 70, "mismatches": 0}
     assert {r["strategy"] for r in doc["cells"]} == set(STRATEGIES)
@@ -72,6 +73,28 @@ def test_engine_comparison_detects_a_different_policy(inprocess) -> None:
     result.logs[1][40].arm = (result.logs[1][40].arm + 1) % 3
     eq = compare_with_engine(result)
     assert eq.mismatches == 1 and "player 1 day 41" in eq.details[0]
+
+
+def test_engine_comparison_counts_a_distribution_or_reason_that_differs(inprocess) -> None:
+    """One entry of one logged distribution off by one ulp, another decision's reason changed, a
+    third without a distribution: each is a mismatch, and the check is no longer ok."""
+    played = cell("ucbt", simulator("stationary"), True)
+
+    async def go(client: StrideClient):
+        return await replay_cell(client, played, n_players=2, seed=SEED)
+
+    result = inprocess(go)
+    eq = compare_with_engine(result)
+    assert eq.ok and eq.probability_mismatches == 0 and eq.reason_mismatches == 0
+    d = result.logs[0][30]
+    p = list(d.probabilities)
+    p[(d.arm + 1) % 3] = float(np.nextafter(p[(d.arm + 1) % 3], 1.0))
+    d.probabilities = tuple(p)
+    result.logs[1][50].reason = "explore" if result.logs[1][50].reason != "explore" else "exploit"
+    result.logs[1][60].probabilities = None
+    eq = compare_with_engine(result)
+    assert (eq.mismatches, eq.propensity_mismatches, eq.probability_mismatches, eq.reason_mismatches) == (0, 0, 2, 1)
+    assert not eq.ok and any("player 0 day 31" in x for x in eq.details)
 
 
 def test_engine_comparison_refuses_faulty_replays(inprocess) -> None:

@@ -7,6 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
+from app.bandit import BanditConfig
+from sim.engine import Cell
 from sim.experiments import cell, simulator
 from sim.replay.client import StrideClient
 from sim.replay.faults import Faults
@@ -111,3 +113,26 @@ def test_read_back_reports_a_history_that_differs_from_what_was_sent(inprocess) 
     assert len(problems) == 1 and "player 1 day 10" in problems[0] and "steps" in problems[0]
     err = ReplayCheckError("x", problems)
     assert "1 difference" in str(err) and "player 1 day 10" in str(err)
+
+
+def test_core_check_compares_the_distribution_and_reason_under_faults(inprocess) -> None:
+    """With a floor and faults the recomputation holds; a logged distribution or reason that differs
+    from the core's (the arm and propensity unchanged) is a mismatch."""
+    floored = Cell("ucbt_f0.05", UCBT.simulator, BanditConfig.model_validate(
+        {**UCBT.config.model_dump(), "min_propensity": 0.05}))
+
+    async def go(client: StrideClient):
+        return await replay_cell(client, floored, n_players=2, seed=5, faults=Faults(late=0.3, drop=0.1, skip=0.1))
+
+    result = inprocess(go)
+    total, bad = core_check(result)
+    assert total == result.decisions and bad == []
+    assert {d.reason for log in result.logs for d in log} >= {"forced", "exploit", "floor"}
+    d = result.logs[0][20]
+    p = list(d.probabilities)
+    other = (d.arm + 1) % len(p)
+    p[other] = float(np.nextafter(p[other], 0.0))
+    d.probabilities = tuple(p)
+    result.logs[1][25].reason = "sample"
+    _, bad = core_check(result)
+    assert len(bad) == 2 and "probabilities" in bad[0]
