@@ -14,18 +14,20 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.bandit import BanditConfig, Policy, decision_uniforms, player_keys
+from app.bandit import REASONS, BanditConfig, Policy, decision_uniforms, player_keys
 from tests.service.conftest import PAPER_ARMS, Api
 
 DAYS = 70
 PLAYERS = ["0", "1", "17", "walker-9"]
-COMBOS = [
-    ({"kind": "egreedy", "epsilon": 0.11}, {"kind": "mean"}),
-    ({"kind": "edecr", "epsilon": 0.7}, {"kind": "mean"}),
-    ({"kind": "ucb1", "c": 2500}, {"kind": "mean"}),
-    ({"kind": "ucbt"}, {"kind": "mean"}),
-    ({"kind": "egreedy", "epsilon": 0.11}, {"kind": "regression", "lags": 7}),
-    ({"kind": "edecr", "epsilon": 0.7}, {"kind": "regression", "lags": 7}),
+COMBOS = [  # (strategy, oracle, min_propensity)
+    ({"kind": "egreedy", "epsilon": 0.11}, {"kind": "mean"}, 0.0),
+    ({"kind": "edecr", "epsilon": 0.7}, {"kind": "mean"}, 0.0),
+    ({"kind": "ucb1", "c": 2500}, {"kind": "mean"}, 0.0),
+    ({"kind": "ucbt"}, {"kind": "mean"}, 0.0),
+    ({"kind": "egreedy", "epsilon": 0.11}, {"kind": "regression", "lags": 7}, 0.0),
+    ({"kind": "edecr", "epsilon": 0.7}, {"kind": "regression", "lags": 7}, 0.0),
+    ({"kind": "ucbt"}, {"kind": "mean"}, 0.05),
+    ({"kind": "edecr", "epsilon": 0.7}, {"kind": "regression", "lags": 7}, 0.1),
 ]
 START = dt.date(2024, 3, 1)
 EFFECT = np.array([-1500.0, 0.0, 1500.0])  # arm C is best by a wide margin
@@ -41,14 +43,21 @@ def missing(player: int, day: int) -> bool:
     return day > 2 and np.random.default_rng([player, day, 99]).random() < 0.125
 
 
-@pytest.mark.parametrize(("strategy", "oracle"), COMBOS, ids=lambda c: c["kind"])
-def test_service_equals_core_over_70_days(api: Api, strategy: dict[str, Any], oracle: dict[str, Any]) -> None:
+@pytest.mark.parametrize(
+    ("strategy", "oracle", "floor"), COMBOS, ids=[f"{s['kind']}-{o['kind']}-f{f:g}" for s, o, f in COMBOS]
+)
+def test_service_equals_core_over_70_days(
+    api: Api, strategy: dict[str, Any], oracle: dict[str, Any], floor: float
+) -> None:
     seed = 20240301
     forced = 1 if strategy["kind"] != "egreedy" else 2
-    _, key = api.experiment_with_key(strategy=strategy, oracle=oracle, seed=seed, forced_pulls=forced)
+    _, key = api.experiment_with_key(
+        strategy=strategy, oracle=oracle, seed=seed, forced_pulls=forced, min_propensity=floor
+    )
 
     cfg = BanditConfig(
-        arm_values=tuple(a["value"] for a in PAPER_ARMS), strategy=strategy, oracle=oracle, forced_pulls=forced
+        arm_values=tuple(a["value"] for a in PAPER_ARMS), strategy=strategy, oracle=oracle, forced_pulls=forced,
+        min_propensity=floor,
     )
     policy = Policy(cfg)
     n = len(PLAYERS)
@@ -69,6 +78,8 @@ def test_service_equals_core_over_70_days(api: Api, strategy: dict[str, Any], or
             assert (got["arm"]["index"], got["propensity"], got["forced"]) == (
                 int(ref.arms[i]), float(ref.propensity[i]), bool(ref.forced[i])
             ), (pid, t)
+            assert got["probabilities"] == ref.probabilities[i].tolist(), (pid, t)  # every float exactly
+            assert got["reason"] == REASONS[int(ref.reason[i])], (pid, t)
             arm = got["arm"]["index"]
             pulls[i, arm] += 1
             if not missing(i, t):
@@ -86,6 +97,8 @@ def test_service_equals_core_over_70_days(api: Api, strategy: dict[str, Any], or
         hist = api.c.get(f"/players/{pid}/history?limit=100", headers=key).json()
         assert [h["day"] for h in hist["items"]] == list(range(1, DAYS + 1))
         assert all(0.0 < h["propensity"] <= 1.0 for h in hist["items"])
+        assert all(min(h["probabilities"]) >= floor and h["probabilities"][h["arm"]["index"]] == h["propensity"]
+                   for h in hist["items"])
         flags = [h["forced"] for h in hist["items"]]
         quota = 3 * max(forced, 2 if strategy["kind"] == "ucbt" else 0)
         assert flags == sorted(flags, reverse=True) and sum(flags) >= quota  # forced pulls come first

@@ -1,0 +1,65 @@
+"""Floored and posterior-sampling cells replayed through a live server (uvicorn on loopback, the
+server the replay tools start themselves), on SQLite and PostgreSQL: the engine agrees decision by
+decision on arms, propensities, every arm's probability and the reason."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+from collections.abc import Iterator
+
+import pytest
+
+from app.bandit import BanditConfig
+from sim.engine import Cell
+from sim.experiments import cell, simulator
+from sim.replay.client import StrideClient
+from sim.replay.run import run_replay
+from sim.replay.server import ServerProcess, temporary_postgres
+
+PLAYERS = 3
+SEED = 20261216
+
+
+def floored(base: Cell, floor: float) -> Cell:
+    config = BanditConfig.model_validate({**base.config.model_dump(), "min_propensity": floor})
+    return Cell(f"{base.name}_f{floor:g}", base.simulator, config)
+
+
+def cells() -> list[Cell]:
+    return [
+        floored(cell("ucbt", simulator("stationary"), True), 0.05),
+        floored(cell("egreedy_reg", simulator("pattern"), False), 0.05),
+    ]
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def server(request: pytest.FixtureRequest) -> Iterator[ServerProcess]:
+    if request.param == "sqlite":
+        with ServerProcess() as s:
+            yield s
+        return
+    url = os.environ.get("STRIDE_TEST_POSTGRES_URL")
+    if not url:
+        pytest.skip("PostgreSQL tests need STRIDE_TEST_POSTGRES_URL (scripts/test.sh sets it)")
+    with temporary_postgres(url) as db, ServerProcess(db) as s:
+        yield s
+
+
+def test_replay_of_floored_and_thompson_cells_has_zero_mismatches(server: ServerProcess) -> None:
+    assert server.url.startswith("http://127.0.0.1:")
+    replayed = cells()
+
+    async def go() -> dict:
+        async with StrideClient(server.url, key=server.admin_key, concurrency=8) as client:
+            return await run_replay(client, replayed, n_players=PLAYERS, seed=SEED, progress=False)
+
+    doc = asyncio.run(go())
+    assert doc["failures"] == []
+    n = len(replayed) * PLAYERS * 70
+    assert doc["equivalence"] == {
+        "decisions": n, "mismatches": 0, "propensity_mismatches": 0, "probability_mismatches": 0,
+        "reason_mismatches": 0, "reward_mismatches": 0,
+    }
+    assert doc["core_check"] == {"decisions": n, "mismatches": 0}
+    assert [row["config"]["min_propensity"] for row in doc["cells"]] == [c.config.min_propensity for c in replayed]
