@@ -54,7 +54,8 @@ from app.bandit.config import (
     UCB1Config,
     UCBTConfig,
 )
-from app.bandit.oracles import MeanOracle, Oracle, PlayerState, RegressionOracle, State, _maximum
+from app.bandit.estimates import _maximum
+from app.bandit.oracles import MeanOracle, Oracle, PlayerState, RegressionOracle, State
 from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, Strategy
 
 __all__ = ["ORACLES", "REASONS", "STRATEGIES", "Decision", "PlayerDecision", "Policy"]

@@ -1,0 +1,55 @@
+"""What oracles give and hold: the per-arm ``Estimate`` (batch) and ``PlayerEstimate`` (one
+player), the ``State`` / ``PlayerState`` containers, and numpy's ``maximum`` on floats."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+__all__ = ["Estimate", "PlayerEstimate", "PlayerState", "State"]
+
+State = dict[str, npt.NDArray[Any]]
+# One player's state (the single-player path): the keys of State, values as Python ints, floats
+# and lists of them (per arm, per packed X'X entry, per lag).
+PlayerState = dict[str, Any]
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Per-arm estimates, each of shape (n, K).
+
+    ``value``: expected reward (+inf for an arm with no usable observation, so that any
+    strategy tries it first). ``stderr``: standard error of ``value`` (+inf where undefined),
+    or None when not asked for. ``dof``: degrees of freedom behind ``stderr``.
+    ``count``: observed pulls per arm.
+    """
+
+    value: FloatArray
+    stderr: FloatArray | None
+    dof: IntArray | None
+    count: IntArray
+
+
+@dataclass(frozen=True)
+class PlayerEstimate:
+    """One player's ``Estimate``, its row of the batch path's arrays bit for bit, as lists of
+    length K: ``value`` and ``stderr`` floats, ``dof`` and ``count`` ints."""
+
+    value: list[float]
+    stderr: list[float] | None
+    dof: list[int] | None
+    count: list[int]
+
+
+def _maximum(a: float, b: float) -> float:
+    """``np.maximum`` of two floats: NaN if either is NaN, else a if a > b, else b (so -0.0 and
+    0.0 give b, as numpy does; Python's ``max`` would give a)."""
+    if a != a or a > b:
+        return a
+    return b

@@ -1,0 +1,125 @@
+"""Small dense linear algebra, elementwise over a batch: Cholesky factor and triangular solves of
+p x p systems given entry by entry (each entry an (n,) array, or a Python float where noted),
+plus the single-player solver on Python floats that mirrors them operation for operation."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+from app.bandit.estimates import BoolArray, FloatArray
+
+__all__: list[str] = []
+
+# The batch helpers below work on (n,) arrays; ``_forward``, ``_backward`` and ``_dot`` also serve
+# the single-player path on Python floats. ``Vec`` is either.
+Vec = Any
+
+
+def _pivot(good: BoolArray, s: FloatArray) -> FloatArray:
+    """sqrt(s) where ``good``, else 1."""
+    return np.sqrt(np.where(good, s, 1.0))
+
+
+def _cholesky(a: list[list[Vec]], rel_tol: float) -> tuple[list[list[Vec]], Vec]:
+    """Lower Cholesky factor of a batch of SPD matrices given as a[i][j] (i >= j), each (n,).
+
+    ``ok`` is False where a pivot falls below ``rel_tol`` times its diagonal entry (the matrix
+    is singular or not positive definite); such entries are computed with a unit pivot and must
+    not be used.
+    """
+    p = len(a)
+    low: list[list[Vec]] = [[0.0] * p for _ in range(p)]
+    ok: BoolArray = np.ones(a[0][0].shape[0], dtype=bool)
+    for j in range(p):
+        s = a[j][j]
+        for k in range(j):
+            s = s - low[j][k] * low[j][k]
+        good = s > rel_tol * a[j][j]
+        ok = ok & good
+        d = _pivot(good, s)
+        low[j][j] = d
+        for i in range(j + 1, p):
+            s = a[i][j]
+            for k in range(j):
+                s = s - low[i][k] * low[j][k]
+            low[i][j] = s / d
+    return low, ok
+
+
+def _forward(low: list[list[Vec]], b: list[Vec]) -> list[Vec]:
+    """Solve L z = b."""
+    z: list[Vec] = []
+    for i in range(len(b)):
+        s = b[i]
+        for k in range(i):
+            s = s - low[i][k] * z[k]
+        z.append(s / low[i][i])
+    return z
+
+
+def _backward(low: list[list[Vec]], z: list[Vec]) -> list[Vec]:
+    """Solve L^T x = z."""
+    p = len(z)
+    x: list[Vec] = [0.0] * p
+    for i in reversed(range(p)):
+        s = z[i]
+        for k in range(i + 1, p):
+            s = s - low[k][i] * x[k]
+        x[i] = s / low[i][i]
+    return x
+
+
+@lru_cache(maxsize=256)
+def _float_solver(p: int, icpt: int, ridge_on: bool, features: bool) -> Callable[..., Any]:
+    """The single-player form of ``_matrix`` + ``_cholesky`` + ``_forward`` + ``_backward``.
+
+    Returns ``solve(xtx, b, f, ridge, rel_tol) -> (ok, x, w, last)``: the factor L of X'X
+    (packed ``xtx``, plus ``ridge`` on the diagonal from ``icpt`` on when ``ridge_on``), ``x``
+    solving L L' x = b, and when ``features``, ``w`` solving the leading p - 1 rows of L w = f
+    and ``last`` the last row of L. The same IEEE operations in the same order as the batch
+    functions, on Python floats (tests/core/test_single_player.py pins it to the batch path).
+    """
+    tri = [(i, j) for i in range(p) for j in range(i + 1)]
+
+    def solve(xtx: list[float], b: list[float], f: list[float], ridge: float, rel_tol: float) -> Any:
+        a = [[0.0] * p for _ in range(p)]
+        for k, (i, j) in enumerate(tri):
+            a[i][j] = xtx[k]
+        if ridge_on:
+            for i in range(icpt, p):
+                a[i][i] = a[i][i] + ridge
+        low = [[0.0] * p for _ in range(p)]
+        ok = True
+        for j in range(p):  # _cholesky, column by column
+            lj = low[j]
+            s = a[j][j]
+            for k in range(j):
+                s = s - lj[k] * lj[k]
+            good = s > rel_tol * a[j][j]
+            ok = ok and good
+            d = math.sqrt(s) if good else 1.0  # _pivot
+            lj[j] = d
+            for i in range(j + 1, p):
+                li = low[i]
+                s = a[i][j]
+                for k in range(j):
+                    s = s - li[k] * lj[k]
+                li[j] = s / d
+        x = _backward(low, _forward(low, b))
+        if not features:
+            return ok, x, None, None
+        return ok, x, _forward(low[: p - 1], f[: p - 1]), low[p - 1]
+
+    return solve
+
+
+def _dot(a: list[Vec], b: list[Vec]) -> Vec:
+    total = a[0] * b[0]
+    for i in range(1, len(a)):
+        total = total + a[i] * b[i]
+    return total
