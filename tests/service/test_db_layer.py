@@ -79,16 +79,21 @@ def test_written_rows_read_back_through_core_and_prepared_alike(db: Database) ->
 
 def test_prepared_and_core_store_identical_values(db: Database) -> None:
     """One row written by Core, one by Prepared: the raw stored values are the same."""
+    dist = {"probabilities": (0.1 + 0.2, 1 / 3, 1 - (0.1 + 0.2) - 1 / 3), "reason": "exploit"}
     with db.transaction() as conn:
         eid = _experiment(conn)
         pid = repo.insert_player(conn, eid, "p", NOW)
-        core_row = _row(pid, 1, id="core")
+        core_row = _row(pid, 1, id="core", **dist)
         conn.execute(insert_ignoring_conflicts(conn, _dec).values(**core_row.__dict__))
-        assert repo.insert_decision(conn, _row(pid, 2, id="hot", date=core_row.date + dt.timedelta(days=1)))
+        assert repo.insert_decision(
+            conn, _row(pid, 2, id="hot", date=core_row.date + dt.timedelta(days=1), **dist)
+        )
         raw = conn.exec_driver_sql(
-            "SELECT id, date, created_at, propensity, forced FROM decisions ORDER BY day"
+            "SELECT id, date, created_at, propensity, forced, probabilities, reason FROM decisions ORDER BY day"
         ).all()
-    (c_id, c_date, c_created, c_prop, c_forced), (h_id, h_date, h_created, h_prop, h_forced) = raw
+    (c_id, c_date, c_created, c_prop, c_forced, c_dist, c_reason) = raw[0]
+    (h_id, h_date, h_created, h_prop, h_forced, h_dist, h_reason) = raw[1]
+    assert c_dist == h_dist and type(c_dist) is type(h_dist) and c_reason == h_reason == "exploit"
     assert (c_id, h_id) == ("core", "hot")
     assert type(c_date) is type(h_date) and type(c_created) is type(h_created)
     if isinstance(c_date, str):  # SQLite keeps ISO text: same format from both paths
