@@ -81,6 +81,8 @@ def add_replay_commands(subparsers: Any) -> None:
     rp.add_argument("--param", type=float,
                     help="the strategy's C or epsilon (default: Table 5's value for the simulator)")
     rp.add_argument("--forced", action="store_true", help="forced exploration: four pulls per arm (else one)")
+    rp.add_argument("--min-propensity", type=_rate, default=0.0, metavar="F",
+                    help="every cell's probability floor (0 <= F <= 1/K; default 0: none)")
     rp.add_argument("--paper", action="store_true", help="replay all 24 cells of Tables 3 and 4")
     rp.add_argument("--players", type=_positive, default=20, help="virtual players per cell (run ids 0..N-1)")
     rp.add_argument("--seed", type=int, default=0)
@@ -153,6 +155,9 @@ def _cells(args: argparse.Namespace) -> list[Any]:
         cells = [cell(args.strategy, simulator(args.simulator, args.reading), args.forced, param=args.param)]
     if args.horizon != 70:
         cells = [dataclasses.replace(c, simulator=dataclasses.replace(c.simulator, horizon=args.horizon)) for c in cells]
+    if args.min_propensity:
+        cells = [dataclasses.replace(c, config=type(c.config).model_validate(
+            {**c.config.model_dump(), "min_propensity": args.min_propensity})) for c in cells]
     return cells
 
 
@@ -164,7 +169,11 @@ def replay_command(args: argparse.Namespace) -> int:
 
     faults = Faults(skip=args.skip_rate, drop=args.drop_rate, late=args.late_rate, retry=args.retry_rate,
                     duplicate=args.duplicate_rate)
-    cells = _cells(args)
+    try:
+        cells = _cells(args)
+    except ValueError as exc:  # e.g. a floor above 1/K (pydantic's ValidationError is a ValueError)
+        print(f"replay: invalid cell configuration: {exc}", file=sys.stderr)
+        return 2
     with ExitStack() as stack:
         if args.url:
             if not args.admin_key:
@@ -196,7 +205,8 @@ def replay_command(args: argparse.Namespace) -> int:
     print(f"replay: {len(doc['cells'])} cell(s) x {args.players} players, {doc['requests']} requests in "
           f"{doc['elapsed_s']} s ({doc['throughput_rps']} req/s), latency ms {doc['latency_ms']}", file=sys.stderr)
     if eq is not None:
-        print(f"replay: equivalence with the engine: {eq['decisions']} decisions, {eq['mismatches']} differing arms",
+        print(f"replay: equivalence with the engine: {eq['decisions']} decisions, {eq['mismatches']} differing arms, "
+              f"{eq['probability_mismatches']} differing distributions, {eq['reason_mismatches']} differing reasons",
               file=sys.stderr)
     print(f"replay: core recomputation: {doc['core_check']}; wrote {out}", file=sys.stderr)
     if doc["failures"]:

@@ -62,7 +62,7 @@ def test_cli_replay_starts_its_own_server_and_writes_results(tmp_path: Path) -> 
     proc = subprocess.run(
         [sys.executable, "-m", "sim", "replay", "--simulator", "pattern", "--strategy", "egreedy_reg", "--forced",
          "--players", "2", "--seed", "3", "--horizon", "30", "--out", str(out), "--no-progress",
-         "--late-rate", "0.2"],
+         "--late-rate", "0.2", "--min-propensity", "0.05"],
         cwd=ROOT, env=env, capture_output=True, text=True, timeout=120, check=False,
     )
     assert proc.returncode == 0, proc.stderr
@@ -74,6 +74,7 @@ def test_cli_replay_starts_its_own_server_and_writes_results(tmp_path: Path) -> 
         "simulator": "pattern", "forced": True, "strategy": "egreedy_reg"}
     assert row["config"]["strategy"] == {"kind": "egreedy", "epsilon": 0.03}  # Table 5, pattern
     assert row["config"]["oracle"]["kind"] == "regression" and row["config"]["forced_pulls"] == 4
+    assert row["config"]["min_propensity"] == 0.05
     assert {"overall", "overall_se", "last7", "last7_se"} <= row.keys()
     assert doc["equivalence"] is None and doc["core_check"]["mismatches"] == 0  # late rewards: core check only
     assert doc["faults"]["exercised"]["late_rewards"] > 0
@@ -94,6 +95,11 @@ def test_cli_fails_loudly_on_a_history_difference(server: ServerProcess, tmp_pat
     assert rc == 1 and "REPLAY FAILED" in err and "player 0 day 3" in err
     doc = json.loads((tmp_path / "results.json").read_text())
     assert doc["failures"] and "error" in doc["cells"][0]
+
+
+def test_cli_refuses_a_floor_above_one_over_k(tmp_path: Path, capsys) -> None:
+    rc = cli.main(["replay", "--min-propensity", "0.4", "--players", "1", "--out", str(tmp_path), "--no-progress"])
+    assert rc == 2 and "min_propensity" in capsys.readouterr().err and not (tmp_path / "results.json").exists()
 
 
 def test_cli_reports_a_wrong_admin_key_as_a_failure(server: ServerProcess, tmp_path: Path, capsys) -> None:
