@@ -12,6 +12,7 @@ from app.bandit.config import (
     OracleConfig,
     RegressionOracleConfig,
     StrategyConfig,
+    ThompsonConfig,
     UCB1Config,
     UCBTConfig,
 )
@@ -19,6 +20,7 @@ from app.bandit.oracles import Estimate, MeanOracle, PlayerEstimate, PlayerState
 from app.bandit.policy import ORACLES, REASONS, STRATEGIES, Decision, PlayerDecision, Policy
 from app.bandit.rng import Purpose, decision_uniform_pair, decision_uniforms, player_key, player_keys
 from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, student_t_critical
+from app.bandit.thompson import Thompson
 
 __all__ = [
     "ORACLES",
@@ -45,6 +47,8 @@ __all__ = [
     "RegressionOracleConfig",
     "State",
     "StrategyConfig",
+    "Thompson",
+    "ThompsonConfig",
     "UCB1Config",
     "UCBTConfig",
     "decision_uniform_pair",

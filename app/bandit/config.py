@@ -20,6 +20,7 @@ __all__ = [
     "OracleConfig",
     "RegressionOracleConfig",
     "StrategyConfig",
+    "ThompsonConfig",
     "UCB1Config",
     "UCBTConfig",
 ]
@@ -80,8 +81,25 @@ class UCBTConfig(_StrictConfig):
     min_pulls: int = Field(2, ge=2, le=1000)
 
 
+class ThompsonConfig(_StrictConfig):
+    """Thompson sampling: the arm is drawn with the posterior probability that it is the best.
+
+    Over the mean oracle each arm's mean has an independent Student-t posterior (sample mean,
+    ``scale * s_a / sqrt(n_a)``, n_a - 1 degrees of freedom); over the regression oracle the
+    coefficients have the flat-prior multivariate-t posterior (``scale`` times its standard
+    errors), and as the arms differ only in the O_a term the best arm is decided by the sign of
+    its coefficient (see ``app.bandit.thompson``). ``scale`` widens (> 1) or narrows (< 1) the
+    posterior. Each arm is pulled ``min_pulls`` times before the policy engages (2 makes every
+    arm's t posterior proper).
+    """
+
+    kind: Literal["thompson"] = "thompson"
+    scale: float = Field(1.0, gt=0.0, le=1e6)
+    min_pulls: int = Field(2, ge=2, le=1000)
+
+
 StrategyConfig = Annotated[
-    EGreedyConfig | EDecrConfig | UCB1Config | UCBTConfig, Field(discriminator="kind")
+    EGreedyConfig | EDecrConfig | UCB1Config | UCBTConfig | ThompsonConfig, Field(discriminator="kind")
 ]
 
 

@@ -28,23 +28,35 @@ class Estimate:
     strategy tries it first). ``stderr``: standard error of ``value`` (+inf where undefined),
     or None when not asked for. ``dof``: degrees of freedom behind ``stderr``.
     ``count``: observed pulls per arm.
+
+    The regression oracle, asked for stderr, also gives the posterior of the coefficient of
+    O_a, the only feature in which the arms differ, shape (n,): ``effect`` (reward per unit O),
+    ``effect_stderr`` and ``effect_dof`` (0 where the fit is not used or has no residual
+    degrees of freedom); None from the mean oracle.
     """
 
     value: FloatArray
     stderr: FloatArray | None
     dof: IntArray | None
     count: IntArray
+    effect: FloatArray | None = None
+    effect_stderr: FloatArray | None = None
+    effect_dof: IntArray | None = None
 
 
 @dataclass(frozen=True)
 class PlayerEstimate:
     """One player's ``Estimate``, its row of the batch path's arrays bit for bit, as lists of
-    length K: ``value`` and ``stderr`` floats, ``dof`` and ``count`` ints."""
+    length K: ``value`` and ``stderr`` floats, ``dof`` and ``count`` ints; the ``effect``
+    fields as a float, float and int."""
 
     value: list[float]
     stderr: list[float] | None
     dof: list[int] | None
     count: list[int]
+    effect: float | None = None
+    effect_stderr: float | None = None
+    effect_dof: int | None = None
 
 
 def _maximum(a: float, b: float) -> float:

@@ -51,20 +51,24 @@ from app.bandit.config import (
     EGreedyConfig,
     MeanOracleConfig,
     RegressionOracleConfig,
+    ThompsonConfig,
     UCB1Config,
     UCBTConfig,
 )
-from app.bandit.estimates import _maximum
+from app.bandit.estimates import Estimate, _maximum
 from app.bandit.oracles import MeanOracle, Oracle, PlayerState, RegressionOracle, State
-from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, Strategy
+from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy
+from app.bandit.thompson import Thompson
 
 __all__ = ["ORACLES", "REASONS", "STRATEGIES", "Decision", "PlayerDecision", "Policy"]
 
+Strategy = EGreedy | EDecr | UCB1 | UCBT | Thompson
 STRATEGIES: dict[str, type[Strategy]] = {
     EGreedyConfig.model_fields["kind"].default: EGreedy,
     EDecrConfig.model_fields["kind"].default: EDecr,
     UCB1Config.model_fields["kind"].default: UCB1,
     UCBTConfig.model_fields["kind"].default: UCBT,
+    ThompsonConfig.model_fields["kind"].default: Thompson,
 }
 ORACLES: dict[str, type[Oracle]] = {
     MeanOracleConfig.model_fields["kind"].default: MeanOracle,
@@ -185,25 +189,17 @@ class Policy:
             floored = u_coin < kf
             u_coin = (u_coin - kf) / (1.0 - kf) if kf < 1.0 else np.zeros_like(u_coin)
         est = self.oracle.estimate(state, with_stderr=self.strategy.needs_stderr)
-        scores = self.strategy.scores(est, day)
-        scores = np.where(np.isnan(scores), -np.inf, scores)
-        top = scores[:, 0]
-        for a in range(1, k):
-            top = np.maximum(top, scores[:, a])
-        best = (scores == top[:, None]).astype(np.float64)
-        n_best = _row_sum(best)
-        greedy = _pick(best, n_best, u_pick)
-
-        e = self.strategy.explore_probability(day)
-        explore = u_coin < e
         uniform = np.minimum((u_pick * k).astype(np.int64), k - 1)
-        arms = np.where(explore, uniform, greedy)
-        probabilities = e / k + (1.0 - e) * best / n_best[:, None]
-        reason = np.where(explore, np.int8(EXPLORE), np.int8(EXPLOIT))
-
         quota = np.maximum(self.forced_pulls - state["count"], 0).astype(np.float64)
         quota_total = _row_sum(quota)
         forced = quota_total > 0
+        if self.strategy.samples:  # the distribution where the forced phase does not override it
+            probabilities = self.strategy.distribution(est, self.config.arm_values, ~forced)  # type: ignore[union-attr]
+            arms = _pick(probabilities, _row_sum(probabilities), u_pick)
+            reason = np.full(arms.shape, SAMPLE, dtype=np.int8)
+        else:
+            arms, probabilities, reason = self._explore_or_exploit(est, day, u_coin, u_pick, uniform)
+
         if forced.any():
             forced_arm = _pick(quota, quota_total, u_pick)
             arms = np.where(forced, forced_arm, arms)
@@ -216,6 +212,26 @@ class Policy:
             reason = np.where(floored, np.int8(FLOOR), reason)
         propensity = probabilities[np.arange(arms.shape[0]), arms]
         return Decision(arms, propensity, forced, probabilities, reason)
+
+    def _explore_or_exploit(
+        self, est: Estimate, day: int, u_coin: FloatArray, u_pick: FloatArray, uniform: IntArray
+    ) -> tuple[IntArray, FloatArray, npt.NDArray[np.int8]]:
+        """Steps 2 and 3 of the rule: (arms, p over the arms (n, K), reason)."""
+        k = self.n_arms
+        scores = self.strategy.scores(est, day)  # type: ignore[union-attr]
+        scores = np.where(np.isnan(scores), -np.inf, scores)
+        top = scores[:, 0]
+        for a in range(1, k):
+            top = np.maximum(top, scores[:, a])
+        best = (scores == top[:, None]).astype(np.float64)
+        n_best = _row_sum(best)
+        greedy = _pick(best, n_best, u_pick)
+
+        e = self.strategy.explore_probability(day)
+        explore = u_coin < e
+        arms = np.where(explore, uniform, greedy)
+        probabilities = e / k + (1.0 - e) * best / n_best[:, None]
+        return arms, probabilities, np.where(explore, np.int8(EXPLORE), np.int8(EXPLOIT))
 
     def fold_one(self, arms: Sequence[int], rewards: Sequence[float], observed: Sequence[bool]) -> PlayerState:
         """``fold`` for one player's history (sequences of length T); see the module docstring."""
@@ -239,9 +255,13 @@ class Policy:
         if forced:  # the batch path's forced pull overrides whatever it chose otherwise
             arm, reason = _pick_one(quota, quota_total, u_pick), "forced"
             probabilities = [q / quota_total for q in quota]
+        elif self.strategy.samples:
+            est = self.oracle.estimate_one(state, with_stderr=True)
+            probabilities = self.strategy.distribution_one(est, self.config.arm_values)  # type: ignore[union-attr]
+            arm, reason = _pick_one(probabilities, _sum_one(probabilities), u_pick), "sample"
         else:
             est = self.oracle.estimate_one(state, with_stderr=self.strategy.needs_stderr)
-            scores = [-math.inf if s != s else s for s in self.strategy.scores_one(est, day)]
+            scores = [-math.inf if s != s else s for s in self.strategy.scores_one(est, day)]  # type: ignore[union-attr]
             top = scores[0]
             for s in scores[1:]:
                 top = _maximum(top, s)

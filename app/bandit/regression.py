@@ -233,6 +233,7 @@ class RegressionOracle:
         value = self._predict(beta, state["lag"])
         stderr: FloatArray | None = None
         dof: IntArray | None = None
+        effect: tuple[FloatArray, FloatArray, IntArray] | tuple[None, None, None] = (None, None, None)
         if with_stderr:
             resid_dof = state["rows"] - p
             rss = state["yty"] - _dot(xty, beta)  # y'y - b'beta at the solution
@@ -244,6 +245,14 @@ class RegressionOracle:
                 cols.append(np.sqrt(sigma2 * _dot(z, z)) * self.config.scale)
             stderr = np.where((resid_dof > 0)[:, None], np.stack(cols, axis=1), np.inf)
             dof = np.repeat(resid_dof[:, None], self.n_arms, axis=1)
+            # beta_O's posterior (flat prior): t with resid_dof, scale sigma * sqrt((X'X)^-1_OO)
+            # = sigma / L_pp, O being the last coefficient.
+            used = ok & (resid_dof > 0)
+            effect = (
+                np.where(used, beta[p - 1] * self.config.scale, 0.0),
+                np.where(used, np.sqrt(sigma2) / low[p - 1][p - 1] * self.config.scale, np.inf),
+                np.where(used, resid_dof, 0),
+            )
         bad = ~ok
         if bad.any():
             if self.config.underdetermined == "min_norm":
@@ -255,7 +264,7 @@ class RegressionOracle:
                 assert mean.stderr is not None and mean.dof is not None
                 stderr = np.where(bad[:, None], mean.stderr, stderr)
                 dof = np.where(bad[:, None], mean.dof, dof)
-        return Estimate(value, stderr, dof, mean.count)
+        return Estimate(value, stderr, dof, mean.count, *effect)
 
     def estimate_one(self, state: PlayerState, with_stderr: bool = False) -> PlayerEstimate:
         """``estimate`` for one player's ``PlayerState``: its operations, in its order, on floats.
@@ -284,6 +293,8 @@ class RegressionOracle:
                 value = self._min_norm_value(batch, np.ones(1, dtype=bool))[0].tolist()
             else:
                 value = mean.value
+            if with_stderr:
+                return PlayerEstimate(value, mean.stderr, mean.dof, mean.count, 0.0, math.inf, 0)
             return PlayerEstimate(value, mean.stderr, mean.dof, mean.count)
         count: list[int] = state["count"]
         value = self._predict_cols(beta, lag)
@@ -291,6 +302,7 @@ class RegressionOracle:
             return PlayerEstimate(value, None, None, count)
         resid_dof = rows - p
         stderr = [math.inf] * self.n_arms
+        effect, effect_se, effect_dof = 0.0, math.inf, 0
         if resid_dof > 0:
             rss = state["yty"] - _dot(xty, beta)  # y'y - b'beta at the solution
             sigma2 = _maximum(rss, 0.0) / resid_dof
@@ -305,7 +317,8 @@ class RegressionOracle:
                     t = t - last[k] * w[k]
                 t = t / d
                 stderr[arm] = math.sqrt(sigma2 * (ww + t * t if w else t * t)) * scale
-        return PlayerEstimate(value, stderr, [resid_dof] * self.n_arms, count)
+            effect, effect_se, effect_dof = beta[p - 1] * scale, math.sqrt(sigma2) / d * scale, resid_dof
+        return PlayerEstimate(value, stderr, [resid_dof] * self.n_arms, count, effect, effect_se, effect_dof)
 
     def _min_norm_value(self, state: State, rows: BoolArray) -> FloatArray:
         """Minimum-norm least-squares predictions for the selected players, shape (r, K)."""

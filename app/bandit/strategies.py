@@ -30,6 +30,7 @@ class EGreedy:
 
     min_pulls = 0
     needs_stderr = False
+    samples = False
 
     def __init__(self, config: EGreedyConfig) -> None:
         self.config = config
@@ -49,6 +50,7 @@ class EDecr:
 
     min_pulls = 0
     needs_stderr = False
+    samples = False
 
     def __init__(self, config: EDecrConfig) -> None:
         self.config = config
@@ -68,6 +70,7 @@ class UCB1:
 
     min_pulls = 0
     needs_stderr = False
+    samples = False
 
     def __init__(self, config: UCB1Config) -> None:
         self.config = config
@@ -121,6 +124,7 @@ class UCBT:
     """Score ``mean_a + t* * s_a / sqrt(n_a)`` (the oracle's stderr); no tunable constant."""
 
     needs_stderr = True
+    samples = False
 
     def __init__(self, config: UCBTConfig) -> None:
         self.config = config

@@ -41,6 +41,7 @@ STRATEGIES = st.one_of(
         normal_beyond_df=st.sampled_from([1, 5, 200]),
         min_pulls=st.integers(2, 4),
     ),
+    st.builds(dict, kind=st.just("thompson"), scale=st.sampled_from([0.5, 1.0, 3.0]), min_pulls=st.integers(2, 3)),
 )
 ORACLES = st.one_of(
     st.just({"kind": "mean"}),
@@ -126,6 +127,11 @@ def _assert_estimate_row(one: PlayerEstimate, batch: Any, b: int) -> None:
         assert one.stderr is not None and one.dof is not None
         assert _bits(one.stderr) == batch.stderr[b].tobytes()
         assert one.dof == batch.dof[b].tolist()
+    if batch.effect is None:
+        assert one.effect is None and one.effect_stderr is None and one.effect_dof is None
+    else:
+        assert (_bits(one.effect), _bits(one.effect_stderr)) == (batch.effect[b].tobytes(), batch.effect_stderr[b].tobytes())
+        assert one.effect_dof == int(batch.effect_dof[b]) and type(one.effect_dof) is int
 
 
 def _check(cfg: BanditConfig, player: int, hist: list[tuple[list[int], list[float], list[bool]]], day: int) -> None:

@@ -1,0 +1,219 @@
+"""Thompson sampling: the exact probability that each arm has the largest posterior draw.
+
+The strategy's distribution is P(arm a has the largest draw of its mean from the posterior);
+the policy draws the arm from it with the decision's ``u_pick`` (so the logged probability is
+the one the arm was drawn with, not a Monte Carlo estimate of it).
+
+**Independent arms** (the mean oracle; the regression oracle while its fit is not used): arm a's
+mean is ``m_a + s_a T_a``, T_a Student's t with ``nu_a`` degrees of freedom, m_a the estimate,
+``s_a = scale * stderr_a``. Then, with ``F_nu`` / ``Q_nu`` the t CDF / quantile,
+
+    P(a best) = integral_0^1 prod_{b != a} F_{nu_b}((m_a + s_a Q_{nu_a}(u) - m_b) / s_b) du,
+
+computed with a fixed ``NODES``-point Gauss-Legendre rule in u (the nodes' t quantiles exact,
+tabulated per degree of freedom) and each ``F_nu`` by linear interpolation in a table of its
+exact values at ``TABLE + 1`` points of w in [-1, 1], ``z = w / (1 - |w|)`` (F is smooth in w even
+for the Cauchy case nu = 1, but for a kink at w = 0, which is a piece boundary; and the lookup uses only exactly rounded operations, so a row's bits
+do not depend on the batch it is in). Each row is normalised to sum to 1. Arms without a
+proper posterior (no finite value or stderr, or nu < 1) are tried first: they share the
+probability uniformly. Tables grow on demand, one row per degree of freedom met.
+
+**Regression posterior** (flat prior): the coefficients are multivariate t. Every arm's
+predicted reward is ``c + beta_O O_a`` with c (intercept and lag terms) the same for all arms,
+whatever the lags, intercept or padding configured: the arms' draws are perfectly correlated
+and differ only through beta_O. So the arms with the largest O_a share ``P(beta_O > 0)`` =
+``F_nu(beta_hat_O / (scale se_O))``, those with the smallest O_a share ``P(beta_O < 0)``, and
+every arm strictly between them is never chosen, whatever the data (equal O_a everywhere:
+uniform). With a ridge penalty the same formula is read as the posterior under the penalty's
+Gaussian prior.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import numpy.typing as npt
+from scipy import special
+
+from app.bandit.config import ThompsonConfig
+from app.bandit.estimates import BoolArray, Estimate, FloatArray, IntArray, PlayerEstimate
+
+__all__ = ["NODES", "TABLE", "Thompson", "coefficient_sign", "independent_t"]
+
+NODES = 20  # Gauss-Legendre nodes per piece
+TABLE = 4096
+_X, _WX = np.polynomial.legendre.leggauss(NODES)
+_T = [float(t) for t in (_X + 1.0) / 2.0]
+_WEIGHTS = [float(w) / 2.0 for w in _WX]
+
+
+class _Tables:
+    """Per degree of freedom nu (row nu), at the TABLE + 1 points of the w grid: F_nu and dF_nu/dw
+    (each with its differences to the next point, for linear interpolation), flattened."""
+
+    def __init__(self) -> None:
+        empty = np.zeros(0)
+        self._data: tuple[FloatArray, FloatArray, FloatArray, FloatArray] = (empty, empty, empty, empty)
+        self._rows = 0
+
+    def upto(self, top: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        have = self._rows
+        if have > top:
+            return self._data
+        rows = max(top + 1, 2 * have, 64)
+        nu = np.maximum(np.arange(rows), 1).astype(np.float64)[:, None]
+        w = np.linspace(-1.0, 1.0, TABLE + 1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = _z(w)
+            cdf = special.stdtr(nu, z)
+            log_pdf = (special.gammaln((nu + 1) / 2) - special.gammaln(nu / 2) - np.log(nu * np.pi) / 2
+                       - (nu + 1) / 2 * np.log1p(z * z / nu))
+            dens = np.exp(log_pdf) * (1.0 + np.abs(z)) ** 2  # f(z) dz/dw
+        cdf[:, 0], cdf[:, -1], cdf[:, TABLE // 2] = 0.0, 1.0, 0.5
+        ends = np.where(nu[:, 0] == 1.0, 1.0 / np.pi, 0.0)  # dF/dw at w = -1, 1: Cauchy 1/pi, else 0
+        dens[:, 0], dens[:, -1] = ends, ends
+        data = (cdf[:, :-1].ravel(), np.diff(cdf, axis=1).ravel(), dens[:, :-1].ravel(), np.diff(dens, axis=1).ravel())
+        self._data, self._rows = data, rows  # a reader may see new data with the old count: fine
+        return data
+
+
+_TABLES = _Tables()
+
+
+def _z(w: FloatArray) -> FloatArray:
+    """The map from w in [-1, 1] to the real line: z = w / (1 - |w|) (odd; a kink at 0)."""
+    return w / (1.0 - np.abs(w))
+
+
+def _w(z: FloatArray) -> FloatArray:
+    """Its inverse, w = z / (1 + |z|), for any z but NaN (+-inf gives +-1)."""
+    z = np.clip(z, -1e300, 1e300)
+    return z / (1.0 + np.abs(z))
+
+
+def _lookup(value: FloatArray, step: FloatArray, dof: IntArray, w: FloatArray) -> FloatArray:
+    """A table's linear interpolation at w in [-1, 1] (dof broadcasts against w)."""
+    pos = (w + 1.0) * (TABLE / 2)
+    j = np.minimum(pos.astype(np.int64), TABLE - 1)
+    idx = dof * TABLE + j
+    return value.take(idx) + (pos - j) * step.take(idx)
+
+
+def independent_t(value: FloatArray, scale: FloatArray, dof: IntArray) -> FloatArray:
+    """P(arm a has the largest draw), shape (n, K), for independent ``value + scale * T_dof``."""
+    n, k = value.shape
+    out = np.empty((n, k))
+    unknown = ~(np.isfinite(value) & np.isfinite(scale) & (dof >= 1))
+    some = unknown.any(axis=1)
+    if some.any():
+        u = unknown[some].astype(np.float64)
+        out[some] = u / u.sum(axis=1, keepdims=True)
+    rows = ~some
+    if rows.any():
+        out[rows] = _integral(value[rows], np.maximum(scale[rows], _TINY), dof[rows])
+    return out
+
+
+_TINY = 1e-300  # a zero scale (all rewards equal): a point mass, as the limit of tiny scales
+
+
+def _integral(m: FloatArray, s: FloatArray, dof: IntArray) -> FloatArray:
+    """P(a best) = integral over w in [-1, 1] of dF_a/dw * prod_b F_b(x(w)), x = m_a + s_a z(w):
+    Gauss-Legendre on the K + 1 pieces between w = 0 (z's kink) and the points where x = m_b
+    (where the other arms' CDFs rise, sharply when s_b << s_a)."""
+    tables = _TABLES.upto(int(dof.max()))
+    n, k = m.shape
+    out = np.empty((n, k))
+    nodes = np.array(_T)[None, :]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for a in range(k):
+            out[:, a] = _arm_integral(tables, m, s, dof, a, nodes)
+    norm = out[:, 0]
+    for a in range(1, k):
+        norm = norm + out[:, a]
+    return out / norm[:, None]
+
+
+def _arm_integral(tables: tuple[FloatArray, ...], m: FloatArray, s: FloatArray, dof: IntArray, a: int,
+                  nodes: FloatArray) -> FloatArray:
+    """One arm's integral (see ``_integral``), shape (n,)."""
+    n, k = m.shape
+    others = [b for b in range(k) if b != a]
+    cuts = np.concatenate([_w((m[:, others] - m[:, a : a + 1]) / s[:, a : a + 1]), np.zeros((n, 1))], axis=1)
+    cuts = np.sort(cuts, axis=1)
+    edges = [np.full(n, -1.0), *(cuts[:, i] for i in range(k)), np.full(n, 1.0)]
+    total = np.zeros(n)
+    for lo, hi in itertools.pairwise(edges):
+        width = hi - lo
+        w = lo[:, None] + width[:, None] * nodes
+        x = m[:, a : a + 1] + s[:, a : a + 1] * _z(w)
+        f = _lookup(tables[2], tables[3], dof[:, a : a + 1], w)
+        for b in others:
+            f = f * _lookup(tables[0], tables[1], dof[:, b : b + 1], _w((x - m[:, b : b + 1]) / s[:, b : b + 1]))
+        piece = _WEIGHTS[0] * f[:, 0]
+        for i in range(1, NODES):
+            piece = piece + _WEIGHTS[i] * f[:, i]
+        total = total + width * piece
+    return total
+
+
+def coefficient_sign(
+    effect: FloatArray, stderr: FloatArray, dof: IntArray, scale: float, arm_values: tuple[float, ...]
+) -> FloatArray:
+    """P(arm a best), shape (n, K), when every arm's draw is c + beta_O O_a (see the module)."""
+    values = np.asarray(arm_values, dtype=np.float64)
+    top = (values == values.max()).astype(np.float64)
+    bottom = (values == values.min()).astype(np.float64)
+    top, bottom = top / top.sum(), bottom / bottom.sum()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.nan_to_num(effect / (scale * stderr), nan=0.0)
+    up, down = special.stdtr(dof, t), special.stdtr(dof, -t)
+    norm = up + down
+    return (up / norm)[:, None] * top + (down / norm)[:, None] * bottom
+
+
+class Thompson:
+    """Thompson sampling over either oracle; see the module docstring for the distribution."""
+
+    needs_stderr = True
+    samples = True
+
+    def __init__(self, config: ThompsonConfig) -> None:
+        self.config = config
+        self.min_pulls = config.min_pulls
+
+    def explore_probability(self, day: int) -> float:
+        return 0.0
+
+    def distribution(self, est: Estimate, arm_values: tuple[float, ...], live: BoolArray | None = None) -> FloatArray:
+        """Every arm's probability of the largest posterior draw, shape (n, K); only for the
+        ``live`` rows (default all; the others get 1/K: the forced phase overrides them)."""
+        assert est.stderr is not None and est.dof is not None
+        n, k = est.value.shape
+        out = np.full((n, k), 1.0 / k)
+        live = np.ones(n, dtype=bool) if live is None else live
+        used = live & (np.zeros(n, dtype=bool) if est.effect_dof is None else est.effect_dof > 0)
+        if used.any():
+            assert est.effect is not None and est.effect_stderr is not None and est.effect_dof is not None
+            out[used] = coefficient_sign(est.effect[used], est.effect_stderr[used], est.effect_dof[used],
+                                         self.config.scale, arm_values)
+        rest = live & ~used
+        if rest.any():
+            out[rest] = independent_t(est.value[rest], self.config.scale * est.stderr[rest], est.dof[rest])
+        return out
+
+    def distribution_one(self, est: PlayerEstimate, arm_values: tuple[float, ...]) -> list[float]:
+        """``distribution`` for one player: the batch code on a batch of one (its row's bits)."""
+        def arr(x: object, dtype: npt.DTypeLike) -> npt.NDArray[np.generic] | None:
+            return None if x is None else np.array([x], dtype=dtype)
+
+        batch = Estimate(
+            np.array([est.value], dtype=np.float64), arr(est.stderr, np.float64),  # type: ignore[arg-type]
+            arr(est.dof, np.int64), np.array([est.count], dtype=np.int64),  # type: ignore[arg-type]
+            arr(est.effect, np.float64), arr(est.effect_stderr, np.float64),  # type: ignore[arg-type]
+            arr(est.effect_dof, np.int64),  # type: ignore[arg-type]
+        )
+        result: list[float] = self.distribution(batch, arm_values)[0].tolist()
+        return result
+
