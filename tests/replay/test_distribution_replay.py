@@ -26,10 +26,18 @@ def floored(base: Cell, floor: float) -> Cell:
     return Cell(f"{base.name}_f{floor:g}", base.simulator, config)
 
 
+def thompson_reg(sim_name: str, forced: bool) -> Cell:
+    """Thompson sampling over the paper's regression oracle (the egreedy_reg cell's oracle and arms)."""
+    base = cell("egreedy_reg", simulator(sim_name), forced)
+    config = BanditConfig.model_validate({**base.config.model_dump(), "strategy": {"kind": "thompson"}})
+    return Cell("thompson_reg", base.simulator, config)
+
+
 def cells() -> list[Cell]:
     return [
+        thompson_reg("stationary", False),
         floored(cell("ucbt", simulator("stationary"), True), 0.05),
-        floored(cell("egreedy_reg", simulator("pattern"), False), 0.05),
+        floored(thompson_reg("pattern", True), 0.05),
     ]
 
 
@@ -63,3 +71,4 @@ def test_replay_of_floored_and_thompson_cells_has_zero_mismatches(server: Server
     }
     assert doc["core_check"] == {"decisions": n, "mismatches": 0}
     assert [row["config"]["min_propensity"] for row in doc["cells"]] == [c.config.min_propensity for c in replayed]
+    assert [row["config"]["strategy"]["kind"] for row in doc["cells"]] == ["thompson", "ucbt", "thompson"]

@@ -64,8 +64,9 @@ def _assert_distribution(d: dict[str, Any], k: int, floor: float) -> None:
         ({"kind": "egreedy", "epsilon": 0.11}, {"kind": "regression", "lags": 7}, 0.0),
         ({"kind": "ucbt"}, {"kind": "mean"}, 0.05),
         ({"kind": "ucb1", "c": 2500}, {"kind": "mean"}, 0.2),
+        ({"kind": "thompson"}, {"kind": "regression", "lags": 7}, 0.0),
     ],
-    ids=["egreedy_reg", "ucbt-floored", "ucb1-floored"],
+    ids=["egreedy_reg", "ucbt-floored", "ucb1-floored", "thompson_reg"],
 )
 def test_next_arm_and_history_return_the_distribution_and_reason(
     api: Api, strategy: dict[str, Any], oracle: dict[str, Any], floor: float
@@ -75,7 +76,7 @@ def test_next_arm_and_history_return_the_distribution_and_reason(
     for d in made:
         _assert_distribution(d, 3, floor)
     reasons = {d["reason"] for d in made}
-    assert "forced" in reasons and ({"exploit", "explore"} & reasons)
+    assert "forced" in reasons and ({"sample"} if strategy["kind"] == "thompson" else {"exploit", "explore"}) & reasons
     if floor:
         # a UCB strategy's maximisers share 1 - K f (ties aside: one arm), every other arm gets exactly f
         exploit = [d["probabilities"] for d in made if d["reason"] in ("exploit", "floor") and not d["forced"]]

@@ -28,6 +28,8 @@ COMBOS = [  # (strategy, oracle, min_propensity)
     ({"kind": "edecr", "epsilon": 0.7}, {"kind": "regression", "lags": 7}, 0.0),
     ({"kind": "ucbt"}, {"kind": "mean"}, 0.05),
     ({"kind": "edecr", "epsilon": 0.7}, {"kind": "regression", "lags": 7}, 0.1),
+    ({"kind": "thompson"}, {"kind": "mean"}, 0.0),
+    ({"kind": "thompson"}, {"kind": "regression", "lags": 7}, 0.05),
 ]
 START = dt.date(2024, 3, 1)
 EFFECT = np.array([-1500.0, 0.0, 1500.0])  # arm C is best by a wide margin
@@ -100,7 +102,7 @@ def test_service_equals_core_over_70_days(
         assert all(min(h["probabilities"]) >= floor and h["probabilities"][h["arm"]["index"]] == h["propensity"]
                    for h in hist["items"])
         flags = [h["forced"] for h in hist["items"]]
-        quota = 3 * max(forced, 2 if strategy["kind"] == "ucbt" else 0)
+        quota = 3 * max(forced, 2 if strategy["kind"] in ("ucbt", "thompson") else 0)
         assert flags == sorted(flags, reverse=True) and sum(flags) >= quota  # forced pulls come first
     # every strategy learns that C is best: it is the most pulled arm over the batch
     assert int(np.argmax(pulls.sum(axis=0))) == 2, pulls
