@@ -16,7 +16,16 @@ from typing import Any
 from app.bandit import RegressionOracleConfig
 from sim.analysis import backward_elimination, burn_in_profile
 from sim.engine import DEFAULT_CHUNK, CellResult, run
-from sim.experiments import SIMULATORS, STRATEGIES, TABLE5, cell, fig5_cells, paper_cells, simulator
+from sim.experiments import (
+    SIMULATORS,
+    STRATEGIES,
+    TABLE5,
+    THOMPSON_SCALE,
+    cell,
+    fig5_cells,
+    paper_cells,
+    simulator,
+)
 from sim.paper import TABLE1
 from sim.replay.cli import add_replay_commands
 from sim.simulators import BLOCK, Simulator
@@ -26,7 +35,9 @@ TUNE_GRID = {
     "ucb1": (400.0, 800.0, 1200.0, 1600.0, 2000.0, 2500.0, 3000.0, 4000.0, 6000.0, 10000.0),
     "egreedy": (0.01, 0.02, 0.03, 0.05, 0.07, 0.09, 0.11, 0.13, 0.15, 0.2),
     "edecr": (0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.2, 1.5),
+    "thompson": (0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0),
 }
+TUNE_GRID["thompson_reg"] = TUNE_GRID["thompson"]
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -103,6 +114,27 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_beyond(a: argparse.Namespace) -> int:
+    from sim.beyond import beyond_cells, bound, results_json, write_report
+
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    sims = {name: simulator(name, a.simulator_reading, not a.continuous) for name in SIMULATORS}
+    cells = beyond_cells(sims)
+    t0 = time.perf_counter()
+    results = _run(cells, a)
+    bounds = {name: bound(sim, a.seed, a.runs, a.chunk) for name, sim in sims.items()}
+    elapsed = time.perf_counter() - t0
+    data = results_json(results, bounds, a.runs, a.seed)
+    (out / "results.json").write_text(json.dumps(data, indent=2) + "\n")
+    settings = {"pattern reading": a.simulator_reading, "rewards": "continuous" if a.continuous else "integer steps",
+                "workers": str(a.workers), "engine time": f"{elapsed:.1f} s for {len(cells)} cells and the bounds"}
+    write_report(out / "report.md", data, settings)
+    print(f"{len(cells)} cells x {a.runs:,} runs in {elapsed:.1f} s; peak RSS {_peak_rss_mb():.0f} MB; "
+          f"wrote {out}/results.json, report.md")
+    return 0
+
+
 def cmd_table1(a: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     fit = backward_elimination(Simulator("pattern").stream(a.seed, a.days))
@@ -129,8 +161,9 @@ def cmd_table1(a: argparse.Namespace) -> int:
 
 
 def cmd_tune(a: argparse.Namespace) -> int:
-    grid = {"ucb1": a.grid_c or TUNE_GRID["ucb1"], "egreedy": a.grid_egreedy or TUNE_GRID["egreedy"],
-            "edecr": a.grid_edecr or TUNE_GRID["edecr"]}
+    given = {"ucb1": a.grid_c, "egreedy": a.grid_egreedy, "edecr": a.grid_edecr,
+             "thompson": a.grid_thompson, "thompson_reg": a.grid_thompson}
+    grid = {s: given[s] or TUNE_GRID[s] for s in a.only}
     sims = SIMULATORS if a.simulator == "both" else (a.simulator,)
     report: dict[str, Any] = {"runs": a.runs, "seed": a.seed, "forced": a.forced, "simulators": {}}
     for name in sims:
@@ -143,10 +176,11 @@ def cmd_tune(a: argparse.Namespace) -> int:
         for s in grid:
             rows = [(r.cell.name.split("=")[1], r) for r in results if r.cell.name.startswith(s + "=")]
             best = max(rows, key=lambda x: x[1].overall)
+            used = THOMPSON_SCALE[name] if s.startswith("thompson") else TABLE5[name][s]
             print(f"  {s:8} " + "  ".join(f"{v}:{r.overall:.1f}" for v, r in rows))
             print(f"  {'':8} best {best[0]} ({best[1].overall:.1f} ({best[1].overall_se:.1f}));"
-                  f" Table 5: {TABLE5[name][s]:g}")
-            entry[s] = {"best": float(best[0]), "table5": TABLE5[name][s],
+                  f" {'default' if s.startswith('thompson') else 'Table 5'}: {used:g}")
+            entry[s] = {"best": float(best[0]), "used": used,
                         "overall": {v: r.overall for v, r in rows}, "overall_se": {v: r.overall_se for v, r in rows}}
         report["simulators"][name] = entry
     if a.json:
@@ -202,6 +236,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-figures", action="store_true")
     p.set_defaults(func=cmd_reproduce)
 
+    p = sub.add_parser("beyond", help="UCB over the regression oracle, Thompson sampling, floors, the bound")
+    _engine_args(p, 100_000)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_beyond)
+
     p = sub.add_parser("table1", help="OLS with backward elimination over one pattern-simulator stream")
     p.add_argument("--days", type=int, default=500_000)
     p.add_argument("--seed", type=int, default=0)
@@ -215,6 +254,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--grid-c", type=_floats)
     p.add_argument("--grid-egreedy", type=_floats)
     p.add_argument("--grid-edecr", type=_floats)
+    p.add_argument("--grid-thompson", type=_floats, help="Thompson's posterior scale")
+    p.add_argument("--only", type=lambda s: s.split(","), default=["ucb1", "egreedy", "edecr"],
+                   help=f"strategies to tune, of {','.join(TUNE_GRID)}")
     p.add_argument("--json")
     p.set_defaults(func=cmd_tune)
 

@@ -10,6 +10,7 @@ from app.bandit import (
     OracleConfig,
     RegressionOracleConfig,
     StrategyConfig,
+    ThompsonConfig,
     UCB1Config,
     UCBTConfig,
 )
@@ -17,17 +18,21 @@ from sim.engine import Cell
 from sim.simulators import ARM_VALUES, Reading, Simulator, SimulatorName
 
 __all__ = [
+    "BEYOND",
     "FIG5_C",
     "FORCED_PULLS",
     "SIMULATORS",
     "STRATEGIES",
     "TABLE5",
+    "THOMPSON_SCALE",
     "cell",
     "paper_cells",
     "simulator",
 ]
 
 STRATEGIES = ("ucb1", "ucbt", "egreedy", "edecr", "egreedy_reg", "edecr_reg")
+# Beyond the paper (python -m sim beyond): UCB over the regression oracle, Thompson sampling.
+BEYOND = ("ucb1_reg", "ucbt_reg", "thompson", "thompson_reg")
 SIMULATORS: tuple[SimulatorName, ...] = ("stationary", "pattern")
 # Section IV-B: "no forced exploration" is one pull per arm, "forced" four.
 FORCED_PULLS = {False: 1, True: 4}
@@ -36,6 +41,9 @@ TABLE5: dict[SimulatorName, dict[str, float]] = {
     "stationary": {"ucb1": 2500.0, "egreedy": 0.11, "edecr": 0.7},
     "pattern": {"ucb1": 1600.0, "egreedy": 0.03, "edecr": 1.0},
 }
+# Thompson's posterior scale, chosen with `python -m sim tune` as Table 5's values were
+# (docs/reproduction.md); ucb1_reg uses Table 5's C.
+THOMPSON_SCALE: dict[SimulatorName, float] = {"stationary": 0.5, "pattern": 0.25}
 # Fig. 5: UCBT against UCB1 with a tuned and a poorly tuned C, stationary simulator.
 FIG5_C = (1600.0, 10000.0)
 
@@ -48,6 +56,8 @@ def strategy_config(strategy: str, param: float | None) -> StrategyConfig:
     base = strategy.removesuffix("_reg")
     if base == "ucbt":
         return UCBTConfig.model_validate({})
+    if base == "thompson":
+        return ThompsonConfig.model_validate({} if param is None else {"scale": param})
     if param is None:
         raise ValueError(f"{strategy} needs a parameter")
     if base == "ucb1":
@@ -66,14 +76,18 @@ def cell(
     param: float | None = None,
     regression: RegressionOracleConfig | None = None,
     name: str | None = None,
+    min_propensity: float = 0.0,
 ) -> Cell:
-    """A cell of ``strategy`` (one of STRATEGIES) in ``sim``; ``param`` defaults to Table 5's."""
+    """A cell of ``strategy`` (one of STRATEGIES or BEYOND) in ``sim``; ``param`` defaults to
+    Table 5's (Thompson: THOMPSON_SCALE)."""
     base = strategy.removesuffix("_reg")
-    if param is None and base != "ucbt":
+    if param is None and base == "thompson":
+        param = THOMPSON_SCALE[sim.name]
+    elif param is None and base != "ucbt":
         param = TABLE5[sim.name][base]
     oracle: OracleConfig = (regression or RegressionOracleConfig.model_validate({})) if strategy.endswith("_reg") else MeanOracleConfig.model_validate({})
     config = BanditConfig(arm_values=ARM_VALUES, strategy=strategy_config(strategy, param), oracle=oracle,
-                          forced_pulls=FORCED_PULLS[forced])
+                          forced_pulls=FORCED_PULLS[forced], min_propensity=min_propensity)
     return Cell(name or strategy, sim, config)
 
 
