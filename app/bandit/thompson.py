@@ -62,7 +62,7 @@ class _Tables:
         if have > top:
             return self._data
         rows = max(top + 1, 2 * have, 64)
-        nu = np.maximum(np.arange(rows), 1).astype(np.float64)[:, None]
+        nu = np.maximum(np.arange(have, rows), 1).astype(np.float64)[:, None]  # the new rows only
         w = np.linspace(-1.0, 1.0, TABLE + 1)
         with np.errstate(divide="ignore", invalid="ignore"):
             z = _z(w)
@@ -73,8 +73,10 @@ class _Tables:
         cdf[:, 0], cdf[:, -1], cdf[:, TABLE // 2] = 0.0, 1.0, 0.5
         ends = np.where(nu[:, 0] == 1.0, 1.0 / np.pi, 0.0)  # dF/dw at w = -1, 1: Cauchy 1/pi, else 0
         dens[:, 0], dens[:, -1] = ends, ends
-        data = (cdf[:, :-1].ravel(), np.diff(cdf, axis=1).ravel(), dens[:, :-1].ravel(), np.diff(dens, axis=1).ravel())
-        self._data, self._rows = data, rows  # a reader may see new data with the old count: fine
+        new = (cdf[:, :-1].ravel(), np.diff(cdf, axis=1).ravel(), dens[:, :-1].ravel(), np.diff(dens, axis=1).ravel())
+        data = tuple(np.concatenate([old, part]) for old, part in zip(self._data, new, strict=True))
+        assert len(data) == 4
+        self._data, self._rows = data, rows  # type: ignore[assignment]  # a reader may see new data with the old count: fine
         return data
 
 
