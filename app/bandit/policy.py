@@ -230,7 +230,8 @@ class Policy:
         e = self.strategy.explore_probability(day)
         explore = u_coin < e
         arms = np.where(explore, uniform, greedy)
-        probabilities = e / k + (1.0 - e) * best / n_best[:, None]
+        # e = 0: e / k + (1 - e) * x is x exactly, so skip those two passes
+        probabilities = best / n_best[:, None] if e == 0.0 else e / k + (1.0 - e) * best / n_best[:, None]
         return arms, probabilities, np.where(explore, np.int8(EXPLORE), np.int8(EXPLOIT))
 
     def fold_one(self, arms: Sequence[int], rewards: Sequence[float], observed: Sequence[bool]) -> PlayerState:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pydantic
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from app.bandit import REASONS, BanditConfig, Decision, Policy, decision_uniforms, player_keys
@@ -102,6 +102,7 @@ def test_probabilities_are_a_floored_distribution_holding_the_propensity(case: A
 @given(cases(), st.integers(1, 4), st.integers(0, 2**32))
 def test_no_floor_decides_as_the_rule_without_floor(case: Any, extra: int, seed: int) -> None:
     cfg, _, hist = case
+    assume(cfg.strategy.kind != "thompson")  # the rule before the floor had no sampling strategy
     cfg = _with_floor(cfg, 0.0)
     day = len(hist[0][0]) + extra
     policy, state, d, u_coin, u_pick = _decide(cfg, hist, day, seed)
