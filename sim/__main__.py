@@ -180,7 +180,7 @@ def cmd_tune(a: argparse.Namespace) -> int:
             print(f"  {s:8} " + "  ".join(f"{v}:{r.overall:.1f}" for v, r in rows))
             print(f"  {'':8} best {best[0]} ({best[1].overall:.1f} ({best[1].overall_se:.1f}));"
                   f" {'default' if s.startswith('thompson') else 'Table 5'}: {used:g}")
-            entry[s] = {"best": float(best[0]), "used": used,
+            entry[s] = {"best": float(best[0]), ("default" if s.startswith("thompson") else "table5"): used,
                         "overall": {v: r.overall for v, r in rows}, "overall_se": {v: r.overall_se for v, r in rows}}
         report["simulators"][name] = entry
     if a.json:
