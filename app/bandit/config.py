@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 __all__ = [
     "MAX_ABS_ARM_VALUE",
@@ -24,6 +24,7 @@ __all__ = [
     "OracleConfig",
     "RegressionOracleConfig",
     "StrategyConfig",
+    "ThompsonConfig",
     "UCB1Config",
     "UCBTConfig",
 ]
@@ -90,8 +91,25 @@ class UCBTConfig(_StrictConfig):
     min_pulls: int = Field(2, ge=2, le=1000)
 
 
+class ThompsonConfig(_StrictConfig):
+    """Thompson sampling: the arm is drawn with the posterior probability that it is the best.
+
+    Over the mean oracle each arm's mean has an independent Student-t posterior (sample mean,
+    ``scale * s_a / sqrt(n_a)``, n_a - 1 degrees of freedom); over the regression oracle the
+    coefficients have the flat-prior multivariate-t posterior (``scale`` times its standard
+    errors), and as the arms differ only in the O_a term the best arm is decided by the sign of
+    its coefficient (see ``app.bandit.thompson``). ``scale`` widens (> 1) or narrows (< 1) the
+    posterior. Each arm is pulled ``min_pulls`` times before the policy engages (2 makes every
+    arm's t posterior proper).
+    """
+
+    kind: Literal["thompson"] = "thompson"
+    scale: float = Field(1.0, gt=0.0, le=1e6)
+    min_pulls: int = Field(2, ge=2, le=1000)
+
+
 StrategyConfig = Annotated[
-    EGreedyConfig | EDecrConfig | UCB1Config | UCBTConfig, Field(discriminator="kind")
+    EGreedyConfig | EDecrConfig | UCB1Config | UCBTConfig | ThompsonConfig, Field(discriminator="kind")
 ]
 
 
@@ -148,12 +166,24 @@ class BanditConfig(_Config):
     ``arm_values`` are the O_a of the arms (their count is the number of arms).
     ``forced_pulls``: every arm is pulled this many times (observed rewards), in random order,
     before the strategy engages; 1 is the paper's "no forced exploration", 4 its "forced".
+    ``min_propensity`` f, 0 <= f <= 1/K: every decision gives every arm a probability of at least
+    f, the policy's own distribution p being mixed as ``f + (1 - K f) p`` (the forced phase
+    included); 0 leaves every decision as the strategy alone makes it.
     """
 
     arm_values: tuple[Annotated[float, Field(strict=True)], ...] = Field(min_length=MIN_ARMS, max_length=MAX_ARMS)
     strategy: StrategyConfig
     oracle: OracleConfig = MeanOracleConfig()
     forced_pulls: int = Field(1, ge=0, le=MAX_FORCED_PULLS, strict=True)
+    min_propensity: float = Field(0.0, ge=0.0, le=1.0 / MIN_ARMS, strict=True)
+
+    @field_validator("min_propensity")
+    @classmethod
+    def _floor_at_most_uniform(cls, value: float, info: ValidationInfo) -> float:
+        arms = info.data.get("arm_values")
+        if arms and value > 1.0 / len(arms):
+            raise ValueError(f"min_propensity must be at most 1/K = 1/{len(arms)} (K arms)")
+        return value
 
     @model_validator(mode="after")
     def _finite_values(self) -> BanditConfig:

@@ -132,6 +132,10 @@ class Decision(Base):
     steps: Mapped[int | None] = mapped_column(BigInteger)
     created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
     rewarded_at: Mapped[dt.datetime | None] = mapped_column(Timestamp)
+    # The policy's distribution over the arms (JSON text of K floats: exact round trip) and the
+    # branch that chose the arm (app.bandit.REASONS); NULL for decisions made before they were logged.
+    probabilities: Mapped[list[float] | None] = mapped_column(JSON(none_as_null=True))
+    reason: Mapped[str | None] = mapped_column(String(16))
 
 
 class VoidedDecision(Base):
@@ -155,4 +159,6 @@ class VoidedDecision(Base):
     rewarded_at: Mapped[dt.datetime | None] = mapped_column(Timestamp)
     voided_at: Mapped[dt.datetime] = mapped_column(Timestamp)
     voided_by: Mapped[str] = mapped_column(String(64))
+    probabilities: Mapped[list[float] | None] = mapped_column(JSON(none_as_null=True))
+    reason: Mapped[str | None] = mapped_column(String(16))
     void_reason: Mapped[str | None] = mapped_column(Text)

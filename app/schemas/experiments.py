@@ -61,6 +61,18 @@ DaysBehind = Annotated[
     ),
 ]
 
+MinPropensity = Annotated[
+    float,
+    Field(
+        strict=True,
+        ge=0.0,
+        le=0.5,
+        description="The probability floor f: every decision gives every arm a probability of at least f "
+        "(the strategy's distribution p is mixed as f + (1 - K f) p, in forced exploration too). "
+        "0 <= f <= 1/K for K arms; 0 (the default) leaves every strategy's own distribution unchanged.",
+    ),
+]
+
 
 class Arm(RequestModel):
     name: Annotated[str, Field(min_length=1, max_length=100)]
@@ -91,6 +103,7 @@ class ExperimentConfig(RequestModel):
     oracle: OracleConfig = _CORE_DEFAULTS["oracle"]
     forced_pulls: ForcedPulls = _CORE_DEFAULTS["forced_pulls"]
     seed: Seed = 0
+    min_propensity: MinPropensity = 0.0
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentConfig:
@@ -104,6 +117,7 @@ class ExperimentConfig(RequestModel):
             strategy=self.strategy,
             oracle=self.oracle,
             forced_pulls=self.forced_pulls,
+            min_propensity=self.min_propensity,
         )
 
 
@@ -117,9 +131,10 @@ class ExperimentCreate(ExperimentConfig):
 
 
 class ExperimentUpdate(RequestModel):
-    """Fields to change. Changing arms, strategy, oracle, forced_pulls or seed creates a new version;
-    arms may be renamed, revalued or appended, never removed (history refers to them by index).
-    calendar and max_days_* apply at once, without a new version; max_days_* null: the deployment's."""
+    """Fields to change. Changing arms, strategy, oracle, forced_pulls, seed or min_propensity creates
+    a new version; arms may be renamed, revalued or appended, never removed (history refers to them
+    by index). calendar and max_days_* apply at once, without a new version; max_days_* null: the
+    deployment's."""
 
     name: Name | None = None
     description: Annotated[str | None, Field(max_length=10_000)] = None
@@ -131,6 +146,7 @@ class ExperimentUpdate(RequestModel):
     calendar: CalendarKind | None = None
     max_days_ahead: DaysAhead | None = None
     max_days_behind: DaysBehind | None = None
+    min_propensity: MinPropensity | None = None
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentUpdate:
@@ -162,6 +178,7 @@ class ExperimentOut(ResponseModel):
     max_days_behind: int | None = Field(
         description="The experiment's own limit; null: the deployment's STRIDE_MAX_DAYS_BEHIND."
     )
+    min_propensity: float = Field(description="The probability floor every decision gives every arm.")
     created_at: dt.datetime
     updated_at: dt.datetime
 
@@ -181,6 +198,7 @@ class ExperimentVersionOut(ResponseModel):
     oracle: OracleConfig
     forced_pulls: int
     seed: int
+    min_propensity: float = Field(description="The probability floor every decision gives every arm.")
     created_at: dt.datetime
 
 

@@ -17,6 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from app.bandit import (
+    REASONS,
     BanditConfig,
     Policy,
     decision_uniform_pair,
@@ -40,6 +41,7 @@ STRATEGIES = st.one_of(
         normal_beyond_df=st.sampled_from([1, 5, 200]),
         min_pulls=st.integers(2, 4),
     ),
+    st.builds(dict, kind=st.just("thompson"), scale=st.sampled_from([0.5, 1.0, 3.0]), min_pulls=st.integers(2, 3)),
 )
 ORACLES = st.one_of(
     st.just({"kind": "mean"}),
@@ -65,11 +67,13 @@ REWARD = st.one_of(st.integers(0, 20_000).map(float), st.sampled_from([0.0, -0.0
 
 
 def _config(draw: st.DrawFn) -> BanditConfig:
+    arm_values = draw(ARM_VALUES)
     return BanditConfig(
-        arm_values=draw(ARM_VALUES),
+        arm_values=arm_values,
         strategy=draw(STRATEGIES),
         oracle=draw(ORACLES),
         forced_pulls=draw(st.integers(0, 3)),
+        min_propensity=draw(st.sampled_from([0.0, 0.0, 0.01, 0.05, 1.0 / len(arm_values)])),
     )
 
 
@@ -123,6 +127,11 @@ def _assert_estimate_row(one: PlayerEstimate, batch: Any, b: int) -> None:
         assert one.stderr is not None and one.dof is not None
         assert _bits(one.stderr) == batch.stderr[b].tobytes()
         assert one.dof == batch.dof[b].tolist()
+    if batch.effect is None:
+        assert one.effect is None and one.effect_stderr is None and one.effect_dof is None
+    else:
+        assert (_bits(one.effect), _bits(one.effect_stderr)) == (batch.effect[b].tobytes(), batch.effect_stderr[b].tobytes())
+        assert one.effect_dof == int(batch.effect_dof[b]) and type(one.effect_dof) is int
 
 
 def _check(cfg: BanditConfig, player: int, hist: list[tuple[list[int], list[float], list[bool]]], day: int) -> None:
@@ -146,6 +155,9 @@ def _check(cfg: BanditConfig, player: int, hist: list[tuple[list[int], list[floa
         bool(d.forced[player]),
     )
     assert type(got.arm) is int and type(got.propensity) is float and type(got.forced) is bool
+    assert _bits(got.probabilities) == d.probabilities[player].tobytes()
+    assert got.reason == REASONS[d.reason[player]]
+    assert all(type(p) is float for p in got.probabilities)
 
 
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
