@@ -1,4 +1,4 @@
-"""Migrations: the schema they build (test_schema.py, on empty SQLite and PostgreSQL databases)
+"""Migrations: the schema they build (test_schema.py, on empty SQLite and PostgreSQL databases),
 every step with data present and a live server (test_live_migrations.py), and the decisions'
 distribution columns with data present (test_distribution_columns.py)."""
 
