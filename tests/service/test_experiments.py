@@ -51,7 +51,7 @@ def test_duplicate_name_is_409(api: Api) -> None:
     ("change", "field"),
     [
         ({"strategy": {"kind": "egreedy", "epsilon": 1.5}}, "epsilon"),
-        ({"strategy": {"kind": "thompson"}}, "strategy"),
+        ({"strategy": {"kind": "softmax"}}, "strategy"),  # an unknown kind
         ({"strategy": {"kind": "egreedy", "epsilon": 0.1, "typo": 1}}, "typo"),
         ({"oracle": {"kind": "regression", "lags": -1}}, "lags"),
         ({"oracle": {"kind": "regression", "lags": 7, "padding": "nope"}}, "padding"),
