@@ -21,6 +21,7 @@ from app.bandit import (
     Policy,
     RegressionOracleConfig,
     StrategyConfig,
+    ThompsonConfig,
     UCB1Config,
     UCBTConfig,
     decision_uniforms,
@@ -35,6 +36,7 @@ STRATEGY_SAMPLES = {
     "edecr": [EDecrConfig(epsilon=0.7), EDecrConfig(epsilon=1.0)],
     "ucb1": [UCB1Config(c=2500.0)],
     "ucbt": [UCBTConfig()],
+    "thompson": [ThompsonConfig(), ThompsonConfig(scale=0.5, min_pulls=3)],
 }
 ORACLE_SAMPLES = {
     "mean": [MeanOracleConfig()],
@@ -181,7 +183,9 @@ class TestPolicyContract:
         ({"strategy": {"kind": "ucb1", "c": float("inf")}}, "c"),
         ({"strategy": {"kind": "ucbt", "confidence": 1.0}}, "confidence"),
         ({"strategy": {"kind": "ucbt", "min_pulls": 1}}, "min_pulls"),
-        ({"strategy": {"kind": "thompson"}}, "strategy"),
+        ({"strategy": {"kind": "softmax"}}, "strategy"),  # an unknown kind
+        ({"strategy": {"kind": "thompson", "scale": 0.0}}, "scale"),
+        ({"strategy": {"kind": "ucbt"}, "min_propensity": 0.5}, "min_propensity"),
         ({"strategy": {"kind": "egreedy", "epsilon": 0.1, "extra": 1}}, "extra"),
         ({"strategy": {"kind": "ucbt"}, "oracle": {"kind": "regression", "lags": -1}}, "lags"),
         ({"strategy": {"kind": "ucbt"}, "oracle": {"kind": "regression", "padding": "x"}}, "padding"),
