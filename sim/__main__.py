@@ -17,6 +17,7 @@ from app.bandit import RegressionOracleConfig
 from sim.analysis import backward_elimination, burn_in_profile
 from sim.engine import DEFAULT_CHUNK, CellResult, run
 from sim.experiments import SIMULATORS, STRATEGIES, TABLE5, cell, fig5_cells, paper_cells, simulator
+from sim.ope import add_ope_command
 from sim.paper import TABLE1
 from sim.replay.cli import add_replay_commands
 from sim.simulators import BLOCK, Simulator
@@ -233,6 +234,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.set_defaults(func=cmd_burnin)
 
     add_replay_commands(sub)  # replay, load: sim/replay/cli.py
+    add_ope_command(sub)  # ope: sim/ope.py
 
     a = parser.parse_args(argv)
     return int(a.func(a))
