@@ -1,0 +1,106 @@
+"""sim ope: the truth's closed form, estimators on engine logs, coverage, and the CLI."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.bandit import BanditConfig, EGreedyConfig, RegressionOracleConfig, UCBTConfig
+from app.bandit.ope import LoggedDecisions, evaluate, target_view
+from sim.__main__ import main
+from sim.engine import Cell, trajectories
+from sim.experiments import cell, simulator
+from sim.ope import expected_rewards, parse_config, run_ope, score
+from sim.simulators import ARM_HIGH, ARM_LOW, ARM_VALUES
+
+EGREEDY_REG = BanditConfig(arm_values=ARM_VALUES, strategy=EGreedyConfig(epsilon=0.11),
+                           oracle=RegressionOracleConfig(lags=7))
+
+
+@pytest.mark.parametrize("integer", [True, False])
+def test_expected_rewards_match_the_mean_over_the_adjustment(integer: bool) -> None:
+    sim = simulator("stationary", integer=integer)
+    steps = np.array([0.0, 2.6, 7.3, 57.1, 8000.7, 31_234.5])
+    u = (np.arange(400_000) + 0.5) / 400_000  # midpoint rule over U ~ U[0, 1)
+    for a in range(3):
+        raw = steps[:, None] * (1.0 + ARM_LOW[a] + (ARM_HIGH[a] - ARM_LOW[a]) * u)
+        brute = (np.rint(raw) if integer else raw).mean(axis=1)
+        np.testing.assert_allclose(expected_rewards(sim, steps)[:, a], brute, atol=1e-4)
+
+
+def _engine_log(config: BanditConfig, n: int, seed: int) -> LoggedDecisions:
+    tr = trajectories(Cell("log", simulator("pattern"), config), seed, np.arange(n))
+    return LoggedDecisions(tr.arms, tr.rewards, np.ones(tr.arms.shape, dtype=bool), tr.propensity, tr.probabilities)
+
+
+def test_target_equal_to_logging_gives_the_logged_mean() -> None:
+    log = _engine_log(EGREEDY_REG, 300, 5)
+    view = target_view(EGREEDY_REG, log)
+    np.testing.assert_array_equal(view.probabilities, log.probabilities)  # the engine's own distributions
+    ev = evaluate(log, EGREEDY_REG)
+    assert ev.ips is not None and ev.snips is not None and ev.logged is not None and ev.dr is not None
+    assert ev.ips.estimate == pytest.approx(ev.logged.estimate, rel=1e-13)
+    assert ev.snips.estimate == pytest.approx(ev.logged.estimate, rel=1e-13)
+    assert ev.ips.se == pytest.approx(ev.logged.se, rel=1e-9)
+    assert ev.ess == pytest.approx(300 * 70)
+
+
+def test_unfloored_forced_phase_does_not_support_a_longer_one() -> None:
+    # The logging policy's forced phase (one pull per arm) gives an arm already pulled probability 0;
+    # UCBT pulls every arm twice first, so on those days it is not identifiable from this log.
+    log = _engine_log(EGREEDY_REG, 100, 5)
+    ucbt = BanditConfig(arm_values=ARM_VALUES, strategy=UCBTConfig())
+    ev = evaluate(log, ucbt)
+    assert ev.ips is None and ev.dr is None and ev.dm is not None
+    assert 0 < (ev.unsupported_share or 0) <= 2 / 70 + 1e-12
+    floored = ucbt.model_copy(update={"min_propensity": 0.05})
+    assert evaluate(_engine_log(floored, 100, 5), ucbt).identifiable
+
+
+@pytest.mark.slow
+def test_intervals_cover_the_truth() -> None:
+    # 100 repeats of 400 players, fixed seed: coverage within a binomial band around 95 %.
+    sim = simulator("stationary")
+    logging = BanditConfig(arm_values=ARM_VALUES, strategy=UCBTConfig(), min_propensity=0.05)
+    targets = [cell("ucb1", sim, False).config, cell("egreedy", sim, False).config]
+    result = run_ope(sim, logging, targets, players=400, repeats=100, seed=11)
+    for sums, truth in zip(result.sums, result.truth, strict=True):
+        scored = score(sums, truth, 400)
+        for name in ("ips", "snips", "dr"):
+            s = scored["estimators"][name]
+            assert 0.88 <= s["coverage"] <= 0.99, (name, s)
+            assert abs(s["bias"]) < 3 * s["bias_se"] + 1e-9, (name, s)
+        assert scored["estimators"]["dr"]["rmse"] <= scored["estimators"]["ips"]["rmse"]
+
+
+def test_parse_config_names_and_json(tmp_path: Path) -> None:
+    sim = simulator("pattern")
+    name, config = parse_config("ucb1", sim)
+    assert name == "ucb1" and config == cell("ucb1", sim, False).config
+    path = tmp_path / "c.json"
+    path.write_text('{"strategy": {"kind": "ucbt"}, "min_propensity": 0.05}')
+    name, config = parse_config(str(path), sim)
+    assert name == "ucbt f=0.05" and config.min_propensity == 0.05 and config.arm_values == ARM_VALUES
+    with pytest.raises(ValueError, match="arms"):
+        parse_config('{"strategy": {"kind": "ucbt"}, "arm_values": [0, 1]}', sim)
+
+
+def test_cli_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "ope.json"
+    logging = '{"strategy": {"kind": "egreedy", "epsilon": 0.11}, "oracle": {"kind": "regression", "lags": 7}}'
+    assert main(["ope", "--simulator", "stationary", "--logging", logging, "--target", "ucb1",
+                 "--players", "40", "--repeats", "3", "--seed", "1", "--json", str(out), "--no-progress"]) == 0
+    doc = json.loads(out.read_text())
+    assert {"truth", "estimators", "targets", "logging"} <= set(doc)
+    assert set(doc["estimators"]) == {"ips", "snips", "dr", "dm"}
+    for s in doc["estimators"].values():
+        assert {"bias", "rmse", "coverage"} <= set(s) and 0 <= s["coverage"] <= 1 and s["rmse"] >= abs(s["bias"])
+    assert 7000 < doc["truth"] < 11000
+    assert "ucb1" in capsys.readouterr().out
+
+
+def test_cli_refuses_an_invalid_config(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["ope", "--simulator", "stationary", "--logging", '{"strategy": {"kind": "ucbt"}, '
+                 '"min_propensity": 0.5}', "--target", "ucb1", "--players", "5", "--repeats", "1"]) == 2
+    assert "min_propensity" in capsys.readouterr().err
