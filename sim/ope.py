@@ -178,7 +178,8 @@ def score(sums: PlayerSums, truth: FloatArray, players: int) -> dict[str, Any]:
         out["estimators"][name] = {
             "identifiable": True,
             "bias": float(err.mean()),
-            "bias_se": float(err.std(ddof=1) / math.sqrt(repeats)) if repeats > 1 else math.nan,
+            # mean(est - population) = mean(est - sample value): its error is that of the latter
+            "bias_se": float((est - sample).std(ddof=1) / math.sqrt(repeats)) if repeats > 1 else math.nan,
             "rmse": float(np.sqrt(np.mean(err**2))),
             "coverage": float(np.mean((low <= population) & (population <= high))),
             "rmse_sample": float(np.sqrt(np.mean((est - sample) ** 2))),
