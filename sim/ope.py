@@ -219,8 +219,19 @@ def cmd_ope(a: argparse.Namespace) -> int:
     if len(targets) == 1:
         doc["truth"], doc["estimators"] = doc["targets"][0]["truth"], doc["targets"][0]["estimators"]
     if a.json:
-        Path(a.json).write_text(json.dumps(doc, indent=2) + "\n")
+        Path(a.json).write_text(json.dumps(_finite(doc), indent=2, allow_nan=False) + "\n")
     return 0
+
+
+def _finite(x: Any) -> Any:
+    """NaN (a standard error from one repeat or one player) as JSON null."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    return x
 
 
 def _positive(text: str) -> int:

@@ -101,6 +101,18 @@ def test_cli_smoke(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "ucb1" in capsys.readouterr().out
 
 
+def test_cli_unfloored_logging_and_one_repeat(tmp_path: Path) -> None:
+    out = tmp_path / "one.json"
+    assert main(["ope", "--simulator", "pattern", "--logging", "ucb1", "--target", "ucb1", "--target", "egreedy",
+                 "--players", "10", "--repeats", "1", "--json", str(out), "--no-progress"]) == 0
+    same, other = json.loads(out.read_text())["targets"]  # strict JSON: no NaN
+    assert same["estimators"]["ips"]["identifiable"] and same["estimators"]["ips"]["bias_se"] is None
+    assert same["ess"] == 700 and same["unsupported_share"] == 0
+    # UCB1 gives every non-maximising arm 0: epsilon-greedy's exploration has no support.
+    assert other["unsupported_share"] > 0.5 and not other["estimators"]["dr"]["identifiable"]
+    assert other["estimators"]["dm"]["identifiable"]
+
+
 def test_cli_refuses_an_invalid_config(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["ope", "--simulator", "stationary", "--logging", '{"strategy": {"kind": "ucbt"}, '
                  '"min_propensity": 0.5}', "--target", "ucb1", "--players", "5", "--repeats", "1"]) == 2
