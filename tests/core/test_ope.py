@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from app.bandit import BanditConfig, EGreedyConfig, MeanOracleConfig, Policy, UCB1Config
+from app.bandit import BanditConfig, EGreedyConfig, MeanOracleConfig, Policy, ThompsonConfig, UCB1Config
 from app.bandit.ope import LoggedDecisions, TargetView, evaluate, player_sums, summarise, target_view
 
 # Two players, two days, two arms. Logged: arms, rewards, logging distributions.
@@ -89,8 +89,10 @@ def _random_log(config: BanditConfig, n: int, horizon: int, seed: int) -> Logged
                            rng.random((n, horizon)) < 0.8, np.full((n, horizon), 1.0 / k), probabilities)
 
 
-@pytest.mark.parametrize("strategy", [UCB1Config(c=2000.0), EGreedyConfig(epsilon=0.2)])
-def test_target_view_is_the_core_decision_on_each_folded_history(strategy: UCB1Config | EGreedyConfig) -> None:
+@pytest.mark.parametrize("strategy", [UCB1Config(c=2000.0), EGreedyConfig(epsilon=0.2), ThompsonConfig()])
+def test_target_view_is_the_core_decision_on_each_folded_history(
+    strategy: UCB1Config | EGreedyConfig | ThompsonConfig,
+) -> None:
     config = BanditConfig(arm_values=(-0.2, -0.1, 0.0), strategy=strategy, oracle=MeanOracleConfig(),
                           forced_pulls=2, min_propensity=0.02)
     log = _random_log(config, 50, 12, 1)
