@@ -27,6 +27,7 @@ from sim.experiments import (
     paper_cells,
     simulator,
 )
+from sim.ope import add_ope_command
 from sim.paper import TABLE1
 from sim.replay.cli import add_replay_commands
 from sim.simulators import BLOCK, Simulator
@@ -279,6 +280,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.set_defaults(func=cmd_burnin)
 
     add_replay_commands(sub)  # replay, load: sim/replay/cli.py
+    add_ope_command(sub)  # ope: sim/ope.py
 
     a = parser.parse_args(argv)
     try:
