@@ -15,7 +15,7 @@ from starlette.concurrency import run_in_threadpool
 from app.api.deps import authorize_invalid_request
 from app.api.limits import LimitsMiddleware
 from app.api.problems import install_problem_handlers, install_problem_openapi
-from app.api.routes import experiments, health, players
+from app.api.routes import dashboard, experiments, health, players, study
 from app.db import Database
 from app.db.migrate import upgrade_head
 from app.metrics import Metrics, MetricsMiddleware
@@ -130,7 +130,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # The hot client routes first: routes are matched in order.
     app.include_router(players.router)
     app.include_router(experiments.router)
+    app.include_router(study.router)
     app.include_router(health.router)
+    app.include_router(dashboard.router)
     return app
 
 

@@ -57,6 +57,14 @@ class Settings(BaseSettings):
     max_steps: int = Field(default=1_000_000, ge=1, le=2**53, description="Largest accepted step count.")
     max_body_bytes: int = Field(default=64 * 1024, ge=256, description="Largest accepted request body.")
     history_page_max: int = Field(default=500, ge=1, le=10_000)
+    evaluate_max_decisions: int = Field(
+        default=300_000, ge=0, le=100_000_000,
+        description="Largest experiment (decisions) POST /experiments/{id}/evaluate evaluates in one "
+        "request; a larger one is refused with 413 (code evaluation_too_large).",
+    )
+    export_batch: int = Field(
+        default=5_000, ge=100, le=100_000, description="Decisions per database page of the streamed export."
+    )
     rate_limit_per_s: float = Field(
         default=0.0, ge=0.0, description="Requests a second per API key (token bucket); 0 turns it off."
     )

@@ -118,6 +118,16 @@ class RequestTx:
             self.principals.clear()
         return result
 
+    async def admin_read(self, work: Callable[[Connection], T]) -> T:
+        """``admin`` for a long read: a read transaction on the blocking engine in a worker thread
+        (on either backend), so that reading and converting many rows never holds the event loop."""
+
+        def unit() -> T:
+            with self.db.transaction(write=False) as session:
+                return self._admin_work(session, work)
+
+        return await run_in_threadpool(unit)
+
     async def client(self, work: Callable[[Connection, ClientScope], T]) -> T:
         return await self._run(lambda session: self._client_work(session, work), sqlite_on_loop=True)
 

@@ -16,7 +16,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse
 
 from app.schemas.problems import Problem, ValidationIssue
-from app.services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceError, Unauthorized
+from app.services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceError, TooLarge, Unauthorized
 
 __all__ = [
     "PROBLEM_RESPONSES",
@@ -31,7 +31,7 @@ log = logging.getLogger("stride.api")
 
 MEDIA_TYPE = "application/problem+json"
 
-_STATUS = {NotFound: 404, Conflict: 409, Invalid: 422, Unauthorized: 401, Forbidden: 403}
+_STATUS = {NotFound: 404, Conflict: 409, Invalid: 422, TooLarge: 413, Unauthorized: 401, Forbidden: 403}
 _HTTP_CODES = {
     400: "bad_request",
     401: "unauthorized",
@@ -181,7 +181,8 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
         403: "The key's role cannot use this endpoint (code: forbidden).",
         404: "Not found, or belongs to another experiment.",
         409: "Conflict with the stored state.",
-        413: "Request body too large (code: payload_too_large).",
+        413: "Request body too large (code: payload_too_large), or an evaluation over more "
+        "decisions than STRIDE_EVALUATE_MAX_DECISIONS (code: evaluation_too_large).",
         422: "Invalid request (codes: validation_error, malformed_json, ...).",
     }
     return {

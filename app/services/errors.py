@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["Conflict", "Forbidden", "Invalid", "NotFound", "ServiceError", "Unauthorized"]
+__all__ = ["Conflict", "Forbidden", "Invalid", "NotFound", "ServiceError", "TooLarge", "Unauthorized"]
 
 
 class ServiceError(Exception):
@@ -38,6 +38,13 @@ class Invalid(ServiceError):
 
     code = "invalid_request"
     title = "Invalid request"
+
+
+class TooLarge(ServiceError):
+    """The request would need more work than the service does in one request (413)."""
+
+    code = "too_large"
+    title = "Too large"
 
 
 class Unauthorized(ServiceError):

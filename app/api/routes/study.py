@@ -1,0 +1,82 @@
+"""Admin endpoints over an experiment's whole log: evaluate candidate policies, export, report.
+
+All read only. ``evaluate`` reads and computes in worker threads (the estimators are CPU work);
+``export`` streams pages read in their own short read transactions.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import StreamingResponse
+from starlette.concurrency import run_in_threadpool
+
+from app.api.deps import TxDep
+from app.api.problems import problem_responses
+from app.api.routes.experiments import ExperimentId
+from app.schemas.study import EvaluateRequest, EvaluateResponse, StudyReport
+from app.services import evaluation as evaluation_service
+from app.services import study as service
+
+router = APIRouter(prefix="/experiments", tags=["study (admin)"])
+
+_MEDIA = {"csv": "text/csv; charset=utf-8", "jsonl": "application/x-ndjson"}
+
+
+@router.post(
+    "/{experiment_id}/evaluate",
+    response_model=EvaluateResponse,
+    responses=problem_responses(401, 403, 404, 413, 422),
+    summary="Off-policy evaluation of candidate policies on the logged decisions",
+    description="IPS, self-normalised IPS and doubly robust estimates of mean steps per decision "
+    "had each candidate made the logged decisions (docs/evaluation.md), over the decisions with a "
+    "reward and a logged distribution. Nothing is written. An experiment with more decisions than "
+    "STRIDE_EVALUATE_MAX_DECISIONS is refused (413, code evaluation_too_large).",
+)
+async def evaluate(experiment_id: ExperimentId, body: EvaluateRequest, tx: TxDep) -> EvaluateResponse:
+    tx.write = False  # a POST that only reads: no write lock on SQLite
+    limit = tx.settings.evaluate_max_decisions
+    data = await tx.admin_read(
+        lambda s: evaluation_service.load_log(s, tx.versions, experiment_id, body, limit)
+    )
+    return await run_in_threadpool(evaluation_service.evaluate_candidates, data, body.candidates)
+
+
+@router.get(
+    "/{experiment_id}/export",
+    responses={
+        200: {"description": "One row per decision, streamed.",
+              "content": {"text/csv": {}, "application/x-ndjson": {}}},
+        **problem_responses(401, 403, 404, 422),
+    },
+    response_class=StreamingResponse,
+    summary="Export every decision of the experiment (CSV or JSON Lines, streamed)",
+    description="Columns: " + ", ".join(service.EXPORT_COLUMNS) + ". In CSV, probabilities is a JSON "
+    "list and a missing value an empty field; rows in (player, day) order.",
+)
+async def export(
+    experiment_id: ExperimentId,
+    tx: TxDep,
+    request: Request,
+    format: Annotated[Literal["csv", "jsonl"], Query(description="csv or jsonl")] = "csv",  # noqa: A002
+) -> StreamingResponse:
+    names = await tx.admin(lambda s: service.arm_names_by_version(s, tx.versions, experiment_id))
+    db = request.app.state.db
+    chunks = service.export_chunks(
+        lambda: db.transaction(write=False), experiment_id, names, format, tx.settings.export_batch
+    )
+    filename = f"experiment-{experiment_id}-decisions.{format}"
+    return StreamingResponse(
+        chunks, media_type=_MEDIA[format], headers={"Content-Disposition": f'attachment; filename="{filename}"'}
+    )
+
+
+@router.get(
+    "/{experiment_id}/report",
+    response_model=StudyReport,
+    responses=problem_responses(401, 403, 404, 422),
+    summary="The study report: per version and study day, and per arm",
+)
+async def report(experiment_id: ExperimentId, tx: TxDep) -> StudyReport:
+    return await tx.admin_read(lambda s: service.report(s, tx.versions, experiment_id))

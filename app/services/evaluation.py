@@ -1,0 +1,180 @@
+"""Off-policy evaluation of candidate policies on an experiment's logged decisions.
+
+``load_log`` reads the decisions (streamed, in a read transaction) into the core's arrays;
+``evaluate_candidates`` runs the core's estimators (``app.bandit.ope``) on them, outside any
+transaction: CPU work, which the route runs in a worker thread.
+
+A decision is evaluated when it has steps and a logged distribution (and, with ``version``, was
+made with that version). Every rewarded decision, evaluated or not, is in the history the
+targets fold, so leaving out a decision made before distributions were logged does not change
+the histories of later ones.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import ValidationError
+from sqlalchemy import Connection
+
+from app.bandit import BanditConfig
+from app.bandit import ope
+from app.repositories import study as repo
+from app.schemas.study import (
+    Candidate,
+    CandidateResult,
+    Estimate,
+    EvaluateRequest,
+    EvaluateResponse,
+    LoggedValue,
+)
+from app.services import experiments as experiments_service
+from app.services.errors import Invalid, TooLarge
+from app.services.experiments import VersionCache
+
+__all__ = ["EvaluationInput", "evaluate_candidates", "load_log", "target_configs"]
+
+
+@dataclass(frozen=True)
+class EvaluationInput:
+    experiment_id: int
+    version: int | None
+    arm_values: tuple[float, ...]
+    history: ope.LoggedDecisions  # every rewarded decision is observed (the targets' histories)
+    evaluated: ope.LoggedDecisions  # observed only where evaluated
+    excluded: int
+
+
+def target_configs(arm_values: tuple[float, ...], candidates: list[Candidate]) -> list[BanditConfig]:
+    """The candidates as core configs with the experiment's arms; 422 naming the field if one
+    does not validate with them (e.g. a floor above 1/K)."""
+    out = []
+    for i, c in enumerate(candidates):
+        try:
+            out.append(BanditConfig(
+                arm_values=arm_values, strategy=c.strategy, oracle=c.oracle,
+                forced_pulls=c.forced_pulls, min_propensity=c.min_propensity,
+            ))
+        except ValidationError as exc:
+            errors = [
+                {"loc": ["body", "candidates", i, *(str(p) for p in e["loc"])], "msg": e["msg"], "type": e["type"]}
+                for e in exc.errors()
+            ]
+            where = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in errors)
+            raise Invalid(f"candidate {c.name!r} does not validate: {where}", code="validation_error",
+                          title="Validation error", errors=errors) from None
+    return out
+
+
+def load_log(
+    session: Connection, versions: VersionCache, experiment_id: int, body: EvaluateRequest, max_decisions: int
+) -> EvaluationInput:
+    """The experiment's decisions as arrays (404 unknown experiment or version, 413 too many)."""
+    current = experiments_service.current_version(session, experiment_id)
+    version = body.version or current
+    compiled = versions.get(session, experiment_id, version)
+    arm_values = tuple(a.value for a in compiled.config.arms)
+    target_configs(arm_values, body.candidates)  # 422 before reading any decision
+    total, _ = repo.count_decisions(session, experiment_id)
+    if total > max_decisions:
+        raise TooLarge(
+            f"experiment {experiment_id} has {total} decisions; evaluate takes at most {max_decisions} "
+            "(STRIDE_EVALUATE_MAX_DECISIONS)", code="evaluation_too_large",
+            decisions=total, max_decisions=max_decisions,
+        )
+    k = len(arm_values)
+    pid = np.empty(total, np.int64)
+    day = np.empty(total, np.int64)
+    arm = np.empty(total, np.int64)
+    steps = np.empty(total)
+    prop = np.empty(total)
+    ver = np.empty(total, np.int64)
+    probs = np.full((total, k), np.nan)
+    n = 0
+    for part in repo.evaluation_rows(session, experiment_id):
+        m = len(part)
+        if n + m > total:  # decisions made after the count: left for the next evaluation
+            part, m = part[: total - n], total - n
+        cols = list(zip(*part, strict=True))
+        pid[n:n + m], day[n:n + m], arm[n:n + m] = cols[0], cols[1], cols[2]
+        steps[n:n + m] = [math.nan if s is None else float(s) for s in cols[3]]
+        prop[n:n + m], ver[n:n + m] = cols[4], cols[6]
+        for j, p in enumerate(cols[5]):
+            if p is not None:
+                probs[n + j, :min(k, len(p))] = p[:k]
+                probs[n + j, len(p):] = 0.0  # arms appended later had no probability then
+        n += m
+    return _arrays(experiment_id, body.version, arm_values, pid[:n], day[:n], arm[:n], steps[:n],
+                   prop[:n], ver[:n], probs[:n])
+
+
+def _arrays(
+    experiment_id: int, version: int | None, arm_values: tuple[float, ...], pid: np.ndarray, day: np.ndarray,
+    arm: np.ndarray, steps: np.ndarray, prop: np.ndarray, ver: np.ndarray, probs: np.ndarray,
+) -> EvaluationInput:
+    """Rows (ordered by player and day, days 1..n without gaps) into (players, T) arrays."""
+    k = len(arm_values)
+    _, row = np.unique(pid, return_inverse=True)
+    players = int(row.max()) + 1 if row.size else 0
+    horizon = int(day.max()) if day.size else 0
+    shape = (players, horizon)
+    col = day - 1
+    # An arm the target's arms do not have (appended after ``version``) cannot be in its histories.
+    known = arm < k
+    rewarded = ~np.isnan(steps) & known
+    has_probs = ~np.isnan(probs).any(axis=1)
+    evaluated = rewarded & has_probs & (ver == version if version is not None else True)
+
+    def grid(values: np.ndarray, fill: float | bool | int, dtype: type) -> np.ndarray:
+        out = np.full(shape, fill, dtype=dtype)
+        out[row, col] = values
+        return out
+
+    valid = grid(np.ones(len(day), bool), False, bool)
+    arms = grid(np.where(known, arm, 0), 0, np.int64)
+    rewards = grid(np.nan_to_num(steps), 0.0, np.float64)
+    propensity = grid(np.where(evaluated, prop, 1.0), 1.0, np.float64)
+    full = np.full((*shape, k), np.nan)
+    full[row, col] = probs
+    history = ope.LoggedDecisions(arms, rewards, grid(rewarded, False, bool), propensity, full, valid)
+    subset = ope.LoggedDecisions(arms, rewards, grid(evaluated, False, bool), propensity, full, valid)
+    excluded = int((rewarded & ~has_probs & (ver == version if version is not None else True)).sum())
+    return EvaluationInput(experiment_id, version, arm_values, history, subset, excluded)
+
+
+def _finite(x: float | None) -> float | None:
+    return x if x is not None and math.isfinite(x) else None
+
+
+def _estimate(value: ope.Interval | None) -> Estimate:
+    if value is None:
+        return Estimate(estimate=None, se=None, ci95=None)
+    se = _finite(value.se)
+    ci = (value.ci95[0], value.ci95[1]) if se is not None else None
+    return Estimate(estimate=_finite(value.estimate), se=se, ci95=ci)
+
+
+def evaluate_candidates(data: EvaluationInput, candidates: list[Candidate]) -> EvaluateResponse:
+    """Each candidate on the loaded log: its distributions and direct model from the full
+    histories, the estimates over the evaluated decisions."""
+    configs = target_configs(data.arm_values, candidates)
+    results, logged, decisions, players = [], LoggedValue(mean_steps=None, se=None), 0, 0
+    for cand, config in zip(candidates, configs, strict=True):
+        if data.evaluated.used.any():
+            view = ope.target_view(config, data.history)
+            ev = ope.summarise(ope.player_sums(data.evaluated, view))
+        else:
+            ev = ope.summarise(ope.PlayerSums(*(np.zeros(0) for _ in range(8))))
+        decisions, players = ev.decisions, ev.players
+        if ev.logged is not None:
+            logged = LoggedValue(mean_steps=_finite(ev.logged.estimate), se=_finite(ev.logged.se))
+        results.append(CandidateResult(
+            name=cand.name, ips=_estimate(ev.ips), snips=_estimate(ev.snips), dr=_estimate(ev.dr),
+            dm=_estimate(ev.dm), ess=ev.ess if ev.decisions else None, unsupported_share=ev.unsupported_share,
+        ))
+    return EvaluateResponse(
+        experiment_id=data.experiment_id, version=data.version, decisions=decisions, players=players,
+        excluded_without_probabilities=data.excluded, logged=logged, candidates=results,
+    )
