@@ -11,20 +11,21 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, cast
 
-from sqlalchemy import Connection, Float, Table, cast as sql_cast, func, select, tuple_
+from sqlalchemy import Connection, Float, Table, func, select, tuple_
+from sqlalchemy import cast as sql_cast
 
 from app.db.models import Decision, Player
 from app.repositories._util import utc
 
 __all__ = [
     "ArmTotals",
-    "DayArmCount",
     "DayAggregate",
+    "DayArmCount",
     "ExportRow",
+    "arm_totals",
     "count_decisions",
     "day_aggregates",
     "day_arm_counts",
-    "arm_totals",
     "evaluation_rows",
     "export_page",
     "version_numbers",

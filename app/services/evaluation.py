@@ -19,8 +19,7 @@ import numpy as np
 from pydantic import ValidationError
 from sqlalchemy import Connection
 
-from app.bandit import BanditConfig
-from app.bandit import ope
+from app.bandit import BanditConfig, ope
 from app.repositories import study as repo
 from app.schemas.study import (
     Candidate,
@@ -128,7 +127,7 @@ def _arrays(
     evaluated = rewarded & has_probs & (ver == version if version is not None else True)
 
     def grid(values: np.ndarray, fill: float | bool | int, dtype: type) -> np.ndarray:
-        out = np.full(shape, fill, dtype=dtype)
+        out: np.ndarray = np.full(shape, fill, dtype=dtype)
         out[row, col] = values
         return out
 

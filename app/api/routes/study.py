@@ -59,7 +59,7 @@ async def export(
     experiment_id: ExperimentId,
     tx: TxDep,
     request: Request,
-    format: Annotated[Literal["csv", "jsonl"], Query(description="csv or jsonl")] = "csv",  # noqa: A002
+    format: Annotated[Literal["csv", "jsonl"], Query(description="csv or jsonl")] = "csv",
 ) -> StreamingResponse:
     names = await tx.admin(lambda s: service.arm_names_by_version(s, tx.versions, experiment_id))
     db = request.app.state.db
