@@ -63,7 +63,7 @@ class Settings(BaseSettings):
         "request; a larger one is refused with 413 (code evaluation_too_large).",
     )
     export_batch: int = Field(
-        default=5_000, ge=100, le=100_000, description="Decisions per database page of the streamed export."
+        default=5_000, ge=1, le=100_000, description="Decisions per database page of the streamed export."
     )
     rate_limit_per_s: float = Field(
         default=0.0, ge=0.0, description="Requests a second per API key (token bucket); 0 turns it off."
