@@ -22,7 +22,7 @@ async function api(path, options = {}) {
 }
 
 function fmt(x, digits = 1) {
-  return x === null || x === undefined ? "–" : Number(x).toFixed(digits);
+  return x === null || x === undefined ? "n/a" : Number(x).toFixed(digits);
 }
 
 function cell(row, text, tag = "td") {
@@ -65,7 +65,7 @@ function frame(el, days, lo, hi, yLabel) {
     node("text", { x: x(d), y: H - B + 14, "text-anchor": "middle", "font-size": 10 }, svg).textContent = d;
   }
   node("text", { x: W / 2, y: H - 2, "text-anchor": "middle", "font-size": 10 }, svg).textContent = "study day";
-  node("text", { x: 10, y: T + 8, "font-size": 10 }, svg).textContent = yLabel;
+  node("text", { x: L + 6, y: T + 10, "font-size": 10, fill: "#555" }, svg).textContent = yLabel;
   return { svg, x, y, step: (W - L - R) / Math.max(days.length, 1) };
 }
 
@@ -97,7 +97,7 @@ function drawArms(days, arms) {
 
 function drawSteps(days) {
   const rows = days.filter((d) => d.mean_steps !== null);
-  const lo = rows.map((d) => d.mean_steps - 1.96 * (d.se || 0)), hi = rows.map((d) => d.mean_steps + 1.96 * (d.se || 0));
+  const lo = rows.map((d) => Math.max(d.mean_steps - 1.96 * (d.se || 0), 0)), hi = rows.map((d) => d.mean_steps + 1.96 * (d.se || 0));
   if (!rows.length) { $("chart-steps").textContent = "no rewards yet"; return; }
   const f = frame($("chart-steps"), days.map((d) => d.day), Math.min(...lo), Math.max(...hi), "steps");
   rows.forEach((d, i) => node("line", { x1: f.x(d.day), x2: f.x(d.day), y1: f.y(lo[i]), y2: f.y(hi[i]), stroke: "#9ab",

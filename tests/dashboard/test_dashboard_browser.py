@@ -1,0 +1,189 @@
+"""The dashboard in a real browser: headless Chromium (Debian's package) driven by Playwright
+against a live server (uvicorn on loopback) holding a replayed experiment.
+
+Signs in with the admin key, checks the charts are drawn from the report's data, the numbers shown
+equal GET /experiments/{id}/report's, the evaluation form shows POST /experiments/{id}/evaluate's
+result, the key stays in sessionStorage (no cookie, not in the URL), the CSP blocks other origins,
+and the console stays clean. Saves a screenshot (its path is printed; STRIDE_DASHBOARD_SCREENSHOT
+names a second copy, e.g. docs/dashboard.png).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shutil
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from app.bandit import BanditConfig
+from sim.engine import Cell
+from sim.experiments import cell, simulator
+from sim.replay.client import StrideClient
+from sim.replay.faults import Faults
+from sim.replay.runner import replay_cell
+from sim.replay.server import ServerProcess
+
+PLAYERS = 6
+SEED = 20261216
+CHROMIUM_FLAGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+]
+
+
+@pytest.fixture(scope="session")
+def chromium() -> str:
+    """Debian's Chromium, installed with apt-get where missing."""
+    path = shutil.which("chromium")
+    if path is None:
+        try:
+            subprocess.run(["apt-get", "install", "-y", "chromium"], check=True, capture_output=True, timeout=900)
+        except (OSError, subprocess.SubprocessError) as exc:
+            pytest.skip(f"BROWSER TEST NOT RUN: Debian's chromium is missing and `apt-get install -y chromium` failed: {exc}")
+        path = shutil.which("chromium")
+        if path is None:
+            pytest.skip("BROWSER TEST NOT RUN: `apt-get install -y chromium` gave no chromium on PATH")
+    return path
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[ServerProcess]:
+    with ServerProcess() as s:
+        yield s
+
+
+def _cell() -> Cell:
+    base = cell("egreedy_reg", simulator("pattern"), False)
+    return Cell("egreedy_reg_f0.05", base.simulator,
+                BanditConfig.model_validate({**base.config.model_dump(), "min_propensity": 0.05}))
+
+
+@pytest.fixture(scope="module")
+def experiment(server: ServerProcess) -> int:
+    async def go() -> int:
+        async with StrideClient(server.url, key=server.admin_key, concurrency=8) as client:
+            result = await replay_cell(client, _cell(), n_players=PLAYERS, seed=SEED, faults=Faults(drop=0.15),
+                                       name="dashboard study")
+            return result.experiment_id
+
+    return asyncio.run(go())
+
+
+def _shows(text: str, value: float | None, digits: int) -> None:
+    """``text`` is ``value`` rounded to ``digits`` decimals ("n/a" for none)."""
+    if value is None:
+        assert text == "n/a"
+    else:
+        assert abs(float(text) - value) <= 0.5 * 10**-digits + 1e-9, (text, value)
+
+
+def _table(page: Any, selector: str) -> list[list[str]]:
+    return page.eval_on_selector_all(
+        f"{selector} tbody tr", "rows => rows.map(r => [...r.cells].map(c => c.textContent))"
+    )
+
+
+def test_dashboard_in_chromium(chromium: str, server: ServerProcess, experiment: int, tmp_path: Path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    admin = {"Authorization": f"Bearer {server.admin_key}"}
+    report = httpx.get(f"{server.url}/experiments/{experiment}/report", headers=admin).json()
+    [version] = report["versions"]
+    days = version["days"]
+    assert report["decisions"] > 0 and 0 < report["rewards"] < report["decisions"]
+    page_response = httpx.get(f"{server.url}/dashboard")
+    assert "default-src 'none'" in page_response.headers["content-security-policy"]
+
+    console: list[str] = []
+    with sync_playwright() as pw:
+        context = pw.chromium.launch_persistent_context(
+            str(tmp_path / "profile"), executable_path=chromium, headless=True, args=CHROMIUM_FLAGS,
+            viewport={"width": 1280, "height": 1000},
+        )
+        try:
+            page = context.new_page()
+            page.on("console", lambda m: console.append(f"{m.type}: {m.text}") if m.type in ("error", "warning") else None)
+            page.on("pageerror", lambda e: console.append(f"pageerror: {e}"))
+            page.goto(f"{server.url}/dashboard")
+            page.fill("#key", server.admin_key)
+            page.click("#signin button")
+            page.wait_for_selector("#chart-arms rect.bar")
+            assert page.input_value("#experiment") == str(experiment)
+
+            # the charts: one bar per arm and day, shares summing to 1; means and rates per day
+            bars = page.eval_on_selector_all("#chart-arms rect.bar", "els => els.map(e => [+e.dataset.day, +e.dataset.arm, +e.dataset.value])")
+            assert len(bars) == len(days) * len(version["arms"])
+            for d in days:
+                assert [v for day, _, v in bars if day == d["day"]] == pytest.approx(d["arm_shares"])
+            means = page.eval_on_selector_all("#chart-steps circle.mean", "els => els.map(e => [+e.dataset.day, +e.dataset.value])")
+            assert means == [[d["day"], pytest.approx(d["mean_steps"])] for d in days if d["mean_steps"] is not None]
+            assert page.locator("#chart-steps line.interval").count() == len(means)
+            rates = page.eval_on_selector_all("#chart-rewards circle.rate", "els => els.map(e => +e.dataset.value)")
+            assert rates == pytest.approx([1 - d["missing_share"] for d in days])
+            lows = page.eval_on_selector_all("#chart-propensity circle.min-propensity", "els => els.map(e => +e.dataset.value)")
+            assert lows == pytest.approx([d["min_propensity"] for d in days])
+
+            # the numbers shown equal the report's
+            assert page.text_content("#summary dd[data-key=decisions]") == str(report["decisions"])
+            assert page.text_content("#summary dd[data-key=rewards]") == str(report["rewards"])
+            assert page.text_content("#summary dd[data-key=players]") == str(PLAYERS)
+            shown_days = _table(page, "#days")
+            assert len(shown_days) == len(days)
+            for row, d in zip(shown_days, days, strict=True):
+                assert row[:3] == [str(d["day"]), str(d["decisions"]), str(d["rewards"])]
+                values = [d["missing_share"], d["mean_steps"], d["se"], *d["arm_shares"], d["min_propensity"], d["mean_propensity"]]
+                digits = [3, 1, 1, *(3 for _ in d["arm_shares"]), 3, 3]
+                for text, value, n in zip(row[3:], values, digits, strict=True):
+                    _shows(text, value, n)
+            shown_arms = _table(page, "#arms")
+            assert [r[:3] for r in shown_arms] == [[a["name"], str(a["decisions"]), str(a["rewards"])] for a in report["arms"]]
+            for row, a in zip(shown_arms, report["arms"], strict=True):
+                _shows(row[3], a["mean_steps"], 1)
+                _shows(row[4], a["se"], 1)
+
+            # the evaluation form: the table shows the endpoint's estimates
+            candidates = page.input_value("#candidates")
+            page.click("#evaluate button")
+            page.wait_for_selector("#evaluation tbody tr")
+            body = {"candidates": json.loads(candidates), "version": version["version"]}
+            evaluation = httpx.post(f"{server.url}/experiments/{experiment}/evaluate", json=body, headers=admin,
+                                    timeout=60).json()
+            shown = _table(page, "#evaluation")
+            assert [row[0] for row in shown] == [c["name"] for c in evaluation["candidates"]]
+            for row, c in zip(shown, evaluation["candidates"], strict=True):
+                dr = c["dr"]
+                estimate, interval = row[3].split(" [")
+                low, high = interval.rstrip("]").split(", ")
+                for text, value in ((estimate, dr["estimate"]), (low, dr["ci95"][0]), (high, dr["ci95"][1])):
+                    _shows(text, value, 1)
+            assert str(evaluation["decisions"]) in page.text_content("#evaluation-summary")
+
+            # the key: in this tab's sessionStorage only
+            assert page.evaluate("sessionStorage.getItem('stride.adminKey')") == server.admin_key
+            assert page.evaluate("document.cookie") == "" and context.cookies() == []
+            assert server.admin_key not in page.url
+
+            shot = tmp_path / "dashboard.png"
+            page.screenshot(path=str(shot), full_page=True)
+            print(f"dashboard screenshot: {shot}")
+            if os.environ.get("STRIDE_DASHBOARD_SCREENSHOT"):
+                shutil.copy(shot, os.environ["STRIDE_DASHBOARD_SCREENSHOT"])
+            assert console == [], console
+
+            # the CSP: a request to another origin is refused by the browser
+            blocked = page.evaluate(
+                """() => new Promise(resolve => {
+                     document.addEventListener('securitypolicyviolation', e => resolve(e.violatedDirective));
+                     fetch('http://127.0.0.2:9/').catch(() => {});
+                   })"""
+            )
+            assert blocked == "connect-src"
+        finally:
+            context.close()
