@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, cast
 
-from sqlalchemy import Connection, Float, Table, func, select, tuple_
+from sqlalchemy import Connection, Float, Table, Text, func, select, tuple_
 from sqlalchemy import cast as sql_cast
 
 from app.db.models import Decision, Player
@@ -54,13 +54,18 @@ def version_numbers(session: Connection, experiment_id: int) -> list[int]:
     return [int(r[0]) for r in rows]
 
 
+def _probabilities_text() -> Any:
+    # The stored JSON text as it is: callers parse a whole batch at once or pass it through.
+    return sql_cast(_dec.c.probabilities, Text)
+
+
 def evaluation_rows(session: Connection, experiment_id: int, batch: int = 20_000) -> Iterator[list[Any]]:
-    """Batches of (player, day, arm_index, steps, propensity, probabilities, config_version) rows
-    ordered by player and day, streamed (a server-side cursor on PostgreSQL)."""
+    """Batches of (player, day, arm_index, steps, propensity, probabilities JSON text or None,
+    config_version) rows ordered by player and day, streamed (a server-side cursor on PostgreSQL)."""
     stmt = (
         select(
             _dec.c.player_id, _dec.c.day, _dec.c.arm_index, _dec.c.steps, _dec.c.propensity,
-            _dec.c.probabilities, _dec.c.config_version,
+            _probabilities_text(), _dec.c.config_version,
         )
         .where(_scope(experiment_id))
         .order_by(_dec.c.player_id, _dec.c.day)
@@ -80,7 +85,7 @@ class ExportRow:
     day: int
     date: dt.date
     arm_index: int
-    probabilities: list[float] | None
+    probabilities: str | None  # JSON text of the list
     propensity: float
     reason: str | None
     config_version: int
@@ -91,7 +96,7 @@ class ExportRow:
 
 _EXPORT = (
     select(
-        _dec.c.player_id, _pl.c.external_id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.probabilities,
+        _dec.c.player_id, _pl.c.external_id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _probabilities_text(),
         _dec.c.propensity, _dec.c.reason, _dec.c.config_version, _dec.c.steps, _dec.c.created_at,
         _dec.c.rewarded_at,
     )

@@ -12,6 +12,7 @@ the histories of later ones.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 
@@ -98,15 +99,28 @@ def load_log(
             part, m = part[: total - n], total - n
         cols = list(zip(*part, strict=True))
         pid[n:n + m], day[n:n + m], arm[n:n + m] = cols[0], cols[1], cols[2]
-        steps[n:n + m] = [math.nan if s is None else float(s) for s in cols[3]]
+        steps[n:n + m] = np.array(cols[3], dtype=float)  # None -> NaN
         prop[n:n + m], ver[n:n + m] = cols[4], cols[6]
-        for j, p in enumerate(cols[5]):
-            if p is not None:
-                probs[n + j, :min(k, len(p))] = p[:k]
-                probs[n + j, len(p):] = 0.0  # arms appended later had no probability then
+        _fill_probabilities(probs[n:n + m], cols[5])
         n += m
     return _arrays(experiment_id, body.version, arm_values, pid[:n], day[:n], arm[:n], steps[:n],
                    prop[:n], ver[:n], probs[:n])
+
+
+def _fill_probabilities(out: np.ndarray, texts: tuple[str | None, ...]) -> None:
+    """The rows' JSON lists into ``out`` (rows, K), parsed in one call per batch; a list shorter
+    than K (arms appended later had no probability then) is padded with 0, a missing one stays NaN."""
+    k = out.shape[1]
+    rows = [j for j, t in enumerate(texts) if t is not None]
+    if not rows:
+        return
+    lists = json.loads("[" + ",".join(texts[j] for j in rows) + "]")  # type: ignore[misc]
+    if all(len(p) == k for p in lists):
+        out[rows] = np.array(lists, dtype=float)
+        return
+    for j, p in zip(rows, lists, strict=True):
+        out[j] = 0.0
+        out[j, :min(k, len(p))] = p[:k]
 
 
 def _arrays(

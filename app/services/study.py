@@ -59,15 +59,19 @@ def _csv_chunk(records: list[dict[str, object]], header: bool) -> str:
     writer = csv.writer(buf, lineterminator="\n")
     if header:
         writer.writerow(EXPORT_COLUMNS)
-    for r in records:
-        probs = r["probabilities"]
-        r["probabilities"] = None if probs is None else json.dumps(probs, separators=(",", ":"))
-        writer.writerow(["" if r[c] is None else r[c] for c in EXPORT_COLUMNS])
+    writer.writerows(["" if r[c] is None else r[c] for c in EXPORT_COLUMNS] for r in records)
     return buf.getvalue()
 
 
+def _jsonl_line(r: dict[str, object]) -> str:
+    # probabilities is stored JSON text: spliced in as it is instead of parsed and re-encoded
+    probs = r["probabilities"]
+    fields = (f'"{c}":' + (json.dumps(r[c]) if c != "probabilities" else (probs or "null")) for c in EXPORT_COLUMNS)
+    return "{" + ",".join(fields) + "}\n"
+
+
 def _jsonl_chunk(records: list[dict[str, object]]) -> str:
-    return "".join(json.dumps(r, separators=(",", ":")) + "\n" for r in records)
+    return "".join(_jsonl_line(r) for r in records)
 
 
 def export_chunks(
