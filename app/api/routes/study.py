@@ -35,7 +35,6 @@ _MEDIA = {"csv": "text/csv; charset=utf-8", "jsonl": "application/x-ndjson"}
     "STRIDE_EVALUATE_MAX_DECISIONS is refused (413, code evaluation_too_large).",
 )
 async def evaluate(experiment_id: ExperimentId, body: EvaluateRequest, tx: TxDep) -> EvaluateResponse:
-    tx.write = False  # a POST that only reads: no write lock on SQLite
     limit = tx.settings.evaluate_max_decisions
     data = await tx.admin_read(
         lambda s: evaluation_service.load_log(s, tx.versions, experiment_id, body, limit)
