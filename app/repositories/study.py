@@ -59,7 +59,7 @@ def _probabilities_text() -> Any:
     return sql_cast(_dec.c.probabilities, Text)
 
 
-def evaluation_rows(session: Connection, experiment_id: int, batch: int = 5_000) -> Iterator[list[Any]]:
+def evaluation_rows(session: Connection, experiment_id: int, batch: int = 20_000) -> Iterator[list[Any]]:
     """Batches of (player, day, arm_index, steps, propensity, probabilities JSON text or None,
     config_version) rows ordered by player and day, streamed (a server-side cursor on PostgreSQL)."""
     stmt = (
