@@ -13,11 +13,15 @@ of synthetic logged decisions (a floored distribution over 3 arms, the logged ar
   server process's peak RSS growth over its RSS before the export (sampled every 20 ms).
 
     python docs/scripts/study_bench.py --sizes 100000 1000000 --repeats 3 --json out.json
+    python docs/scripts/study_bench.py --postgres postgresql+psycopg://postgres@127.0.0.1:5432/test ...
+
+``--postgres URL``: the same on a fresh, temporary PostgreSQL database of that server.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as dt
 import json
 import statistics
@@ -32,7 +36,7 @@ from sqlalchemy import create_engine
 
 from app.bandit import BanditConfig, ope
 from app.db.models import Decision, Player
-from sim.replay.server import ServerProcess, process_tree, sample_processes
+from sim.replay.server import ServerProcess, process_tree, sample_processes, temporary_postgres
 
 DAYS = 70
 ARMS = [{"name": "A", "value": -0.2}, {"name": "B", "value": -0.1}, {"name": "C", "value": 0.0}]
@@ -135,10 +139,13 @@ def export_rss(server: ServerProcess, admin: dict[str, str], experiment_id: int,
             "rss_before_mb": base / 1e6, "rss_growth_mb": (max(peak) - base) / 1e6}
 
 
-def run_size(n_decisions: int, repeats: int) -> dict[str, Any]:
+def run_size(n_decisions: int, repeats: int, postgres: str | None = None) -> dict[str, Any]:
     n_players = n_decisions // DAYS
     data = synthetic(n_players)
-    with ServerProcess(env={"STRIDE_EVALUATE_MAX_DECISIONS": str(10 * n_decisions)}) as server:
+    env = {"STRIDE_EVALUATE_MAX_DECISIONS": str(10 * n_decisions)}
+    with contextlib.ExitStack() as stack:
+        db = stack.enter_context(temporary_postgres(postgres)) if postgres else None
+        server = stack.enter_context(ServerProcess(db, env=env))
         admin = {"Authorization": f"Bearer {server.admin_key}"}
         body = {"name": "bench", "arms": ARMS, **LOGGING}
         exp = httpx.post(f"{server.url}/experiments", json=body, headers=admin).json()
@@ -169,7 +176,7 @@ def run_size(n_decisions: int, repeats: int) -> dict[str, Any]:
         exports = {fmt: export_rss(server, admin, exp["id"], fmt) for fmt in ("csv", "jsonl")}
     median, core_median = statistics.median(times), statistics.median(core)
     return {
-        "decisions": n_players * DAYS, "evaluated": decisions, "fill_s": fill_s,
+        "backend": "postgresql" if postgres else "sqlite", "decisions": n_players * DAYS, "evaluated": decisions, "fill_s": fill_s,
         "evaluate_s": times, "evaluate_median_s": median, "core_median_s": core_median,
         "ratio_endpoint_to_core": median / core_median,
         "livez_idle_ms": {"median": 1000 * statistics.median(idle), "max": 1000 * max(idle)},
@@ -183,10 +190,11 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[100_000])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--postgres", help="a PostgreSQL server URL (a temporary database is created on it)")
     args = ap.parse_args()
     results = []
     for n in args.sizes:
-        res = run_size(n, args.repeats)
+        res = run_size(n, args.repeats, args.postgres)
         print(json.dumps(res, indent=1), flush=True)
         results.append(res)
     if args.json:
