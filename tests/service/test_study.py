@@ -74,10 +74,13 @@ def _mean_se(values: list[float]) -> tuple[float, float]:
     return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1) / n)
 
 
-def test_report_matches_the_history(client: TestClient, study: Any) -> None:
+def test_report_matches_the_history(client: TestClient, study: Any, db_url: str) -> None:
     exp_id, history = study
+    before = _decision_rows(db_url)
     r = client.get(f"/experiments/{exp_id}/report", headers=ADMIN)
     assert r.status_code == 200, r.text
+    assert client.get(f"/experiments/{exp_id}/export", headers=ADMIN).status_code == 200
+    assert _decision_rows(db_url) == before  # neither report nor export writes
     rep = r.json()
     rows = [d for items in history.values() for d in items]
     assert (rep["players"], rep["decisions"]) == (PLAYERS, PLAYERS * DAYS)
