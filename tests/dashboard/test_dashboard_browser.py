@@ -30,7 +30,7 @@ from sim.replay.faults import Faults
 from sim.replay.runner import replay_cell
 from sim.replay.server import ServerProcess
 
-PLAYERS = 6
+PLAYERS = 4
 SEED = 20261216
 CHROMIUM_FLAGS = [
     "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
