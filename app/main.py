@@ -16,7 +16,7 @@ from app.api.deps import Clock, authorize_invalid_request, utc_now
 from app.api.limits import LimitsMiddleware
 from app.api.openapi import install_client_openapi, operation_id
 from app.api.problems import install_problem_handlers, install_problem_openapi
-from app.api.routes import experiments, health, players, voids
+from app.api.routes import dashboard, experiments, health, players, study, voids
 from app.db import Database
 from app.db.migrate import upgrade_head
 from app.metrics import Metrics, MetricsMiddleware
@@ -142,7 +142,9 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
     app.include_router(players.router)
     app.include_router(experiments.router)
     app.include_router(voids.router)
+    app.include_router(study.router)
     app.include_router(health.router)
+    app.include_router(dashboard.router)
     return app
 
 
