@@ -37,8 +37,8 @@ __all__ = ["DEFAULT_CHUNK", "LAST_DAYS", "Cell", "CellResult", "Shared", "Trajec
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
 
-# Runs per chunk: 4 blocks. Measured: the regression oracle runs at 0.89 M decisions/s per core in
-# batches of 16,384 and 0.50 M/s in batches of 65,536 (cache); the mean-oracle strategies are flat.
+# Runs per chunk: 4 blocks. The regression oracle is faster in batches of this size than in larger
+# ones (its arrays stay in cache); the mean-oracle strategies do not care (docs/benchmarks.md).
 DEFAULT_CHUNK = 4 * BLOCK
 LAST_DAYS = 7
 _MOMENTS = 5  # per block: runs, sum and sum of squares of per-run overall means and last-7 means

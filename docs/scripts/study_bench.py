@@ -7,7 +7,7 @@ of synthetic logged decisions (a floored distribution over 3 arms, the logged ar
 * ``POST /experiments/{id}/evaluate`` with one candidate: median wall time of ``--repeats`` runs,
   and the baseline: the core's ``app.bandit.ope.evaluate`` in this process on the same arrays
   (ratio = endpoint / core: the cost of reading and converting the rows);
-* during one evaluation, the latency of ``GET /livez`` on the same server (is the event loop free?),
+* during one evaluation, the latency of ``GET /healthz`` on the same server (is the event loop free?),
   against its latency on the idle server;
 * ``GET /experiments/{id}/export?format=csv|jsonl`` streamed to /dev/null: wall time, and the
   server process's peak RSS growth over its RSS before the export (sampled every 20 ms).
@@ -107,7 +107,7 @@ def probe_latency(url: str, stop: threading.Event, out: list[float]) -> None:
     with httpx.Client(timeout=60) as http:
         while not stop.is_set():
             t0 = time.perf_counter()
-            http.get(url + "/livez")
+            http.get(url + "/healthz")
             out.append(time.perf_counter() - t0)
             time.sleep(0.02)
 
@@ -159,7 +159,7 @@ def run_size(n_decisions: int, repeats: int, postgres: str | None = None) -> dic
         with httpx.Client(timeout=60) as http:
             for _ in range(20):
                 t = time.perf_counter()
-                http.get(server.url + "/livez")
+                http.get(server.url + "/healthz")
                 idle.append(time.perf_counter() - t)
         for i in range(repeats):
             stop = threading.Event()
@@ -181,8 +181,8 @@ def run_size(n_decisions: int, repeats: int, postgres: str | None = None) -> dic
         "backend": "postgresql" if postgres else "sqlite", "decisions": n_players * DAYS, "evaluated": decisions, "fill_s": fill_s,
         "evaluate_s": times, "evaluate_median_s": median, "core_median_s": core_median,
         "ratio_endpoint_to_core": median / core_median,
-        "livez_idle_ms": {"median": 1000 * statistics.median(idle), "max": 1000 * max(idle)},
-        "livez_during_evaluate_ms": {"median": 1000 * statistics.median(busy), "max": 1000 * max(busy), "n": len(busy)},
+        "probe_idle_ms": {"median": 1000 * statistics.median(idle), "max": 1000 * max(idle)},
+        "probe_during_evaluate_ms": {"median": 1000 * statistics.median(busy), "max": 1000 * max(busy), "n": len(busy)},
         "export": exports,
     }
 
