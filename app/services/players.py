@@ -135,13 +135,12 @@ def next_arm(
             log = repo.log(session, pid)
         latest = log.date(-1) if log else None
         if latest is not None and date <= latest:  # a date decided already, or refused
-            for i in reversed(range(len(log))):
-                if log.date(i) == date:
-                    existing = repo.decision_by_date(session, pid, date)
-                    assert existing is not None
-                    return NextArm(
-                        _decision_out(session, versions, experiment_id, existing, player_id), False, experiment_id
-                    )
+            if _decided(log, date):
+                existing = repo.decision_by_date(session, pid, date)
+                assert existing is not None
+                return NextArm(
+                    _decision_out(session, versions, experiment_id, existing, player_id), False, experiment_id
+                )
             raise Conflict(
                 f"date {date.isoformat()} is before the player's latest decision ({latest.isoformat()}, "
                 f"day {log.days[-1]}); decisions are made in calendar order",
@@ -169,9 +168,10 @@ def next_arm(
         if repo.insert_decision(session, row, log.last_id):
             return NextArm(_out(row, player_id, compiled), True, experiment_id)
         # Lost a race: the winner for this date is the answer; a winner for another date took
-        # this day, or a void took the log's last decision, so decide again on the new log. From here on hold the player's row lock:
-        # the losers of a burst then decide one after another instead of racing again (without
-        # it, 16 simultaneous dates for one new player could exhaust the attempts).
+        # this day, or a void took the log's last decision, so decide again on the new log.
+        # From here on hold the player's row lock: the losers of a burst then decide one after
+        # another instead of racing again (without it, 16 simultaneous dates for one new player
+        # could exhaust the attempts).
         winner = repo.decision_by_date(session, pid, date)
         if winner is not None:
             return NextArm(
@@ -182,6 +182,7 @@ def next_arm(
 
 
 def _decided(log: PlayerLog, date: dt.date) -> bool:
+    """Whether the player's log has a decision for ``date`` (dates are read only here)."""
     return any(log.date(i) == date for i in reversed(range(len(log))))
 
 
