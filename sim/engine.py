@@ -6,11 +6,13 @@ named ``str(i)``), both decision uniforms for every day, and each simulator's ba
 adjustment streams - and then plays every cell on them, looping over days only:
 
     u_coin, u_pick = decision_uniforms(keys, t)
-    d = policy.decide(state, t, u_coin, u_pick)
+    u_draw = posterior_uniforms(keys, t, n_arms)  # only for a sampling strategy (Thompson)
+    d = policy.decide(state, t, u_coin, u_pick, u_draw, with_probabilities=False)
     rewards = simulator.rewards(steps[t - 1], adjust[t - 1], d.arms)
     state = policy.update(state, d.arms, rewards)
 
-Statistics are reduced per block of ``BLOCK`` run ids and the block partials are combined with
+``run`` asks the core for the arms only; ``trajectories`` also for every decision's
+probabilities (the same arms). Statistics are reduced per block of ``BLOCK`` run ids and the block partials are combined with
 ``math.fsum``, so results are bit-identical whatever the chunk size or the number of workers.
 """
 
@@ -28,7 +30,8 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
-from app.bandit import BanditConfig, Decision, Policy, decision_uniforms, player_keys
+from app.bandit import BanditConfig, Decision, Policy, decision_uniforms, player_keys, posterior_uniforms
+from app.bandit.thompson import warm_quantiles
 from sim.simulators import BLOCK, Simulator
 
 __all__ = ["DEFAULT_CHUNK", "LAST_DAYS", "Cell", "CellResult", "Shared", "Trajectories", "play", "run", "shared_streams",
@@ -88,10 +91,12 @@ class Trajectories:
 
 @dataclass(frozen=True)
 class _Shared:
-    """What every cell of a chunk shares: decision uniforms (h, n) and each simulator's streams."""
+    """What every cell of a chunk shares: decision uniforms (h, n), the posterior draws' uniforms
+    by number of arms (h, n, K) for the cells whose strategy samples, and each simulator's streams."""
 
     u_coin: FloatArray
     u_pick: FloatArray
+    u_draw: dict[int, FloatArray]
     streams: dict[Simulator, tuple[FloatArray, FloatArray]]
 
 
@@ -102,8 +107,11 @@ def _shared(cells: Sequence[Cell], seed: int, run_ids: IntArray) -> _Shared:
     u_pick = np.empty((horizon, run_ids.size))
     for t in range(1, horizon + 1):
         u_coin[t - 1], u_pick[t - 1] = decision_uniforms(keys, t)
+    u_draw = {}
+    for k in sorted({c.config.n_arms for c in cells if Policy(c.config).samples}):
+        u_draw[k] = np.stack([posterior_uniforms(keys, t, k) for t in range(1, horizon + 1)])
     streams = {sim: sim.streams(seed, run_ids) for sim in dict.fromkeys(c.simulator for c in cells)}
-    return _Shared(u_coin, u_pick, streams)
+    return _Shared(u_coin, u_pick, u_draw, streams)
 
 
 def _horizon(cells: Sequence[Cell]) -> int:
@@ -113,13 +121,16 @@ def _horizon(cells: Sequence[Cell]) -> int:
     return horizons.pop()
 
 
-def _play(cell: Cell, shared: _Shared) -> Iterator[tuple[Decision, FloatArray]]:
-    """Yield (decision, rewards) for days 1..h of ``cell`` over the shared chunk; the only loop."""
+def _play(cell: Cell, shared: _Shared, with_probabilities: bool = False) -> Iterator[tuple[Decision, FloatArray]]:
+    """Yield (decision, rewards) for days 1..h of ``cell`` over the shared chunk; the only loop.
+    The decisions carry their probabilities only if ``with_probabilities`` (the arms are the same)."""
     policy = Policy(cell.config)
     steps, adjust = shared.streams[cell.simulator]
     state = policy.init(steps.shape[1])
+    draws = shared.u_draw.get(cell.config.n_arms) if policy.samples else None
     for t in range(1, steps.shape[0] + 1):
-        d = policy.decide(state, t, shared.u_coin[t - 1], shared.u_pick[t - 1])
+        d = policy.decide(state, t, shared.u_coin[t - 1], shared.u_pick[t - 1],
+                          None if draws is None else draws[t - 1], with_probabilities=with_probabilities)
         rewards = cell.simulator.rewards(steps[t - 1], adjust[t - 1], d.arms)
         state = policy.update(state, d.arms, rewards)
         yield d, rewards
@@ -234,7 +245,9 @@ def run(
         raise ValueError("need at least one run and one cell")
     if chunk < BLOCK or chunk % BLOCK:
         raise ValueError(f"chunk must be a positive multiple of BLOCK = {BLOCK}")
-    _horizon(cells)
+    horizon = _horizon(cells)
+    if any(Policy(c.config).samples for c in cells):
+        warm_quantiles(horizon)  # the t quantile rows of every dof a run meets, built once before forking
     spans = [(first, min(chunk, runs - first)) for first in range(0, runs, chunk)]
     if progress is None:
         progress = len(spans) > 1 and sys.stderr.isatty()
@@ -269,7 +282,7 @@ def trajectories(cell: Cell, seed: int, run_ids: Sequence[int] | IntArray) -> Tr
     """
     ids = np.asarray(run_ids, dtype=np.int64)
     shared = _shared([cell], seed, ids)
-    days = list(_play(cell, shared))
+    days = list(_play(cell, shared, with_probabilities=True))
     return Trajectories(
         arms=np.stack([d.arms for d, _ in days], axis=1),
         rewards=np.stack([r for _, r in days], axis=1),

@@ -18,7 +18,15 @@ from app.bandit.config import (
 )
 from app.bandit.oracles import Estimate, MeanOracle, PlayerEstimate, PlayerState, RegressionOracle, State
 from app.bandit.policy import ORACLES, REASONS, STRATEGIES, Decision, PlayerDecision, Policy
-from app.bandit.rng import Purpose, decision_uniform_pair, decision_uniforms, player_key, player_keys
+from app.bandit.rng import (
+    Purpose,
+    decision_uniform_pair,
+    decision_uniforms,
+    player_key,
+    player_keys,
+    posterior_uniform_list,
+    posterior_uniforms,
+)
 from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, student_t_critical
 from app.bandit.thompson import Thompson
 
@@ -55,5 +63,7 @@ __all__ = [
     "decision_uniforms",
     "player_key",
     "player_keys",
+    "posterior_uniform_list",
+    "posterior_uniforms",
     "student_t_critical",
 ]

@@ -135,10 +135,13 @@ def target_view(config: BanditConfig, log: LoggedDecisions, fallback: FloatArray
     probabilities = np.empty((n, horizon, k))
     model = np.empty((n, horizon, k))
     zeros = np.zeros(n)
+    halves = np.full((n, k), 0.5)  # a sampling target's posterior draws: its arm is not used here
     state = policy.init(n)
     seen_sum, seen_n = np.zeros(n), np.zeros(n)
     for t in range(horizon):
-        probabilities[:, t] = policy.decide(state, t + 1, zeros, zeros).probabilities
+        target = policy.decide(state, t + 1, zeros, zeros, halves).probabilities
+        assert target is not None
+        probabilities[:, t] = target
         value = policy.oracle.estimate(state).value
         prior = np.where(seen_n > 0, seen_sum / np.maximum(seen_n, 1), fallback)
         model[:, t] = np.where(np.isfinite(value), value, prior[:, None])

@@ -5,8 +5,9 @@ registries below and exposes the pure steps the service and the simulation engin
 
 - ``init(n)``, ``update(state, arms, rewards, observed)``, ``fold(arms, rewards, observed)``:
   the oracle's state (see ``app.bandit.oracles``);
-- ``decide(state, day, u_coin, u_pick) -> Decision``: the arm for study day ``day`` (1-based)
-  and the probability the policy had of choosing it.
+- ``decide(state, day, u_coin, u_pick, u_draw) -> Decision``: the arm for study day ``day``
+  (1-based) and the probability the policy had of choosing it (``u_draw``, the posterior draws'
+  uniforms of ``rng.posterior_uniforms``, only for a sampling strategy).
 
 Decision rule, per player (``reason`` names the branch, see ``REASONS``):
 
@@ -22,8 +23,13 @@ Decision rule, per player (``reason`` names the branch, see ``REASONS``):
    ("explore").
 3. Otherwise the arm with the highest score, ties broken uniformly ("exploit").
 
+A sampling strategy (Thompson) replaces steps 2 and 3: the arm with the largest posterior draw
+("sample"; see ``app.bandit.thompson``), its distribution P(arm has the largest draw).
+
 The rule's distribution p is, in phase 1, the quota shares; else
-``p_a = e_t / K + (1 - e_t) * [a is a maximiser] / (number of maximisers)``. ``probabilities``
+``p_a = e_t / K + (1 - e_t) * [a is a maximiser] / (number of maximisers)`` (a sampling
+strategy: its posterior probabilities). ``with_probabilities=False`` skips computing p (the
+simulation engine's runs, which log nothing): the arms are the same. ``probabilities``
 holds every arm's ``f + (1 - K f) p_a`` (just p_a when f = 0) and ``propensity`` the chosen arm's
 entry (the same float).
 
@@ -57,6 +63,12 @@ from app.bandit.config import (
 )
 from app.bandit.estimates import Estimate, _maximum
 from app.bandit.oracles import MeanOracle, Oracle, PlayerState, RegressionOracle, State
+from app.bandit.rng import (
+    decision_uniform_pair,
+    decision_uniforms,
+    posterior_uniform_list,
+    posterior_uniforms,
+)
 from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy
 from app.bandit.thompson import Thompson
 
@@ -96,12 +108,13 @@ class Decision:
     """A batch of decisions. Shapes (n,): the chosen arm, its propensity (== its entry of
     ``probabilities``, the same float), whether the forced-exploration phase was on, and the
     ``reason`` (int8 index into ``REASONS``); ``probabilities`` (n, K): every arm's probability
-    under the policy at that decision, the floor applied."""
+    under the policy at that decision, the floor applied. ``propensity`` and ``probabilities``
+    are None when ``decide`` was asked not to compute them."""
 
     arms: IntArray
-    propensity: FloatArray
+    propensity: FloatArray | None
     forced: BoolArray
-    probabilities: FloatArray
+    probabilities: FloatArray | None
     reason: npt.NDArray[np.int8]
 
 
@@ -166,6 +179,22 @@ class Policy:
     def n_arms(self) -> int:
         return self.config.n_arms
 
+    @property
+    def samples(self) -> bool:
+        """Whether ``decide`` needs ``u_draw`` (the strategy draws from a posterior)."""
+        return bool(self.strategy.samples)
+
+    def draws(self, keys: npt.NDArray[np.uint64], day: int) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+        """The decision's uniforms for players with these keys on ``day``: ``(u_coin, u_pick,
+        u_draw)``, ``decide``'s arguments after the day (u_draw None unless the strategy samples)."""
+        u_coin, u_pick = decision_uniforms(keys, day)
+        return u_coin, u_pick, posterior_uniforms(keys, day, self.n_arms) if self.samples else None
+
+    def draws_one(self, key: int, day: int) -> tuple[float, float, list[float] | None]:
+        """``draws`` for one player whose key is the int ``key`` (the same floats)."""
+        u_coin, u_pick = decision_uniform_pair(key, day)
+        return u_coin, u_pick, posterior_uniform_list(key, day, self.n_arms) if self.samples else None
+
     def init(self, n: int) -> State:
         return self.oracle.init(n)
 
@@ -179,9 +208,12 @@ class Policy:
     def fold(self, arms: IntArray, rewards: FloatArray, observed: BoolArray) -> State:
         return self.oracle.fold(arms, rewards, observed)
 
-    def decide(self, state: State, day: int, u_coin: FloatArray, u_pick: FloatArray) -> Decision:
+    def decide(self, state: State, day: int, u_coin: FloatArray, u_pick: FloatArray, u_draw: FloatArray | None = None,
+               *, with_probabilities: bool = True) -> Decision:
         if day < 1:
             raise ValueError("day is 1-based")
+        if self.strategy.samples and u_draw is None:
+            raise ValueError("a sampling strategy needs u_draw, the posterior uniforms (rng.posterior_uniforms)")
         k = self.n_arms
         floor = self.config.min_propensity
         if floor:  # u_coin < K f: the floor's uniform arm; else the rule below on u_coin rescaled
@@ -193,30 +225,37 @@ class Policy:
         quota = np.maximum(self.forced_pulls - state["count"], 0).astype(np.float64)
         quota_total = _row_sum(quota)
         forced = quota_total > 0
-        if self.strategy.samples:  # the distribution where the forced phase does not override it
-            probabilities = self.strategy.distribution(est, self.config.arm_values, ~forced)  # type: ignore[union-attr]
-            arms = _pick(probabilities, _row_sum(probabilities), u_pick)
+        probabilities: FloatArray | None = None
+        if self.strategy.samples:
+            assert u_draw is not None
+            arms = self.strategy.choose(est, self.config.arm_values, u_draw, u_pick)  # type: ignore[union-attr]
+            if with_probabilities:  # the distribution where the forced phase does not override it
+                probabilities = self.strategy.distribution(est, self.config.arm_values, ~forced)  # type: ignore[union-attr]
             reason = np.full(arms.shape, SAMPLE, dtype=np.int8)
         else:
-            arms, probabilities, reason = self._explore_or_exploit(est, day, u_coin, u_pick, uniform)
+            arms, probabilities, reason = self._explore_or_exploit(est, day, u_coin, u_pick, uniform,
+                                                                   with_probabilities)
 
         if forced.any():
             forced_arm = _pick(quota, quota_total, u_pick)
             arms = np.where(forced, forced_arm, arms)
-            share = quota / np.where(forced, quota_total, 1.0)[:, None]
-            probabilities = np.where(forced[:, None], share, probabilities)
+            if probabilities is not None:
+                share = quota / np.where(forced, quota_total, 1.0)[:, None]
+                probabilities = np.where(forced[:, None], share, probabilities)
             reason = np.where(forced, np.int8(FORCED), reason)
         if floor:
             arms = np.where(floored, uniform, arms)
-            probabilities = floor + (1.0 - kf) * probabilities
+            if probabilities is not None:
+                probabilities = floor + (1.0 - kf) * probabilities
             reason = np.where(floored, np.int8(FLOOR), reason)
-        propensity = probabilities[np.arange(arms.shape[0]), arms]
+        propensity = None if probabilities is None else probabilities[np.arange(arms.shape[0]), arms]
         return Decision(arms, propensity, forced, probabilities, reason)
 
     def _explore_or_exploit(
-        self, est: Estimate, day: int, u_coin: FloatArray, u_pick: FloatArray, uniform: IntArray
-    ) -> tuple[IntArray, FloatArray, npt.NDArray[np.int8]]:
-        """Steps 2 and 3 of the rule: (arms, p over the arms (n, K), reason)."""
+        self, est: Estimate, day: int, u_coin: FloatArray, u_pick: FloatArray, uniform: IntArray,
+        with_probabilities: bool = True,
+    ) -> tuple[IntArray, FloatArray | None, npt.NDArray[np.int8]]:
+        """Steps 2 and 3 of the rule: (arms, p over the arms (n, K) or None, reason)."""
         k = self.n_arms
         scores = self.strategy.scores(est, day)  # type: ignore[union-attr]
         scores = np.where(np.isnan(scores), -np.inf, scores)
@@ -230,6 +269,8 @@ class Policy:
         e = self.strategy.explore_probability(day)
         explore = u_coin < e
         arms = np.where(explore, uniform, greedy)
+        if not with_probabilities:
+            return arms, None, np.where(explore, np.int8(EXPLORE), np.int8(EXPLOIT))
         # e = 0: e / k + (1 - e) * x is x exactly, so skip those two passes
         probabilities = best / n_best[:, None] if e == 0.0 else e / k + (1.0 - e) * best / n_best[:, None]
         return arms, probabilities, np.where(explore, np.int8(EXPLORE), np.int8(EXPLOIT))
@@ -238,7 +279,8 @@ class Policy:
         """``fold`` for one player's history (sequences of length T); see the module docstring."""
         return self.oracle.fold_one(arms, rewards, observed)
 
-    def decide_one(self, state: PlayerState, day: int, u_coin: float, u_pick: float) -> PlayerDecision:
+    def decide_one(self, state: PlayerState, day: int, u_coin: float, u_pick: float,
+                   u_draw: Sequence[float] | None = None) -> PlayerDecision:
         """``decide`` for one player (a ``PlayerState`` and float uniforms), step by step.
 
         During forced exploration the batch path's estimate and greedy choice are discarded, so
@@ -246,6 +288,8 @@ class Policy:
         """
         if day < 1:
             raise ValueError("day is 1-based")
+        if self.strategy.samples and u_draw is None:
+            raise ValueError("a sampling strategy needs u_draw, the posterior uniforms (rng.posterior_uniform_list)")
         k = self.n_arms
         floor = self.config.min_propensity
         kf = k * floor
@@ -258,8 +302,10 @@ class Policy:
             probabilities = [q / quota_total for q in quota]
         elif self.strategy.samples:
             est = self.oracle.estimate_one(state, with_stderr=True)
+            assert u_draw is not None
             probabilities = self.strategy.distribution_one(est, self.config.arm_values)  # type: ignore[union-attr]
-            arm, reason = _pick_one(probabilities, _sum_one(probabilities), u_pick), "sample"
+            arm = self.strategy.choose_one(est, self.config.arm_values, list(u_draw), u_pick)  # type: ignore[union-attr]
+            reason = "sample"
         else:
             est = self.oracle.estimate_one(state, with_stderr=self.strategy.needs_stderr)
             scores = [-math.inf if s != s else s for s in self.strategy.scores_one(est, day)]  # type: ignore[union-attr]

@@ -18,7 +18,15 @@ from functools import lru_cache
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Purpose", "decision_uniform_pair", "decision_uniforms", "player_key", "player_keys"]
+__all__ = [
+    "Purpose",
+    "decision_uniform_pair",
+    "decision_uniforms",
+    "player_key",
+    "player_keys",
+    "posterior_uniform_list",
+    "posterior_uniforms",
+]
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -32,6 +40,12 @@ class Purpose(IntEnum):
     """What a draw is for; distinct purposes give independent streams."""
 
     DECISION = 1
+    # Thompson sampling's posterior draws: purpose POSTERIOR + j gives the draws of arms 2j and
+    # 2j + 1 (two 32-bit uniforms per hash), for j < MAX_ARMS / 2.
+    POSTERIOR = 2
+
+
+_POSTERIOR_HASHES = 32  # purposes 2..33: uniforms for up to 64 arms
 
 
 def _mix(z: npt.NDArray[np.uint64]) -> npt.NDArray[np.uint64]:
@@ -84,6 +98,28 @@ def decision_uniforms(
     return u_coin, u_pick
 
 
+def posterior_uniforms(keys: npt.NDArray[np.uint64], day: int, k: int) -> npt.NDArray[np.float64]:
+    """K independent uniforms in (0, 1) per player for ``day``, shape (n, k): the uniforms of
+    Thompson sampling's posterior draws (one per arm), independent of ``decision_uniforms``.
+
+    Arm 2j takes the high and arm 2j + 1 the low 32 bits of the hash for purpose POSTERIOR + j;
+    a 32-bit integer x gives ``(x + 0.5) / 2**32``, so neither 0 nor 1 (nor 1/2) occurs.
+    """
+    if day < 0:
+        raise ValueError("day must be >= 0")
+    if not 1 <= k <= 2 * _POSTERIOR_HASHES:
+        raise ValueError(f"k must be in 1..{2 * _POSTERIOR_HASHES}")
+    out = np.empty((keys.shape[0], k))
+    for j in range((k + 1) // 2):
+        counter = _mix(np.array([(day << 8) | (int(Purpose.POSTERIOR) + j)], dtype=np.uint64) * _GOLDEN)
+        with np.errstate(over="ignore"):
+            h = _mix(keys ^ counter)
+        out[:, 2 * j] = ((h >> np.uint64(32)).astype(np.float64) + 0.5) * _TWO_POW_M32
+        if 2 * j + 1 < k:
+            out[:, 2 * j + 1] = ((h & _LOW32).astype(np.float64) + 0.5) * _TWO_POW_M32
+    return out
+
+
 # --- one player on Python ints -----------------------------------------------------------------
 # SplitMix64 on Python ints reduced mod 2**64 is exactly numpy's wrapping uint64 arithmetic, and
 # a 32-bit integer times 2**-32 is exact in both; tests/core/test_single_player.py pins
@@ -114,3 +150,17 @@ def decision_uniform_pair(key: int, day: int, purpose: Purpose = Purpose.DECISIO
         raise ValueError("day must be >= 0")
     h = _mix_int(key ^ _counter(day, int(purpose)))
     return (h >> 32) * _TWO_POW_M32, (h & 0xFFFFFFFF) * _TWO_POW_M32
+
+
+def posterior_uniform_list(key: int, day: int, k: int) -> list[float]:
+    """``posterior_uniforms`` for one player whose key is the int ``key``: a list of k floats."""
+    if day < 0:
+        raise ValueError("day must be >= 0")
+    if not 1 <= k <= 2 * _POSTERIOR_HASHES:
+        raise ValueError(f"k must be in 1..{2 * _POSTERIOR_HASHES}")
+    out: list[float] = []
+    for j in range((k + 1) // 2):
+        h = _mix_int(key ^ _counter(day, int(Purpose.POSTERIOR) + j))
+        out.append(((h >> 32) + 0.5) * _TWO_POW_M32)
+        out.append(((h & 0xFFFFFFFF) + 0.5) * _TWO_POW_M32)
+    return out[:k]

@@ -26,11 +26,28 @@ and differ only through beta_O. So the arms with the largest O_a share ``P(beta_
 every arm strictly between them is never chosen, whatever the data (equal O_a everywhere:
 uniform). With a ridge penalty the same formula is read as the posterior under the penalty's
 Gaussian prior.
+
+**The draw** (``Thompson.choose``) is Thompson sampling itself: each arm's mean is drawn from its
+posterior with its own counter-based uniform (``rng.posterior_uniforms``) by the inverse CDF,
+``m_a + s_a Q_{nu_a}(u_a)``, and the arm with the largest draw is chosen (ties, which only
+point masses produce, shared uniformly with ``u_pick``; arms without a proper posterior first,
+uniformly with ``u_pick``). Over the regression posterior one uniform draws the sign of beta_O:
+positive iff ``Q_nu(u) > -beta_hat_O / (scale se_O)``, then an arm of the largest (or smallest)
+O_a uniformly with ``u_pick``. So the chosen arm has exactly the distribution the module's
+probabilities give (up to the accuracy of each: the quantile below is within 1e-9 of the t CDF's
+inverse in probability, the probabilities within 1e-6), and drawing needs no integral: the
+simulation engine, which does not log probabilities, skips them.
+
+``Q_nu`` is a cubic Hermite interpolation of the exact t quantile (values and slopes from
+``scipy.special.stdtrit`` and the t density) on a grid that is uniform within each binade of
+``v = min(u, 1 - u)`` (``BINADES`` binades down to 2**-33, ``PER_BINADE`` cells each), located
+with ``frexp``: only exactly rounded operations, so a row's bits do not depend on its batch.
 """
 
 from __future__ import annotations
 
 import itertools
+import threading
 
 import numpy as np
 import numpy.typing as npt
@@ -39,7 +56,8 @@ from scipy import special
 from app.bandit.config import ThompsonConfig
 from app.bandit.estimates import BoolArray, Estimate, FloatArray, IntArray, PlayerEstimate
 
-__all__ = ["NODES", "TABLE", "Thompson", "coefficient_sign", "independent_t"]
+__all__ = ["BINADES", "NODES", "PER_BINADE", "TABLE", "Thompson", "coefficient_sign", "independent_t", "t_quantile",
+           "warm_quantiles"]
 
 NODES = 20  # Gauss-Legendre nodes per piece
 TABLE = 4096
@@ -81,6 +99,92 @@ class _Tables:
 
 
 _TABLES = _Tables()
+
+
+BINADES = 32  # v = min(u, 1 - u) in [2**-33, 1/2]: the posterior uniforms' range
+PER_BINADE = 64
+_ROW = BINADES * (PER_BINADE + 1)
+
+
+class _Quantiles:
+    """Per degree of freedom met (rows built on demand, in any order): the t quantile and its slope
+    in the grid's cell coordinate at the ``PER_BINADE + 1`` points of each binade, flattened."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        empty = np.zeros(0)
+        # (row of each dof or -1, quantiles, slopes): replaced whole, so readers need no lock
+        self._data: tuple[IntArray, FloatArray, FloatArray] = (np.full(1, -1, dtype=np.int64), empty, empty)
+
+    def rows(self, dof: IntArray) -> tuple[IntArray, FloatArray, FloatArray]:
+        """(row index of each ``dof`` entry, quantile table, slope table); dof >= 1."""
+        row_of, q, d = self._data
+        if not dof.size:
+            return dof, q, d
+        if int(dof.max()) < row_of.size:
+            rows = row_of.take(dof)
+            if int(rows.min()) >= 0:
+                return rows, q, d
+        with self._lock:
+            self._data = self._grow(np.unique(dof))
+        row_of, q, d = self._data
+        return row_of.take(dof), q, d
+
+    def warm(self, top: int) -> None:
+        """Build the rows of every dof in 1..top now (e.g. before forking workers)."""
+        with self._lock:
+            self._data = self._grow(np.arange(1, top + 1))
+
+    def _grow(self, wanted: IntArray) -> tuple[IntArray, FloatArray, FloatArray]:
+        row_of, q, d = self._data
+        if int(wanted.max()) >= row_of.size:
+            row_of = np.concatenate([row_of, np.full(int(wanted.max()) + 1 - row_of.size, -1, dtype=np.int64)])
+        new = [int(nu) for nu in wanted if row_of[nu] < 0]
+        if not new:
+            return row_of, q, d
+        row_of = row_of.copy()
+        first = q.size // _ROW
+        row_of[new] = np.arange(first, first + len(new))
+        nu = np.array(new, dtype=np.float64)[:, None, None]
+        e = -(np.arange(BINADES, dtype=np.float64)[None, :, None] + 1.0)
+        v = (0.5 + np.arange(PER_BINADE + 1)[None, None, :] / (2 * PER_BINADE)) * np.exp2(e)
+        quant = special.stdtrit(nu, v)
+        log_pdf = (special.gammaln((nu + 1) / 2) - special.gammaln(nu / 2) - np.log(nu * np.pi) / 2
+                   - (nu + 1) / 2 * np.log1p(quant * quant / nu))
+        slope = np.exp(-log_pdf) * np.exp2(e) / (2 * PER_BINADE)  # dQ/dv * dv/d(cell coordinate)
+        quant[:, 0, -1] = 0.0  # v = 1/2
+        return row_of, np.concatenate([q, quant.ravel()]), np.concatenate([d, slope.ravel()])
+
+
+_QUANTILES = _Quantiles()
+
+
+def warm_quantiles(top: int) -> None:
+    """Build the quantile rows of every dof in 1..top now (a process about to fork workers)."""
+    _QUANTILES.warm(top)
+
+
+_BELOW_HALF = 0.5 - 2.0**-54  # the largest float below 1/2; Q there is -1.4e-16 (|Q| < 1e-15 for any dof)
+
+
+def t_quantile(u: FloatArray, dof: IntArray) -> FloatArray:
+    """Student's t quantile Q_dof(u) for u in [2**-33, 1 - 2**-33] (elementwise; dof >= 1 of u's
+    shape): the interpolation of the module docstring."""
+    shape = u.shape
+    flat = u.ravel()
+    rows, q, d = _QUANTILES.rows(dof.ravel())
+    # v = min(u, 1 - u) just below 1/2 at most, so that it lies in a binade of the grid
+    m, e = np.frexp(np.minimum(np.minimum(flat, 1.0 - flat), _BELOW_HALF))
+    pos = (m - 0.5) * (2 * PER_BINADE)
+    j = pos.astype(np.int64)
+    t = pos - j
+    idx = rows * _ROW - (PER_BINADE + 1) * (e + 1) + j  # binade -1 - e
+    t2 = t * t
+    t3 = t2 * t
+    h01 = 3.0 * t2 - 2.0 * t3
+    z = ((1.0 - h01) * q.take(idx) + (t3 - 2.0 * t2 + t) * d.take(idx)
+         + h01 * q.take(idx + 1) + (t3 - t2) * d.take(idx + 1))
+    return np.where(flat > 0.5, -z, z).reshape(shape)
 
 
 def _z(w: FloatArray) -> FloatArray:
@@ -205,17 +309,110 @@ class Thompson:
             out[rest] = independent_t(est.value[rest], self.config.scale * est.stderr[rest], est.dof[rest])
         return out
 
+    def choose(self, est: Estimate, arm_values: tuple[float, ...], u_draw: FloatArray, u_pick: FloatArray) -> IntArray:
+        """The arm of each row, shape (n,), drawn by sampling the posterior (see the module): the
+        largest of the arms' posterior draws, ``u_draw`` (n, K) their uniforms."""
+        assert est.stderr is not None and est.dof is not None
+        n = est.value.shape[0]
+        if est.effect_dof is None:  # the mean oracle: every row independent
+            return _independent_draw(est.value, self.config.scale * est.stderr, est.dof, u_draw, u_pick)
+        arms = np.empty(n, dtype=np.int64)
+        used = est.effect_dof > 0
+        if used.any():
+            assert est.effect is not None and est.effect_stderr is not None and est.effect_dof is not None
+            arms[used] = _sign_draw(est.effect[used], est.effect_stderr[used], est.effect_dof[used],
+                                    self.config.scale, arm_values, u_draw[used, 0], u_pick[used])
+        rest = ~used
+        if rest.any():
+            arms[rest] = _independent_draw(est.value[rest], self.config.scale * est.stderr[rest], est.dof[rest],
+                                           u_draw[rest], u_pick[rest])
+        return arms
+
+    def choose_one(self, est: PlayerEstimate, arm_values: tuple[float, ...], u_draw: list[float], u_pick: float) -> int:
+        """``choose`` for one player: the batch code on a batch of one (its row's bits)."""
+        return int(self.choose(_batch_of_one(est), arm_values, np.array([u_draw]), np.array([u_pick]))[0])
+
     def distribution_one(self, est: PlayerEstimate, arm_values: tuple[float, ...]) -> list[float]:
         """``distribution`` for one player: the batch code on a batch of one (its row's bits)."""
-        def arr(x: object, dtype: npt.DTypeLike) -> npt.NDArray[np.generic] | None:
-            return None if x is None else np.array([x], dtype=dtype)
-
-        batch = Estimate(
-            np.array([est.value], dtype=np.float64), arr(est.stderr, np.float64),  # type: ignore[arg-type]
-            arr(est.dof, np.int64), np.array([est.count], dtype=np.int64),  # type: ignore[arg-type]
-            arr(est.effect, np.float64), arr(est.effect_stderr, np.float64),  # type: ignore[arg-type]
-            arr(est.effect_dof, np.int64),  # type: ignore[arg-type]
-        )
-        result: list[float] = self.distribution(batch, arm_values)[0].tolist()
+        result: list[float] = self.distribution(_batch_of_one(est), arm_values)[0].tolist()
         return result
+
+
+def _batch_of_one(est: PlayerEstimate) -> Estimate:
+    def arr(x: object, dtype: npt.DTypeLike) -> npt.NDArray[np.generic] | None:
+        return None if x is None else np.array([x], dtype=dtype)
+
+    return Estimate(
+        np.array([est.value], dtype=np.float64), arr(est.stderr, np.float64),  # type: ignore[arg-type]
+        arr(est.dof, np.int64), np.array([est.count], dtype=np.int64),  # type: ignore[arg-type]
+        arr(est.effect, np.float64), arr(est.effect_stderr, np.float64),  # type: ignore[arg-type]
+        arr(est.effect_dof, np.int64),  # type: ignore[arg-type]
+    )
+
+
+def _uniform_among(member: FloatArray, u_pick: FloatArray) -> IntArray:
+    """An index where ``member`` (n, K) is 1, uniformly by inverse CDF of u_pick (as the policy's
+    tie-break): the first index whose running count exceeds ``u_pick * count``."""
+    total = member[:, 0]
+    for a in range(1, member.shape[1]):
+        total = total + member[:, a]
+    target = u_pick * total
+    cum = member[:, 0]
+    idx = (cum <= target).astype(np.int64)
+    for a in range(1, member.shape[1] - 1):
+        cum = cum + member[:, a]
+        idx += cum <= target
+    return idx
+
+
+def _independent_draw(value: FloatArray, scale: FloatArray, dof: IntArray, u_draw: FloatArray,
+                      u_pick: FloatArray) -> IntArray:
+    """The argmax of ``value + scale * Q_dof(u_draw)`` per row; arms without a proper posterior
+    first (as ``independent_t``), ties uniformly, both by ``u_pick``."""
+    n = value.shape[0]
+    unknown = ~(np.isfinite(value) & np.isfinite(scale) & (dof >= 1))
+    some = unknown.any(axis=1)
+    if not some.any():
+        return _largest_draw(value, scale, dof, u_draw, u_pick)
+    arms = np.empty(n, dtype=np.int64)
+    arms[some] = _uniform_among(unknown[some].astype(np.float64), u_pick[some])
+    rows = ~some
+    if rows.any():
+        arms[rows] = _largest_draw(value[rows], scale[rows], dof[rows], u_draw[rows], u_pick[rows])
+    return arms
+
+
+def _largest_draw(value: FloatArray, scale: FloatArray, dof: IntArray, u_draw: FloatArray,
+                  u_pick: FloatArray) -> IntArray:
+    """The argmax of ``value + scale * Q_dof(u_draw)`` (proper posteriors), ties uniformly by u_pick."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        draw = value + np.maximum(scale, _TINY) * t_quantile(u_draw, dof)
+    k = draw.shape[1]
+    top = draw[:, 0]
+    arm = np.zeros(draw.shape[0], dtype=np.int64)
+    for a in range(1, k):
+        col = draw[:, a]
+        arm = np.where(col > top, a, arm)
+        top = np.maximum(top, col)
+    maximisers = (draw[:, 0] == top).astype(np.int64)
+    for a in range(1, k):
+        maximisers += draw[:, a] == top
+    tied = maximisers > 1
+    if tied.any():  # only point masses tie: shared uniformly, as the probabilities do
+        arm[tied] = _uniform_among((draw[tied] == top[tied, None]).astype(np.float64), u_pick[tied])
+    return arm
+
+
+def _sign_draw(effect: FloatArray, stderr: FloatArray, dof: IntArray, scale: float, arm_values: tuple[float, ...],
+               u: FloatArray, u_pick: FloatArray) -> IntArray:
+    """A draw of beta_O's sign, then an arm of the largest (positive) or smallest (negative) O_a,
+    uniformly by ``u_pick``: the event of ``coefficient_sign``'s probabilities."""
+    values = np.asarray(arm_values, dtype=np.float64)
+    top = (values == values.max()).astype(np.float64)
+    bottom = (values == values.min()).astype(np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.nan_to_num(effect / (scale * stderr), nan=0.0)
+    up = t_quantile(u, dof) > -t  # P = F_dof(t), coefficient_sign's "up"
+    member = np.where(up[:, None], top, bottom)
+    return _uniform_among(member, u_pick)
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from sqlalchemy import Connection
 
-from app.bandit import decision_uniform_pair, player_key
+from app.bandit import player_key
 from app.repositories import players as repo
 from app.repositories.players import DecisionRow, PlayerLog
 from app.schemas.players import ArmRef, ArmStats, DecisionOut, HistoryPage, PlayerSummary, RewardOut
@@ -63,7 +63,7 @@ class Computed:
 def compute_decision(compiled: CompiledVersion, player_id: str, log: PlayerLog) -> Computed:
     """The core's decision for day ``len(log) + 1`` given the player's log (ordered by day).
 
-    Uses the core's single-player path (``Policy.fold_one``, ``decision_uniform_pair``,
+    Uses the core's single-player path (``Policy.fold_one``, ``Policy.draws_one``,
     ``Policy.decide_one``): bit for bit the batch path's decision for this player (pinned by
     tests/core/test_single_player.py), without numpy's per-call overhead on a batch of one.
     """
@@ -75,8 +75,7 @@ def compute_decision(compiled: CompiledVersion, player_id: str, log: PlayerLog) 
         [s is not None for s in steps],
     )
     day = len(log) + 1
-    u_coin, u_pick = decision_uniform_pair(player_key(compiled.config.seed, player_id), day)
-    d = policy.decide_one(state, day, u_coin, u_pick)
+    d = policy.decide_one(state, day, *policy.draws_one(player_key(compiled.config.seed, player_id), day))
     return Computed(d.arm, d.propensity, d.forced, d.probabilities, d.reason)
 
 

@@ -11,7 +11,7 @@ import statistics
 import time
 from typing import Any
 
-from app.bandit import BanditConfig, Policy, decision_uniform_pair, player_key
+from app.bandit import BanditConfig, Policy, player_key
 
 __all__ = ["ARMS", "PAIRS", "bandit_cpu", "history"]
 
@@ -40,8 +40,7 @@ def decide(policy: Policy, seed: int, player: str, arms: list[int], steps: list[
     """One decision for day ``len(arms) + 1``, as the service makes it."""
     state = policy.fold_one(arms, [0.0 if s is None else float(s) for s in steps], [s is not None for s in steps])
     day = len(arms) + 1
-    u_coin, u_pick = decision_uniform_pair(player_key(seed, player), day)
-    return int(policy.decide_one(state, day, u_coin, u_pick).arm)
+    return int(policy.decide_one(state, day, *policy.draws_one(player_key(seed, player), day)).arm)
 
 
 def bandit_cpu(days: int = 1000, calls: int = 30) -> dict[str, dict[str, float]]:

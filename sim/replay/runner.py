@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.bandit import REASONS, BanditConfig, Policy, decision_uniforms, player_keys
+from app.bandit import REASONS, BanditConfig, Policy, player_keys
 from sim.engine import Cell
 from sim.experiments import FORCED_PULLS
 from sim.replay.client import ApiError, StrideClient
@@ -337,7 +337,7 @@ def core_check(result: CellReplay) -> tuple[int, list[str]]:
 
     The state for study day t is the core's ``fold`` of the player's earlier decisions with the
     rewards the client had posted before asking (``known_before``); the draws are
-    ``decision_uniforms(player_keys(seed, [player]), t)``. A decision matches when the arm, the
+    ``Policy.draws(player_keys(seed, [player]), t)``. A decision matches when the arm, the
     propensity, every arm's probability (bit for bit) and the reason agree. Returns (decisions,
     mismatches).
     """
@@ -353,8 +353,8 @@ def core_check(result: CellReplay) -> tuple[int, list[str]]:
             observed = np.array(dec.known_before, dtype=bool).reshape(1, t)
             rewards = np.where(observed[0], steps_all[:t], 0.0).reshape(1, t)
             state = policy.fold(arms_all[:t].reshape(1, t), rewards, observed)
-            u_coin, u_pick = decision_uniforms(keys, t + 1)
-            want = policy.decide(state, t + 1, u_coin, u_pick)
+            want = policy.decide(state, t + 1, *policy.draws(keys, t + 1))
+            assert want.probabilities is not None and want.propensity is not None
             total += 1
             probabilities = tuple(want.probabilities[0].tolist())
             reason = REASONS[int(want.reason[0])]

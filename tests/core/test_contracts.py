@@ -24,7 +24,6 @@ from app.bandit import (
     ThompsonConfig,
     UCB1Config,
     UCBTConfig,
-    decision_uniforms,
     player_keys,
 )
 
@@ -77,7 +76,7 @@ def _simulate(policy: Policy, n: int, days: int, seed: int = 3, observe_p: float
     state = policy.init(n)
     arms_h, rew_h, obs_h, decisions = [], [], [], []
     for t in range(1, days + 1):
-        d = policy.decide(state, t, *decision_uniforms(keys, t))
+        d = policy.decide(state, t, *policy.draws(keys, t))
         rewards = np.rint(level[:, 0] * (1 + 0.1 * d.arms) + env.normal(0, 500, n)).clip(0)
         observed = env.random(n) < observe_p
         state = policy.update(state, d.arms, rewards, observed)
@@ -122,11 +121,11 @@ class TestPolicyContract:
         _, _, arms, rewards, observed = _simulate(policy, n=n, days=days, observe_p=0.8)
         keys = player_keys(3, [str(i) for i in range(n)])
         batch = policy.fold(arms, rewards, observed)
-        d_batch = policy.decide(batch, days + 1, *decision_uniforms(keys, days + 1))
+        d_batch = policy.decide(batch, days + 1, *policy.draws(keys, days + 1))
         e_batch = policy.oracle.estimate(batch, with_stderr=True)
         for i in range(n):
             single = policy.fold(arms[i : i + 1], rewards[i : i + 1], observed[i : i + 1])
-            d = policy.decide(single, days + 1, *decision_uniforms(keys[i : i + 1], days + 1))
+            d = policy.decide(single, days + 1, *policy.draws(keys[i : i + 1], days + 1))
             assert d.arms[0] == d_batch.arms[i]
             assert d.propensity[0] == d_batch.propensity[i]
             e = policy.oracle.estimate(single, with_stderr=True)
@@ -145,8 +144,8 @@ class TestPolicyContract:
         state, _, _arms, rewards, _observed = _simulate(policy, n=8, days=20, observe_p=0.9)
         keys = player_keys(1, [str(i) for i in range(8)])
         before = copy.deepcopy(state)
-        u = decision_uniforms(keys, 21)
-        u_before = (u[0].copy(), u[1].copy())
+        u = policy.draws(keys, 21)
+        u_before = tuple(None if x is None else x.copy() for x in u)
         d = policy.decide(state, 21, *u)
         policy.oracle.estimate(state, with_stderr=True)
         arms_c, rew_c = d.arms.copy(), rewards[:, 0].copy()
@@ -155,6 +154,7 @@ class TestPolicyContract:
         _assert_states_equal(state, before)
         np.testing.assert_array_equal(u[0], u_before[0])
         np.testing.assert_array_equal(u[1], u_before[1])
+        np.testing.assert_array_equal(u[2], u_before[2])  # type: ignore[arg-type]
         np.testing.assert_array_equal(d.arms, arms_c)
         np.testing.assert_array_equal(rewards[:, 0], rew_c)
         assert obs.all()

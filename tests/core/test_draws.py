@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from app.bandit import BanditConfig, Policy, decision_uniforms, player_keys
+from app.bandit import BanditConfig, Policy, player_keys
 
 PLAYERS = 40_000
 STRATEGIES = [
@@ -46,7 +46,7 @@ def test_drawn_arms_follow_the_logged_distribution(strategy: dict, oracle: dict,
     state = policy.fold(np.tile(arms, (PLAYERS, 1)), np.tile(rewards, (PLAYERS, 1)), np.ones((PLAYERS, t), bool))
     day = t + 1
     keys = player_keys(1234 + t, [f"player-{i}" for i in range(PLAYERS)])
-    d = policy.decide(state, day, *decision_uniforms(keys, day))
+    d = policy.decide(state, day, *policy.draws(keys, day))
     p = d.probabilities[0]
     assert (d.probabilities == p).all()  # one state, one distribution, whatever the uniforms
     assert np.all(p >= floor)

@@ -18,7 +18,7 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from app.bandit import REASONS, BanditConfig, Decision, Policy, decision_uniforms, player_keys
+from app.bandit import REASONS, BanditConfig, Decision, Policy, player_keys
 from app.bandit.oracles import State
 from tests.core.test_single_player import _batch, cases
 
@@ -68,11 +68,11 @@ def _decide_without_floor(policy: Policy, state: State, day: int, u_coin: Any, u
     return arms, propensity, forced
 
 
-def _decide(cfg: BanditConfig, hist: Any, day: int, seed: int = 7) -> tuple[Policy, State, Decision, Any, Any]:
+def _decide(cfg: BanditConfig, hist: Any, day: int, seed: int = 7) -> tuple[Policy, State, Decision, Any, Any, Any]:
     policy = Policy(cfg)
     state = policy.fold(*_batch(hist))
-    u_coin, u_pick = decision_uniforms(player_keys(seed, [str(i) for i in range(len(hist))]), day)
-    return policy, state, policy.decide(state, day, u_coin, u_pick), u_coin, u_pick
+    u_coin, u_pick, u_draw = policy.draws(player_keys(seed, [str(i) for i in range(len(hist))]), day)
+    return policy, state, policy.decide(state, day, u_coin, u_pick, u_draw), u_coin, u_pick, u_draw
 
 
 def _with_floor(cfg: BanditConfig, f: float) -> BanditConfig:
@@ -84,7 +84,7 @@ def _with_floor(cfg: BanditConfig, f: float) -> BanditConfig:
 def test_probabilities_are_a_floored_distribution_holding_the_propensity(case: Any, extra: int, seed: int) -> None:
     cfg, _, hist = case
     day = len(hist[0][0]) + extra
-    _, _, d, _, _ = _decide(cfg, hist, day, seed)
+    _, _, d, _, _, _ = _decide(cfg, hist, day, seed)
     n, k = len(hist), cfg.n_arms
     assert d.probabilities.shape == (n, k) and d.probabilities.dtype == np.float64
     assert d.reason.shape == (n,) and d.reason.dtype == np.int8
@@ -105,7 +105,7 @@ def test_no_floor_decides_as_the_rule_without_floor(case: Any, extra: int, seed:
     assume(cfg.strategy.kind != "thompson")  # the rule before the floor had no sampling strategy
     cfg = _with_floor(cfg, 0.0)
     day = len(hist[0][0]) + extra
-    policy, state, d, u_coin, u_pick = _decide(cfg, hist, day, seed)
+    policy, state, d, u_coin, u_pick, _ = _decide(cfg, hist, day, seed)
     arms, propensity, forced = _decide_without_floor(policy, state, day, u_coin, u_pick)
     assert np.array_equal(d.arms, arms)
     assert d.propensity.tobytes() == propensity.tobytes()
@@ -122,9 +122,9 @@ def test_floor_is_the_exact_mixture_and_its_draw(case: Any, extra: int, seed: in
     k = cfg.n_arms
     f = share / k
     day = len(hist[0][0]) + extra
-    policy, state, bare, u_coin, u_pick = _decide(_with_floor(cfg, 0.0), hist, day, seed)
+    policy, state, bare, u_coin, u_pick, u_draw = _decide(_with_floor(cfg, 0.0), hist, day, seed)
     floored = Policy(_with_floor(cfg, f))
-    d = floored.decide(state, day, u_coin, u_pick)
+    d = floored.decide(state, day, u_coin, u_pick, u_draw)
     kf = k * f
     assert d.probabilities.tobytes() == (f + (1.0 - kf) * bare.probabilities).tobytes()
     hit = u_coin < kf
@@ -133,7 +133,7 @@ def test_floor_is_the_exact_mixture_and_its_draw(case: Any, extra: int, seed: in
     assert np.all(d.reason[hit] == REASONS.index("floor"))
     if kf < 1.0:
         rescaled = (u_coin - kf) / (1.0 - kf)
-        rule = policy.decide(state, day, rescaled, u_pick)
+        rule = policy.decide(state, day, rescaled, u_pick, u_draw)
         assert np.array_equal(d.arms[~hit], rule.arms[~hit])
         assert np.array_equal(d.reason[~hit], rule.reason[~hit])
     assert np.array_equal(d.forced, bare.forced)

@@ -100,8 +100,9 @@ def test_target_view_is_the_core_decision_on_each_folded_history(
     policy = Policy(config)
     for t in (0, 1, 5, 11):
         state = policy.fold(log.arms[:, :t], log.rewards[:, :t], log.observed[:, :t])
-        u = np.random.default_rng(t).random(50)  # the distribution does not depend on the draws
-        np.testing.assert_array_equal(view.probabilities[:, t], policy.decide(state, t + 1, u, u).probabilities)
+        u = np.random.default_rng(t).random((50, 3))  # the distribution does not depend on the draws
+        np.testing.assert_array_equal(view.probabilities[:, t],
+                                      policy.decide(state, t + 1, u[:, 0], u[:, 1], u).probabilities)
         value = policy.oracle.estimate(state).value
         finite = np.isfinite(value)
         np.testing.assert_array_equal(view.model[:, t][finite], value[finite])

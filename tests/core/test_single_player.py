@@ -146,9 +146,8 @@ def _check(cfg: BanditConfig, player: int, hist: list[tuple[list[int], list[floa
         )
     ids = [f"p{i}" for i in range(len(hist))]
     keys = player_keys(99, ids)
-    d = policy.decide(batch, day, *decision_uniforms(keys, day))
-    u = decision_uniform_pair(player_key(99, ids[player]), day)
-    got = policy.decide_one(one, day, *u)
+    d = policy.decide(batch, day, *policy.draws(keys, day))
+    got = policy.decide_one(one, day, *policy.draws_one(player_key(99, ids[player]), day))
     assert (got.arm, _bits(got.propensity), got.forced) == (
         int(d.arms[player]),
         d.propensity[player].tobytes(),
@@ -228,7 +227,7 @@ def test_compute_decision_equals_batch_row(case: Any, player_id: str, seed: int)
         LogRow(day + 1, start + dt.timedelta(days=day), a[day], int(r[day]) if o[day] else None) for day in range(t)
     )
     got = compute_decision(compiled, player_id, log)
-    ref = policy.decide(policy.fold(arms, rewards, observed), t + 1, *decision_uniforms(player_keys(seed, ids), t + 1))
+    ref = policy.decide(policy.fold(arms, rewards, observed), t + 1, *policy.draws(player_keys(seed, ids), t + 1))
     assert (got.arm, _bits(got.propensity), got.forced) == (
         int(ref.arms[player]),
         ref.propensity[player].tobytes(),

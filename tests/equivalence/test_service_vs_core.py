@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.bandit import REASONS, BanditConfig, Policy, decision_uniforms, player_keys
+from app.bandit import REASONS, BanditConfig, Policy, player_keys
 from tests.service.conftest import PAPER_ARMS, Api
 
 DAYS = 70
@@ -67,8 +67,7 @@ def test_service_equals_core_over_70_days(
     state = policy.init(n)
     pulls = np.zeros((n, 3), dtype=np.int64)
     for t in range(1, DAYS + 1):
-        u_coin, u_pick = decision_uniforms(keys, t)
-        ref = policy.decide(state, t, u_coin, u_pick)
+        ref = policy.decide(state, t, *policy.draws(keys, t))
         rewards = np.zeros(n)
         observed = np.zeros(n, dtype=bool)
         date = (START + dt.timedelta(days=t - 1)).isoformat()
@@ -123,7 +122,7 @@ def test_late_rewards_are_used_from_then_on(api: Api) -> None:
         a = np.array([arms], dtype=np.int64).reshape(1, -1)
         r = np.array([[0.0 if s is None else float(s) for s in steps]]).reshape(1, -1)
         o = np.array([[s is not None for s in steps]], dtype=bool).reshape(1, -1)
-        ref = policy.decide(policy.fold(a, r, o), t, *decision_uniforms(keys, t))
+        ref = policy.decide(policy.fold(a, r, o), t, *policy.draws(keys, t))
         got = api.next_arm(key, pid, (START + dt.timedelta(days=t - 1)).isoformat()).json()
         assert (got["arm"]["index"], got["propensity"]) == (int(ref.arms[0]), float(ref.propensity[0])), t
         arms.append(got["arm"]["index"])

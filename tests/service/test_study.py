@@ -168,7 +168,7 @@ def _single_player_ips(history: dict[str, list[dict[str, Any]]], target: BanditC
             state = policy.fold_one([x["arm"]["index"] for x in before],
                                     [0.0 if x["steps"] is None else float(x["steps"]) for x in before],
                                     [x["steps"] is not None for x in before])
-            pi = policy.decide_one(state, d["day"], 0.5, 0.5).probabilities
+            pi = policy.decide_one(state, d["day"], 0.5, 0.5, [0.5] * policy.n_arms).probabilities
             terms.append(pi[d["arm"]["index"]] / d["propensity"] * d["steps"])
             rewards.append(d["steps"])
     return sum(terms) / len(terms), sum(rewards) / len(rewards)
