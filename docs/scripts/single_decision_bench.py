@@ -4,7 +4,7 @@
 
 For every strategy/oracle pair and history length it times ``compute_decision`` (the service's
 single-player path) and the batch path it replaces (``policy.fold`` on (1, T) arrays,
-``player_keys``, ``decision_uniforms``, ``policy.decide``), interleaved call by call so machine
+``player_keys``, ``policy.draws``, ``policy.decide``), interleaved call by call so machine
 noise hits both alike, checks they agree, and prints perf_counter medians and their ratio, and the
 single path's CPU time (thread time) median. ``--only`` keeps the pairs whose strategy kind
 starts with the given text.
@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from app.bandit import decision_uniforms, player_keys
+from app.bandit import player_keys
 from app.repositories.players import LogRow, PlayerLog
 from app.services.experiments import CompiledVersion, compile_version
 from app.services.players import compute_decision
@@ -44,8 +44,8 @@ def batch_decision(compiled: CompiledVersion, player_id: str, log: PlayerLog) ->
     state = policy.fold(arms, rewards, observed)
     day = t_prev + 1
     keys = player_keys(compiled.config.seed, [player_id])
-    u_coin, u_pick = decision_uniforms(keys, day)
-    d = policy.decide(state, day, u_coin, u_pick)
+    d = policy.decide(state, day, *policy.draws(keys, day))
+    assert d.propensity is not None
     return int(d.arms[0]), float(d.propensity[0]), bool(d.forced[0])
 
 
