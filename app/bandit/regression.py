@@ -238,11 +238,20 @@ class RegressionOracle:
             resid_dof = state["rows"] - p
             rss = state["yty"] - _dot(xty, beta)  # y'y - b'beta at the solution
             sigma2 = np.maximum(rss, 0.0) / np.where(resid_dof > 0, resid_dof, 1)
+            # Each arm's z = L^-1 x differs from the others' only in its last entry (the arms'
+            # feature vectors differ only in O), so the leading p - 1 entries w are solved once:
+            # the operations of _forward(low, x) and _dot(z, z), in their order (as estimate_one).
             lag = state["lag"]
+            feats = self._features(lag, np.zeros(lag.shape[0]))
+            w = _forward(low[: p - 1], feats[: p - 1])
+            ww = _dot(w, w) if w else None
             cols = []
             for v in self.arm_values:
-                z = _forward(low, self._features(lag, np.full(lag.shape[0], v)))
-                cols.append(np.sqrt(sigma2 * _dot(z, z)) * self.config.scale)
+                t = np.full(lag.shape[0], v)
+                for k in range(p - 1):
+                    t = t - low[p - 1][k] * w[k]
+                t = t / low[p - 1][p - 1]
+                cols.append(np.sqrt(sigma2 * (t * t if ww is None else ww + t * t)) * self.config.scale)
             stderr = np.where((resid_dof > 0)[:, None], np.stack(cols, axis=1), np.inf)
             dof = np.repeat(resid_dof[:, None], self.n_arms, axis=1)
             # beta_O's posterior (flat prior): t with resid_dof, scale sigma * sqrt((X'X)^-1_OO)
