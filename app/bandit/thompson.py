@@ -413,6 +413,8 @@ def _sign_draw(effect: FloatArray, stderr: FloatArray, dof: IntArray, scale: flo
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.nan_to_num(effect / (scale * stderr), nan=0.0)
     up = t_quantile(u, dof) > -t  # P = F_dof(t), coefficient_sign's "up"
+    if top.sum() == 1.0 and bottom.sum() == 1.0:  # one arm of the largest and one of the smallest O_a
+        return np.where(up, int(np.argmax(top)), int(np.argmax(bottom)))
     member = np.where(up[:, None], top, bottom)
     return _uniform_among(member, u_pick)
 
