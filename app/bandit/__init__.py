@@ -10,6 +10,7 @@ from app.bandit.config import (
     EGreedyConfig,
     MeanOracleConfig,
     OracleConfig,
+    PoolingConfig,
     RegressionOracleConfig,
     StrategyConfig,
     ThompsonConfig,
@@ -17,6 +18,7 @@ from app.bandit.config import (
     UCBTConfig,
 )
 from app.bandit.oracles import Estimate, MeanOracle, PlayerEstimate, PlayerState, RegressionOracle, State
+from app.bandit.pooling import Prior, PriorBatch, fit_prior, fit_priors
 from app.bandit.policy import ORACLES, REASONS, STRATEGIES, Decision, PlayerDecision, Policy
 from app.bandit.rng import Purpose, decision_uniform_pair, decision_uniforms, player_key, player_keys
 from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, student_t_critical
@@ -42,6 +44,9 @@ __all__ = [
     "PlayerEstimate",
     "PlayerState",
     "Policy",
+    "PoolingConfig",
+    "Prior",
+    "PriorBatch",
     "Purpose",
     "RegressionOracle",
     "RegressionOracleConfig",
@@ -53,6 +58,8 @@ __all__ = [
     "UCBTConfig",
     "decision_uniform_pair",
     "decision_uniforms",
+    "fit_prior",
+    "fit_priors",
     "player_key",
     "player_keys",
     "student_t_critical",

@@ -22,6 +22,7 @@ __all__ = [
     "EGreedyConfig",
     "MeanOracleConfig",
     "OracleConfig",
+    "PoolingConfig",
     "RegressionOracleConfig",
     "StrategyConfig",
     "ThompsonConfig",
@@ -157,6 +158,26 @@ class RegressionOracleConfig(_StrictConfig):
 OracleConfig = Annotated[MeanOracleConfig | RegressionOracleConfig, Field(discriminator="kind")]
 
 
+# --- learning across players ------------------------------------------------------------------
+
+
+class PoolingConfig(_StrictConfig):
+    """Partial pooling across players by empirical Bayes (``app.bandit.pooling``).
+
+    A prior (the population mean and between-player spread of each arm's mean reward, or of each
+    regression coefficient) is estimated from the experiment's players and combined with the
+    player's own observations; every strategy then uses the posterior's value, stderr and degrees
+    of freedom in place of the oracle's.
+
+    ``min_players``: an arm's (or a coefficient's) prior is estimated only from at least this many
+    players with data for it; below it that arm keeps the player's unpooled estimate, and a prior
+    with no usable arm is not made at all (decisions stay unpooled).
+    """
+
+    kind: Literal["empirical_bayes"] = "empirical_bayes"
+    min_players: int = Field(2, ge=2, le=1_000_000)
+
+
 # --- a whole bandit ---------------------------------------------------------------------------
 
 
@@ -169,6 +190,8 @@ class BanditConfig(_Config):
     ``min_propensity`` f, 0 <= f <= 1/K: every decision gives every arm a probability of at least
     f, the policy's own distribution p being mixed as ``f + (1 - K f) p`` (the forced phase
     included); 0 leaves every decision as the strategy alone makes it.
+    ``pooling``: learning across players (``PoolingConfig``); None decides each player from its
+    own observations alone.
     """
 
     arm_values: tuple[Annotated[float, Field(strict=True)], ...] = Field(min_length=MIN_ARMS, max_length=MAX_ARMS)
@@ -176,6 +199,7 @@ class BanditConfig(_Config):
     oracle: OracleConfig = MeanOracleConfig()
     forced_pulls: int = Field(1, ge=0, le=MAX_FORCED_PULLS, strict=True)
     min_propensity: float = Field(0.0, ge=0.0, le=1.0 / MIN_ARMS, strict=True)
+    pooling: PoolingConfig | None = None
 
     @field_validator("min_propensity")
     @classmethod

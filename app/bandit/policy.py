@@ -56,7 +56,8 @@ from app.bandit.config import (
     UCBTConfig,
 )
 from app.bandit.estimates import Estimate, _maximum
-from app.bandit.oracles import MeanOracle, Oracle, PlayerState, RegressionOracle, State
+from app.bandit.oracles import MeanOracle, Oracle, PlayerEstimate, PlayerState, RegressionOracle, State
+from app.bandit.pooling import Prior, PriorBatch, as_batch, forced_threshold, posterior, posterior_one
 from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy
 from app.bandit.thompson import Thompson
 
@@ -179,7 +180,12 @@ class Policy:
     def fold(self, arms: IntArray, rewards: FloatArray, observed: BoolArray) -> State:
         return self.oracle.fold(arms, rewards, observed)
 
-    def decide(self, state: State, day: int, u_coin: FloatArray, u_pick: FloatArray) -> Decision:
+    def decide(
+        self, state: State, day: int, u_coin: FloatArray, u_pick: FloatArray, prior: Prior | PriorBatch | None = None
+    ) -> Decision:
+        """The decisions of day ``day``; ``prior`` (one ``Prior`` for every row, or a
+        ``PriorBatch`` of one per row) replaces the oracle's estimates by the pooled posterior's
+        (``app.bandit.pooling``); None decides from each player's own observations alone."""
         if day < 1:
             raise ValueError("day is 1-based")
         k = self.n_arms
@@ -189,8 +195,13 @@ class Policy:
             floored = u_coin < kf
             u_coin = (u_coin - kf) / (1.0 - kf) if kf < 1.0 else np.zeros_like(u_coin)
         est = self.oracle.estimate(state, with_stderr=self.strategy.needs_stderr)
+        pulls: Any = self.forced_pulls
+        if prior is not None:
+            batch = as_batch(self.config, prior)
+            est = posterior(self.oracle, state, est, batch, self.strategy.needs_stderr)
+            pulls = forced_threshold(self.forced_pulls, self.config, batch)
         uniform = np.minimum((u_pick * k).astype(np.int64), k - 1)
-        quota = np.maximum(self.forced_pulls - state["count"], 0).astype(np.float64)
+        quota = np.maximum(pulls - state["count"], 0).astype(np.float64)
         quota_total = _row_sum(quota)
         forced = quota_total > 0
         if self.strategy.samples:  # the distribution where the forced phase does not override it
@@ -238,11 +249,14 @@ class Policy:
         """``fold`` for one player's history (sequences of length T); see the module docstring."""
         return self.oracle.fold_one(arms, rewards, observed)
 
-    def decide_one(self, state: PlayerState, day: int, u_coin: float, u_pick: float) -> PlayerDecision:
+    def decide_one(
+        self, state: PlayerState, day: int, u_coin: float, u_pick: float, prior: Prior | None = None
+    ) -> PlayerDecision:
         """``decide`` for one player (a ``PlayerState`` and float uniforms), step by step.
 
         During forced exploration the batch path's estimate and greedy choice are discarded, so
-        they are not computed.
+        they are not computed. With a ``prior`` the posterior is the batch code's on a batch of
+        one (``pooling.posterior_one``).
         """
         if day < 1:
             raise ValueError("day is 1-based")
@@ -250,18 +264,22 @@ class Policy:
         floor = self.config.min_propensity
         kf = k * floor
         uniform = min(int(u_pick * k), k - 1)
-        quota = [float(max(self.forced_pulls - c, 0)) for c in state["count"]]
+        pulls = self.forced_pulls
+        batch = None if prior is None else as_batch(self.config, prior)
+        if batch is not None:
+            pulls = int(forced_threshold(self.forced_pulls, self.config, batch)[0, 0])
+        quota = [float(max(pulls - c, 0)) for c in state["count"]]
         quota_total = _sum_one(quota)
         forced = quota_total > 0
         if forced:  # the batch path's forced pull overrides whatever it chose otherwise
             arm, reason = _pick_one(quota, quota_total, u_pick), "forced"
             probabilities = [q / quota_total for q in quota]
         elif self.strategy.samples:
-            est = self.oracle.estimate_one(state, with_stderr=True)
+            est = self._estimate_one(state, True, batch)
             probabilities = self.strategy.distribution_one(est, self.config.arm_values)  # type: ignore[union-attr]
             arm, reason = _pick_one(probabilities, _sum_one(probabilities), u_pick), "sample"
         else:
-            est = self.oracle.estimate_one(state, with_stderr=self.strategy.needs_stderr)
+            est = self._estimate_one(state, self.strategy.needs_stderr, batch)
             scores = [-math.inf if s != s else s for s in self.strategy.scores_one(est, day)]  # type: ignore[union-attr]
             top = scores[0]
             for s in scores[1:]:
@@ -280,3 +298,8 @@ class Policy:
                 arm, reason = uniform, "floor"
             probabilities = [floor + (1.0 - kf) * p for p in probabilities]
         return PlayerDecision(arm, probabilities[arm], forced, tuple(probabilities), reason)
+
+    def _estimate_one(self, state: PlayerState, with_stderr: bool, prior: PriorBatch | None) -> PlayerEstimate:
+        if prior is None:
+            return self.oracle.estimate_one(state, with_stderr=with_stderr)
+        return posterior_one(self.oracle, state, prior, with_stderr)
