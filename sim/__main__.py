@@ -138,6 +138,35 @@ def cmd_beyond(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_pooled(a: argparse.Namespace) -> int:
+    from sim.pooled import POOLED_STRATEGIES, cohort_bound, pooled_cells, results_json, write_report
+
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    hs = _floats(a.heterogeneity)
+    strategies = a.strategies or list(POOLED_STRATEGIES)
+    cells = pooled_cells(hs, strategies, not a.continuous)
+    chunk = a.chunk if a.chunk is not None else max(1, DEFAULT_CHUNK // a.cohort) * a.cohort
+    t0 = time.perf_counter()
+    results = run(cells, a.seed, a.runs, workers=a.workers, chunk=chunk, scheduler=a.scheduler,
+                  progress=False if a.no_progress else None, cohort=a.cohort, refresh_days=a.refresh_days)
+    engine_s = time.perf_counter() - t0
+    bounds = {(name, h): cohort_bound(simulator(name, integer=not a.continuous, heterogeneity=h), a.seed, a.runs,
+                                      a.cohort, chunk)
+              for name in SIMULATORS for h in hs}
+    elapsed = time.perf_counter() - t0
+    settings = {"rewards": "continuous" if a.continuous else "integer steps", "forced exploration": "no (1 pull)",
+                "prior refreshed every": f"{a.refresh_days} day(s)", "workers": a.workers, "chunk": chunk,
+                "time": f"{elapsed:.1f} s ({engine_s:.1f} s engine for {len(cells)} cells, "
+                        f"{a.runs * 70 * len(cells) / engine_s / 1e6:.2f} M decisions/s)"}
+    data = results_json(results, bounds, a.runs, a.cohort, a.seed, settings)
+    (out / "results.json").write_text(json.dumps(data, indent=2) + "\n")
+    write_report(out / "report.md", data)
+    print(f"{len(cells)} cells x {a.runs:,} runs in {elapsed:.1f} s; peak RSS {_peak_rss_mb():.0f} MB; "
+          f"wrote {out}/results.json, report.md")
+    return 0
+
+
 def cmd_table1(a: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     fit = backward_elimination(Simulator("pattern").stream(a.seed, a.days))
@@ -245,6 +274,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     _engine_args(p, 100_000)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_beyond)
+
+    p = sub.add_parser("pooled", help="learning across players: pooled vs unpooled at several heterogeneities")
+    p.add_argument("--runs", type=int, default=65_000)
+    p.add_argument("--cohort", type=int, default=1000, help="players per cohort (runs a multiple of it)")
+    p.add_argument("--heterogeneity", default="0,0.1,0.2", help="comma-separated h (each player's arm shift "
+                   "~ U(-h, h))")
+    p.add_argument("--refresh-days", type=int, default=1, help="recompute the prior every k days")
+    p.add_argument("--strategies", type=lambda s: s.split(","), help="default: the paper's and thompson")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=DEFAULT_WORKERS)
+    add_scheduler_option(p)
+    p.add_argument("--chunk", type=int, help="runs per chunk, a multiple of the cohort size")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--continuous", action="store_true", help="real-valued rewards instead of integer steps")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_pooled)
 
     p = sub.add_parser("table1", help="OLS with backward elimination over one pattern-simulator stream")
     p.add_argument("--days", type=int, default=500_000)

@@ -12,6 +12,15 @@ adjustment streams - and then plays every cell on them, looping over days only:
 
 Statistics are reduced per block of ``BLOCK`` run ids and the block partials are combined with
 ``math.fsum``, so results are bit-identical whatever the chunk size or the number of workers.
+
+**Cohort mode** (``cohort=C``): runs 0..R-1 are the players of R / C cohorts of C consecutive
+run ids that start together. A cell whose config pools (``BanditConfig.pooling``) recomputes
+each cohort's prior with ``app.bandit.fit_priors`` from the cohort's states at the end of every
+``refresh_days``-th day, exactly as the service's snapshot of that cohort would be, and decides
+the next days with it (day 1, before any data, is unpooled). Chunks hold whole cohorts,
+statistics are reduced per cohort and standard errors are over the cohorts' means (the players
+of a cohort are not independent once they share a prior); unpooled cells in the same run are
+reduced the same way, so that pooled and unpooled cells compare on equal terms.
 """
 
 from __future__ import annotations
@@ -28,7 +37,7 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
-from app.bandit import BanditConfig, Decision, Policy, decision_uniforms, player_keys
+from app.bandit import BanditConfig, Decision, Policy, PriorBatch, decision_uniforms, fit_priors, player_keys
 from sim.simulators import BLOCK, Simulator
 
 __all__ = ["DEFAULT_CHUNK", "LAST_DAYS", "Cell", "CellResult", "Shared", "Trajectories", "play", "run", "shared_streams",
@@ -70,6 +79,7 @@ class CellResult:
     last7: float
     last7_se: float
     arms: npt.NDArray[np.int8] | None = None
+    cohorts: int = 0  # cohort mode: the number of cohorts the SEs are over (0: over runs)
 
 
 @dataclass(frozen=True)
@@ -88,22 +98,30 @@ class Trajectories:
 
 @dataclass(frozen=True)
 class _Shared:
-    """What every cell of a chunk shares: decision uniforms (h, n) and each simulator's streams."""
+    """What every cell of a chunk shares: decision uniforms (h, n), each simulator's streams and
+    its per-player arm shifts (None without heterogeneity); ``cohort``: the cohort size in cohort
+    mode (the chunk's runs are whole cohorts), else None; ``refresh_days``: the prior's period."""
 
     u_coin: FloatArray
     u_pick: FloatArray
     streams: dict[Simulator, tuple[FloatArray, FloatArray]]
+    shifts: dict[Simulator, FloatArray | None] | None = None
+    cohort: int | None = None
+    refresh_days: int = 1
 
 
-def _shared(cells: Sequence[Cell], seed: int, run_ids: IntArray) -> _Shared:
+def _shared(cells: Sequence[Cell], seed: int, run_ids: IntArray, cohort: int | None = None,
+            refresh_days: int = 1) -> _Shared:
     horizon = _horizon(cells)
     keys = player_keys(seed, [str(i) for i in run_ids.tolist()])
     u_coin = np.empty((horizon, run_ids.size))
     u_pick = np.empty((horizon, run_ids.size))
     for t in range(1, horizon + 1):
         u_coin[t - 1], u_pick[t - 1] = decision_uniforms(keys, t)
-    streams = {sim: sim.streams(seed, run_ids) for sim in dict.fromkeys(c.simulator for c in cells)}
-    return _Shared(u_coin, u_pick, streams)
+    sims = dict.fromkeys(c.simulator for c in cells)
+    streams = {sim: sim.streams(seed, run_ids) for sim in sims}
+    shifts = {sim: sim.shifts(seed, run_ids) for sim in sims}
+    return _Shared(u_coin, u_pick, streams, shifts, cohort, refresh_days)
 
 
 def _horizon(cells: Sequence[Cell]) -> int:
@@ -117,11 +135,20 @@ def _play(cell: Cell, shared: _Shared) -> Iterator[tuple[Decision, FloatArray]]:
     """Yield (decision, rewards) for days 1..h of ``cell`` over the shared chunk; the only loop."""
     policy = Policy(cell.config)
     steps, adjust = shared.streams[cell.simulator]
+    shifts = None if shared.shifts is None else shared.shifts[cell.simulator]
+    pooled = cell.config.pooling is not None
+    if pooled and shared.cohort is None:
+        raise ValueError(f"cell {cell.name!r} pools across players: run it in cohort mode")
     state = policy.init(steps.shape[1])
+    prior: PriorBatch | None = None
     for t in range(1, steps.shape[0] + 1):
-        d = policy.decide(state, t, shared.u_coin[t - 1], shared.u_pick[t - 1])
-        rewards = cell.simulator.rewards(steps[t - 1], adjust[t - 1], d.arms)
+        d = policy.decide(state, t, shared.u_coin[t - 1], shared.u_pick[t - 1], prior=prior)
+        rewards = cell.simulator.rewards(steps[t - 1], adjust[t - 1], d.arms, shifts)
         state = policy.update(state, d.arms, rewards)
+        if pooled and t % shared.refresh_days == 0:
+            assert shared.cohort is not None
+            priors = fit_priors(cell.config, state, shared.cohort)
+            prior = None if all(p is None for p in priors) else PriorBatch.of(cell.config, priors, shared.cohort)
         yield d, rewards
 
 
@@ -132,16 +159,17 @@ shared_streams = _shared
 play = _play
 
 
-def _block_partials(rewards: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Per-block sums of a chunk's rewards (h, n): daily sums (nb, h) and moments (nb, 5)."""
+def _block_partials(rewards: FloatArray, group: int = BLOCK) -> tuple[FloatArray, FloatArray]:
+    """Per-block (or per-cohort: ``group`` runs) sums of a chunk's rewards (h, n): daily sums
+    (nb, h) and moments (nb, 5)."""
     h, n = rewards.shape
     overall = rewards.sum(axis=0) / h
     last = rewards[-LAST_DAYS:].sum(axis=0) / LAST_DAYS
-    starts = range(0, n, BLOCK)
-    daily = np.stack([rewards[:, s : s + BLOCK].sum(axis=1) for s in starts])
+    starts = range(0, n, group)
+    daily = np.stack([rewards[:, s : s + group].sum(axis=1) for s in starts])
     moments = np.array([
-        [min(BLOCK, n - s), math.fsum(overall[s : s + BLOCK]), math.fsum(overall[s : s + BLOCK] ** 2),
-         math.fsum(last[s : s + BLOCK]), math.fsum(last[s : s + BLOCK] ** 2)]
+        [min(group, n - s), math.fsum(overall[s : s + group]), math.fsum(overall[s : s + group] ** 2),
+         math.fsum(last[s : s + group]), math.fsum(last[s : s + group] ** 2)]
         for s in starts
     ])
     return daily, moments
@@ -150,9 +178,17 @@ def _block_partials(rewards: FloatArray) -> tuple[FloatArray, FloatArray]:
 _ChunkOut = list[tuple[FloatArray, FloatArray, npt.NDArray[np.int8] | None]]
 
 
-def _chunk(cells: Sequence[Cell], seed: int, keep_arms: bool, first: int, n: int) -> _ChunkOut:
+@dataclass(frozen=True)
+class _Mode:
+    keep_arms: bool = False
+    cohort: int | None = None
+    refresh_days: int = 1
+
+
+def _chunk(cells: Sequence[Cell], seed: int, mode: _Mode, first: int, n: int) -> _ChunkOut:
     run_ids = np.arange(first, first + n, dtype=np.int64)
-    shared = _shared(cells, seed, run_ids)
+    shared = _shared(cells, seed, run_ids, mode.cohort, mode.refresh_days)
+    keep_arms = mode.keep_arms
     h = _horizon(cells)
     out: _ChunkOut = []
     for cell in cells:
@@ -162,17 +198,17 @@ def _chunk(cells: Sequence[Cell], seed: int, keep_arms: bool, first: int, n: int
             rewards[t] = r
             if arms is not None:
                 arms[t] = d.arms
-        daily, moments = _block_partials(rewards)
+        daily, moments = _block_partials(rewards, mode.cohort or BLOCK)
         out.append((daily, moments, None if arms is None else np.ascontiguousarray(arms.T)))
     return out
 
 
-_WORKER: tuple[Sequence[Cell], int, bool] | None = None
+_WORKER: tuple[Sequence[Cell], int, _Mode] | None = None
 
 
-def _worker_init(cells: Sequence[Cell], seed: int, keep_arms: bool) -> None:
+def _worker_init(cells: Sequence[Cell], seed: int, mode: _Mode) -> None:
     global _WORKER
-    _WORKER = (cells, seed, keep_arms)
+    _WORKER = (cells, seed, mode)
 
 
 def _worker_chunk(span: tuple[int, int]) -> _ChunkOut:
@@ -182,19 +218,19 @@ def _worker_chunk(span: tuple[int, int]) -> _ChunkOut:
 
 @contextmanager
 def _chunks(
-    cells: list[Cell], seed: int, keep_arms: bool, spans: list[tuple[int, int]], workers: int, scheduler: str | None
+    cells: list[Cell], seed: int, mode: _Mode, spans: list[tuple[int, int]], workers: int, scheduler: str | None
 ) -> Iterator[Iterator[tuple[int, _ChunkOut]]]:
     """``(i, partials of spans[i])`` for every span, in any order: on the Dask cluster or locally."""
     if scheduler is not None:
         from sim.cluster import dask_chunks
 
-        with dask_chunks(scheduler, _chunk, (cells, seed, keep_arms), spans) as results:
+        with dask_chunks(scheduler, _chunk, (cells, seed, mode), spans) as results:
             yield results
     elif workers > 1 and len(spans) > 1:
         # fork: workers inherit the imported modules and the caller needs no __main__ guard. The
         # pool is made before the progress bar so that no thread exists at fork time.
         method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-        pool = mp.get_context(method).Pool(min(workers, len(spans)), _worker_init, (cells, seed, keep_arms))
+        pool = mp.get_context(method).Pool(min(workers, len(spans)), _worker_init, (cells, seed, mode))
         try:
             yield enumerate(pool.imap(_worker_chunk, spans))
             pool.close()
@@ -202,7 +238,7 @@ def _chunks(
         finally:
             pool.terminate()
     else:
-        yield ((i, _chunk(cells, seed, keep_arms, *s)) for i, s in enumerate(spans))
+        yield ((i, _chunk(cells, seed, mode, *s)) for i, s in enumerate(spans))
 
 
 def _mean_se(s1: float, s2: float, n: int) -> tuple[float, float]:
@@ -217,58 +253,83 @@ def run(
     runs: int,
     *,
     workers: int = 1,
-    chunk: int = DEFAULT_CHUNK,
+    chunk: int | None = None,
     keep_arms: bool = False,
     progress: bool | None = None,
     scheduler: str | None = None,
+    cohort: int | None = None,
+    refresh_days: int = 1,
 ) -> list[CellResult]:
     """Play ``runs`` runs (ids 0..runs-1) of every cell; results in the order of ``cells``.
 
-    ``chunk`` (a multiple of ``BLOCK``) bounds memory; ``workers`` local processes share the
-    chunks, or the Dask cluster whose scheduler is at ``scheduler`` plays them (``sim.cluster``).
-    None of these changes any result. ``progress``: a tqdm bar on stderr (None: when stderr is a
-    terminal and there is more than one chunk). ``keep_arms`` keeps every chosen arm (runs x h
-    bytes per cell): for small ``runs``.
+    ``chunk`` (a multiple of ``BLOCK``, or of ``cohort`` in cohort mode; default
+    ``DEFAULT_CHUNK`` rounded down to whole cohorts) bounds memory; ``workers`` local processes
+    share the chunks, or the Dask cluster whose scheduler is at ``scheduler`` plays them
+    (``sim.cluster``). None of these changes any result. ``progress``: a tqdm bar on stderr
+    (None: when stderr is a terminal and there is more than one chunk). ``keep_arms`` keeps
+    every chosen arm (runs x h bytes per cell): for small ``runs``. ``cohort``: cohort mode (see
+    the module docstring; ``runs`` a multiple of it), the prior refreshed every ``refresh_days``.
     """
     if runs < 1 or not cells:
         raise ValueError("need at least one run and one cell")
-    if chunk < BLOCK or chunk % BLOCK:
-        raise ValueError(f"chunk must be a positive multiple of BLOCK = {BLOCK}")
+    group = BLOCK if cohort is None else cohort
+    if cohort is not None and (cohort < 1 or runs % cohort):
+        raise ValueError("cohort mode needs runs a positive multiple of the cohort size")
+    if refresh_days < 1:
+        raise ValueError("refresh_days must be >= 1")
+    if chunk is None:
+        chunk = DEFAULT_CHUNK if cohort is None else max(1, DEFAULT_CHUNK // cohort) * cohort
+    if chunk < group or chunk % group:
+        name = f"BLOCK = {BLOCK}" if cohort is None else f"the cohort size {cohort}"
+        raise ValueError(f"chunk must be a positive multiple of {name}")
     _horizon(cells)
     spans = [(first, min(chunk, runs - first)) for first in range(0, runs, chunk)]
     if progress is None:
         progress = len(spans) > 1 and sys.stderr.isatty()
     outs: list[_ChunkOut] = [[] for _ in spans]
-    with _chunks(list(cells), seed, keep_arms, spans, workers, scheduler) as results, tqdm(
+    mode = _Mode(keep_arms, cohort, refresh_days)
+    with _chunks(list(cells), seed, mode, spans, workers, scheduler) as results, tqdm(
             total=runs, unit="run", unit_scale=True, file=sys.stderr, disable=not progress,
             desc=f"{len(cells)} cells") as bar:
         for i, out in results:
             outs[i] = out
             bar.update(spans[i][1])
-    return [_combine(cell, [o[k] for o in outs], runs) for k, cell in enumerate(cells)]
+    return [_combine(cell, [o[k] for o in outs], runs, cohort) for k, cell in enumerate(cells)]
 
 
-def _combine(cell: Cell, parts: list[tuple[FloatArray, FloatArray, Any]], runs: int) -> CellResult:
+def _combine(cell: Cell, parts: list[tuple[FloatArray, FloatArray, Any]], runs: int, cohort: int | None = None
+             ) -> CellResult:
     daily = np.concatenate([p[0] for p in parts])
     moments = np.concatenate([p[1] for p in parts])
     n = int(moments[:, 0].sum())
     assert n == runs
-    col = [math.fsum(moments[:, j]) for j in range(_MOMENTS)]
-    overall, overall_se = _mean_se(col[1], col[2], n)
-    last7, last7_se = _mean_se(col[3], col[4], n)
+    if cohort is None:
+        col = [math.fsum(moments[:, j]) for j in range(_MOMENTS)]
+        overall, overall_se = _mean_se(col[1], col[2], n)
+        last7, last7_se = _mean_se(col[3], col[4], n)
+    else:  # per-cohort means (whole cohorts of equal size): mean and SE over the cohorts
+        g = moments.shape[0]
+        means = [moments[:, 1] / cohort, moments[:, 3] / cohort]
+        overall, overall_se = _mean_se(math.fsum(means[0]), math.fsum(means[0] ** 2), g)
+        last7, last7_se = _mean_se(math.fsum(means[1]), math.fsum(means[1] ** 2), g)
     daily_mean = np.array([math.fsum(daily[:, t]) for t in range(daily.shape[1])]) / n
     arms = np.concatenate([p[2] for p in parts]) if parts[0][2] is not None else None
-    return CellResult(cell, n, daily_mean, overall, overall_se, last7, last7_se, arms)
+    return CellResult(cell, n, daily_mean, overall, overall_se, last7, last7_se, arms,
+                      0 if cohort is None else moments.shape[0])
 
 
-def trajectories(cell: Cell, seed: int, run_ids: Sequence[int] | IntArray) -> Trajectories:
+def trajectories(cell: Cell, seed: int, run_ids: Sequence[int] | IntArray, cohort: int | None = None,
+                 refresh_days: int = 1) -> Trajectories:
     """Every decision of the given runs of ``cell``: what ``run`` computes for them, in any batch.
 
     The replay client compares these decision by decision with what the service decided for the
-    players named ``str(i)``.
+    players named ``str(i)``. In cohort mode (a pooling cell) the ids, in the given order, are
+    the players of consecutive cohorts of ``cohort`` (len(run_ids) a multiple of it).
     """
     ids = np.asarray(run_ids, dtype=np.int64)
-    shared = _shared([cell], seed, ids)
+    if cohort is not None and (cohort < 1 or ids.size % cohort):
+        raise ValueError("the run ids must form whole cohorts")
+    shared = _shared([cell], seed, ids, cohort, refresh_days)
     days = list(_play(cell, shared))
     return Trajectories(
         arms=np.stack([d.arms for d, _ in days], axis=1),

@@ -9,6 +9,7 @@ from app.bandit import (
     BanditConfig,
     MeanOracleConfig,
     OracleConfig,
+    PoolingConfig,
     RegressionOracleConfig,
     StrategyConfig,
 )
@@ -52,8 +53,9 @@ THOMPSON_SCALE: dict[SimulatorName, float] = {"stationary": 0.5, "pattern": 0.25
 FIG5_C = (1600.0, 10000.0)
 
 
-def simulator(name: SimulatorName, reading: Reading = "window", integer: bool = True) -> Simulator:
-    return Simulator(name, reading if name == "pattern" else "window", integer)
+def simulator(name: SimulatorName, reading: Reading = "window", integer: bool = True,
+              heterogeneity: float = 0.0) -> Simulator:
+    return Simulator(name, reading if name == "pattern" else "window", integer, heterogeneity=heterogeneity)
 
 
 _STRATEGY_CONFIG: TypeAdapter[StrategyConfig] = TypeAdapter(StrategyConfig)
@@ -80,15 +82,16 @@ def cell(
     regression: RegressionOracleConfig | None = None,
     name: str | None = None,
     min_propensity: float = 0.0,
+    pooling: PoolingConfig | None = None,
 ) -> Cell:
     """A cell of ``strategy`` (one of STRATEGIES or BEYOND) in ``sim``; ``param`` defaults to
-    Table 5's (Thompson: THOMPSON_SCALE)."""
+    Table 5's (Thompson: THOMPSON_SCALE); ``pooling``: learn across players (cohort mode)."""
     base = strategy.removesuffix("_reg")
     if param is None and base in TUNED_PARAMETER:
         param = THOMPSON_SCALE[sim.name] if base == "thompson" else TABLE5[sim.name][base]
     oracle: OracleConfig = (regression or RegressionOracleConfig.model_validate({})) if strategy.endswith("_reg") else MeanOracleConfig.model_validate({})
     config = BanditConfig(arm_values=ARM_VALUES, strategy=strategy_config(strategy, param), oracle=oracle,
-                          forced_pulls=FORCED_PULLS[forced], min_propensity=min_propensity)
+                          forced_pulls=FORCED_PULLS[forced], min_propensity=min_propensity, pooling=pooling)
     return Cell(name or strategy, sim, config)
 
 

@@ -13,6 +13,16 @@ Randomness contract: run ids are grouped in fixed blocks of ``BLOCK`` ids; block
 is generated, vectorised, from ``SeedSequence([seed, simulator.code, b])`` alone. The streams of
 run i therefore depend only on (seed, simulator, reading, i), never on the chunk, batch or worker
 that asks for them. Arrays are time-major: shape (horizon, n_runs).
+
+Heterogeneous players (``heterogeneity`` h > 0): player (run) i's adjustment range of arm a is
+shifted by its own d_ia ~ U(-h, h), independent over players and arms and constant over the
+run's days, so that r ~ U[low_a + d_ia, high_a + d_ia] and player i's mean reward of arm a is
+E[S] (1 + (low_a + high_a) / 2 + d_ia). The arms' mean adjustments are 0.1 apart, so for
+h >= 0.05 some players' best arm is not C (at h = 0.2 about a third of them). The shifts of
+block b come from ``SeedSequence([seed, simulator.code, b, SHIFT_STREAM])``, a stream of their
+own: the base steps and adjustments do not depend on h, and h = 0 is the paper's simulator bit
+for bit (no shift is applied at all). The shifts are h * (2 u - 1) of the same uniforms u for
+every h, so the values of h share their random numbers too.
 """
 
 from __future__ import annotations
@@ -40,6 +50,7 @@ __all__ = [
     "PATTERN_NOISE_SHAPE",
     "Reading",
     "Simulator",
+    "SHIFT_STREAM",
     "SimulatorName",
     "ar_process",
 ]
@@ -77,6 +88,7 @@ _LAGS = len(PATTERN_BETA)
 _CODES = {("stationary", "window"): 1, ("stationary", "literal"): 1, ("pattern", "window"): 2,
           ("pattern", "literal"): 3}
 _STREAM_CODE = 100  # a single long stream of the AR process (Table 1), apart from the run blocks
+SHIFT_STREAM = 1  # the per-player arm shifts' entry of a block's SeedSequence
 
 
 def ar_process(prime: FloatArray, noise: FloatArray, rng: np.random.Generator) -> FloatArray:
@@ -113,6 +125,8 @@ class Simulator:
     stream (``burn_in`` AR days are run, and discarded, after Gamma primes); "literal" - days
     1-7 of every run are Gamma(2.8, 3100) draws and the AR process starts on day 8.
     ``integer``: round rewards to whole steps (the service stores integers).
+    ``heterogeneity``: h >= 0, the half-width of each player's per-arm shift of the adjustment
+    range (see the module docstring); 0 is the paper's simulator.
     """
 
     name: SimulatorName
@@ -120,12 +134,15 @@ class Simulator:
     integer: bool = True
     horizon: int = HORIZON
     burn_in: int = BURN_IN
+    heterogeneity: float = 0.0
 
     def __post_init__(self) -> None:
         if (self.name, self.reading) not in _CODES:
             raise ValueError(f"unknown simulator {self.name!r} / reading {self.reading!r}")
         if self.horizon < 1 or self.burn_in < 0:
             raise ValueError("horizon must be >= 1 and burn_in >= 0")
+        if not 0.0 <= self.heterogeneity <= 1.0:
+            raise ValueError("heterogeneity must lie in [0, 1]")
 
     @property
     def code(self) -> int:
@@ -194,11 +211,38 @@ class Simulator:
         noise = rng.gamma(PATTERN_NOISE_SHAPE, PATTERN_NOISE_SCALE, (self.burn_in + days, 1))
         return ar_process(prime, noise, rng)[self.burn_in :, 0]
 
+    def shifts(self, seed: int, run_ids: Sequence[int] | IntArray) -> FloatArray | None:
+        """Each run's per-arm shift d_ia, shape (n, K), in the given order; None when h = 0."""
+        if self.heterogeneity == 0.0:
+            return None
+        ids = np.asarray(run_ids, dtype=np.int64)
+        if ids.size and ids.min() < 0:
+            raise ValueError("run ids are non-negative")
+        out = np.empty((ids.size, len(ARM_NAMES)))
+        blocks = ids // BLOCK
+        for b in np.unique(blocks):
+            sel = np.flatnonzero(blocks == b)
+            rng = np.random.default_rng(np.random.SeedSequence([seed, self.code, int(b), SHIFT_STREAM]))
+            u = rng.random((BLOCK, len(ARM_NAMES)))
+            out[sel] = self.heterogeneity * (2.0 * u[ids[sel] - b * BLOCK] - 1.0)
+        return out
+
+    def best_arms(self, shifts: FloatArray | None, n: int) -> IntArray:
+        """Each run's best arm (highest expected reward), shape (n,): C for all when h = 0."""
+        centre = (ARM_LOW + ARM_HIGH) / 2
+        if shifts is None:
+            return np.full(n, int(np.argmax(centre)), dtype=np.int64)
+        return np.argmax(centre + shifts, axis=1).astype(np.int64)
+
     # --- rewards -------------------------------------------------------------------------------
 
-    def rewards(self, steps: FloatArray, adjust: FloatArray, arms: IntArray) -> FloatArray:
-        """Eq. (7) for one day: ``S * (1 + r)``, r = low + (high - low) * U of the pulled arms."""
+    def rewards(self, steps: FloatArray, adjust: FloatArray, arms: IntArray,
+                shifts: FloatArray | None = None) -> FloatArray:
+        """Eq. (7) for one day: ``S * (1 + r)``, r = low + (high - low) * U of the pulled arms;
+        with ``shifts`` (n, K) (``Simulator.shifts``) each run's range moved by its arm's shift."""
         low = ARM_LOW[arms]
         r = low + (ARM_HIGH[arms] - low) * adjust
+        if shifts is not None:
+            r = r + shifts[np.arange(arms.shape[0]), arms]
         reward = steps * (1.0 + r)
         return np.rint(reward) if self.integer else reward

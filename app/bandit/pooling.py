@@ -6,18 +6,29 @@ then hands the posterior's value, stderr and degrees of freedom to the strategy 
 oracle's. The model (random effects, method of moments) is documented in docs/pooling.md; in
 short:
 
-**Mean oracle.** Per arm a, player i's mean mu_ia ~ N(m_a, tau_a^2) and its rewards
-~ N(mu_ia, sigma_a^2). From the players with n_ia >= 1 pulls of a (k_a of them; sample mean
-ybar_ia, within-player sum of squares SS_ia):
+**Mean oracle.** Random intercepts and random arm effects: player i's reward of arm a is
+alpha_i + m_a + d_ia + noise, with the player's level alpha_i (common to its arms), the
+population's arm mean m_a, the player's own arm effect d_ia ~ N(0, tau_a^2) and noise of variance
+sigma_a^2. From each player's per-arm counts n_ia, means ybar_ia and sums of squares SS_ia:
 
-- sigma_a^2 = sum_i SS_ia / sum_i (n_ia - 1)  (the pooled within-player variance);
-- DerSimonian-Laird on the ybar_ia with variances v_ia = sigma_a^2 / n_ia, weights w = 1 / v:
-  m_FE = sum w ybar / sum w, Q = sum w (ybar - m_FE)^2,
-  tau_a^2 = max(0, (Q - (k_a - 1)) / (sum w - sum w^2 / sum w)),
-  then w* = 1 / (v + tau_a^2), m_a = sum w* ybar / sum w*, V_a = 1 / sum w* (m_a's variance).
+- sigma_a^2 = sum_i SS_ia / sum_i (n_ia - 1), the pooled within-player variance;
+- m_a and the levels by backfitting (``BACKFIT`` sweeps from the pooled arm means):
+  alpha_i = sum_a n_ia (ybar_ia - m_a) / n_i, m_a = sum_i n_ia (ybar_ia - alpha_i) / sum_i n_ia,
+  then shifted so that the levels average 0 over the observations;
+- tau_a^2 by DerSimonian-Laird on each player's contrast of arm a with its other observations,
+  c_ia = (ybar_ia - m_a) - sum_{b != a} n_ib (ybar_ib - m_b) / (n_i - n_ia), with sampling
+  variance v_ia = sigma_a^2 / n_ia + sigma^2 / (n_i - n_ia): weights w = 1 / v,
+  c_FE = sum w c / sum w, Q = sum w (c - c_FE)^2,
+  tau_a^2 = max(0, (Q - (k - 1)) / (sum w - sum w^2 / sum w)), k the players with a contrast.
+  (The contrast's spread is that of d_ia less the player's other arms' effects: an upper
+  reading of tau_a^2, so the prior errs on the side of the player's own data);
+- V_a = 1 / sum_i 1 / (sigma_a^2 / n_ia + tau_a^2), the variance of m_a.
 
-Player i's posterior of mu_ia: with B = sigma_a^2 / (sigma_a^2 + n_ia tau_a^2) (1 without pulls),
-value = B m_a + (1 - B) ybar_ia, stderr^2 = B tau_a^2 + B^2 V_a, dof = k_a - 1.
+Player i's posterior of arm a: the prior mean mu0_ia = alpha_i + m_a (alpha_i from the player's
+own observations and the prior's m, 0 without any), B = sigma_a^2 / (sigma_a^2 + n_ia tau_a^2)
+(1 without pulls of a), value = B mu0_ia + (1 - B) ybar_ia, stderr^2 = B tau_a^2 + B^2 V_a (the
+uncertainty of the arm relative to the player's level, which is common to all arms and so does
+not bear on which arm is best), dof = k_a - 1, k_a the players with pulls of a.
 
 **Regression oracle.** Each coefficient j of the players' own fits (players whose fit is used
 and has residual degrees of freedom; estimate beta_ij, sampling variance
@@ -32,11 +43,10 @@ right, so a prior's bits depend on the set of players only, never on their order
 (``fit_priors``) are fitted independently with the same operations, so a group's prior is the
 prior of that group alone, bit for bit.
 
-An arm (mean oracle) or the whole fit (regression oracle) with fewer than
-``PoolingConfig.min_players`` players, or a degenerate spread, is not usable: there the player's
-own estimate is kept, bit for bit. With a prior usable for every arm the forced phase needs only
-the config's ``forced_pulls`` (a strategy's ``min_pulls`` exists to make its own posterior
-proper, which the prior already is).
+A prior needs every arm (every coefficient) estimated from at least ``PoolingConfig.min_players``
+players, with a positive variance; else ``fit_prior`` gives None and decisions stay unpooled,
+bit for bit. With a prior the forced phase needs only the config's ``forced_pulls`` (a
+strategy's ``min_pulls`` exists to make its own posterior proper, which the prior already is).
 """
 
 from __future__ import annotations
@@ -64,10 +74,10 @@ class Prior:
     """A population prior: what a snapshot stores.
 
     ``params``: the estimated parameters, JSON types only (``"oracle"`` names the oracle kind;
-    mean oracle: per-arm lists ``mean``, ``tau2``, ``mean_var``, ``sigma2``, ``players`` (k_a),
-    ``usable``; regression oracle: per-coefficient lists ``coef``, ``tau2``, ``coef_var`` in the
-    oracle's scaled units, and ``sigma2``, ``players``, ``usable``). ``players``: players that
-    contributed; ``observations``: their observed rewards.
+    mean oracle: per-arm lists ``mean`` (m_a), ``tau2``, ``mean_var`` (V_a), ``sigma2``,
+    ``players`` (k_a); regression oracle: per-coefficient lists ``coef`` (b_j), ``tau2``,
+    ``coef_var`` (V_j) in the oracle's scaled units, and ``sigma2``, ``players`` (k)).
+    ``players``: players that contributed; ``observations``: their observed rewards.
     """
 
     params: dict[str, Any]
@@ -88,39 +98,52 @@ class Prior:
 
 # --- sums over players ------------------------------------------------------------------------
 
+BACKFIT = 4  # backfitting sweeps of the mean oracle's player levels and arm means
+
 
 def _psum(x: FloatArray) -> FloatArray:
-    """Sum over axis 1 (the players of each group) of the terms sorted ascending, left to right."""
-    return np.add.accumulate(np.sort(x, axis=1), axis=1)[:, -1]
+    """Sum over the last axis (the players of each group) of the terms sorted ascending, added
+    left to right: the bits depend on the multiset of terms only."""
+    return np.add.accumulate(np.sort(x, axis=-1), axis=-1)[..., -1]
+
+
+def _arm_sum(x: FloatArray) -> FloatArray:
+    """Sum over the arm axis (-2 of (G, K, N) or -1 of (n, K)) left to right, arm by arm."""
+    axis = -2 if x.ndim == 3 else -1
+    parts = np.moveaxis(x, axis, 0)
+    total = parts[0]
+    for a in range(1, parts.shape[0]):
+        total = total + parts[a]
+    return total
 
 
 def _dersimonian_laird(y: FloatArray, v: FloatArray, valid: BoolArray) -> tuple[FloatArray, ...]:
-    """(m, tau2, V) per group and column from estimates y with variances v, shapes (G, N, J).
+    """(m, tau2, V) per group and column from estimates y with variances v, shapes (G, J, N).
 
-    Invalid entries contribute nothing. Entries where fewer than 2 are valid come out as NaN.
+    Invalid entries contribute nothing. Columns with fewer than 2 valid entries come out NaN.
     """
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         y = np.where(valid, y, 0.0)
-        w = np.where(valid, 1.0 / np.where(valid, v, 1.0), 0.0)
+        v = np.where(valid, v, 1.0)
+        w = np.where(valid, 1.0 / v, 0.0)
         s1 = _psum(w)
         s2 = _psum(w * w)
         m_fe = _psum(w * y) / s1
-        dev = y - m_fe[:, None, :]
+        dev = y - m_fe[..., None]
         q = _psum(np.where(valid, w * dev * dev, 0.0))
-        k = valid.sum(axis=1)
+        k = valid.sum(axis=-1)
         denom = s1 - s2 / s1
         tau2 = np.maximum((q - (k - 1)) / denom, 0.0)
         tau2 = np.where((k >= 2) & (denom > 0.0), tau2, np.nan)
-        ws = np.where(valid, 1.0 / (np.where(valid, v, 1.0) + tau2[:, None, :]), 0.0)
+        ws = np.where(valid, 1.0 / (v + tau2[..., None]), 0.0)
         s1s = _psum(ws)
         m = _psum(ws * y) / s1s
         return m, tau2, 1.0 / s1s
 
 
-def _groups(state: State, key: str, group: int) -> FloatArray:
-    """A batch-first state entry reshaped to (G, group, ...)."""
-    x = state[key]
-    return x.reshape(x.shape[0] // group, group, *x.shape[1:])
+def _players_last(x: Any, group: int) -> Any:
+    """A batch-first (n, J) state entry as (G, J, group): groups of players, players last."""
+    return np.ascontiguousarray(x.reshape(x.shape[0] // group, group, x.shape[1]).transpose(0, 2, 1))
 
 
 # --- fitting ------------------------------------------------------------------------------------
@@ -148,36 +171,62 @@ def fit_priors(config: BanditConfig, state: State, group: int) -> list[Prior | N
     return _fit_regression(oracle, state, group, pooling.min_players)
 
 
+def _levels(total: FloatArray, count: IntArray, mean: FloatArray) -> FloatArray:
+    """Each player's level alpha_i: the mean of its rewards less their arms' means,
+    sum_a (S_ia - n_ia m_a) / n_i (0 without observations). (G, K, N) -> (G, N), or
+    (n, K) -> (n,) with ``mean`` (n or 1, K)."""
+    m = mean[..., None] if total.ndim == 3 else mean
+    n_i = _arm_sum(count)
+    return _arm_sum(total - count * m) / np.where(n_i > 0, n_i, 1)
+
+
 def _fit_mean(state: State, group: int, min_players: int) -> list[Prior | None]:
-    count = _groups(state, "count", group)
-    total = _groups(state, "sum", group)
-    sumsq = _groups(state, "sumsq", group)
+    count = _players_last(state["count"], group)  # (G, K, N)
+    total = _players_last(state["sum"], group)
+    sumsq = _players_last(state["sumsq"], group)
     seen = count > 0
     safe_n = np.where(seen, count, 1)
     ybar = total / safe_n
     ss = np.where(count > 1, np.maximum(sumsq - total * ybar, 0.0), 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sigma2 = _psum(ss) / (count - 1).clip(0).sum(axis=1)
-        m, tau2, var_m = _dersimonian_laird(ybar, sigma2[:, None, :] / safe_n, seen)
-    k = seen.sum(axis=1)
-    usable = (k >= min_players) & (sigma2 > 0.0) & np.isfinite(sigma2) & np.isfinite(m) & np.isfinite(tau2)
-    usable &= np.isfinite(var_m) & (var_m > 0.0)
-    players = seen.any(axis=2).sum(axis=1)
-    observations = count.sum(axis=(1, 2))
+    n_a = count.sum(axis=-1)
+    n_i = _arm_sum(count)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        dof_a = (count - 1).clip(0).sum(axis=-1)
+        sigma2 = _psum(ss) / dof_a
+        sigma2_all = _psum(ss.reshape(ss.shape[0], -1)) / dof_a.sum(axis=-1)
+        # Backfitting of y = alpha_i + m_a: the arms' means given the players' levels and back.
+        mean = _psum(total) / n_a
+        for _ in range(BACKFIT):
+            alpha = _levels(total, count, mean)
+            mean = _psum(total - count * alpha[:, None, :]) / n_a
+        shift = _psum(n_i * _levels(total, count, mean)) / n_i.sum(axis=-1)
+        mean = mean + shift[:, None]  # the levels average 0 over the observations
+        # Each arm's contrast with the player's other observations, and its sampling variance.
+        resid = total - count * mean[..., None]
+        others = n_i[:, None, :] - count
+        contrast = resid / safe_n - (_arm_sum(resid)[:, None, :] - resid) / np.where(others > 0, others, 1)
+        var = sigma2[..., None] / safe_n + sigma2_all[:, None, None] / np.where(others > 0, others, 1)
+        _, tau2, _ = _dersimonian_laird(contrast, var, seen & (others > 0))
+        w = np.where(seen, 1.0 / (sigma2[..., None] / safe_n + tau2[..., None]), 0.0)
+        var_m = 1.0 / _psum(w)
+    k = seen.sum(axis=-1)
+    good = (k >= min_players) & (sigma2 > 0.0) & np.isfinite(sigma2) & np.isfinite(mean) & np.isfinite(tau2)
+    good &= np.isfinite(var_m) & (var_m > 0.0)
+    usable = good.all(axis=-1)
+    players = (n_i > 0).sum(axis=-1)
+    observations = n_a.sum(axis=-1)
     out: list[Prior | None] = []
     for g in range(count.shape[0]):
-        if not usable[g].any():
+        if not usable[g]:
             out.append(None)
             continue
-        ok = usable[g]
         params = {
             "oracle": "mean",
-            "mean": np.where(ok, m[g], 0.0).tolist(),
-            "tau2": np.where(ok, tau2[g], 0.0).tolist(),
-            "mean_var": np.where(ok, var_m[g], 0.0).tolist(),
-            "sigma2": np.where(ok, sigma2[g], 0.0).tolist(),
+            "mean": mean[g].tolist(),
+            "tau2": tau2[g].tolist(),
+            "mean_var": var_m[g].tolist(),
+            "sigma2": sigma2[g].tolist(),
             "players": k[g].tolist(),
-            "usable": ok.tolist(),
         }
         out.append(Prior(params, int(players[g]), int(observations[g])))
     return out
@@ -209,11 +258,10 @@ def _fit_regression(oracle: RegressionOracle, state: State, group: int, min_play
     cols = valid[:, None] & np.isfinite(y) & np.isfinite(v) & (v > 0.0)
     every = cols.all(axis=1)
     cols = cols & every[:, None]
-    shape = (g_count, group, p)
-    m, tau2, var_b = _dersimonian_laird(y.reshape(shape), v.reshape(shape), cols.reshape(shape))
+    m, tau2, var_b = _dersimonian_laird(_players_last(y, group), _players_last(v, group), _players_last(cols, group))
     used = every.reshape(g_count, group)
     with np.errstate(divide="ignore", invalid="ignore"):
-        sigma2 = _psum(np.where(used, rss.reshape(g_count, group), 0.0)[:, :, None])[:, 0] / np.where(
+        sigma2 = _psum(np.where(used, rss.reshape(g_count, group), 0.0)) / np.where(
             used, resid_dof.reshape(g_count, group), 0).sum(axis=1)
     k = used.sum(axis=1)
     spread = tau2 + var_b
@@ -232,7 +280,6 @@ def _fit_regression(oracle: RegressionOracle, state: State, group: int, min_play
             "coef_var": var_b[g].tolist(),
             "sigma2": float(sigma2[g]),
             "players": int(k[g]),
-            "usable": True,
         }
         out.append(Prior(params, int(k[g]), int(rows[g])))
     return out
@@ -243,53 +290,44 @@ def _fit_regression(oracle: RegressionOracle, state: State, group: int, min_play
 
 @dataclass(frozen=True)
 class PriorBatch:
-    """Priors per row of a batch, as arrays whose leading axis is 1 (one prior for every row) or
-    the batch's n. ``usable`` (., J): per arm (mean oracle) or per row (regression, J = 1);
-    ``all_usable`` (.,): every arm has its prior (the forced phase then needs only the config's
-    ``forced_pulls``)."""
+    """Priors per row of a batch: ``arrays`` with a leading axis of 1 (one prior for every row)
+    or the batch's n; ``usable`` (1 or n,) False for a row without a prior (it decides unpooled).
+    """
 
     oracle: str
     arrays: dict[str, Any]
     usable: BoolArray
-    all_usable: BoolArray
 
     @classmethod
     def of(cls, config: BanditConfig, priors: Sequence[Prior | None], repeat: int = 1) -> PriorBatch:
         """Row r gets ``priors[r // repeat]`` (None: no prior, the row decides unpooled)."""
         kind = config.oracle.kind
         if kind == "mean":
-            width, keys = config.n_arms, ("mean", "tau2", "mean_var", "sigma2", "players")
+            width, vectors, scalars = config.n_arms, ("mean", "tau2", "mean_var", "sigma2", "players"), ()
         else:
             width = RegressionOracle(config.oracle, config.arm_values).n_coef  # type: ignore[arg-type]
-            keys = ("coef", "tau2", "coef_var", "sigma2", "players")
-        rows: dict[str, list[Any]] = {key: [] for key in keys}
-        usable: list[Any] = []
+            vectors, scalars = ("coef", "tau2", "coef_var"), ("sigma2", "players")
+        rows: dict[str, list[Any]] = {key: [] for key in (*vectors, *scalars)}
         for prior in priors:
-            if prior is None:
-                for key in keys:
-                    scalar = kind == "regression" and key in ("sigma2", "players")
-                    rows[key].append((0 if key == "players" else 0.0) if scalar else [0] * width if key == "players"
-                                     else [0.0] * width)
-                usable.append([False] * (width if kind == "mean" else 1))
-                continue
-            params = prior.params
-            if params.get("oracle") != kind:
+            params = {} if prior is None else prior.params
+            if prior is not None and params.get("oracle") != kind:
                 raise ValueError(f"a prior of the {params.get('oracle')!r} oracle for a {kind!r} oracle")
-            for key in keys:
-                value = params[key]
-                if key in ("coef", "tau2", "coef_var", "mean", "mean_var") or (key == "sigma2" and kind == "mean"):
-                    if len(value) != width:
-                        raise ValueError(f"prior {key!r} has {len(value)} entries, the config {width}")
+            for key in vectors:
+                value = params.get(key, [0] * width)
+                if len(value) != width:
+                    raise ValueError(f"prior {key!r} has {len(value)} entries, the config {width}")
                 rows[key].append(value)
-            usable.append(list(params["usable"]) if kind == "mean" else [bool(params["usable"])])
+            for key in scalars:
+                rows[key].append(params.get(key, 0))
         arrays = {key: np.repeat(np.array(v, dtype=np.int64 if key == "players" else np.float64), repeat, axis=0)
                   for key, v in rows.items()}
-        ok = np.repeat(np.array(usable, dtype=bool), repeat, axis=0)
+        usable = np.repeat(np.array([p is not None for p in priors], dtype=bool), repeat)
         if kind == "regression":
             with np.errstate(divide="ignore", invalid="ignore"):
                 spread = arrays["tau2"] + arrays["coef_var"]
-                arrays["lam"] = np.where(ok, arrays["sigma2"][:, None] / np.where(ok, spread, 1.0), 0.0)
-        return cls(kind, arrays, ok, ok.all(axis=1))
+                arrays["lam"] = np.where(usable[:, None], arrays["sigma2"][:, None] / np.where(
+                    usable[:, None], spread, 1.0), 0.0)
+        return cls(kind, arrays, usable)
 
 
 def as_batch(config: BanditConfig, prior: Prior | PriorBatch) -> PriorBatch:
@@ -310,9 +348,10 @@ def posterior(
     count = state["count"]
     seen = count > 0
     safe_n = np.where(seen, count, 1)
-    m, tau2, sigma2 = a["mean"], a["tau2"], a["sigma2"]
-    ok = prior.usable
+    tau2, sigma2 = a["tau2"], a["sigma2"]
+    ok = prior.usable[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
+        m = _levels(state["sum"], count, a["mean"])[:, None] + a["mean"]  # the player's prior means
         shrink = np.where(seen, sigma2 / (sigma2 + count * tau2), 1.0)
         ybar = state["sum"] / safe_n
         value = np.where(ok, np.where(seen, shrink * m + (1.0 - shrink) * ybar, m), est.value)
@@ -339,7 +378,7 @@ def _regression_posterior(
     rhs = [state["xty"][i] + lam[:, i] * coef[:, i] for i in range(p)]
     low, good = _cholesky(mat, oracle.REL_TOL)
     beta = _backward(low, _forward(low, rhs))
-    use = prior.usable[:, 0] & good
+    use = prior.usable & good
     value = np.where(use[:, None], oracle._predict(beta, state["lag"]), est.value)
     if not with_stderr:
         return Estimate(value, None, None, est.count)
@@ -398,5 +437,5 @@ def posterior_one(
 
 def forced_threshold(default: int, config: BanditConfig, prior: PriorBatch) -> Any:
     """The forced phase's pulls per arm, per row (shape (n or 1, 1)): the config's
-    ``forced_pulls`` where the prior covers every arm, else ``default`` (the policy's)."""
-    return np.where(prior.all_usable, config.forced_pulls, default)[:, None]
+    ``forced_pulls`` where the row has a prior, else ``default`` (the policy's)."""
+    return np.where(prior.usable, config.forced_pulls, default)[:, None]

@@ -100,11 +100,12 @@ def test_too_few_data_give_no_prior() -> None:
 
 
 def test_mean_prior_recovers_the_population() -> None:
-    """The population mean and between-player spread of a large heterogeneous population."""
+    """The population's arm means and the spread of the players' arm effects, players' levels aside."""
     cfg = _config({"kind": "mean"})
     rng = np.random.default_rng(7)
     n, t = 4000, 60
-    mu = rng.normal([8000.0, 9000.0, 10000.0], [0.0, 300.0, 900.0], (n, 3))
+    level = rng.normal(0.0, 1500.0, (n, 1))
+    mu = level + rng.normal([8000.0, 9000.0, 10000.0], [0.0, 300.0, 900.0], (n, 3))
     arms = rng.integers(0, 3, (n, t))
     rewards = np.take_along_axis(mu, arms, axis=1) + rng.normal(0.0, 2000.0, (n, t))
     prior = fit_prior(cfg, Policy(cfg).fold(arms, rewards, np.ones((n, t), dtype=bool)))
@@ -112,14 +113,18 @@ def test_mean_prior_recovers_the_population() -> None:
     p = prior.params
     np.testing.assert_allclose(p["mean"], [8000.0, 9000.0, 10000.0], atol=60.0)
     np.testing.assert_allclose(np.sqrt(p["sigma2"]), 2000.0, rtol=0.02)
-    tau = np.sqrt(p["tau2"])
-    assert tau[0] < 150.0 and abs(tau[1] - 300.0) < 80.0 and abs(tau[2] - 900.0) < 60.0
+    # tau_a^2 is the spread of the arm's contrast with the player's other arms: with arms drawn
+    # uniformly, tau_a^2 + (the other two arms' tau^2) / 4, an upper reading of tau_a^2.
+    spread = np.array([0.0, 300.0, 900.0]) ** 2
+    expected = np.sqrt(spread + (spread.sum() - spread) / 4)
+    np.testing.assert_allclose(np.sqrt(p["tau2"]), expected, rtol=0.08)
+    assert (np.sqrt(p["tau2"]) >= np.sqrt(spread)).all()
     assert p["players"] == [n, n, n] and prior.players == n and prior.observations == n * t
 
 
 def _mean_prior(mean: list[float], tau2: list[float], sigma2: float = 4e6, var: float = 100.0) -> Prior:
     return Prior({"oracle": "mean", "mean": mean, "tau2": tau2, "mean_var": [var] * 3, "sigma2": [sigma2] * 3,
-                  "players": [50] * 3, "usable": [True] * 3}, 50, 1000)
+                  "players": [50] * 3}, 50, 1000)
 
 
 def test_a_player_without_data_gets_the_prior() -> None:
@@ -148,7 +153,8 @@ def test_shrinkage_goes_to_the_players_own_estimate_as_tau_grows() -> None:
         if tau2 == 1e12:
             np.testing.assert_allclose(est.value, own.value, rtol=1e-6)
             np.testing.assert_allclose(est.stderr, np.sqrt(4e6 / 2), rtol=1e-5)  # sigma / sqrt(n)
-    assert gaps[0] == pytest.approx(max(abs(6000 - 8000), abs(9250 - 8000), abs(11500 - 8000)))
+    level = 53500.0 / 6  # without spread every arm's value is the player's level plus the prior's mean
+    assert gaps[0] == pytest.approx(max(abs(6000 - level), abs(9250 - level), abs(11500 - level)))
     assert all(a > b for a, b in zip(gaps, gaps[1:], strict=False))
 
 
