@@ -15,13 +15,15 @@ sigma_a^2. From each player's per-arm counts n_ia, means ybar_ia and sums of squ
 - m_a and the levels by backfitting (``BACKFIT`` sweeps from the pooled arm means):
   alpha_i = sum_a n_ia (ybar_ia - m_a) / n_i, m_a = sum_i n_ia (ybar_ia - alpha_i) / sum_i n_ia,
   then shifted so that the levels average 0 over the observations;
-- tau_a^2 by DerSimonian-Laird on each player's contrast of arm a with its other observations,
-  c_ia = (ybar_ia - m_a) - sum_{b != a} n_ib (ybar_ib - m_b) / (n_i - n_ia), with sampling
-  variance v_ia = sigma_a^2 / n_ia + sigma^2 / (n_i - n_ia): weights w = 1 / v,
-  c_FE = sum w c / sum w, Q = sum w (c - c_FE)^2,
-  tau_a^2 = max(0, (Q - (k - 1)) / (sum w - sum w^2 / sum w)), k the players with a contrast.
-  (The contrast's spread is that of d_ia less the player's other arms' effects: an upper
-  reading of tau_a^2, so the prior errs on the side of the player's own data);
+- tau^2, one spread for all arms, by DerSimonian-Laird on every player's contrast of each arm
+  with its other observations, c_ia = (ybar_ia - m_a) - sum_{b != a} n_ib (ybar_ib - m_b) /
+  (n_i - n_ia), of sampling variance v_ia = sigma_a^2 / n_ia + sigma^2 / (n_i - n_ia) (sigma^2
+  pooled over the arms): weights w = 1 / v, c_FE = sum w c / sum w, Q = sum w (c - c_FE)^2,
+  tau^2 = max(0, (Q - (k - 1)) / (sum w - sum w^2 / sum w)), k the (player, arm) contrasts.
+  A contrast's spread is that of d_ia less the player's other arms' effects, an upper reading
+  of d's, so the prior errs on the side of the player's own data. One spread for all arms
+  (rather than one per arm) keeps an arm that few players still pull from being read as
+  having none, which would lock every player out of it;
 - V_a = 1 / sum_i 1 / (sigma_a^2 / n_ia + tau_a^2), the variance of m_a.
 
 Player i's posterior of arm a: the prior mean mu0_ia = alpha_i + m_a (alpha_i from the player's
@@ -206,7 +208,10 @@ def _fit_mean(state: State, group: int, min_players: int) -> list[Prior | None]:
         others = n_i[:, None, :] - count
         contrast = resid / safe_n - (_arm_sum(resid)[:, None, :] - resid) / np.where(others > 0, others, 1)
         var = sigma2[..., None] / safe_n + sigma2_all[:, None, None] / np.where(others > 0, others, 1)
-        _, tau2, _ = _dersimonian_laird(contrast, var, seen & (others > 0))
+        g_count, k_arms, n_players = contrast.shape
+        flat = (g_count, 1, k_arms * n_players)  # one spread for all arms: every arm's contrasts
+        _, tau2, _ = _dersimonian_laird(contrast.reshape(flat), var.reshape(flat), (seen & (others > 0)).reshape(flat))
+        tau2 = np.repeat(tau2, k_arms, axis=1)
         w = np.where(seen, 1.0 / (sigma2[..., None] / safe_n + tau2[..., None]), 0.0)
         var_m = 1.0 / _psum(w)
     k = seen.sum(axis=-1)

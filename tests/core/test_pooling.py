@@ -105,7 +105,7 @@ def test_mean_prior_recovers_the_population() -> None:
     rng = np.random.default_rng(7)
     n, t = 4000, 60
     level = rng.normal(0.0, 1500.0, (n, 1))
-    mu = level + rng.normal([8000.0, 9000.0, 10000.0], [0.0, 300.0, 900.0], (n, 3))
+    mu = level + rng.normal([8000.0, 9000.0, 10000.0], 600.0, (n, 3))
     arms = rng.integers(0, 3, (n, t))
     rewards = np.take_along_axis(mu, arms, axis=1) + rng.normal(0.0, 2000.0, (n, t))
     prior = fit_prior(cfg, Policy(cfg).fold(arms, rewards, np.ones((n, t), dtype=bool)))
@@ -113,12 +113,10 @@ def test_mean_prior_recovers_the_population() -> None:
     p = prior.params
     np.testing.assert_allclose(p["mean"], [8000.0, 9000.0, 10000.0], atol=60.0)
     np.testing.assert_allclose(np.sqrt(p["sigma2"]), 2000.0, rtol=0.02)
-    # tau_a^2 is the spread of the arm's contrast with the player's other arms: with arms drawn
-    # uniformly, tau_a^2 + (the other two arms' tau^2) / 4, an upper reading of tau_a^2.
-    spread = np.array([0.0, 300.0, 900.0]) ** 2
-    expected = np.sqrt(spread + (spread.sum() - spread) / 4)
-    np.testing.assert_allclose(np.sqrt(p["tau2"]), expected, rtol=0.08)
-    assert (np.sqrt(p["tau2"]) >= np.sqrt(spread)).all()
+    # tau^2 is the spread of an arm's contrast with the player's other arms: with arms drawn
+    # uniformly, tau_a^2 + (the other two arms' tau^2) / 4 = 1.5 * 600^2, an upper reading.
+    np.testing.assert_allclose(np.sqrt(p["tau2"]), np.sqrt(1.5) * 600.0, rtol=0.06)
+    assert len(set(p["tau2"])) == 1
     assert p["players"] == [n, n, n] and prior.players == n and prior.observations == n * t
 
 
