@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from app.bandit import RegressionOracleConfig
+from app.bandit import PoolingConfig, RegressionOracleConfig
 from sim.analysis import backward_elimination, burn_in_profile
 from sim.cluster import ClusterError, add_scheduler_option
 from sim.engine import DEFAULT_CHUNK, CellResult, run
@@ -225,22 +225,30 @@ def cmd_bench(a: argparse.Namespace) -> int:
     rates: dict[str, float] = {}
     where = f"the Dask cluster at {a.scheduler}" if a.scheduler else f"{a.workers} workers"
     print(f"{a.runs:,} runs x 70 days, stationary simulator, no forced exploration, {where}, "
-          f"median of {a.repeat}; wall-clock decisions/s (decisions per CPU-second in brackets)")
-    for s in a.strategies:
+          f"median of {a.repeat}; wall-clock decisions/s (decisions per CPU-second in brackets)"
+          + (f"; cohort mode, cohorts of {a.cohort:,}, each strategy unpooled then pooled" if a.cohort else ""))
+    variants = [(s, None) for s in a.strategies] if not a.cohort else [
+        (s, pool) for s in a.strategies for pool in (None, PoolingConfig(kind="empirical_bayes"))]
+    for s, pool in variants:
+        label = s if not a.cohort else f"{s}{' pooled' if pool else ''}"
         walls, cpus = [], []
         for _ in range(a.repeat):
             c0 = _cpu()
             t0 = time.perf_counter()
-            run([cell(s, sim, False)], a.seed, a.runs, workers=a.workers, chunk=a.chunk, progress=False,
-                scheduler=a.scheduler)
+            run([cell(s, sim, False, pooling=pool)], a.seed, a.runs, workers=a.workers,
+                chunk=a.chunk if not a.cohort else max(1, a.chunk // a.cohort) * a.cohort, progress=False,
+                scheduler=a.scheduler, cohort=a.cohort, refresh_days=a.refresh_days)
             walls.append(time.perf_counter() - t0)
             cpus.append(_cpu() - c0)
         decisions = a.runs * sim.horizon
-        rates[s] = decisions / statistics.median(walls)
-        print(f"  {s:12} {rates[s] / 1e6:7.2f} M/s  ({decisions / statistics.median(cpus) / 1e6:.2f} M/CPU-s)")
+        rates[label] = decisions / statistics.median(walls)
+        ratio = f"  x{rates[label] / rates[s]:.2f} of unpooled" if pool else ""
+        print(f"  {label:20} {rates[label] / 1e6:7.2f} M/s  ({decisions / statistics.median(cpus) / 1e6:.2f} M/CPU-s)"
+              f"{ratio}")
     print(f"peak RSS {_peak_rss_mb():.0f} MB")
     if a.json:
-        Path(a.json).write_text(json.dumps({"runs": a.runs, "decisions_per_s": rates}, indent=2) + "\n")
+        Path(a.json).write_text(json.dumps({"runs": a.runs, "cohort": a.cohort, "decisions_per_s": rates}, indent=2)
+                                + "\n")
     return 0
 
 
@@ -314,6 +322,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     _engine_args(p, 32 * BLOCK)
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--strategies", type=lambda s: s.split(","), default=list(STRATEGIES))
+    p.add_argument("--cohort", type=int, help="cohort mode: each strategy unpooled and pooled, cohorts of this size")
+    p.add_argument("--refresh-days", type=int, default=1, help="cohort mode: the prior's refresh period")
     p.add_argument("--json")
     p.set_defaults(func=cmd_bench)
 

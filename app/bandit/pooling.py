@@ -40,8 +40,10 @@ player's posterior is the ridge fit toward b with the penalty lambda_j = sigma^2
 on coefficient j: beta = (X'X + diag lambda)^-1 (X'y + lambda b), stderr of an arm's prediction
 sigma * sqrt(x' (X'X + diag lambda)^-1 x), dof = k - 1 (the players behind the prior).
 
-**Exact sums.** Every sum over players is taken over its terms sorted ascending, added left to
-right, so a prior's bits depend on the set of players only, never on their order; groups of rows
+**Order-free sums.** The mean oracle's fit first puts each group's players in a canonical order
+(sorted on the contents of their state rows) and then adds over players row after row; the
+regression oracle's fit adds each sum's terms sorted ascending, left to right. Either way a
+prior's bits depend on the set of players only, never on their order, and groups of rows
 (``fit_priors``) are fitted independently with the same operations, so a group's prior is the
 prior of that group alone, bit for bit.
 
@@ -54,7 +56,7 @@ strategy's ``min_pulls`` exists to make its own posterior proper, which the prio
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -110,37 +112,41 @@ def _psum(x: FloatArray) -> FloatArray:
 
 
 def _arm_sum(x: FloatArray) -> FloatArray:
-    """Sum over the arm axis (-2 of (G, K, N) or -1 of (n, K)) left to right, arm by arm."""
-    axis = -2 if x.ndim == 3 else -1
-    parts = np.moveaxis(x, axis, 0)
-    total = parts[0]
-    for a in range(1, parts.shape[0]):
-        total = total + parts[a]
+    """Sum over the last axis (the arms) left to right, arm by arm."""
+    total = x[..., 0]
+    for a in range(1, x.shape[-1]):
+        total = total + x[..., a]
     return total
 
 
-def _dersimonian_laird(y: FloatArray, v: FloatArray, valid: BoolArray) -> tuple[FloatArray, ...]:
-    """(m, tau2, V) per group and column from estimates y with variances v, shapes (G, J, N).
+def _dersimonian_laird(y: FloatArray, v: FloatArray, valid: BoolArray, total: Callable[[FloatArray], FloatArray],
+                       expand: Callable[[FloatArray], FloatArray]) -> tuple[FloatArray, ...]:
+    """(m, tau2, V) from estimates y with variances v; ``total`` sums terms over the players (and
+    whatever else is pooled), ``expand`` broadcasts its result back against the terms.
 
-    Invalid entries contribute nothing. Columns with fewer than 2 valid entries come out NaN.
+    Invalid entries contribute nothing. Where fewer than 2 are valid the result is NaN.
     """
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         y = np.where(valid, y, 0.0)
         v = np.where(valid, v, 1.0)
         w = np.where(valid, 1.0 / v, 0.0)
-        s1 = _psum(w)
-        s2 = _psum(w * w)
-        m_fe = _psum(w * y) / s1
-        dev = y - m_fe[..., None]
-        q = _psum(np.where(valid, w * dev * dev, 0.0))
-        k = valid.sum(axis=-1)
+        s1 = total(w)
+        s2 = total(w * w)
+        m_fe = total(w * y) / s1
+        dev = y - expand(m_fe)
+        q = total(np.where(valid, w * dev * dev, 0.0))
+        k = total(valid.astype(np.float64))
         denom = s1 - s2 / s1
         tau2 = np.maximum((q - (k - 1)) / denom, 0.0)
         tau2 = np.where((k >= 2) & (denom > 0.0), tau2, np.nan)
-        ws = np.where(valid, 1.0 / (v + tau2[..., None]), 0.0)
-        s1s = _psum(ws)
-        m = _psum(ws * y) / s1s
+        ws = np.where(valid, 1.0 / (v + expand(tau2)), 0.0)
+        s1s = total(ws)
+        m = total(ws * y) / s1s
         return m, tau2, 1.0 / s1s
+
+
+def _last(t: FloatArray) -> FloatArray:
+    return t[..., None]
 
 
 def _players_last(x: Any, group: int) -> Any:
@@ -175,53 +181,84 @@ def fit_priors(config: BanditConfig, state: State, group: int) -> list[Prior | N
 
 def _levels(total: FloatArray, count: IntArray, mean: FloatArray) -> FloatArray:
     """Each player's level alpha_i: the mean of its rewards less their arms' means,
-    sum_a (S_ia - n_ia m_a) / n_i (0 without observations). (G, K, N) -> (G, N), or
-    (n, K) -> (n,) with ``mean`` (n or 1, K)."""
-    m = mean[..., None] if total.ndim == 3 else mean
+    sum_a (S_ia - n_ia m_a) / n_i (0 without observations); arms on the last axis, ``mean``
+    broadcasting against ``total``."""
     n_i = _arm_sum(count)
-    return _arm_sum(total - count * m) / np.where(n_i > 0, n_i, 1)
+    return _arm_sum(total - count * mean) / np.where(n_i > 0, n_i, 1)
+
+
+def _canonical(state: State, group: int) -> tuple[FloatArray, ...]:
+    """The mean oracle's (count, sum, sumsq) as float (N, G, K) arrays, each group's players in a
+    canonical order, so that the order they came in is lost: sorted on the sum of their sums of
+    squares, players of equal key by their rows' contents (equal rows are interchangeable)."""
+    n, k = state["count"].shape
+    rows = np.concatenate([state["count"].astype(np.float64), state["sum"], state["sumsq"]], axis=1)
+    key = _arm_sum(state["sumsq"]).reshape(-1, group)
+    offsets = (np.arange(n // group) * group)[:, None]
+    order = (np.argsort(key, axis=1, kind="stable") + offsets).ravel()
+    sorted_key = key.ravel()[order].reshape(-1, group)
+    tied = np.flatnonzero((sorted_key[:, 1:] == sorted_key[:, :-1]).ravel())
+    if tied.size:  # equal keys: fine if the rows are equal too (bit for bit), else order by content
+        pos = (tied // (group - 1)) * group + tied % (group - 1)
+        bits = rows.view(np.uint64)
+        if (bits[order[pos]] != bits[order[pos + 1]]).any():
+            groups = np.arange(n) // group
+            order = np.lexsort([*(bits[:, j] for j in reversed(range(3 * k))), groups])
+    x = np.ascontiguousarray(rows.take(order, axis=0).reshape(n // group, group, 3 * k).transpose(1, 0, 2))
+    return x[..., :k], x[..., k : 2 * k], x[..., 2 * k :]
+
+
+def _ssum(x: FloatArray) -> FloatArray:
+    """Sum over axis 0 (the players, in canonical order), row after row: (N, G, J) -> (G, J).
+
+    numpy adds the rows of a C-contiguous array one after the other, the same operations
+    whatever G, unless the trailing axes collapse to a single element (then it may sum pairwise);
+    such a sum is taken beside a column of zeros."""
+    if x[0].size == 1:
+        return np.add.reduce(np.concatenate([x, np.zeros_like(x)], axis=-1), axis=0)[..., :1]
+    return np.add.reduce(x, axis=0)
 
 
 def _fit_mean(state: State, group: int, min_players: int) -> list[Prior | None]:
-    count = _players_last(state["count"], group)  # (G, K, N)
-    total = _players_last(state["sum"], group)
-    sumsq = _players_last(state["sumsq"], group)
+    count, total, sumsq = _canonical(state, group)  # (N, G, K)
     seen = count > 0
     safe_n = np.where(seen, count, 1)
     ybar = total / safe_n
     ss = np.where(count > 1, np.maximum(sumsq - total * ybar, 0.0), 0.0)
-    n_a = count.sum(axis=-1)
-    n_i = _arm_sum(count)
+    n_a = count.sum(axis=0)  # (G, K) whole numbers: exact
+    n_i = _arm_sum(count)  # (N, G)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        dof_a = (count - 1).clip(0).sum(axis=-1)
-        sigma2 = _psum(ss) / dof_a
-        sigma2_all = _psum(ss.reshape(ss.shape[0], -1)) / dof_a.sum(axis=-1)
+        dof_a = (count - 1).clip(0).sum(axis=0)
+        ss_a = _ssum(ss)
+        sigma2 = ss_a / dof_a  # (G, K)
+        sigma2_all = _arm_sum(ss_a) / dof_a.sum(axis=-1)  # (G,)
         # Backfitting of y = alpha_i + m_a: the arms' means given the players' levels and back.
-        mean = _psum(total) / n_a
+        mean = _ssum(total) / n_a
         for _ in range(BACKFIT):
             alpha = _levels(total, count, mean)
-            mean = _psum(total - count * alpha[:, None, :]) / n_a
-        shift = _psum(n_i * _levels(total, count, mean)) / n_i.sum(axis=-1)
+            mean = _ssum(total - count * alpha[..., None]) / n_a
+        shift = _ssum((n_i * _levels(total, count, mean))[..., None])[:, 0] / n_i.sum(axis=0)
         mean = mean + shift[:, None]  # the levels average 0 over the observations
         # Each arm's contrast with the player's other observations, and its sampling variance.
-        resid = total - count * mean[..., None]
-        others = n_i[:, None, :] - count
-        contrast = resid / safe_n - (_arm_sum(resid)[:, None, :] - resid) / np.where(others > 0, others, 1)
-        var = sigma2[..., None] / safe_n + sigma2_all[:, None, None] / np.where(others > 0, others, 1)
-        g_count, k_arms, n_players = contrast.shape
-        flat = (g_count, 1, k_arms * n_players)  # one spread for all arms: every arm's contrasts
-        _, tau2, _ = _dersimonian_laird(contrast.reshape(flat), var.reshape(flat), (seen & (others > 0)).reshape(flat))
-        tau2 = np.repeat(tau2, k_arms, axis=1)
-        w = np.where(seen, 1.0 / (sigma2[..., None] / safe_n + tau2[..., None]), 0.0)
-        var_m = 1.0 / _psum(w)
-    k = seen.sum(axis=-1)
+        resid = total - count * mean
+        others = n_i[..., None] - count
+        safe_o = np.where(others > 0, others, 1)
+        contrast = resid / safe_n - (_arm_sum(resid)[..., None] - resid) / safe_o
+        var = sigma2 / safe_n + sigma2_all[:, None] / safe_o
+        # one spread for all arms: every (player, arm) contrast of the group
+        _, tau, _ = _dersimonian_laird(contrast, var, seen & (others > 0), lambda x: _arm_sum(_ssum(x)),
+                                       lambda t: t[:, None])
+        tau2 = np.repeat(tau[:, None], count.shape[-1], axis=1)  # (G, K)
+        w = np.where(seen, 1.0 / (sigma2 / safe_n + tau2), 0.0)
+        var_m = 1.0 / _ssum(w)
+    k = seen.sum(axis=0)
     good = (k >= min_players) & (sigma2 > 0.0) & np.isfinite(sigma2) & np.isfinite(mean) & np.isfinite(tau2)
     good &= np.isfinite(var_m) & (var_m > 0.0)
     usable = good.all(axis=-1)
-    players = (n_i > 0).sum(axis=-1)
+    players = (n_i > 0).sum(axis=0)
     observations = n_a.sum(axis=-1)
     out: list[Prior | None] = []
-    for g in range(count.shape[0]):
+    for g in range(usable.shape[0]):
         if not usable[g]:
             out.append(None)
             continue
@@ -231,7 +268,7 @@ def _fit_mean(state: State, group: int, min_players: int) -> list[Prior | None]:
             "tau2": tau2[g].tolist(),
             "mean_var": var_m[g].tolist(),
             "sigma2": sigma2[g].tolist(),
-            "players": k[g].tolist(),
+            "players": [int(x) for x in k[g].tolist()],
         }
         out.append(Prior(params, int(players[g]), int(observations[g])))
     return out
@@ -263,7 +300,8 @@ def _fit_regression(oracle: RegressionOracle, state: State, group: int, min_play
     cols = valid[:, None] & np.isfinite(y) & np.isfinite(v) & (v > 0.0)
     every = cols.all(axis=1)
     cols = cols & every[:, None]
-    m, tau2, var_b = _dersimonian_laird(_players_last(y, group), _players_last(v, group), _players_last(cols, group))
+    m, tau2, var_b = _dersimonian_laird(_players_last(y, group), _players_last(v, group), _players_last(cols, group),
+                                        _psum, _last)
     used = every.reshape(g_count, group)
     with np.errstate(divide="ignore", invalid="ignore"):
         sigma2 = _psum(np.where(used, rss.reshape(g_count, group), 0.0)) / np.where(

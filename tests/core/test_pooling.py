@@ -224,3 +224,18 @@ def test_pooled_policy_with_a_prior_skips_the_strategys_min_pulls() -> None:
     assert policy.decide(state, 4, *u).forced.tolist() == [True]
     pooled = policy.decide(state, 4, *u, prior=_mean_prior([1.0, 2.0, 3.0], [1.0] * 3))
     assert pooled.forced.tolist() == [False] and math.isclose(float(pooled.probabilities.sum()), 1.0)
+
+
+def test_players_with_equal_rows_and_a_hash_collision_keep_the_order_free_fit() -> None:
+    """Identical players (equal state rows) and rows that differ only in a zero's sign."""
+    cfg = _config({"kind": "mean"})
+    policy = Policy(cfg)
+    arms, rewards, observed = _players(11, 30, 12)
+    arms[10:20], rewards[10:20], observed[10:20] = arms[0], rewards[0], observed[0]  # 11 equal players
+    state = policy.fold(arms, rewards, observed)
+    prior = fit_prior(cfg, state)
+    assert prior is not None
+    for seed in range(5):
+        perm = np.random.default_rng(seed).permutation(30)
+        again = fit_prior(cfg, _permute(state, perm))
+        assert again is not None and again.to_json() == prior.to_json()
