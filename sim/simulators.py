@@ -48,9 +48,9 @@ __all__ = [
     "PATTERN_C",
     "PATTERN_NOISE_SCALE",
     "PATTERN_NOISE_SHAPE",
+    "SHIFT_STREAM",
     "Reading",
     "Simulator",
-    "SHIFT_STREAM",
     "SimulatorName",
     "ar_process",
 ]

@@ -18,8 +18,8 @@ from app.bandit.config import (
     UCBTConfig,
 )
 from app.bandit.oracles import Estimate, MeanOracle, PlayerEstimate, PlayerState, RegressionOracle, State
-from app.bandit.pooling import Prior, PriorBatch, fit_prior, fit_priors
 from app.bandit.policy import ORACLES, REASONS, STRATEGIES, Decision, PlayerDecision, Policy
+from app.bandit.pooling import Prior, PriorBatch, fit_prior, fit_priors
 from app.bandit.rng import Purpose, decision_uniform_pair, decision_uniforms, player_key, player_keys
 from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, student_t_critical
 from app.bandit.thompson import Thompson

@@ -63,14 +63,14 @@ from typing import Any
 import numpy as np
 
 from app.bandit.config import BanditConfig, PoolingConfig
-from app.bandit.estimates import BoolArray, Estimate, FloatArray, IntArray, PlayerEstimate, PlayerState, State
+from app.bandit.estimates import BoolArray, Estimate, FloatArray, PlayerEstimate, PlayerState, State
 from app.bandit.linalg import _backward, _cholesky, _dot, _forward
 from app.bandit.mean import MeanOracle
 from app.bandit.regression import RegressionOracle
 
 __all__ = ["Prior", "PriorBatch", "as_batch", "fit_prior", "fit_priors", "forced_threshold", "posterior", "posterior_one"]
 
-_DEFAULT = PoolingConfig()
+_DEFAULT = PoolingConfig.model_validate({})
 
 
 @dataclass(frozen=True)
@@ -111,7 +111,7 @@ def _psum(x: FloatArray) -> FloatArray:
     return np.add.accumulate(np.sort(x, axis=-1), axis=-1)[..., -1]
 
 
-def _arm_sum(x: FloatArray) -> FloatArray:
+def _arm_sum(x: Any) -> Any:
     """Sum over the last axis (the arms) left to right, arm by arm."""
     total = x[..., 0]
     for a in range(1, x.shape[-1]):
@@ -179,7 +179,7 @@ def fit_priors(config: BanditConfig, state: State, group: int) -> list[Prior | N
     return _fit_regression(oracle, state, group, pooling.min_players)
 
 
-def _levels(total: FloatArray, count: IntArray, mean: FloatArray) -> FloatArray:
+def _levels(total: Any, count: Any, mean: Any) -> Any:
     """Each player's level alpha_i: the mean of its rewards less their arms' means,
     sum_a (S_ia - n_ia m_a) / n_i (0 without observations); arms on the last axis, ``mean``
     broadcasting against ``total``."""
@@ -345,6 +345,8 @@ class PriorBatch:
     def of(cls, config: BanditConfig, priors: Sequence[Prior | None], repeat: int = 1) -> PriorBatch:
         """Row r gets ``priors[r // repeat]`` (None: no prior, the row decides unpooled)."""
         kind = config.oracle.kind
+        vectors: tuple[str, ...]
+        scalars: tuple[str, ...]
         if kind == "mean":
             width, vectors, scalars = config.n_arms, ("mean", "tau2", "mean_var", "sigma2", "players"), ()
         else:

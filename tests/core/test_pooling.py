@@ -153,7 +153,7 @@ def test_shrinkage_goes_to_the_players_own_estimate_as_tau_grows() -> None:
             np.testing.assert_allclose(est.stderr, np.sqrt(4e6 / 2), rtol=1e-5)  # sigma / sqrt(n)
     level = 53500.0 / 6  # without spread every arm's value is the player's level plus the prior's mean
     assert gaps[0] == pytest.approx(max(abs(6000 - level), abs(9250 - level), abs(11500 - level)))
-    assert all(a > b for a, b in zip(gaps, gaps[1:], strict=False))
+    assert all(gaps[i] > gaps[i + 1] for i in range(len(gaps) - 1))
 
 
 def test_regression_prior_without_data_predicts_with_the_population_coefficients() -> None:
