@@ -250,13 +250,14 @@ class Policy:
         return self.oracle.fold_one(arms, rewards, observed)
 
     def decide_one(
-        self, state: PlayerState, day: int, u_coin: float, u_pick: float, prior: Prior | None = None
+        self, state: PlayerState, day: int, u_coin: float, u_pick: float, prior: Prior | PriorBatch | None = None
     ) -> PlayerDecision:
         """``decide`` for one player (a ``PlayerState`` and float uniforms), step by step.
 
         During forced exploration the batch path's estimate and greedy choice are discarded, so
-        they are not computed. With a ``prior`` the posterior is the batch code's on a batch of
-        one (``pooling.posterior_one``).
+        they are not computed. With a ``prior`` (a ``Prior``, or a one-row ``PriorBatch`` made once
+        with ``PriorBatch.of(config, [prior])`` to reuse) the posterior is the batch code's on a
+        batch of one (``pooling.posterior_one``).
         """
         if day < 1:
             raise ValueError("day is 1-based")
