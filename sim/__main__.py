@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from app.bandit import RegressionOracleConfig
+from app.bandit import PoolingConfig, RegressionOracleConfig
 from sim.analysis import backward_elimination, burn_in_profile
 from sim.cluster import ClusterError, add_scheduler_option
 from sim.engine import DEFAULT_CHUNK, CellResult, run
@@ -138,6 +138,35 @@ def cmd_beyond(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_pooled(a: argparse.Namespace) -> int:
+    from sim.pooled import POOLED_STRATEGIES, cohort_bound, pooled_cells, results_json, write_report
+
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    hs = _floats(a.heterogeneity)
+    strategies = a.strategies or list(POOLED_STRATEGIES)
+    cells = pooled_cells(hs, strategies, not a.continuous)
+    chunk = a.chunk if a.chunk is not None else max(1, DEFAULT_CHUNK // a.cohort) * a.cohort
+    t0 = time.perf_counter()
+    results = run(cells, a.seed, a.runs, workers=a.workers, chunk=chunk, scheduler=a.scheduler,
+                  progress=False if a.no_progress else None, cohort=a.cohort, refresh_days=a.refresh_days)
+    engine_s = time.perf_counter() - t0
+    bounds = {(name, h): cohort_bound(simulator(name, integer=not a.continuous, heterogeneity=h), a.seed, a.runs,
+                                      a.cohort, chunk)
+              for name in SIMULATORS for h in hs}
+    elapsed = time.perf_counter() - t0
+    settings = {"rewards": "continuous" if a.continuous else "integer steps", "forced exploration": "no (1 pull)",
+                "prior refreshed every": f"{a.refresh_days} day(s)", "workers": a.workers, "chunk": chunk,
+                "time": f"{elapsed:.1f} s ({engine_s:.1f} s engine for {len(cells)} cells, "
+                        f"{a.runs * 70 * len(cells) / engine_s / 1e6:.2f} M decisions/s)"}
+    data = results_json(results, bounds, a.runs, a.cohort, a.seed, settings)
+    (out / "results.json").write_text(json.dumps(data, indent=2) + "\n")
+    write_report(out / "report.md", data)
+    print(f"{len(cells)} cells x {a.runs:,} runs in {elapsed:.1f} s; peak RSS {_peak_rss_mb():.0f} MB; "
+          f"wrote {out}/results.json, report.md")
+    return 0
+
+
 def cmd_table1(a: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     fit = backward_elimination(Simulator("pattern").stream(a.seed, a.days))
@@ -196,22 +225,30 @@ def cmd_bench(a: argparse.Namespace) -> int:
     rates: dict[str, float] = {}
     where = f"the Dask cluster at {a.scheduler}" if a.scheduler else f"{a.workers} workers"
     print(f"{a.runs:,} runs x 70 days, stationary simulator, no forced exploration, {where}, "
-          f"median of {a.repeat}; wall-clock decisions/s (decisions per CPU-second in brackets)")
-    for s in a.strategies:
+          f"median of {a.repeat}; wall-clock decisions/s (decisions per CPU-second in brackets)"
+          + (f"; cohort mode, cohorts of {a.cohort:,}, each strategy unpooled then pooled" if a.cohort else ""))
+    variants = [(s, None) for s in a.strategies] if not a.cohort else [
+        (s, pool) for s in a.strategies for pool in (None, PoolingConfig(kind="empirical_bayes"))]
+    for s, pool in variants:
+        label = s if not a.cohort else f"{s}{' pooled' if pool else ''}"
         walls, cpus = [], []
         for _ in range(a.repeat):
             c0 = _cpu()
             t0 = time.perf_counter()
-            run([cell(s, sim, False)], a.seed, a.runs, workers=a.workers, chunk=a.chunk, progress=False,
-                scheduler=a.scheduler)
+            run([cell(s, sim, False, pooling=pool)], a.seed, a.runs, workers=a.workers,
+                chunk=a.chunk if not a.cohort else max(1, a.chunk // a.cohort) * a.cohort, progress=False,
+                scheduler=a.scheduler, cohort=a.cohort, refresh_days=a.refresh_days)
             walls.append(time.perf_counter() - t0)
             cpus.append(_cpu() - c0)
         decisions = a.runs * sim.horizon
-        rates[s] = decisions / statistics.median(walls)
-        print(f"  {s:12} {rates[s] / 1e6:7.2f} M/s  ({decisions / statistics.median(cpus) / 1e6:.2f} M/CPU-s)")
+        rates[label] = decisions / statistics.median(walls)
+        ratio = f"  x{rates[label] / rates[s]:.2f} of unpooled" if pool else ""
+        print(f"  {label:20} {rates[label] / 1e6:7.2f} M/s  ({decisions / statistics.median(cpus) / 1e6:.2f} M/CPU-s)"
+              f"{ratio}")
     print(f"peak RSS {_peak_rss_mb():.0f} MB")
     if a.json:
-        Path(a.json).write_text(json.dumps({"runs": a.runs, "decisions_per_s": rates}, indent=2) + "\n")
+        Path(a.json).write_text(json.dumps({"runs": a.runs, "cohort": a.cohort, "decisions_per_s": rates}, indent=2)
+                                + "\n")
     return 0
 
 
@@ -246,6 +283,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_beyond)
 
+    p = sub.add_parser("pooled", help="learning across players: pooled vs unpooled at several heterogeneities")
+    p.add_argument("--runs", type=int, default=65_000)
+    p.add_argument("--cohort", type=int, default=1000, help="players per cohort (runs a multiple of it)")
+    p.add_argument("--heterogeneity", default="0,0.1,0.2", help="comma-separated h (each player's arm shift "
+                   "~ U(-h, h))")
+    p.add_argument("--refresh-days", type=int, default=1, help="recompute the prior every k days")
+    p.add_argument("--strategies", type=lambda s: s.split(","), help="default: the paper's and thompson")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=DEFAULT_WORKERS)
+    add_scheduler_option(p)
+    p.add_argument("--chunk", type=int, help="runs per chunk, a multiple of the cohort size")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--continuous", action="store_true", help="real-valued rewards instead of integer steps")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_pooled)
+
     p = sub.add_parser("table1", help="OLS with backward elimination over one pattern-simulator stream")
     p.add_argument("--days", type=int, default=500_000)
     p.add_argument("--seed", type=int, default=0)
@@ -269,6 +322,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     _engine_args(p, 32 * BLOCK)
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--strategies", type=lambda s: s.split(","), default=list(STRATEGIES))
+    p.add_argument("--cohort", type=int, help="cohort mode: each strategy unpooled and pooled, cohorts of this size")
+    p.add_argument("--refresh-days", type=int, default=1, help="cohort mode: the prior's refresh period")
     p.add_argument("--json")
     p.set_defaults(func=cmd_bench)
 

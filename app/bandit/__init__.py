@@ -10,6 +10,7 @@ from app.bandit.config import (
     EGreedyConfig,
     MeanOracleConfig,
     OracleConfig,
+    PoolingConfig,
     RegressionOracleConfig,
     StrategyConfig,
     ThompsonConfig,
@@ -18,6 +19,7 @@ from app.bandit.config import (
 )
 from app.bandit.oracles import Estimate, MeanOracle, PlayerEstimate, PlayerState, RegressionOracle, State
 from app.bandit.policy import ORACLES, REASONS, STRATEGIES, Decision, PlayerDecision, Policy
+from app.bandit.pooling import Prior, PriorBatch, fit_prior, fit_priors
 from app.bandit.rng import (
     Purpose,
     decision_uniform_pair,
@@ -50,6 +52,9 @@ __all__ = [
     "PlayerEstimate",
     "PlayerState",
     "Policy",
+    "PoolingConfig",
+    "Prior",
+    "PriorBatch",
     "Purpose",
     "RegressionOracle",
     "RegressionOracleConfig",
@@ -61,6 +66,8 @@ __all__ = [
     "UCBTConfig",
     "decision_uniform_pair",
     "decision_uniforms",
+    "fit_prior",
+    "fit_priors",
     "player_key",
     "player_keys",
     "posterior_uniform_list",
