@@ -16,7 +16,7 @@ from app.api.deps import Clock, authorize_invalid_request, utc_now
 from app.api.limits import LimitsMiddleware
 from app.api.openapi import install_client_openapi, operation_id
 from app.api.problems import install_problem_handlers, install_problem_openapi
-from app.api.routes import dashboard, experiments, health, players, study, voids
+from app.api.routes import dashboard, experiments, health, players, priors, study, voids
 from app.db import Database
 from app.db.migrate import upgrade_head
 from app.metrics import Metrics, MetricsMiddleware
@@ -24,6 +24,7 @@ from app.services import experiments as experiments_service
 from app.services.errors import Conflict
 from app.services.experiments import VersionCache
 from app.services.keys import PrincipalCache
+from app.services.priors import PriorCache, PriorScheduler
 from app.settings import Settings, get_settings
 
 __all__ = ["app", "create_app", "document_settings", "telemetry_config"]
@@ -102,9 +103,16 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
         db = Database(settings.database_url, settings)
         await run_in_threadpool(_startup, settings, db)
         app.state.db = db
+        scheduler = None
+        if settings.prior_refresh_poll_s > 0:
+            scheduler = PriorScheduler(db, app.state.versions, clock, settings.prior_refresh_poll_s)
+            scheduler.start()
+        app.state.prior_scheduler = scheduler
         try:
             yield
         finally:
+            if scheduler is not None:
+                await scheduler.stop()
             await db.dispose_async()
             db.dispose()
 
@@ -119,6 +127,7 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
     app.state.settings = settings
     app.state.clock = clock
     app.state.versions = VersionCache()
+    app.state.priors = PriorCache()
     app.state.metrics = Metrics()
     app.state.principals = PrincipalCache(settings.auth_cache_seconds)
     install_problem_handlers(app, authorize=authorize_invalid_request)
@@ -142,6 +151,7 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
     app.include_router(players.router)
     app.include_router(experiments.router)
     app.include_router(voids.router)
+    app.include_router(priors.router)
     app.include_router(study.router)
     app.include_router(health.router)
     app.include_router(dashboard.router)

@@ -127,6 +127,13 @@ class Settings(BaseSettings):
     recent_history: int = Field(
         default=14, ge=0, le=1000, description="Decisions shown by GET /players/{id}."
     )
+    prior_refresh_poll_s: float = Field(
+        default=60.0,
+        ge=0,
+        le=86_400,
+        description="How often (seconds) each process looks for experiments whose scheduled prior "
+        "refresh (prior_refresh) is due; 0: no scheduled refreshes in this process.",
+    )
     data_dir: Path = Field(default=Path("./data"), description="Where the demo admin key file lives.")
 
 

@@ -29,6 +29,7 @@ from app.services import keys as keys_service
 from app.services.dates import DateRule
 from app.services.errors import Forbidden, Unauthorized
 from app.services.experiments import VersionCache
+from app.services.priors import PriorCache
 from app.settings import Settings
 
 __all__ = [
@@ -76,10 +77,12 @@ class RequestTx:
         write: bool,
         token: str | None,
         clock: Clock = utc_now,
+        priors: PriorCache | None = None,
     ) -> None:
         self.db, self.settings, self.write, self.token, self.clock = db, settings, write, token, clock
         # shared state, so routes need no more dependencies
         self.versions, self.metrics, self.principals = versions, metrics, principals
+        self.priors = priors if priors is not None else PriorCache()
 
     def _principal(self, session: Connection) -> keys_service.Principal:
         if not self.token:
@@ -194,6 +197,7 @@ async def get_tx(request: Request) -> RequestTx:
         request.method not in _SAFE_METHODS,
         token if scheme.lower() == "bearer" and token else None,
         state.clock,
+        state.priors,
     )
 
 

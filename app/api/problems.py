@@ -16,7 +16,16 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import JSONResponse
 
 from app.schemas.problems import Problem, ValidationIssue
-from app.services.errors import Conflict, Forbidden, Invalid, NotFound, ServiceError, TooLarge, Unauthorized
+from app.services.errors import (
+    ComputationFailed,
+    Conflict,
+    Forbidden,
+    Invalid,
+    NotFound,
+    ServiceError,
+    TooLarge,
+    Unauthorized,
+)
 
 __all__ = [
     "PROBLEM_RESPONSES",
@@ -31,7 +40,7 @@ log = logging.getLogger("stride.api")
 
 MEDIA_TYPE = "application/problem+json"
 
-_STATUS = {NotFound: 404, Conflict: 409, Invalid: 422, TooLarge: 413, Unauthorized: 401, Forbidden: 403}
+_STATUS = {ComputationFailed: 500, NotFound: 404, Conflict: 409, Invalid: 422, TooLarge: 413, Unauthorized: 401, Forbidden: 403}
 _HTTP_CODES = {
     400: "bad_request",
     401: "unauthorized",
@@ -184,6 +193,8 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
         413: "Request body too large (code: payload_too_large), or an evaluation over more "
         "decisions than STRIDE_EVALUATE_MAX_DECISIONS (code: evaluation_too_large).",
         422: "Invalid request (codes: validation_error, malformed_json, ...).",
+        500: "A computation failed on its numbers (code: prior_computation_failed); nothing was stored.",
+        503: "The database is unavailable (code: database_unavailable); retry after Retry-After seconds.",
     }
     return {
         s: {

@@ -18,6 +18,7 @@ from sqlalchemy import (
     DateTime,
     Double,
     ForeignKey,
+    Index,
     Integer,
     MetaData,
     String,
@@ -26,7 +27,16 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-__all__ = ["ApiKey", "Base", "Decision", "Experiment", "ExperimentVersion", "Player", "VoidedDecision"]
+__all__ = [
+    "ApiKey",
+    "Base",
+    "Decision",
+    "Experiment",
+    "ExperimentVersion",
+    "Player",
+    "PriorSnapshot",
+    "VoidedDecision",
+]
 
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
@@ -136,6 +146,10 @@ class Decision(Base):
     # branch that chose the arm (app.bandit.REASONS); NULL for decisions made before they were logged.
     probabilities: Mapped[list[float] | None] = mapped_column(JSON(none_as_null=True))
     reason: Mapped[str | None] = mapped_column(String(16))
+    # The prior snapshot the decision was pooled with (prior_snapshots.id; NULL: none). No foreign
+    # key: snapshots are immutable and never deleted apart from their experiment, and the check
+    # would cost every decision's insert an index lookup.
+    prior_snapshot_id: Mapped[int | None] = mapped_column(BigInteger)
 
 
 class VoidedDecision(Base):
@@ -162,3 +176,28 @@ class VoidedDecision(Base):
     probabilities: Mapped[list[float] | None] = mapped_column(JSON(none_as_null=True))
     reason: Mapped[str | None] = mapped_column(String(16))
     void_reason: Mapped[str | None] = mapped_column(Text)
+    prior_snapshot_id: Mapped[int | None] = mapped_column(BigInteger)
+
+
+class PriorSnapshot(Base):
+    """A population prior computed from the experiment's rewards logged up to ``cutoff``, for one
+    config version; immutable. ``period`` names what it was made for (the schedule's period or a
+    manual refresh's key): one snapshot per (experiment, version, period), decided by the UNIQUE
+    constraint. ``params`` is the core's ``Prior.to_json()`` text, NULL when there were too few
+    data to fit one (decisions pooled with it are unpooled)."""
+
+    __tablename__ = "prior_snapshots"
+    __table_args__ = (
+        UniqueConstraint("experiment_id", "config_version", "period"),
+        Index("ix_prior_snapshots_latest", "experiment_id", "config_version", "id"),
+    )
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    experiment_id: Mapped[int] = mapped_column(BigId, ForeignKey("experiments.id", ondelete="CASCADE"))
+    config_version: Mapped[int] = mapped_column(Integer)
+    period: Mapped[str] = mapped_column(String(64))
+    cutoff: Mapped[dt.datetime] = mapped_column(Timestamp)
+    params: Mapped[str | None] = mapped_column(Text)
+    players: Mapped[int] = mapped_column(Integer)
+    observations: Mapped[int] = mapped_column(BigInteger)
+    created_at: Mapped[dt.datetime] = mapped_column(Timestamp)

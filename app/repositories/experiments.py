@@ -17,6 +17,7 @@ __all__ = [
     "KeyRow",
     "VersionRow",
     "bump_version",
+    "current_configs",
     "find_key",
     "find_key_by_hash",
     "get_experiment",
@@ -146,6 +147,16 @@ def get_version(session: Connection, experiment_id: int, version: int) -> Versio
     if row is None:
         return None
     return VersionRow(experiment_id, version, row.config, utc(row.created_at))  # type: ignore[arg-type]
+
+
+def current_configs(session: Connection) -> list[tuple[int, int, dict[str, Any]]]:
+    """Every experiment's (id, current version, that version's stored config), by id."""
+    rows = session.execute(
+        select(_exp.c.id, _exp.c.current_version, _ver.c.config)
+        .join(_ver, (_ver.c.experiment_id == _exp.c.id) & (_ver.c.version == _exp.c.current_version))
+        .order_by(_exp.c.id)
+    ).all()
+    return [(int(r[0]), int(r[1]), r[2]) for r in rows]
 
 
 def bump_version(session: Connection, experiment_id: int, expected: int, now: dt.datetime) -> bool:

@@ -62,6 +62,7 @@ class DecisionRow:
     rewarded_at: dt.datetime | None
     probabilities: tuple[float, ...] | None = None  # None: made before the distribution was logged
     reason: str | None = None
+    prior_snapshot_id: int | None = None  # the prior snapshot it was pooled with (None: none)
 
 
 @dataclass(frozen=True)
@@ -153,6 +154,7 @@ _DECISION_COLUMNS = (
     _dec.c.rewarded_at,
     _dec.c.probabilities,
     _dec.c.reason,
+    _dec.c.prior_snapshot_id,
 )
 
 
@@ -171,6 +173,7 @@ def _decision(row: Any) -> DecisionRow:
         utc(row.rewarded_at),  # type: ignore[arg-type]
         None if row.probabilities is None else tuple(row.probabilities),
         row.reason,
+        row.prior_snapshot_id,
     )
 
 
@@ -340,6 +343,7 @@ def insert_decision(session: Connection, row: DecisionRow, previous_id: str | No
                 "rewarded_at": None,
                 "probabilities": None if row.probabilities is None else list(row.probabilities),
                 "reason": row.reason,
+                "prior_snapshot_id": row.prior_snapshot_id,
                 "previous_id": previous_id,
             },
         )

@@ -9,6 +9,7 @@ from pydantic import Field, StrictBool, StrictInt, model_validator
 
 from app.bandit import BanditConfig, OracleConfig, StrategyConfig
 from app.bandit.config import MAX_ABS_ARM_VALUE, MAX_ARMS, MAX_FORCED_PULLS, MIN_ARMS
+from app.bandit.pooling import PoolingConfig
 from app.schemas.common import RequestModel, ResponseModel
 
 __all__ = [
@@ -22,6 +23,7 @@ __all__ = [
     "ExperimentOut",
     "ExperimentUpdate",
     "ExperimentVersionOut",
+    "PriorRefresh",
 ]
 
 Name = Annotated[str, Field(min_length=1, max_length=200)]
@@ -74,6 +76,39 @@ MinPropensity = Annotated[
 ]
 
 
+class PriorRefresh(RequestModel):
+    """When the service refreshes the experiment's prior snapshot by itself."""
+
+    daily_at_utc_hour: Annotated[
+        StrictInt,
+        Field(
+            ge=0,
+            le=23,
+            description="Every day at this hour (UTC): the snapshot of period daily:YYYY-MM-DD, computed "
+            "from the rewards logged up to that day's HH:00 UTC, made once by whichever API process "
+            "gets there first (within STRIDE_PRIOR_REFRESH_POLL_S of the hour).",
+        ),
+    ]
+
+
+PoolingField = Annotated[
+    PoolingConfig | None,
+    Field(
+        description="Learning across players: decisions combine the player's own data with a population "
+        "prior estimated from the experiment's other players (the latest prior snapshot of this "
+        "version; POST /experiments/{id}/priors or prior_refresh make them). null: every player "
+        "learns alone."
+    ),
+]
+PriorRefreshField = Annotated[
+    PriorRefresh | None,
+    Field(
+        description="The snapshot schedule (with pooling). null: snapshots only by POST "
+        "/experiments/{id}/priors."
+    ),
+]
+
+
 class Arm(RequestModel):
     name: Annotated[str, Field(min_length=1, max_length=100)]
     value: Annotated[
@@ -104,6 +139,8 @@ class ExperimentConfig(RequestModel):
     forced_pulls: ForcedPulls = _CORE_DEFAULTS["forced_pulls"]
     seed: Seed = 0
     min_propensity: MinPropensity = 0.0
+    pooling: PoolingField = None
+    prior_refresh: PriorRefreshField = None
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentConfig:
@@ -118,6 +155,7 @@ class ExperimentConfig(RequestModel):
             oracle=self.oracle,
             forced_pulls=self.forced_pulls,
             min_propensity=self.min_propensity,
+            pooling=self.pooling,
         )
 
 
@@ -147,6 +185,8 @@ class ExperimentUpdate(RequestModel):
     max_days_ahead: DaysAhead | None = None
     max_days_behind: DaysBehind | None = None
     min_propensity: MinPropensity | None = None
+    pooling: PoolingField = None
+    prior_refresh: PriorRefreshField = None
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentUpdate:
@@ -179,6 +219,8 @@ class ExperimentOut(ResponseModel):
         description="The experiment's own limit; null: the deployment's STRIDE_MAX_DAYS_BEHIND."
     )
     min_propensity: float = Field(description="The probability floor every decision gives every arm.")
+    pooling: PoolingConfig | None = Field(description="Learning across players (null: off).")
+    prior_refresh: PriorRefresh | None = Field(description="The snapshot schedule (null: manual only).")
     created_at: dt.datetime
     updated_at: dt.datetime
 
@@ -199,6 +241,8 @@ class ExperimentVersionOut(ResponseModel):
     forced_pulls: int
     seed: int
     min_propensity: float = Field(description="The probability floor every decision gives every arm.")
+    pooling: PoolingConfig | None = Field(description="Learning across players (null: off).")
+    prior_refresh: PriorRefresh | None = Field(description="The snapshot schedule (null: manual only).")
     created_at: dt.datetime
 
 

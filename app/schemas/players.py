@@ -68,6 +68,11 @@ class DecisionOut(ResponseModel):
     )
     forced: bool = Field(description="Chosen by forced exploration.")
     config_version: int
+    prior_snapshot_id: int | None = Field(
+        None,
+        description="The prior snapshot (GET /experiments/{id}/priors) the decision was pooled with; null: "
+        "decided without one (pooling off, or no snapshot of its config version yet).",
+    )
     steps: int | None = Field(None, description="The day's reward, once posted.")
     created_at: dt.datetime
     rewarded_at: dt.datetime | None = None

@@ -4,7 +4,16 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["Conflict", "Forbidden", "Invalid", "NotFound", "ServiceError", "TooLarge", "Unauthorized"]
+__all__ = [
+    "ComputationFailed",
+    "Conflict",
+    "Forbidden",
+    "Invalid",
+    "NotFound",
+    "ServiceError",
+    "TooLarge",
+    "Unauthorized",
+]
 
 
 class ServiceError(Exception):
@@ -55,3 +64,10 @@ class Unauthorized(ServiceError):
 class Forbidden(ServiceError):
     code = "forbidden"
     title = "Forbidden"
+
+
+class ComputationFailed(ServiceError):
+    """A computation the request asked for failed on its numbers (500; nothing was stored)."""
+
+    code = "computation_failed"
+    title = "Computation failed"

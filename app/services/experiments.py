@@ -40,7 +40,11 @@ __all__ = [
     "upsert_experiment",
 ]
 
-_VERSIONED = ("arms", "strategy", "oracle", "forced_pulls", "seed", "min_propensity")
+_VERSIONED = (
+    "arms", "strategy", "oracle", "forced_pulls", "seed", "min_propensity", "pooling", "prior_refresh"
+)
+# Versioned fields that null switches off (pooling: none; prior_refresh: manual snapshots only).
+_NULLABLE = ("pooling", "prior_refresh")
 # The experiment's date rule (app.services.dates): its own columns, not versioned, since no
 # decision depends on them; the client keys' cached principals carry them.
 _DATE_RULE = ("calendar", "max_days_ahead", "max_days_behind")
@@ -110,6 +114,8 @@ def _out(row: repo.ExperimentRow) -> ExperimentOut:
         max_days_ahead=row.max_days_ahead,
         max_days_behind=row.max_days_behind,
         min_propensity=cfg.min_propensity,
+        pooling=cfg.pooling,
+        prior_refresh=cfg.prior_refresh,
         created_at=row.created_at,
         updated_at=row.updated_at,
     )
@@ -175,6 +181,8 @@ def get_version(session: Connection, experiment_id: int, version: int) -> Experi
         forced_pulls=cfg.forced_pulls,
         seed=cfg.seed,
         min_propensity=cfg.min_propensity,
+        pooling=cfg.pooling,
+        prior_refresh=cfg.prior_refresh,
         created_at=row.created_at,
     )
 
@@ -206,7 +214,7 @@ def update_experiment(
     for field in _VERSIONED:
         if field in given:
             value = getattr(body, field)
-            if value is None:
+            if value is None and field not in _NULLABLE:
                 raise Invalid(f"{field} cannot be null", code="validation_error")
             merged[field] = value.model_dump() if hasattr(value, "model_dump") else value
     merged["arms"] = [a.model_dump() if hasattr(a, "model_dump") else a for a in merged["arms"]]

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from sqlalchemy import Connection
 
 from app.bandit import decision_uniform_pair, player_key
+from app.bandit.pooling import PriorBatch
 from app.repositories import players as repo
 from app.repositories.players import DecisionRow, PlayerLog
 from app.schemas.players import ArmRef, ArmStats, DecisionOut, HistoryPage, PlayerSummary, RewardOut
@@ -21,6 +22,7 @@ from app.services import experiments as experiments_service
 from app.services.dates import DateWindow
 from app.services.errors import Conflict, NotFound
 from app.services.experiments import CompiledVersion, VersionCache
+from app.services.priors import PriorCache
 
 __all__ = [
     "NextArm",
@@ -32,6 +34,9 @@ __all__ = [
     "post_reward",
     "summary",
 ]
+
+# The prior cache of callers that pass none (tools, tests); the app passes its own.
+_PRIORS = PriorCache()
 
 # Retries when a concurrent request for another date of the same player took day t first.
 _MAX_ATTEMPTS = 5
@@ -60,8 +65,11 @@ class Computed:
     reason: str
 
 
-def compute_decision(compiled: CompiledVersion, player_id: str, log: PlayerLog) -> Computed:
-    """The core's decision for day ``len(log) + 1`` given the player's log (ordered by day).
+def compute_decision(
+    compiled: CompiledVersion, player_id: str, log: PlayerLog, prior: PriorBatch | None = None
+) -> Computed:
+    """The core's decision for day ``len(log) + 1`` given the player's log (ordered by day) and,
+    with pooling, the prior of the snapshot in use (None: unpooled).
 
     Uses the core's single-player path (``Policy.fold_one``, ``decision_uniform_pair``,
     ``Policy.decide_one``): bit for bit the batch path's decision for this player (pinned by
@@ -76,7 +84,10 @@ def compute_decision(compiled: CompiledVersion, player_id: str, log: PlayerLog) 
     )
     day = len(log) + 1
     u_coin, u_pick = decision_uniform_pair(player_key(compiled.config.seed, player_id), day)
-    d = policy.decide_one(state, day, u_coin, u_pick)
+    if prior is None:
+        d = policy.decide_one(state, day, u_coin, u_pick)
+    else:
+        d = policy.decide_one(state, day, u_coin, u_pick, prior=prior)  # type: ignore[arg-type]
     return Computed(d.arm, d.propensity, d.forced, d.probabilities, d.reason)
 
 
@@ -96,6 +107,7 @@ def _out(row: DecisionRow, player_id: str, compiled: CompiledVersion) -> Decisio
         reason=row.reason,
         forced=row.forced,
         config_version=row.config_version,
+        prior_snapshot_id=row.prior_snapshot_id,
         steps=row.steps,
         created_at=row.created_at,
         rewarded_at=row.rewarded_at,
@@ -117,12 +129,15 @@ def next_arm(
     date: dt.date,
     now: dt.datetime,
     window: DateWindow | None = None,
+    priors: PriorCache | None = None,
 ) -> NextArm:
     """Get or create the player's decision for ``date`` (idempotent per player and date).
 
     ``current_version`` is the experiment's version read in this transaction; a new decision
     uses it, an existing one keeps its own. ``window``: the dates accepted for a new decision
     (None: all); a date already decided is answered whatever the window, so retries keep working.
+    With pooling in the version, the decision uses the version's latest prior snapshot (one
+    indexed lookup; ``priors`` caches the parsed prior) and records its id.
     """
     pid, log = repo.player_log(session, experiment_id, player_id)
     if window is not None and date not in window and not _decided(log, date):
@@ -149,7 +164,10 @@ def next_arm(
                 latest_day=log.days[-1],
             )
         compiled = versions.get(session, experiment_id, current_version)
-        computed = compute_decision(compiled, player_id, log)
+        snapshot_id, prior = None, None
+        if compiled.config.pooling is not None:
+            snapshot_id, prior = (priors or _PRIORS).latest(session, compiled)
+        computed = compute_decision(compiled, player_id, log, prior)
         row = DecisionRow(
             id="dec_" + uuid.uuid4().hex,
             player_id=pid,
@@ -164,6 +182,7 @@ def next_arm(
             rewarded_at=None,
             probabilities=computed.probabilities,
             reason=computed.reason,
+            prior_snapshot_id=snapshot_id,
         )
         if repo.insert_decision(session, row, log.last_id):
             return NextArm(_out(row, player_id, compiled), True, experiment_id)

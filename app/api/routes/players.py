@@ -87,7 +87,7 @@ async def next_arm(
     result = await tx.client(
         lambda s, c: service.next_arm(
             s, tx.versions, c.experiment_id, c.current_version, player_id, date, now,
-            c.dates.window(today, ahead, behind),
+            c.dates.window(today, ahead, behind), tx.priors,
         )
     )
     if result.created:
