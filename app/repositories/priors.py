@@ -7,7 +7,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, cast
 
-from sqlalchemy import Connection, Table, and_, bindparam, case, func, select
+from sqlalchemy import Connection, Table, and_, bindparam, case, func, literal_column, select
 
 from app.db.models import Decision, Player, PriorSnapshot
 from app.db.prepared import Prepared
@@ -119,19 +119,16 @@ def get(session: Connection, snapshot_id: int) -> SnapshotRow | None:
 
 # The latest snapshot of an experiment's version: one lookup on ix_prior_snapshots_latest.
 _LATEST = Prepared(
-    select(_snap.c.id)
-    .where(
+    select(func.max(_snap.c.id)).where(
         (_snap.c.experiment_id == bindparam("experiment_id"))
         & (_snap.c.config_version == bindparam("config_version"))
     )
-    .order_by(_snap.c.id.desc())
-    .limit(1)
 )
 
 
 def latest_id(session: Connection, experiment_id: int, config_version: int) -> int | None:
     rows = _LATEST.rows(session, {"experiment_id": experiment_id, "config_version": config_version})
-    return int(rows[0][0]) if rows else None
+    return None if rows[0][0] is None else int(rows[0][0])
 
 
 def list_page(
@@ -159,11 +156,11 @@ def player_ids(session: Connection, experiment_id: int) -> list[int]:
 def _history_query() -> Any:
     cutoff = bindparam("cutoff", type_=_dec.c.created_at.type)
     observed = case(
-        (and_(_dec.c.steps.is_not(None), _dec.c.rewarded_at <= cutoff), 1),
-        else_=0,
+        (and_(_dec.c.steps.is_not(None), _dec.c.rewarded_at <= cutoff), literal_column("1")),
+        else_=literal_column("0"),
     )
     return (
-        select(_dec.c.player_id, _dec.c.day, _dec.c.arm_index, func.coalesce(_dec.c.steps, 0), observed)
+        select(_dec.c.player_id, _dec.c.day, _dec.c.arm_index, func.coalesce(_dec.c.steps, literal_column("0")), observed)
         .where(
             (_dec.c.player_id >= bindparam("lo"))
             & (_dec.c.player_id <= bindparam("hi"))

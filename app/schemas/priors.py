@@ -3,17 +3,24 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import AwareDatetime, Field
+from pydantic import AwareDatetime, BeforeValidator, Field
 
 from app.schemas.common import RequestModel, ResponseModel
 
 __all__ = ["PriorRefreshRequest", "PriorSnapshotList", "PriorSnapshotOut"]
 
 
+def _timestamp_text(value: Any) -> Any:
+    # An ISO 8601 timestamp string only (pydantic would read a number as Unix seconds).
+    if not isinstance(value, str | dt.datetime):
+        raise ValueError("must be an ISO 8601 timestamp string with a UTC offset")
+    return value
+
+
 class PriorRefreshRequest(RequestModel):
-    cutoff: AwareDatetime | None = Field(
+    cutoff: Annotated[AwareDatetime, BeforeValidator(_timestamp_text)] | None = Field(
         None,
         description="Use the rewards logged up to this instant (with a UTC offset; not in the future). "
         "Default: now. The snapshot's period is manual:<cutoff in UTC, to the microsecond>, so the same "

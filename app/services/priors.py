@@ -168,7 +168,7 @@ def compute_prior(
                     continue
                 try:
                     state, n, seen = _fold_chunk(compiled, rows)
-                except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+                except Exception as exc:  # the numbers (or a row the core cannot fold), not the database
                     raise ComputationFailed(
                         f"folding the histories failed: {type(exc).__name__}: {exc}", code="prior_computation_failed"
                     ) from exc
@@ -180,7 +180,7 @@ def compute_prior(
     try:
         prior = fit_prior(compiled.policy.config, _concat(compiled, states))
         text = None if prior is None else prior.to_json()
-    except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+    except Exception as exc:
         raise ComputationFailed(
             f"fitting the prior failed: {type(exc).__name__}: {exc}", code="prior_computation_failed"
         ) from exc
@@ -253,7 +253,16 @@ def refresh(
     # One refresh of an experiment at a time in this process: concurrent requests for the same
     # period wait for the first and answer its snapshot instead of computing it again.
     with _refresh_lock(db, experiment_id):
-        return _refresh(db, versions, experiment_id, now, cutoff, period, compiled)
+        try:
+            return _refresh(db, versions, experiment_id, now, cutoff, period, compiled)
+        except (NotFound, Conflict):
+            raise
+        except Exception:
+            log.exception(
+                "prior refresh of experiment %s period %s failed; decisions keep the previous snapshot",
+                experiment_id, period,
+            )
+            raise
 
 
 _LOCKS: dict[tuple[int, int], threading.Lock] = {}
@@ -281,14 +290,7 @@ def _refresh(
     if existing is not None:
         return Refreshed(_out(existing), False)
     started = time.perf_counter()
-    try:
-        computed = compute_prior(db, compiled, experiment_id, cutoff)
-    except Exception:
-        log.exception(
-            "prior refresh of experiment %s version %s period %s failed; decisions keep the previous snapshot",
-            experiment_id, compiled.version, period,
-        )
-        raise
+    computed = compute_prior(db, compiled, experiment_id, cutoff)
     with db.transaction() as session:
         new_id = repo.insert(
             session,
