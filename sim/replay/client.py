@@ -280,5 +280,13 @@ class StrideClient:
                 return items
         raise ApiError("GET", f"/players/{player_id}/history", 200, None, "pagination did not end")
 
+    async def refresh_priors(self, experiment_id: int, *, key: str | None = None) -> dict[str, Any]:
+        """POST /experiments/{id}/priors: a prior snapshot of the rewards logged up to now (201),
+        or the one already made for that cut-off (200)."""
+        _, out = await self.request(
+            "POST", f"/experiments/{experiment_id}/priors", op="refresh_priors", key=key, expect=(200, 201),
+        )
+        return out  # type: ignore[no-any-return]
+
     async def delete_player(self, player_id: str, *, key: str | None = None) -> None:
         await self.request("DELETE", f"/players/{player_id}", op="delete_player", key=key, expect=(204, 200))

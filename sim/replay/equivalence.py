@@ -2,7 +2,8 @@
 
 The engine (``sim.engine.trajectories``) plays the same cell for the same run ids and seed; run i
 is the player named ``str(i)``, so both draw the same decision uniforms and see the same simulator
-streams. Without faults they must agree on every arm, propensity, distribution over the arms
+streams. A pooling cell is compared with the engine's cohort mode (its players one cohort, the
+prior refreshed after every day, as the replay asks the service to). Without faults they must agree on every arm, propensity, distribution over the arms
 (``probabilities``, every entry bit for bit), reason and reward.
 """
 
@@ -57,7 +58,10 @@ def compare_with_engine(result: CellReplay) -> Equivalence:
     h, n = result.horizon, len(result.run_ids)
     if any(len(log) != h or any(not d.sent for d in log) for log in result.logs):
         raise ValueError("the engine comparison needs a fault-free replay (every day decided and rewarded)")
-    engine = trajectories(result.cell, result.seed, result.run_ids)  # shapes (n, h), (n, h, K)
+    # A pooling cell's players are one cohort whose prior the service refreshed at every day's end:
+    # the engine's cohort mode with a daily refresh.
+    cohort: dict[str, int] = {"cohort": n, "refresh_days": 1} if result.pooled else {}
+    engine = trajectories(result.cell, result.seed, result.run_ids, **cohort)  # shapes (n, h), (n, h, K)
     k = result.cell.config.n_arms
     arms = result.arms_by_day().T
     propensity = np.array([[d.propensity for d in log] for log in result.logs]).reshape(n, h)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import datetime as dt
+import json
 import secrets
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.bandit import REASONS, BanditConfig, Policy, decision_uniforms, player_keys
+from app.bandit.pooling import Prior
 from sim.engine import Cell
 from sim.experiments import FORCED_PULLS
 from sim.replay.client import ApiError, StrideClient
@@ -90,6 +92,7 @@ class SentDecision:
     steps: int | None = None  # the reward the simulator gave (sent or not)
     sent: bool = False  # whether it was posted (so the server must have it)
     known_before: tuple[bool, ...] = ()  # which earlier decisions' rewards were posted before it
+    prior_snapshot_id: int | None = None  # the prior snapshot the service pooled it with
 
 
 @dataclass
@@ -104,6 +107,20 @@ class CellReplay:
     logs: list[list[SentDecision]]
     faults: dict[str, int] = field(default_factory=dict)
     checks: dict[str, int] = field(default_factory=dict)
+    # A pooling cell: the prior snapshots the service made at each day's end (id -> the
+    # snapshot as answered); its players form one cohort.
+    priors: dict[int, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def pooled(self) -> bool:
+        return self.cell.config.pooling is not None
+
+    def prior_of(self, snapshot_id: int | None) -> Prior | None:
+        """The core's prior of a snapshot the service reported (None: none, or one without a prior)."""
+        snap = None if snapshot_id is None else self.priors[snapshot_id]
+        if snap is None or snap["params"] is None:
+            return None
+        return Prior.from_json(json.dumps(snap["params"]))
 
     def arms_by_day(self) -> IntArray:
         """Arm of study day t (row t - 1) per player (column), -1 where the player had no day t."""
@@ -132,7 +149,8 @@ def experiment_body(name: str, config: BanditConfig, seed: int, arm_names: Seque
     virtual calendar: simulated players live on made-up dates."""
     if len(arm_names) != config.n_arms:
         raise ValueError("one name per arm")
-    return {
+    pooling = {} if config.pooling is None else {"pooling": config.pooling.model_dump(mode="json")}
+    return pooling | {
         "name": name,
         "arms": [{"name": n, "value": v} for n, v in zip(arm_names, config.arm_values, strict=True)],
         "strategy": config.strategy.model_dump(mode="json"),
@@ -145,7 +163,8 @@ def experiment_body(name: str, config: BanditConfig, seed: int, arm_names: Seque
 
 
 def _same_decision(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    keys = ("decision_id", "day", "date", "propensity", "probabilities", "reason", "config_version", "forced")
+    keys = ("decision_id", "day", "date", "propensity", "probabilities", "reason", "config_version", "forced",
+            "prior_snapshot_id")
     return all(a.get(k) == b.get(k) for k in keys) and a["arm"]["index"] == b["arm"]["index"]
 
 
@@ -189,6 +208,7 @@ class _CellRun:
             arm=int(out["arm"]["index"]), propensity=float(out["propensity"]), forced=bool(out.get("forced", False)),
             config_version=int(out["config_version"]), probabilities=_floats(out.get("probabilities")),
             reason=out.get("reason"), known_before=tuple(x.sent for x in log),
+            prior_snapshot_id=out.get("prior_snapshot_id"),
         )
         log.append(sent)
         return sent
@@ -225,15 +245,18 @@ class _CellRun:
         else:
             await self.post(j, dec, bool(plan.duplicate[d - 1, j]))
 
-    async def day(self, d: int, simulator: Simulator, base: FloatArray, adjust: FloatArray) -> None:
-        """Every player's next-arm for day ``d``, the simulator's steps for the arms, the rewards."""
+    async def day(self, d: int, simulator: Simulator, base: FloatArray, adjust: FloatArray,
+                  shifts: FloatArray | None = None) -> None:
+        """Every player's next-arm for day ``d``, the simulator's steps for the arms (with each
+        player's arm shifts in a heterogeneous simulator), the rewards."""
         n = len(self.ids)
         decisions = await asyncio.gather(*(self.ask(j, d) for j in range(n)))
         present = [j for j in range(n) if decisions[j] is not None]
         if present:
             cols = np.array(present)
             arms = np.array([decisions[j].arm for j in present], dtype=np.int64)  # type: ignore[union-attr]
-            steps = simulator.rewards(base[d - 1, cols], adjust[d - 1, cols], arms)
+            steps = simulator.rewards(base[d - 1, cols], adjust[d - 1, cols], arms,
+                                      None if shifts is None else shifts[cols])
             for j, s in zip(present, steps, strict=True):
                 decisions[j].steps = int(s)  # type: ignore[union-attr]
         await asyncio.gather(*(self.reward(j, d, decisions[j]) for j in range(n)))
@@ -264,6 +287,7 @@ async def replay_cell(
     simulator = cell.simulator
     horizon = simulator.horizon
     base, adjust = simulator.streams(seed, ids)
+    shifts = simulator.shifts(seed, ids)
     plan = faults.plan(seed, n, horizon)
     name = name or f"replay {cell_label(cell)} seed={seed} {secrets.token_hex(4)}"
 
@@ -272,14 +296,19 @@ async def replay_cell(
     key = await client.create_key(exp_id, label="replay")
 
     run = _CellRun(client, key, ids, plan, start)
+    priors: dict[int, dict[str, Any]] = {}
+    pooled = cell.config.pooling is not None
     for d in range(1, horizon + 1):
-        await run.day(d, simulator, base, adjust)
+        await run.day(d, simulator, base, adjust, shifts)
+        if pooled and d < horizon:  # the day's end: every reward of the day is in
+            snap = await client.refresh_priors(exp_id)
+            priors[int(snap["id"])] = snap
         if progress is not None:
             progress(n)
     # The last day's late rewards arrive after it.
     await asyncio.gather(*(run.reward(j, horizon + 1, None) for j in range(n) if run.pending[j] is not None))
 
-    result = CellReplay(cell, ids, seed, horizon, exp_id, run.logs, plan.counts(), run.checks)
+    result = CellReplay(cell, ids, seed, horizon, exp_id, run.logs, plan.counts(), run.checks, priors)
     problems = run.problems
     if check_history:
         problems += await read_back(client, result, key)
@@ -313,6 +342,7 @@ async def read_back(client: StrideClient, result: CellReplay, key: str) -> list[
                 "steps": exp.steps if exp.sent else None, "propensity": exp.propensity,
                 "probabilities": exp.probabilities, "reason": exp.reason,
                 "config_version": exp.config_version, "forced": exp.forced,
+                "prior_snapshot_id": exp.prior_snapshot_id,
             }
             have = {k: got.get(k) for k in want}
             have["arm"] = got["arm"]["index"]
@@ -337,7 +367,9 @@ def core_check(result: CellReplay) -> tuple[int, list[str]]:
 
     The state for study day t is the core's ``fold`` of the player's earlier decisions with the
     rewards the client had posted before asking (``known_before``); the draws are
-    ``decision_uniforms(player_keys(seed, [player]), t)``. A decision matches when the arm, the
+    ``decision_uniforms(player_keys(seed, [player]), t)``; a pooled decision uses the prior of the
+    snapshot the service says it used (the snapshot's own content is checked against the engine
+    by ``compare_with_engine``). A decision matches when the arm, the
     propensity, every arm's probability (bit for bit) and the reason agree. Returns (decisions,
     mismatches).
     """
@@ -354,7 +386,8 @@ def core_check(result: CellReplay) -> tuple[int, list[str]]:
             rewards = np.where(observed[0], steps_all[:t], 0.0).reshape(1, t)
             state = policy.fold(arms_all[:t].reshape(1, t), rewards, observed)
             u_coin, u_pick = decision_uniforms(keys, t + 1)
-            want = policy.decide(state, t + 1, u_coin, u_pick)
+            prior = result.prior_of(dec.prior_snapshot_id) if result.pooled else None
+            want = policy.decide(state, t + 1, u_coin, u_pick, prior=prior)
             total += 1
             probabilities = tuple(want.probabilities[0].tolist())
             reason = REASONS[int(want.reason[0])]

@@ -1,0 +1,87 @@
+"""A cohort of virtual players through the live API with pooling on (a uvicorn process on
+loopback, SQLite and PostgreSQL): at every virtual day's end, after the day's rewards, the replay
+asks for a prior snapshot (POST /experiments/{id}/priors), and every decision must equal the
+engine's cohort mode (the cohort's prior refreshed after every day) in arm, propensity, every
+arm's probability and reason; every decision after day 1 records the snapshot made the evening
+before."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+from app.bandit import PoolingConfig
+from sim.engine import Cell
+from sim.experiments import cell, simulator
+from sim.harness.postgres import temporary_database
+from sim.harness.server import ServerProcess
+from sim.replay.client import StrideClient
+from sim.replay.run import run_replay
+from sim.replay.runner import replay_cell
+
+PLAYERS = 6
+SEED = 20261217
+POOLING = PoolingConfig(kind="empirical_bayes")
+
+
+def cells() -> list[Cell]:
+    """Pooled cells over both oracles, one with heterogeneous players and forced exploration."""
+    return [
+        cell("thompson", simulator("stationary", heterogeneity=0.1), False, pooling=POOLING),
+        cell("ucbt_reg", simulator("stationary"), True, pooling=POOLING),
+        cell("egreedy", simulator("stationary"), False, pooling=POOLING),
+    ]
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def server(request: pytest.FixtureRequest) -> Iterator[ServerProcess]:
+    env = {"STRIDE_PRIOR_REFRESH_POLL_S": "0"}
+    if request.param == "sqlite":
+        with ServerProcess(env=env) as s:
+            yield s
+        return
+    url = os.environ.get("STRIDE_TEST_POSTGRES_URL")
+    if not url:
+        pytest.skip("PostgreSQL tests need STRIDE_TEST_POSTGRES_URL (scripts/test.sh sets it)")
+    with temporary_database(url, "stride_pooled_replay") as db, ServerProcess(db, env=env) as s:
+        yield s
+
+
+def test_pooled_cohort_replay_has_zero_mismatches_against_the_engine(server: ServerProcess) -> None:
+    replayed = cells()
+
+    async def go() -> dict[str, Any]:
+        async with StrideClient(server.url, key=server.admin_key, concurrency=8) as client:
+            return await run_replay(client, replayed, n_players=PLAYERS, seed=SEED, progress=False)
+
+    doc = asyncio.run(go())
+    assert doc["failures"] == []
+    n = len(replayed) * PLAYERS * 70
+    assert doc["equivalence"] == {
+        "decisions": n, "mismatches": 0, "propensity_mismatches": 0, "probability_mismatches": 0,
+        "reason_mismatches": 0, "reward_mismatches": 0,
+    }
+    assert doc["core_check"] == {"decisions": n, "mismatches": 0}
+    assert all(row["config"]["pooling"] == {"kind": "empirical_bayes", "min_players": 2} for row in doc["cells"])
+
+
+def test_pooled_decisions_record_the_evening_snapshot(server: ServerProcess) -> None:
+    pooled = cell("thompson", simulator("stationary"), False, pooling=POOLING)
+
+    async def go() -> Any:
+        async with StrideClient(server.url, key=server.admin_key, concurrency=8) as client:
+            return await replay_cell(client, pooled, n_players=4, seed=SEED)
+
+    result = asyncio.run(go())
+    ids = sorted(result.priors)
+    assert len(ids) == 69  # one snapshot at the end of every day but the last
+    for log in result.logs:
+        assert log[0].prior_snapshot_id is None  # day 1: no snapshot yet
+        assert [d.prior_snapshot_id for d in log[1:]] == ids  # day t: the snapshot of day t - 1's end
+    pooled_snaps = [s for s in result.priors.values() if s["pooled"]]
+    assert pooled_snaps and all(s["players"] == 4 for s in pooled_snaps)
+    assert [result.priors[i]["observations"] for i in ids] == [4 * d for d in range(1, 70)]
