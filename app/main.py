@@ -105,7 +105,9 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
         app.state.db = db
         scheduler = None
         if settings.prior_refresh_poll_s > 0:
-            scheduler = PriorScheduler(db, app.state.versions, clock, settings.prior_refresh_poll_s)
+            scheduler = PriorScheduler(
+                db, app.state.versions, clock, settings.prior_refresh_poll_s, app.state.metrics
+            )
             scheduler.start()
         app.state.prior_scheduler = scheduler
         try:

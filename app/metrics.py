@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 __all__ = ["Metrics", "MetricsMiddleware"]
@@ -39,6 +39,18 @@ class Metrics:
             "stride_rewards",
             "Rewards received by experiment and outcome (stored, unchanged, replaced).",
             ["experiment", "status"],
+            registry=self.registry,
+        )
+
+        self.prior_refreshes = Counter(
+            "stride_prior_refreshes",
+            "Prior snapshot refreshes by trigger (manual, schedule) and outcome (created, existing, failed).",
+            ["trigger", "outcome"],
+            registry=self.registry,
+        )
+        self.prior_refreshes_running = Gauge(
+            "stride_prior_refreshes_running",
+            "Prior snapshot refreshes computing in this process now.",
             registry=self.registry,
         )
 

@@ -39,6 +39,7 @@ from sqlalchemy import Connection
 from app.bandit import State
 from app.bandit.pooling import Prior, PriorBatch, as_batch, fit_prior
 from app.db import Database
+from app.metrics import Metrics
 from app.repositories import experiments as experiments_repo
 from app.repositories import priors as repo
 from app.repositories.priors import SnapshotRow
@@ -236,6 +237,7 @@ def refresh(
     cutoff: dt.datetime | None = None,
     period: str | None = None,
     compiled: CompiledVersion | None = None,
+    metrics: Metrics | None = None,
 ) -> Refreshed:
     """Make the snapshot of ``period`` (default: a manual refresh at ``cutoff``, default now) for
     the experiment's current version, unless it exists; blocking (run it in a worker thread).
@@ -252,9 +254,12 @@ def refresh(
     period = manual_period(cutoff) if period is None else period
     # One refresh of an experiment at a time in this process: concurrent requests for the same
     # period wait for the first and answer its snapshot instead of computing it again.
+    trigger = "manual" if period.startswith("manual:") else "schedule"
     with _refresh_lock(db, experiment_id):
+        if metrics is not None:
+            metrics.prior_refreshes_running.inc()
         try:
-            return _refresh(db, versions, experiment_id, now, cutoff, period, compiled)
+            done = _refresh(db, versions, experiment_id, now, cutoff, period, compiled)
         except (NotFound, Conflict):
             raise
         except Exception:
@@ -262,7 +267,15 @@ def refresh(
                 "prior refresh of experiment %s period %s failed; decisions keep the previous snapshot",
                 experiment_id, period,
             )
+            if metrics is not None:
+                metrics.prior_refreshes.labels(trigger, "failed").inc()
             raise
+        finally:
+            if metrics is not None:
+                metrics.prior_refreshes_running.dec()
+    if metrics is not None:
+        metrics.prior_refreshes.labels(trigger, "created" if done.created else "existing").inc()
+    return done
 
 
 _LOCKS: dict[tuple[int, int], threading.Lock] = {}
@@ -290,6 +303,7 @@ def _refresh(
     if existing is not None:
         return Refreshed(_out(existing), False)
     started = time.perf_counter()
+    log.info("prior refresh of experiment %s version %s period %s started", experiment_id, compiled.version, period)
     computed = compute_prior(db, compiled, experiment_id, cutoff)
     with db.transaction() as session:
         new_id = repo.insert(
@@ -394,8 +408,10 @@ class PriorScheduler:
         versions: VersionCache,
         clock: Callable[[], dt.datetime],
         interval_s: float,
+        metrics: Metrics | None = None,
     ) -> None:
         self.db, self.versions, self.clock, self.interval_s = db, versions, clock, interval_s
+        self.metrics = metrics
         self._task: asyncio.Task[None] | None = None
         self.runs = self.failures = 0
 
@@ -419,7 +435,7 @@ class PriorScheduler:
             try:
                 done = refresh(
                     self.db, self.versions, compiled.experiment_id, now,
-                    cutoff=cutoff, period=period, compiled=compiled,
+                    cutoff=cutoff, period=period, compiled=compiled, metrics=self.metrics,
                 )
                 made += done.created
             except Exception:  # logged by refresh(); retried at the next tick

@@ -50,7 +50,8 @@ async def refresh_prior(
     now, cutoff = tx.clock(), body.cutoff if body is not None else None
     tx.write = False  # the key check only; the refresh runs its own transactions
     await tx.authorize("admin")
-    done = await run_in_threadpool(service.refresh, tx.db, tx.versions, experiment_id, now, cutoff)
+    done = await run_in_threadpool(service.refresh, tx.db, tx.versions, experiment_id, now, cutoff,
+                                   metrics=tx.metrics)
     return Response(
         done.snapshot.__pydantic_serializer__.to_json(done.snapshot),
         status.HTTP_201_CREATED if done.created else status.HTTP_200_OK,
