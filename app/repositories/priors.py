@@ -7,13 +7,17 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, cast
 
-from sqlalchemy import Connection, Table, and_, bindparam, case, func, literal_column, select
+import numpy as np
+import numpy.typing as npt
+from sqlalchemy import Connection, Table, Text, bindparam, func, literal_column, select
+from sqlalchemy import cast as sql_cast
 
 from app.db.models import Decision, Player, PriorSnapshot
 from app.db.prepared import Prepared
-from app.repositories._util import insert_ignoring_conflicts, utc
+from app.repositories._util import BACKENDS, insert_ignoring_conflicts, utc
 
 __all__ = [
+    "Chunk",
     "SnapshotRow",
     "by_period",
     "get",
@@ -153,43 +157,66 @@ def player_ids(session: Connection, experiment_id: int) -> list[int]:
     return [int(r[0]) for r in rows]
 
 
-def _history_query() -> Any:
+def _history_query(backend: str) -> Any:
+    """The chunk's rewarded decisions as four comma-separated lists (player_id, day, arm_index,
+    steps), one aggregate each over the same rows: the database builds the text and numpy parses
+    it, far cheaper than a Python tuple per row. The lists are in one (any) order, the same for
+    all four (one aggregation pass)."""
     cutoff = bindparam("cutoff", type_=_dec.c.created_at.type)
-    observed = case(
-        (and_(_dec.c.steps.is_not(None), _dec.c.rewarded_at <= cutoff), literal_column("1")),
-        else_=literal_column("0"),
-    )
-    return (
-        select(_dec.c.player_id, _dec.c.day, _dec.c.arm_index, func.coalesce(_dec.c.steps, literal_column("0")), observed)
+    rows = (
+        select(
+            _dec.c.player_id.label("p"), _dec.c.day.label("d"), _dec.c.arm_index.label("a"), _dec.c.steps.label("s")
+        )
         .where(
             (_dec.c.player_id >= bindparam("lo"))
             & (_dec.c.player_id <= bindparam("hi"))
+            & _dec.c.steps.is_not(None)
+            & (_dec.c.rewarded_at <= cutoff)
             & (_dec.c.created_at <= cutoff)
         )
-        .order_by(_dec.c.player_id, _dec.c.day)
+        .subquery()
     )
+    if backend == "sqlite":
+        lists = [func.group_concat(rows.c[k]) for k in "pdas"]
+    else:
+        lists = [func.string_agg(sql_cast(rows.c[k], Text), literal_column("','")) for k in "pdas"]
+    return select(*lists)
 
 
-_HISTORY = Prepared(_history_query())
+_HISTORY = {name: Prepared(_history_query(name)) for name in BACKENDS}
+
+# Columns of a chunk's rewarded decisions: player_id, day (1-based), arm_index, steps.
+Chunk = tuple[npt.NDArray[np.int64], ...]
 
 
 def history_chunks(
     session: Connection, ids: Sequence[int], cutoff: dt.datetime, players_per_chunk: int
-) -> Iterator[tuple[Sequence[int], list[Any]]]:
+) -> Iterator[tuple[Sequence[int], Chunk | None]]:
     """Per chunk of ``players_per_chunk`` consecutive players of ``ids`` (ascending, all of one
-    experiment): the chunk's ids and its decisions made up to ``cutoff`` as rows (player_id, day,
-    arm_index, steps or 0, observed 1/0), ordered by player and day. A decision is observed when
-    its reward was logged up to the cut-off (``rewarded_at <= cutoff``).
+    experiment): the chunk's ids and its decisions made and rewarded up to ``cutoff``
+    (``rewarded_at <= cutoff``) as four int64 columns (player_id, day, arm_index, steps) in an
+    unspecified row order (None: none). Decisions without a reward by then are not read: in the
+    core's fold an unobserved day leaves the state as it is.
 
     Players' ids are unique across experiments, so a range of ids [lo, hi] taken from one
     experiment's ascending ids may also hold other experiments' players: those rows are dropped
     here (the id range keeps the statement one index range scan of (player_id, day)).
     """
+    stmt = _HISTORY.get(session.dialect.name)
+    if stmt is None:
+        raise NotImplementedError(f"unsupported database backend {session.dialect.name!r}")
     for start in range(0, len(ids), players_per_chunk):
         chunk = ids[start : start + players_per_chunk]
         lo, hi = chunk[0], chunk[-1]
-        rows, _ = _HISTORY.raw_rows(session, {"lo": lo, "hi": hi, "cutoff": cutoff})
+        texts = stmt.rows(session, {"lo": lo, "hi": hi, "cutoff": cutoff})[0]
+        if texts[0] is None:
+            yield chunk, None
+            continue
+        cols = tuple(np.fromstring(t, dtype=np.int64, sep=",") for t in texts)
         if hi - lo + 1 != len(chunk):  # other experiments' players interleave: keep only ours
-            mine = set(chunk)
-            rows = [r for r in rows if r[0] in mine]
-        yield chunk, rows
+            mine = np.isin(cols[0], np.asarray(chunk, dtype=np.int64))
+            cols = tuple(c[mine] for c in cols)
+            if not cols[0].size:
+                yield chunk, None
+                continue
+        yield chunk, cols

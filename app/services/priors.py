@@ -3,7 +3,9 @@
 A snapshot is the core's ``fit_prior`` over every player's state, each state being the core's
 ``Policy.fold`` of the player's decisions made up to the cut-off with the rewards logged up to it
 (``rewarded_at <= cutoff``), under the experiment's config version (its oracle and pooling
-parameters). Players are folded in ascending id order, a chunk of players at a time (the
+parameters): the state next-arm would fold for the player at the cut-off. Only the rewarded
+decisions are read (an unobserved day leaves the fold's state as it is), as four
+comma-separated lists per chunk that numpy parses. Players are folded in ascending id order, a chunk of players at a time (the
 memory held is one chunk's rows, not the experiment's); ``fit_prior`` is deterministic whatever
 the order of the players' rows, so the same rows give the same bits on any database.
 
@@ -109,22 +111,23 @@ def _concat(compiled: CompiledVersion, states: Sequence[State]) -> State:
     return {key: np.concatenate([s[key] for s in states], axis=-1 if key in last else 0) for key in states[0]}
 
 
-def _fold_chunk(compiled: CompiledVersion, rows: list[Any]) -> tuple[State, int, int]:
-    """The states of a chunk's players (those with at least one decision, ascending id) from
-    rows (player_id, day, arm_index, steps or 0, observed); with the chunk's players and rewards."""
-    data = np.array(rows, dtype=np.int64)
-    _, player = np.unique(data[:, 0], return_inverse=True)
+def _fold_chunk(compiled: CompiledVersion, cols: repo.Chunk) -> tuple[State, int, int]:
+    """The states of a chunk's players (those with a reward, ascending id) from the columns of
+    their rewarded decisions (player_id, day, arm_index, steps), each placed at its player's
+    row and day; the days between are unobserved, which the fold passes over unchanged, so the
+    state is the player's next-arm state at the cut-off. With the chunk's players and rewards."""
+    player_ids, days, arm_index, steps = cols
+    _, player = np.unique(player_ids, return_inverse=True)
     n = int(player.max()) + 1
-    horizon = int(data[:, 1].max())
-    day = data[:, 1] - 1
+    horizon = int(days.max())
+    day = days - 1
     arms = np.zeros((n, horizon), dtype=np.int64)
     rewards = np.zeros((n, horizon), dtype=np.float64)
     observed = np.zeros((n, horizon), dtype=bool)
-    arms[player, day] = data[:, 2]
-    seen = data[:, 4] != 0
-    observed[player, day] = seen
-    rewards[player, day] = np.where(seen, data[:, 3], 0).astype(np.float64)
-    return compiled.policy.fold(arms, rewards, observed), n, int(seen.sum())
+    arms[player, day] = arm_index
+    observed[player, day] = True
+    rewards[player, day] = steps.astype(np.float64)
+    return compiled.policy.fold(arms, rewards, observed), n, int(steps.size)
 
 
 def _check_finite(text: str) -> None:
@@ -164,11 +167,11 @@ def compute_prior(
             conn = conn.execution_options(isolation_level="REPEATABLE READ")
         with conn.begin():
             ids = repo.player_ids(conn, experiment_id)
-            for _, rows in repo.history_chunks(conn, ids, cutoff, players_per_chunk):
-                if not rows:
+            for _, cols in repo.history_chunks(conn, ids, cutoff, players_per_chunk):
+                if cols is None:
                     continue
                 try:
-                    state, n, seen = _fold_chunk(compiled, rows)
+                    state, n, seen = _fold_chunk(compiled, cols)
                 except Exception as exc:  # the numbers (or a row the core cannot fold), not the database
                     raise ComputationFailed(
                         f"folding the histories failed: {type(exc).__name__}: {exc}", code="prior_computation_failed"

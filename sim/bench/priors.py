@@ -53,14 +53,19 @@ def _rows(experiment_id: int, first_player: int, players: int, days: int, seed: 
     rng = np.random.default_rng(seed)
     start = dt.date(2026, 1, 1)
     dates = [(start + dt.timedelta(days=d)).isoformat() for d in range(days)]
+    day_numbers = list(range(1, days + 1))
     at = "2026-01-01 00:00:00.000000"
-    for p in range(players):
-        pid = first_player + p
-        arms = rng.integers(0, 3, size=days)
-        steps = np.maximum(0, rng.normal(5000 + 300 * arms, 900) + rng.normal(0, 700)).astype(np.int64)
-        for d in range(days):
-            yield (f"dec_b{experiment_id}_{pid}_{d + 1}", pid, d + 1, dates[d], int(arms[d]), 1 / 3, False, 1,
-                   int(steps[d]), at, at)
+    block = 1000
+    for first in range(0, players, block):
+        n = min(block, players - first)
+        arms = rng.integers(0, 3, size=(n, days))
+        level = rng.normal(5000, 900, size=(n, 1))
+        steps = np.maximum(0, level + 300 * arms + rng.normal(0, 700, size=(n, days))).astype(np.int64)
+        for p, (arm_row, step_row) in enumerate(zip(arms.tolist(), steps.tolist(), strict=True)):
+            pid = first_player + first + p
+            prefix = f"dec_b{experiment_id}_{pid}_"
+            for d, date, a, st in zip(day_numbers, dates, arm_row, step_row, strict=True):
+                yield (prefix + str(d), pid, d, date, a, 1 / 3, False, 1, st, at, at)
 
 
 def populate(url: str, experiment_id: int, players: int, days: int, seed: int = 0) -> None:

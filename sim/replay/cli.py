@@ -90,6 +90,11 @@ def _add_replay(subparsers: Any) -> None:
     rp.add_argument("--forced", action="store_true", help="forced exploration: four pulls per arm (else one)")
     rp.add_argument("--min-propensity", type=_rate, default=0.0, metavar="F",
                     help="every cell's probability floor (0 <= F <= 1/K; default 0: none)")
+    rp.add_argument("--pooling", action="store_true",
+                    help="learn across players (empirical-Bayes prior): the players of a cell are one cohort, "
+                    "a prior snapshot is asked for at each day's end, and the engine comparison runs cohort mode")
+    rp.add_argument("--heterogeneity", type=float, default=0.0, metavar="H",
+                    help="per-player arm shifts U(-H, H) of the simulator (0: the paper's simulators)")
     rp.add_argument("--paper", action="store_true", help="replay all 24 cells of Tables 3 and 4")
     rp.add_argument("--players", type=_positive, default=20, help="virtual players per cell (run ids 0..N-1)")
     rp.add_argument("--seed", type=int, default=0)
@@ -167,6 +172,12 @@ def _cells(args: argparse.Namespace) -> list[Any]:
     if args.min_propensity:
         cells = [dataclasses.replace(c, config=type(c.config).model_validate(
             {**c.config.model_dump(), "min_propensity": args.min_propensity})) for c in cells]
+    if args.pooling:
+        cells = [dataclasses.replace(c, config=type(c.config).model_validate(
+            {**c.config.model_dump(), "pooling": {"kind": "empirical_bayes"}})) for c in cells]
+    if args.heterogeneity:
+        cells = [dataclasses.replace(c, simulator=dataclasses.replace(c.simulator, heterogeneity=args.heterogeneity))
+                 for c in cells]
     return cells
 
 

@@ -129,7 +129,7 @@ def test_same_cutoff_answers_the_same_snapshot_and_listing_pages(api: Api, db_ur
     players = ["a", "b", "c", "d"]
     for day in (1, 2, 3):
         _play_day(api, key, players, day)
-    cutoff = dt.datetime.now(dt.UTC).replace(microsecond=123456).isoformat()
+    cutoff = (dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1)).replace(microsecond=123456).isoformat()
     first = _refresh(api, exp_id, {"cutoff": cutoff})
     second = _refresh(api, exp_id, {"cutoff": cutoff})
     assert first.status_code == 201 and second.status_code == 200, (first.text, second.text)
@@ -227,7 +227,7 @@ def test_snapshots_belong_to_their_version(api: Api) -> None:
 # --- faults ------------------------------------------------------------------------------------
 
 
-def _pooled_with_snapshot(api: Api, days: int = 3, **config: Any) -> tuple[int, dict[str, str], dict[str, Any]]:
+def _pooled_with_snapshot(api: Api, days: int = 6, **config: Any) -> tuple[int, dict[str, str], dict[str, Any]]:
     exp_id, key = api.experiment_with_key(pooling=POOLED, **(THOMPSON_MEAN | config))
     for day in range(1, days + 1):
         _play_day(api, key, ["a", "b", "c", "d"], day)
@@ -267,7 +267,7 @@ def test_a_database_failure_answers_503_and_keeps_the_previous_snapshot(
     assert any("prior refresh of experiment" in r.getMessage() for r in caplog.records)
     assert _count(db_url, "SELECT count(*) FROM prior_snapshots WHERE experiment_id = :e", e=exp_id) == 1
     for _ in range(3):  # a stale pooled connection may answer 503 once after the outage
-        d = api.next_arm(key, "b", (START + dt.timedelta(days=3)).isoformat())
+        d = api.next_arm(key, "b", (START + dt.timedelta(days=6)).isoformat())
         if d.status_code != 503:
             break
     assert d.status_code == 201, d.text
@@ -336,8 +336,8 @@ def test_the_schedule_makes_one_snapshot_per_period(make_client: Callable[..., T
     now = [dt.datetime(2026, 3, 2, 2, 0, tzinfo=dt.UTC)]
     api = Api(make_client(clock=lambda: now[0], prior_refresh_poll_s=0))
     exp_id, key = api.experiment_with_key(pooling=POOLED, prior_refresh={"daily_at_utc_hour": 4}, **THOMPSON_MEAN)
-    for day in (1, 2, 3):
-        _play_day(api, key, ["a", "b", "c"], day)  # decided and rewarded at 02:00 on 2026-03-02
+    for day in range(1, 7):
+        _play_day(api, key, ["a", "b", "c", "d", "e"], day)  # decided and rewarded at 02:00 on 2026-03-02
     scheduler = priors_service.PriorScheduler(api.c.app.state.db, api.c.app.state.versions,  # type: ignore[attr-defined]
                                               lambda: now[0], 1.0)
     assert scheduler.tick() == 1  # 02:00: the period of 03-01 04:00 is due, cut-off before any reward
@@ -347,7 +347,7 @@ def test_the_schedule_makes_one_snapshot_per_period(make_client: Callable[..., T
     assert scheduler.tick() == 0
     items = api.c.get(f"/experiments/{exp_id}/priors", headers=ADMIN).json()["items"]
     assert [(s["period"], s["cutoff"][:19], s["pooled"], s["observations"]) for s in items] == [
-        ("daily:2026-03-02", "2026-03-02T04:00:00", True, 9),
+        ("daily:2026-03-02", "2026-03-02T04:00:00", True, 30),
         ("daily:2026-03-01", "2026-03-01T04:00:00", False, 0),
     ]
     assert _count(db_url, "SELECT count(*) FROM prior_snapshots") == 2
