@@ -105,7 +105,7 @@ def test_mean_prior_recovers_the_population() -> None:
     rng = np.random.default_rng(7)
     n, t = 4000, 60
     level = rng.normal(0.0, 1500.0, (n, 1))
-    mu = level + rng.normal([8000.0, 9000.0, 10000.0], [0.0, 300.0, 900.0], (n, 3))
+    mu = level + rng.normal([8000.0, 9000.0, 10000.0], 600.0, (n, 3))
     arms = rng.integers(0, 3, (n, t))
     rewards = np.take_along_axis(mu, arms, axis=1) + rng.normal(0.0, 2000.0, (n, t))
     prior = fit_prior(cfg, Policy(cfg).fold(arms, rewards, np.ones((n, t), dtype=bool)))
@@ -113,12 +113,10 @@ def test_mean_prior_recovers_the_population() -> None:
     p = prior.params
     np.testing.assert_allclose(p["mean"], [8000.0, 9000.0, 10000.0], atol=60.0)
     np.testing.assert_allclose(np.sqrt(p["sigma2"]), 2000.0, rtol=0.02)
-    # tau_a^2 is the spread of the arm's contrast with the player's other arms: with arms drawn
-    # uniformly, tau_a^2 + (the other two arms' tau^2) / 4, an upper reading of tau_a^2.
-    spread = np.array([0.0, 300.0, 900.0]) ** 2
-    expected = np.sqrt(spread + (spread.sum() - spread) / 4)
-    np.testing.assert_allclose(np.sqrt(p["tau2"]), expected, rtol=0.08)
-    assert (np.sqrt(p["tau2"]) >= np.sqrt(spread)).all()
+    # tau^2 is the spread of an arm's contrast with the player's other arms: with arms drawn
+    # uniformly, tau_a^2 + (the other two arms' tau^2) / 4 = 1.5 * 600^2, an upper reading.
+    np.testing.assert_allclose(np.sqrt(p["tau2"]), np.sqrt(1.5) * 600.0, rtol=0.06)
+    assert len(set(p["tau2"])) == 1
     assert p["players"] == [n, n, n] and prior.players == n and prior.observations == n * t
 
 
@@ -155,7 +153,7 @@ def test_shrinkage_goes_to_the_players_own_estimate_as_tau_grows() -> None:
             np.testing.assert_allclose(est.stderr, np.sqrt(4e6 / 2), rtol=1e-5)  # sigma / sqrt(n)
     level = 53500.0 / 6  # without spread every arm's value is the player's level plus the prior's mean
     assert gaps[0] == pytest.approx(max(abs(6000 - level), abs(9250 - level), abs(11500 - level)))
-    assert all(a > b for a, b in zip(gaps, gaps[1:], strict=False))
+    assert all(gaps[i] > gaps[i + 1] for i in range(len(gaps) - 1))
 
 
 def test_regression_prior_without_data_predicts_with_the_population_coefficients() -> None:
@@ -226,3 +224,18 @@ def test_pooled_policy_with_a_prior_skips_the_strategys_min_pulls() -> None:
     assert policy.decide(state, 4, *u).forced.tolist() == [True]
     pooled = policy.decide(state, 4, *u, prior=_mean_prior([1.0, 2.0, 3.0], [1.0] * 3))
     assert pooled.forced.tolist() == [False] and math.isclose(float(pooled.probabilities.sum()), 1.0)
+
+
+def test_players_with_equal_rows_and_a_hash_collision_keep_the_order_free_fit() -> None:
+    """Identical players (equal state rows) and rows that differ only in a zero's sign."""
+    cfg = _config({"kind": "mean"})
+    policy = Policy(cfg)
+    arms, rewards, observed = _players(11, 30, 12)
+    arms[10:20], rewards[10:20], observed[10:20] = arms[0], rewards[0], observed[0]  # 11 equal players
+    state = policy.fold(arms, rewards, observed)
+    prior = fit_prior(cfg, state)
+    assert prior is not None
+    for seed in range(5):
+        perm = np.random.default_rng(seed).permutation(30)
+        again = fit_prior(cfg, _permute(state, perm))
+        assert again is not None and again.to_json() == prior.to_json()
