@@ -22,6 +22,7 @@ from app.db.migrate import upgrade_head
 from app.metrics import Metrics, MetricsMiddleware
 from app.services import experiments as experiments_service
 from app.services.errors import Conflict
+from app.services.evaluation_worker import EvaluationPool
 from app.services.experiments import VersionCache
 from app.services.keys import PrincipalCache
 from app.settings import Settings, get_settings
@@ -105,6 +106,7 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
         try:
             yield
         finally:
+            await run_in_threadpool(app.state.evaluation_pool.shutdown)
             await db.dispose_async()
             db.dispose()
 
@@ -119,6 +121,7 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
     app.state.settings = settings
     app.state.clock = clock
     app.state.versions = VersionCache()
+    app.state.evaluation_pool = EvaluationPool(settings)
     app.state.metrics = Metrics()
     app.state.principals = PrincipalCache(settings.auth_cache_seconds)
     install_problem_handlers(app, authorize=authorize_invalid_request)

@@ -62,6 +62,13 @@ class Settings(BaseSettings):
         description="Largest experiment (decisions) POST /experiments/{id}/evaluate evaluates in one "
         "request; a larger one is refused with 413 (code evaluation_too_large).",
     )
+    evaluate_workers: int = Field(
+        default=1, ge=0, le=64,
+        description="Processes that run POST /experiments/{id}/evaluate (reading the log and the "
+        "estimators), started on the first evaluation, so that its CPU work does not stall the "
+        "requests this process serves; evaluations beyond that many wait for one. 0 runs it in a "
+        "worker thread of the API process.",
+    )
     export_batch: int = Field(
         default=5_000, ge=1, le=100_000, description="Decisions per database page of the streamed export."
     )

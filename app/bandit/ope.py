@@ -12,13 +12,24 @@ at decision j. It is not the value of running a learning target for a whole stud
 the histories too.
 
 With w_j = pi(A_j | H_j) / p_j (A_j the logged arm, p_j its logging probability), R_j the reward
-and q_j(a) the direct model (the target's own oracle estimate from H_j), over the M decisions
-with a reward:
+and q_j(a) the direct model (the target's own oracle estimate from H_j, made bounded: see
+``target_view``), over the M decisions with a reward:
 
     IPS   = sum_j w_j R_j / M
     SNIPS = sum_j w_j R_j / sum_j w_j
-    DR    = sum_j [ sum_a pi(a | H_j) q_j(a) + w_j (R_j - q_j(A_j)) ] / M
+    DR    = sum_j [ w_j R_j + b_1 C_j + b_2 (1 - w_j) ] / M
+          = sum_j [ sum_a pi(a | H_j) q'_j(a) + w_j (R_j - q'_j(A_j)) ] / M,  q' = b_1 q + b_2
     DM    = sum_j sum_a pi(a | H_j) q_j(a) / M              (model only; no support needed)
+
+with the model term C_j = sum_a pi(a | H_j) q_j(a) - w_j q_j(A_j). Given H_j, C_j and 1 - w_j have
+mean zero under the logging policy (its probabilities are known and q_j depends on H_j only), so
+DR is IPS plus two control variates: the doubly robust estimator with the recalibrated model
+b_1 q + b_2. The coefficients b minimise the player-clustered variance of the estimate (b = 0 is
+IPS, b = (1, 0) the textbook DR, b = (0, V) about SNIPS; cf. Farajtabar et al. 2018, "More Robust
+Doubly Robust Off-policy Evaluation"), estimated by cross-fitting: players are split into
+``CONTROL_FOLDS`` groups, and each group's coefficients come from the other groups only
+(``control_coefficients``), so that they are independent of the terms they multiply and DR stays
+unbiased for any model. ``summarise(sums, dr="classic")`` gives the textbook DR (b = (1, 0)).
 
 Standard errors are player-clustered sandwich (delta-method) errors: a player's decisions are
 dependent (they share a history), players are independent. With per-player totals, a ratio
@@ -44,8 +55,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from app.bandit.config import BanditConfig
+from app.bandit.config import BanditConfig, MeanOracleConfig
+from app.bandit.mean import MeanOracle
 from app.bandit.policy import Policy
+from app.bandit.regression import RegressionOracle
 from app.bandit.strategies import student_t_critical
 
 __all__ = [
@@ -65,6 +78,8 @@ IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
 LEVEL = 0.95
+ROWS_PER_COEF = 3.0
+CONTROL_FOLDS = 5
 
 
 @dataclass(frozen=True)
@@ -111,15 +126,28 @@ class TargetView:
     model: FloatArray
 
 
-def target_view(config: BanditConfig, log: LoggedDecisions, fallback: FloatArray | None = None) -> TargetView:
+def target_view(
+    config: BanditConfig, log: LoggedDecisions, fallback: FloatArray | None = None, *,
+    clip: bool = True, rows_per_coef: float = ROWS_PER_COEF,
+) -> TargetView:
     """The target's distribution and direct model at every position of ``log``, by the core.
 
     One pass over the positions for all players at once: the target's oracle state is updated
     with each day's logged arm, reward and observed flag, as the engine and the service fold a
-    history. The direct model is the oracle's estimate; an arm it has no finite estimate for
-    (no observation yet, an underdetermined fit without a mean) gets the mean of the player's
-    observed rewards so far, and before the player has any, ``fallback`` (n,) (default: the
-    mean reward over all evaluated decisions of the log).
+    history. The direct model is the target's oracle estimate from the history, made unable to
+    explode:
+
+    - a regression oracle's fit is used only once it has at least ``rows_per_coef`` times as many
+      rows as coefficients; before, the per-arm means of the same history (the mean oracle);
+    - an arm without a finite estimate (no observation yet) gets the mean of the player's
+      observed rewards so far, and before the player has any, ``fallback`` (n,) (default: the
+      mean reward over all evaluated decisions of the log);
+    - with ``clip``, the value is clipped to the range [min, max] of the player's observed
+      rewards so far (a per-arm or player mean is always inside it; only a regression's
+      extrapolation is changed).
+
+    Each step uses the history before the decision only, so the model term of DR keeps mean
+    zero under the logging policy.
     """
     policy = Policy(config)
     n, horizon = log.arms.shape
@@ -136,15 +164,28 @@ def target_view(config: BanditConfig, log: LoggedDecisions, fallback: FloatArray
     model = np.empty((n, horizon, k))
     zeros = np.zeros(n)
     state = policy.init(n)
+    oracle = policy.oracle
+    min_rows = rows_per_coef * oracle.n_coef if isinstance(oracle, RegressionOracle) else 0.0
+    means = MeanOracle(MeanOracleConfig(), config.arm_values) if min_rows > 0 else None
     seen_sum, seen_n = np.zeros(n), np.zeros(n)
+    low, high = np.full(n, np.inf), np.full(n, -np.inf)
     for t in range(horizon):
         probabilities[:, t] = policy.decide(state, t + 1, zeros, zeros).probabilities
-        value = policy.oracle.estimate(state).value
+        value = oracle.estimate(state).value
+        if means is not None:
+            thin = state["rows"] < min_rows
+            if thin.any():
+                value = np.where(thin[:, None], means.estimate(state).value, value)
         prior = np.where(seen_n > 0, seen_sum / np.maximum(seen_n, 1), fallback)
-        model[:, t] = np.where(np.isfinite(value), value, prior[:, None])
+        q = np.where(np.isfinite(value), value, prior[:, None])
+        if clip:
+            q = np.where((seen_n > 0)[:, None], np.clip(q, low[:, None], high[:, None]), q)
+        model[:, t] = q
         state = policy.update(state, arms[:, t], rewards[:, t], observed[:, t])
         seen_sum += rewards[:, t]
         seen_n += observed[:, t]
+        low = np.where(observed[:, t], np.minimum(low, rewards[:, t]), low)
+        high = np.where(observed[:, t], np.maximum(high, rewards[:, t]), high)
     return TargetView(probabilities, model)
 
 
@@ -153,8 +194,9 @@ class PlayerSums:
     """Per-player totals over the evaluated decisions, shapes (n,): all an evaluation needs.
 
     ``decisions``; ``reward``: sum R; ``weight``: sum w; ``weight_sq``: sum w^2; ``ips``: sum
-    w R; ``dr``: sum of the DR terms; ``dm``: sum of the model terms; ``unsupported``: decisions
-    where the target gives probability to an arm without logging support.
+    w R; ``dr``: sum of the textbook DR terms sum_a pi q + w (R - q(A)) (so ``dr - ips`` is the
+    model term C); ``dm``: sum of the model terms; ``unsupported``: decisions where the target
+    gives probability to an arm without logging support.
     """
 
     decisions: FloatArray
@@ -245,8 +287,58 @@ def _ratio(num: FloatArray, den: FloatArray, crit: float) -> Interval | None:
     return Interval(value, se, (value - crit * se, value + crit * se))
 
 
-def summarise(sums: PlayerSums) -> Evaluation:
-    """The estimates from per-player totals (``player_sums``; any subset of players)."""
+def control_coefficients(y: FloatArray, d: FloatArray, controls: FloatArray, folds: int = CONTROL_FOLDS) -> FloatArray:
+    """Cross-fitted control-variate coefficients, one row per player: shape (G, m).
+
+    ``y`` (G,): the players' IPS totals, ``d`` (G,): their decisions, ``controls`` (G, m): their
+    totals of m terms with mean zero under the logging policy. The players (in the given order)
+    are split into ``folds`` groups by position modulo ``folds``; a player's coefficients are
+    those that minimise the clustered variance of sum(y + controls b) / sum(d) on the *other*
+    groups: b = -argmin_b sum_i (e_i + c_i b)^2 over them, e_i = y_i - V d_i and c_i = controls_i
+    - (sum controls / sum d) d_i their residuals around the ratio (least squares; 0 where the
+    controls carry no information, e.g. a single training player).
+    """
+    g, m = controls.shape
+    out = np.zeros((g, m))
+    k = min(folds, g)
+    if k < 2:
+        return out
+    group = np.arange(g) % k
+    for f in range(k):
+        train = group != f
+        yt, dt, ct = y[train], d[train], controls[train]
+        dsum = dt.sum()
+        if dsum <= 0:
+            continue
+        e = yt - yt.sum() / dsum * dt
+        c = ct - np.outer(dt, ct.sum(axis=0) / dsum)
+        b, *_ = np.linalg.lstsq(c, -e, rcond=None)
+        out[~train] = b
+    return out
+
+
+def dr_controls(s: PlayerSums, kind: str = "model+weight") -> FloatArray:
+    """The players' control totals (G, m) of the DR estimate: the model term sum_j [sum_a pi_j(a)
+    q_j(a) - w_j q_j(A_j)] and, with ``"model+weight"``, the weight term sum_j (1 - w_j) (the
+    model term of the constant model q = 1)."""
+    model = s.dr - s.ips
+    if kind == "model":
+        return model[:, None]
+    return np.stack([model, s.decisions - s.weight], axis=1)
+
+
+def summarise(sums: PlayerSums, *, dr: str = "model+weight") -> Evaluation:
+    """The estimates from per-player totals (``player_sums``; any subset of players).
+
+    ``dr``: ``"model+weight"`` (the default: both control variates, cross-fitted coefficients;
+    see the module docstring), ``"model"`` (the model term's coefficient only, b_2 = 0),
+    ``"classic"`` (the textbook DR, b = (1, 0): the sum of the per-decision DR terms / M). The
+    standard error of DR treats the cross-fitted coefficients as fixed: they come from other
+    players than the terms they multiply, and their own estimation error changes the variance
+    by a relative O(1 / G).
+    """
+    if dr not in ("model+weight", "model", "classic"):
+        raise ValueError(f"unknown DR variant {dr!r}")
     keep = sums.decisions > 0
     s = sums.take(np.flatnonzero(keep))
     players = int(keep.sum())
@@ -258,13 +350,21 @@ def summarise(sums: PlayerSums) -> Evaluation:
     w_sum, w_sq = math.fsum(s.weight.tolist()), math.fsum(s.weight_sq.tolist())
     ess = w_sum * w_sum / w_sq if w_sq > 0 else 0.0
     ok = unsupported == 0
+    dr_est = None
+    if ok:
+        if dr == "classic":
+            dr_num = s.dr
+        else:
+            controls = dr_controls(s, dr)
+            dr_num = s.ips + (controls * control_coefficients(s.ips, s.decisions, controls)).sum(axis=1)
+        dr_est = _ratio(dr_num, s.decisions, crit)
     return Evaluation(
         decisions=decisions,
         players=players,
         logged=_ratio(s.reward, s.decisions, crit),
         ips=_ratio(s.ips, s.decisions, crit) if ok else None,
         snips=_ratio(s.ips, s.weight, crit) if ok else None,
-        dr=_ratio(s.dr, s.decisions, crit) if ok else None,
+        dr=dr_est,
         dm=_ratio(s.dm, s.decisions, crit),
         ess=ess,
         unsupported_share=unsupported,

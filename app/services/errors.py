@@ -22,6 +22,15 @@ class ServiceError(Exception):
             self.title = title
         self.extra = extra
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Rebuilt with its code, title and fields when it crosses a process boundary (the
+        # evaluation workers); the default would call cls(detail) and lose them.
+        return (_rebuild, (type(self), self.detail, self.code, self.title, self.extra))
+
+
+def _rebuild(cls: type[ServiceError], detail: str, code: str, title: str, extra: dict[str, Any]) -> ServiceError:
+    return cls(detail, code=code, title=title, **extra)
+
 
 class NotFound(ServiceError):
     code = "not_found"

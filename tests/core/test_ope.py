@@ -31,8 +31,12 @@ def test_hand_computed_estimates_and_clustered_errors() -> None:
     assert ev.ips is not None and ev.snips is not None and ev.dr is not None and ev.dm is not None
     assert ev.ips.estimate == pytest.approx(278 / 4)
     assert ev.snips.estimate == pytest.approx(278 / 10.1)
-    # DR terms: 5 + 2 (10 - 5), 12.5 + 2.5 (20 - 15), 5 + 1.6 (30 - 5), 30 + 4 (40 - 30).
-    assert ev.dr.estimate == pytest.approx((15 + 25 + 45 + 70) / 4)
+    # Textbook DR terms: 5 + 2 (10 - 5), 12.5 + 2.5 (20 - 15), 5 + 1.6 (30 - 5), 30 + 4 (40 - 30).
+    classic = summarise(player_sums(_log(), TargetView(TARGET, MODEL)), dr="classic").dr
+    assert classic is not None and classic.estimate == pytest.approx((15 + 25 + 45 + 70) / 4)
+    # The default DR's coefficients are cross-fitted: with two players each is fitted on the
+    # other player alone, whose residual around its own ratio is 0, so they are 0 and DR is IPS.
+    assert ev.dr.estimate == pytest.approx(ev.ips.estimate) and ev.dr.se == pytest.approx(ev.ips.se)
     assert ev.dm.estimate == pytest.approx((5 + 12.5 + 5 + 30) / 4)
     assert ev.logged is not None and ev.logged.estimate == pytest.approx(25.0)
     # IPS per player: 70 and 208 over 2 decisions each; residuals -+69; G/(G-1) = 2.

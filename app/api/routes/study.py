@@ -1,6 +1,8 @@
 """Admin endpoints over an experiment's whole log: evaluate candidate policies, export, report.
 
-All read only. ``evaluate`` reads and computes in worker threads (the estimators are CPU work);
+All read only. ``evaluate`` reads and computes in a worker process (``app.services.evaluation_worker``:
+reading the log and the estimators are CPU work that would hold this process's GIL), or with
+``evaluate_workers`` = 0 in worker threads of this process;
 ``export`` streams pages read in their own short read transactions.
 """
 
@@ -18,6 +20,7 @@ from app.api.routes.experiments import ExperimentId
 from app.schemas.study import EvaluateRequest, EvaluateResponse, StudyReport
 from app.services import evaluation as evaluation_service
 from app.services import study as service
+from app.services.evaluation_worker import EvaluationPool
 
 router = APIRouter(prefix="/experiments", tags=["study (admin)"])
 
@@ -34,12 +37,16 @@ _MEDIA = {"csv": "text/csv; charset=utf-8", "jsonl": "application/x-ndjson"}
     "reward and a logged distribution. Nothing is written. An experiment with more decisions than "
     "STRIDE_EVALUATE_MAX_DECISIONS is refused (413, code evaluation_too_large).",
 )
-async def evaluate(experiment_id: ExperimentId, body: EvaluateRequest, tx: TxDep) -> EvaluateResponse:
+async def evaluate(experiment_id: ExperimentId, body: EvaluateRequest, tx: TxDep, request: Request) -> EvaluateResponse:
     limit = tx.settings.evaluate_max_decisions
-    data = await tx.admin_read(
-        lambda s: evaluation_service.load_log(s, tx.versions, experiment_id, body, limit)
-    )
-    return await run_in_threadpool(evaluation_service.evaluate_candidates, data, body.candidates)
+    pool: EvaluationPool = request.app.state.evaluation_pool
+    if pool.workers == 0:
+        data = await tx.admin_read(
+            lambda s: evaluation_service.load_log(s, tx.versions, experiment_id, body, limit)
+        )
+        return await run_in_threadpool(evaluation_service.evaluate_candidates, data, body.candidates)
+    await tx.authorize("admin")  # 401 / 403 here; the worker answers 404 / 413 / 422 as above would
+    return await pool.evaluate(experiment_id, body, limit)
 
 
 @router.get(

@@ -1,0 +1,136 @@
+"""POST /experiments/{id}/evaluate runs in a worker process: on a live server (uvicorn on
+loopback, SQLite), decisions served by the same process complete while an evaluation runs, the
+evaluation's CPU time is spent in a child process of the server, and its answer equals the one
+computed in the API process (``evaluate_workers`` = 0)."""
+
+from __future__ import annotations
+
+import datetime as dt
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from sqlalchemy import create_engine
+
+from app.db.models import Decision, Player
+from sim.harness.procs import process_tree, sample_processes
+from sim.harness.server import ServerProcess
+
+ARMS = [{"name": "A", "value": -0.2}, {"name": "B", "value": -0.1}, {"name": "C", "value": 0.0}]
+LOGGING = {"strategy": {"kind": "egreedy", "epsilon": 0.11}, "oracle": {"kind": "mean"}, "min_propensity": 0.05}
+CANDIDATES = [
+    {"name": "ucbt", "strategy": {"kind": "ucbt"}, "min_propensity": 0.05},
+    {"name": "egreedy_reg", "strategy": {"kind": "egreedy", "epsilon": 0.1}, "oracle": {"kind": "regression"}},
+]
+PLAYERS, DAYS = 400, 70
+
+
+def _fill(url: str, experiment_id: int) -> int:
+    """PLAYERS x DAYS logged decisions (a floored distribution, 10 % of rewards missing) written
+    straight into the decision tables; returns the number of rewarded decisions."""
+    rng = np.random.default_rng(5)
+    probs = 0.05 + 0.85 * rng.dirichlet(np.ones(3), size=(PLAYERS, DAYS))
+    arms = (rng.random((PLAYERS, DAYS, 1)) > np.cumsum(probs, axis=2)).sum(axis=2).clip(0, 2)
+    steps = rng.poisson(6000 + 800 * arms).astype(float)
+    steps[rng.random((PLAYERS, DAYS)) < 0.1] = np.nan
+    now, start = dt.datetime(2026, 1, 1, tzinfo=dt.UTC), dt.date(2026, 1, 1)
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        conn.execute(Player.__table__.insert(), [
+            {"experiment_id": experiment_id, "external_id": f"p{i}", "created_at": now} for i in range(PLAYERS)])
+        ids = [r[0] for r in conn.exec_driver_sql(
+            f"SELECT id FROM players WHERE experiment_id = {experiment_id} ORDER BY id")]
+        rows: list[dict[str, Any]] = []
+        for i, pid in enumerate(ids):
+            for t in range(DAYS):
+                a, s, p = int(arms[i, t]), steps[i, t], probs[i, t].tolist()
+                rows.append({
+                    "id": f"dec_{experiment_id}_{i:06d}_{t:03d}", "player_id": pid, "day": t + 1,
+                    "date": start + dt.timedelta(days=t), "arm_index": a, "propensity": p[a], "forced": False,
+                    "config_version": 1, "steps": None if np.isnan(s) else int(s), "created_at": now,
+                    "rewarded_at": None if np.isnan(s) else now, "probabilities": p, "reason": "explore",
+                })
+        conn.execute(Decision.__table__.insert(), rows)
+    engine.dispose()
+    return int((~np.isnan(steps)).sum())
+
+
+def _setup(server: ServerProcess) -> tuple[dict[str, str], int, int, dict[str, str]]:
+    admin = {"Authorization": f"Bearer {server.admin_key}"}
+    exp = httpx.post(f"{server.url}/experiments", json={"name": "logged", "arms": ARMS, **LOGGING}, headers=admin)
+    assert exp.status_code == 201, exp.text
+    assert server.database_url is not None
+    rewarded = _fill(server.database_url, exp.json()["id"])
+    live = httpx.post(f"{server.url}/experiments", json={"name": "live", "arms": ARMS, **LOGGING}, headers=admin)
+    key = httpx.post(f"{server.url}/experiments/{live.json()['id']}/keys", headers=admin)
+    assert key.status_code == 201, key.text
+    return admin, exp.json()["id"], rewarded, {"Authorization": f"Bearer {key.json()['key']}"}
+
+
+@pytest.fixture(scope="module")
+def server() -> Iterator[ServerProcess]:
+    with ServerProcess(env={"STRIDE_EVALUATE_WORKERS": "1"}) as s:
+        yield s
+
+
+def test_decisions_are_served_while_an_evaluation_runs_in_a_worker_process(server: ServerProcess) -> None:
+    admin, exp_id, rewarded, client = _setup(server)
+    url = f"{server.url}/experiments/{exp_id}/evaluate"
+    body = {"candidates": CANDIDATES}
+    first = httpx.post(url, json=body, headers=admin, timeout=300)  # starts the worker
+    assert first.status_code == 200, first.text
+    assert first.json()["decisions"] == rewarded
+    root = server.pid
+    workers = [p for p in process_tree(root) if p != root]
+    assert len(workers) >= 1  # the pool's process (and multiprocessing's resource tracker), children of the server
+
+    # CPU time of one evaluation, by process: the work is the worker's, not the API process's.
+    before_api, before_workers = sample_processes([root]).cpu_s, sample_processes(workers).cpu_s
+    again = httpx.post(url, json=body, headers=admin, timeout=300)
+    api_cpu = sample_processes([root]).cpu_s - before_api
+    worker_cpu = sample_processes(workers).cpu_s - before_workers
+    assert again.status_code == 200 and again.json() == first.json()
+    assert worker_cpu > 0 and api_cpu < worker_cpu
+
+    # Decisions on another experiment complete while an evaluation is in flight.
+    done = threading.Event()
+    result: dict[str, Any] = {}
+
+    def evaluate() -> None:
+        result["response"] = httpx.post(url, json=body, headers=admin, timeout=300)
+        done.set()
+
+    thread = threading.Thread(target=evaluate)
+    thread.start()
+    served_during = 0
+    with httpx.Client(base_url=server.url, headers=client, timeout=60) as http:
+        day = 0
+        while not done.is_set() and day < 10_000:
+            r = http.post(f"/players/live{day}/next-arm")
+            assert r.status_code in (200, 201), r.text
+            if not done.is_set():
+                served_during += 1
+            day += 1
+    thread.join()
+    assert result["response"].status_code == 200 and result["response"].json() == first.json()
+    assert served_during >= 1
+
+
+def test_worker_answers_like_the_api_process() -> None:
+    """The same experiment evaluated in the worker and in the API process (evaluate_workers = 0).
+    (The problems the worker raises, 404 / 413 / 422 with their fields, are in test_study.py,
+    whose app runs evaluations in its worker by default.)"""
+    answers = []
+    for workers in ("1", "0"):
+        with ServerProcess(env={"STRIDE_EVALUATE_WORKERS": workers}) as s:
+            admin, exp_id, _, _ = _setup(s)
+            r = httpx.post(f"{s.url}/experiments/{exp_id}/evaluate", json={"candidates": CANDIDATES},
+                           headers=admin, timeout=300)
+            assert r.status_code == 200, r.text
+            answers.append(r.json())
+            children = len(process_tree(s.pid)) - 1  # the pool's worker (and multiprocessing's resource tracker)
+            assert children >= 1 if workers == "1" else children == 0
+    assert answers[0] == answers[1]
