@@ -34,26 +34,31 @@ from sim.harness.server import ServerProcess
 DAYS = 70
 
 
-def _decisions(http: httpx.Client, prefix: str, stop: threading.Event | None, count: int) -> list[float]:
+def _decisions(http: httpx.Client, prefix: str, stop: threading.Event | None, count: int) -> tuple[list[float], int]:
+    """Back-to-back decisions for new players: their latencies, and how many were shed (503:
+    the server's event-loop lag guard, STRIDE_SHED_LAG_MS)."""
     out: list[float] = []
-    i = 0
+    shed = i = 0
     while (stop is None and i < count) or (stop is not None and not stop.is_set()):
         t0 = time.perf_counter()
         r = http.post(f"/players/{prefix}{i}/next-arm")
         out.append(time.perf_counter() - t0)
-        r.raise_for_status()
+        if r.status_code == 503:
+            shed += 1
+        else:
+            r.raise_for_status()
         i += 1
-    return out
+    return out, shed
 
 
-def _collect(out: list[float], http: httpx.Client, prefix: str, stop: threading.Event) -> None:
-    out.extend(_decisions(http, prefix, stop, 0))
+def _collect(out: dict[str, Any], http: httpx.Client, prefix: str, stop: threading.Event) -> None:
+    out["latency"], out["shed"] = _decisions(http, prefix, stop, 0)
 
 
-def _summary(lat: list[float]) -> dict[str, float]:
+def _summary(lat: list[float], shed: int) -> dict[str, float]:
     s = sorted(lat)
-    return {"n": len(s), "median_ms": 1000 * statistics.median(s), "p99_ms": 1000 * s[int(0.99 * (len(s) - 1))],
-            "max_ms": 1000 * s[-1]}
+    return {"n": len(s), "shed_503": shed, "median_ms": 1000 * statistics.median(s),
+            "p99_ms": 1000 * s[int(0.99 * (len(s) - 1))], "max_ms": 1000 * s[-1]}
 
 
 def run(workers: int, n_decisions: int, repeats: int) -> dict[str, Any]:
@@ -72,11 +77,11 @@ def run(workers: int, n_decisions: int, repeats: int) -> dict[str, Any]:
         warmup = time.perf_counter() - t0
         runs = []
         with httpx.Client(base_url=server.url, headers={"Authorization": f"Bearer {key}"}, timeout=60) as http:
-            idle = _summary(_decisions(http, "idle", None, 200))
+            idle = _summary(*_decisions(http, "idle", None, 200))
             for r in range(repeats):
                 stop = threading.Event()
-                lat: list[float] = []
-                prober = threading.Thread(target=_collect, args=(lat, http, f"busy{r}_", stop))
+                got: dict[str, Any] = {}
+                prober = threading.Thread(target=_collect, args=(got, http, f"busy{r}_", stop))
                 prober.start()
                 t0 = time.perf_counter()
                 resp = httpx.post(url, json=body, headers=admin, timeout=900)
@@ -84,11 +89,12 @@ def run(workers: int, n_decisions: int, repeats: int) -> dict[str, Any]:
                 stop.set()
                 prober.join()
                 resp.raise_for_status()
-                runs.append({"evaluate_s": seconds, **_summary(lat)})
+                runs.append({"evaluate_s": seconds, **_summary(got["latency"], got["shed"])})
     return {
         "workers": workers, "decisions": (n_decisions // DAYS) * DAYS, "warmup_evaluate_s": warmup, "idle": idle,
         "runs": runs,
-        "median_of_runs": {k: statistics.median(x[k] for x in runs) for k in ("evaluate_s", "median_ms", "p99_ms", "max_ms")},
+        "median_of_runs": {k: statistics.median(x[k] for x in runs)
+                           for k in ("evaluate_s", "n", "shed_503", "median_ms", "p99_ms", "max_ms")},
     }
 
 

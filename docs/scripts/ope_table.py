@@ -20,7 +20,7 @@ def _cell(s: dict[str, object]) -> str:
 
 def table(paths: list[str]) -> str:
     head = ("| simulator | logging | target | truth | ESS | unsupported | "
-            + " | ".join(f"{e.upper()}: bias (SE) / RMSE / coverage" for e in ESTIMATORS) + " | DR RMSE <= IPS |")
+            + " | ".join(f"{e.upper()}: bias (SE) / RMSE / coverage" for e in ESTIMATORS) + " | DR RMSE <= IPS (DR / IPS) |")
     rows = [head, "|" + " --- |" * (7 + len(ESTIMATORS))]
     for path in paths:
         doc = json.loads(Path(path).read_text())
@@ -28,7 +28,8 @@ def table(paths: list[str]) -> str:
             est = t["estimators"]
             ok = "-"
             if est["ips"]["identifiable"] and est["dr"]["identifiable"]:
-                ok = "yes" if est["dr"]["rmse"] <= est["ips"]["rmse"] else "**no**"
+                ratio = est["dr"]["rmse"] / est["ips"]["rmse"]
+                ok = ("yes" if est["dr"]["rmse"] <= est["ips"]["rmse"] else "**no**") + f" ({ratio:.3f})"
             rows.append(
                 f"| {doc['simulator']} | {doc['logging']['name']} | {t['name']} | {t['truth']:.1f} | {t['ess']:.0f} | "
                 f"{t['unsupported_share']:.3f} | " + " | ".join(_cell(est[e]) for e in ESTIMATORS) + f" | {ok} |")
