@@ -67,6 +67,8 @@ __all__ = [
     "LoggedDecisions",
     "PlayerSums",
     "TargetView",
+    "control_coefficients",
+    "dr_controls",
     "evaluate",
     "player_sums",
     "summarise",
@@ -294,7 +296,7 @@ def control_coefficients(y: FloatArray, d: FloatArray, controls: FloatArray, fol
     totals of m terms with mean zero under the logging policy. The players (in the given order)
     are split into ``folds`` groups by position modulo ``folds``; a player's coefficients are
     those that minimise the clustered variance of sum(y + controls b) / sum(d) on the *other*
-    groups: b = -argmin_b sum_i (e_i + c_i b)^2 over them, e_i = y_i - V d_i and c_i = controls_i
+    groups: b = argmin_b sum_i (e_i + c_i b)^2 over them, e_i = y_i - V d_i and c_i = controls_i
     - (sum controls / sum d) d_i their residuals around the ratio (least squares; 0 where the
     controls carry no information, e.g. a single training player).
     """
