@@ -22,6 +22,7 @@ from app.db.migrate import upgrade_head
 from app.metrics import Metrics, MetricsMiddleware
 from app.services import experiments as experiments_service
 from app.services.errors import Conflict
+from app.services.evaluation_worker import EvaluationPool
 from app.services.experiments import VersionCache
 from app.services.keys import PrincipalCache
 from app.services.priors import PriorCache, PriorScheduler
@@ -115,6 +116,7 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
         finally:
             if scheduler is not None:
                 await scheduler.stop()
+            await run_in_threadpool(app.state.evaluation_pool.shutdown)
             await db.dispose_async()
             db.dispose()
 
@@ -130,6 +132,7 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
     app.state.clock = clock
     app.state.versions = VersionCache()
     app.state.priors = PriorCache()
+    app.state.evaluation_pool = EvaluationPool(settings)
     app.state.metrics = Metrics()
     app.state.principals = PrincipalCache(settings.auth_cache_seconds)
     install_problem_handlers(app, authorize=authorize_invalid_request)
