@@ -40,7 +40,8 @@ from sim.engine import Cell, trajectories
 from sim.experiments import SIMULATORS, STRATEGIES, cell, simulator
 from sim.simulators import ARM_HIGH, ARM_LOW, ARM_VALUES, Simulator
 
-__all__ = ["ESTIMATORS", "OpeRun", "add_ope_command", "expected_rewards", "parse_config", "run_ope"]
+__all__ = ["ESTIMATORS", "OpeRun", "add_ope_command", "concat_sums", "expected_rewards", "parse_config", "run_ope",
+           "simulated_log"]
 
 FloatArray = npt.NDArray[np.float64]
 ESTIMATORS = ("ips", "snips", "dr", "dm")
@@ -109,14 +110,17 @@ class OpeRun:
     truth: list[FloatArray]
 
 
-def _log(sim: Simulator, logging: BanditConfig, seed: int, ids: npt.NDArray[np.int64]) -> tuple[LoggedDecisions, FloatArray]:
+def simulated_log(sim: Simulator, logging: BanditConfig, seed: int, ids: npt.NDArray[np.int64]) -> tuple[LoggedDecisions, FloatArray]:
+    """The logging policy's decisions for runs ``ids`` in the engine, and each run's expected
+    reward per arm and day (the simulator's truth), for the estimators and their scoring."""
     tr = trajectories(Cell("logging", sim, logging), seed, ids)
     log = LoggedDecisions(tr.arms, tr.rewards, np.ones(tr.arms.shape, dtype=bool), tr.propensity, tr.probabilities)
     steps, _ = sim.streams(seed, ids)
     return log, expected_rewards(sim, steps.T)
 
 
-def _concat(parts: list[PlayerSums]) -> PlayerSums:
+def concat_sums(parts: list[PlayerSums]) -> PlayerSums:
+    """Per-player sums of several batches of players, as one."""
     return PlayerSums(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in PlayerSums.__dataclass_fields__})
 
 
@@ -134,7 +138,7 @@ def run_ope(sim: Simulator, logging: BanditConfig, targets: Sequence[BanditConfi
     with tqdm(total=total, unit="player", unit_scale=True, file=sys.stderr, disable=not progress) as bar:
         for first in range(0, total, per_chunk):
             ids = np.arange(first, min(first + per_chunk, total), dtype=np.int64)
-            log, mu = _log(sim, logging, seed, ids)
+            log, mu = simulated_log(sim, logging, seed, ids)
             per_player = log.rewards.mean(axis=1).reshape(-1, players)
             fallback = np.repeat(per_player.mean(axis=1), players)
             for k, target in enumerate(targets):
@@ -142,7 +146,7 @@ def run_ope(sim: Simulator, logging: BanditConfig, targets: Sequence[BanditConfi
                 sums[k].append(player_sums(log, view))
                 truth[k].append(((view.probabilities * mu).sum(axis=2) * log.used).sum(axis=1))
             bar.update(ids.size)
-    return OpeRun([_concat(s) for s in sums], [np.concatenate(t) for t in truth])
+    return OpeRun([concat_sums(s) for s in sums], [np.concatenate(t) for t in truth])
 
 
 def _mean_se(x: FloatArray) -> tuple[float, float]:

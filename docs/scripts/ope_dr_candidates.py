@@ -23,7 +23,7 @@ import numpy as np
 
 from app.bandit.ope import player_sums, summarise, target_view
 from sim.experiments import simulator
-from sim.ope import _concat, _log, parse_config
+from sim.ope import concat_sums, parse_config, simulated_log
 
 LOGGING = {"egreedy_reg": '{"name": "egreedy_reg 0.11", "strategy": {"kind": "egreedy", "epsilon": 0.11}, "oracle": {"kind": "regression", "lags": 7}}',
            "ucbt_floored": '{"name": "ucbt f=0.05", "strategy": {"kind": "ucbt"}, "min_propensity": 0.05}'}
@@ -47,7 +47,7 @@ truth = {t: [] for t in targets}
 t0 = time.process_time()
 for first in range(0, total, per_chunk):
     ids = np.arange(first, min(first + per_chunk, total), dtype=np.int64)
-    log, mu = _log(sim, logging, seed, ids)
+    log, mu = simulated_log(sim, logging, seed, ids)
     fallback = np.repeat(log.rewards.mean(axis=1).reshape(-1, players).mean(axis=1), players)
     for t in targets:
         for m in (models if tcfg[t].oracle.kind == "regression" else models[:1]):
@@ -58,7 +58,7 @@ print(f"# {simname} {logname} {players}x{repeats} cpu {time.process_time()-t0:.0
 for t in targets:
     tr = np.concatenate(truth[t])
     for m in (models if tcfg[t].oracle.kind == "regression" else models[:1]):
-        s = _concat(sums[(t, m)])
+        s = concat_sums(sums[(t, m)])
         pop = tr.sum() / s.decisions.sum()
         res = {}
         for name in ("ips", "snips", *KINDS):
