@@ -1,5 +1,6 @@
 """What oracles give and hold: the per-arm ``Estimate`` (batch) and ``PlayerEstimate`` (one
-player), the ``State`` / ``PlayerState`` containers, and numpy's ``maximum`` on floats."""
+player), the ``State`` / ``PlayerState`` containers, numpy's ``maximum`` on floats, and the
+per-row sum and inverse-CDF pick over the arm axis that the policy and Thompson sampling share."""
 
 from __future__ import annotations
 
@@ -65,3 +66,22 @@ def _maximum(a: float, b: float) -> float:
     if a != a or a > b:
         return a
     return b
+
+
+def _row_sum(x: npt.NDArray[Any]) -> npt.NDArray[Any]:
+    """Sum over the (short) arm axis, column by column: far faster than an axis reduction."""
+    total = x[:, 0]
+    for a in range(1, x.shape[1]):
+        total = total + x[:, a]
+    return total
+
+
+def _pick(weights: FloatArray, total: FloatArray, u: FloatArray) -> IntArray:
+    """Index i with probability weights[i] / total per row (total = row sum), by inverse CDF of u."""
+    target = u * total
+    cum = weights[:, 0]
+    idx = (cum <= target).astype(np.int64)
+    for a in range(1, weights.shape[1] - 1):
+        cum = cum + weights[:, a]
+        idx += cum <= target
+    return idx

@@ -61,7 +61,7 @@ from app.bandit.config import (
     UCB1Config,
     UCBTConfig,
 )
-from app.bandit.estimates import Estimate, _maximum
+from app.bandit.estimates import Estimate, _maximum, _pick, _row_sum
 from app.bandit.oracles import MeanOracle, Oracle, PlayerEstimate, PlayerState, RegressionOracle, State
 from app.bandit.pooling import Prior, PriorBatch, as_batch, forced_threshold, posterior, posterior_one
 from app.bandit.rng import (
@@ -129,25 +129,6 @@ class PlayerDecision:
     forced: bool
     probabilities: tuple[float, ...]
     reason: str
-
-
-def _row_sum(x: npt.NDArray[Any]) -> npt.NDArray[Any]:
-    """Sum over the (short) arm axis, column by column: far faster than an axis reduction."""
-    total = x[:, 0]
-    for a in range(1, x.shape[1]):
-        total = total + x[:, a]
-    return total
-
-
-def _pick(weights: FloatArray, total: FloatArray, u: FloatArray) -> IntArray:
-    """Index i with probability weights[i] / total per row (total = row sum), by inverse CDF of u."""
-    target = u * total
-    cum = weights[:, 0]
-    idx = (cum <= target).astype(np.int64)
-    for a in range(1, weights.shape[1] - 1):
-        cum = cum + weights[:, a]
-        idx += cum <= target
-    return idx
 
 
 def _sum_one(x: list[float]) -> float:

@@ -54,7 +54,7 @@ import numpy.typing as npt
 from scipy import special
 
 from app.bandit.config import ThompsonConfig
-from app.bandit.estimates import BoolArray, Estimate, FloatArray, IntArray, PlayerEstimate
+from app.bandit.estimates import BoolArray, Estimate, FloatArray, IntArray, PlayerEstimate, _pick, _row_sum
 
 __all__ = ["BINADES", "NODES", "PER_BINADE", "TABLE", "Thompson", "coefficient_sign", "independent_t", "t_quantile",
            "warm_quantiles"]
@@ -352,17 +352,8 @@ def _batch_of_one(est: PlayerEstimate) -> Estimate:
 
 def _uniform_among(member: FloatArray, u_pick: FloatArray) -> IntArray:
     """An index where ``member`` (n, K) is 1, uniformly by inverse CDF of u_pick (as the policy's
-    tie-break): the first index whose running count exceeds ``u_pick * count``."""
-    total = member[:, 0]
-    for a in range(1, member.shape[1]):
-        total = total + member[:, a]
-    target = u_pick * total
-    cum = member[:, 0]
-    idx = (cum <= target).astype(np.int64)
-    for a in range(1, member.shape[1] - 1):
-        cum = cum + member[:, a]
-        idx += cum <= target
-    return idx
+    tie-break)."""
+    return _pick(member, _row_sum(member), u_pick)
 
 
 def _independent_draw(value: FloatArray, scale: FloatArray, dof: IntArray, u_draw: FloatArray,
