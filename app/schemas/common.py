@@ -6,9 +6,9 @@ import datetime as dt
 import re
 from typing import Annotated, Any
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictInt
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, StrictInt
 
-__all__ = ["IsoDate", "PlayerId", "RequestModel", "ResponseModel", "StrictInt"]
+__all__ = ["IsoDate", "PlayerId", "RequestModel", "ResponseModel", "StorableStr", "StrictInt"]
 
 _DATE = re.compile(r"\d{4}-\d{2}-\d{2}")
 
@@ -24,6 +24,20 @@ def _iso_date(value: Any) -> Any:
     except ValueError as exc:
         raise ValueError(f"invalid calendar date: {exc}") from None
 
+
+_UNSTORABLE = re.compile("[\x00\ud800-\udfff]")
+
+
+def _storable(value: str) -> str:
+    # PostgreSQL text cannot hold NUL, and a lone surrogate (legal in JSON's \\u escapes) is not
+    # encodable as UTF-8 for either database: both are refused here, as a 422, not at the INSERT.
+    if _UNSTORABLE.search(value):
+        raise ValueError("must not contain NUL or unpaired surrogate characters")
+    return value
+
+
+StorableStr = Annotated[str, AfterValidator(_storable)]
+"""Free text a client sends and the service stores (names, descriptions, labels)."""
 
 IsoDate = Annotated[
     dt.date,

@@ -10,7 +10,7 @@ from pydantic import Field, StrictBool, StrictInt, model_validator
 from app.bandit import BanditConfig, OracleConfig, StrategyConfig
 from app.bandit.config import MAX_ABS_ARM_VALUE, MAX_ARMS, MAX_FORCED_PULLS, MIN_ARMS
 from app.bandit.pooling import PoolingConfig
-from app.schemas.common import RequestModel, ResponseModel
+from app.schemas.common import RequestModel, ResponseModel, StorableStr
 
 __all__ = [
     "ApiKeyCreate",
@@ -26,7 +26,7 @@ __all__ = [
     "PriorRefresh",
 ]
 
-Name = Annotated[str, Field(min_length=1, max_length=200)]
+Name = Annotated[StorableStr, Field(min_length=1, max_length=200)]
 Seed = Annotated[StrictInt, Field(ge=0, lt=2**63, description="Seed of the decision randomness.")]
 ForcedPulls = Annotated[
     StrictInt,
@@ -110,14 +110,14 @@ PriorRefreshField = Annotated[
 
 
 class Arm(RequestModel):
-    name: Annotated[str, Field(min_length=1, max_length=100)]
+    name: Annotated[StorableStr, Field(min_length=1, max_length=100)]
     value: Annotated[
         float,
         Field(
             ge=-MAX_ABS_ARM_VALUE, le=MAX_ABS_ARM_VALUE, description="The arm value O_a (regression feature)."
         ),
     ]
-    description: Annotated[str | None, Field(max_length=2000)] = None
+    description: Annotated[StorableStr | None, Field(max_length=2000)] = None
 
 
 ArmList = Annotated[list[Arm], Field(min_length=MIN_ARMS, max_length=MAX_ARMS)]
@@ -161,7 +161,7 @@ class ExperimentConfig(RequestModel):
 
 class ExperimentCreate(ExperimentConfig):
     name: Name
-    description: Annotated[str | None, Field(max_length=10_000)] = None
+    description: Annotated[StorableStr | None, Field(max_length=10_000)] = None
     # Not versioned (they change no decision): the experiment's own fields, editable by PATCH.
     calendar: CalendarKind = "real"
     max_days_ahead: DaysAhead | None = None
@@ -175,7 +175,7 @@ class ExperimentUpdate(RequestModel):
     deployment's."""
 
     name: Name | None = None
-    description: Annotated[str | None, Field(max_length=10_000)] = None
+    description: Annotated[StorableStr | None, Field(max_length=10_000)] = None
     arms: ArmList | None = None
     strategy: StrategyConfig | None = None
     oracle: OracleConfig | None = None
@@ -247,7 +247,7 @@ class ExperimentVersionOut(ResponseModel):
 
 
 class ApiKeyCreate(RequestModel):
-    label: Annotated[str | None, Field(max_length=200)] = None
+    label: Annotated[StorableStr | None, Field(max_length=200)] = None
 
 
 class ApiKeyOut(ResponseModel):

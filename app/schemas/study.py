@@ -7,7 +7,7 @@ from typing import Annotated
 from pydantic import Field, StrictInt, model_validator
 
 from app.bandit import MeanOracleConfig, OracleConfig, StrategyConfig
-from app.schemas.common import RequestModel, ResponseModel
+from app.schemas.common import RequestModel, ResponseModel, StorableStr
 from app.schemas.experiments import ForcedPulls, MinPropensity
 
 __all__ = [
@@ -28,7 +28,7 @@ class Candidate(RequestModel):
     """A target policy: an experiment's decision config without arms and seed (the arms are the
     experiment's). Omitted fields take the defaults an experiment gets."""
 
-    name: Annotated[str, Field(min_length=1, max_length=100)]
+    name: Annotated[StorableStr, Field(min_length=1, max_length=100)]
     strategy: StrategyConfig
     oracle: OracleConfig = MeanOracleConfig()
     forced_pulls: ForcedPulls = 1

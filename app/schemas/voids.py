@@ -7,14 +7,14 @@ from typing import Annotated
 
 from pydantic import Field
 
-from app.schemas.common import RequestModel, ResponseModel
+from app.schemas.common import RequestModel, ResponseModel, StorableStr
 from app.schemas.players import DecisionOut
 
 __all__ = ["VoidRequest", "VoidedDecisionOut"]
 
 
 class VoidRequest(RequestModel):
-    reason: Annotated[str | None, Field(max_length=2000, description="Why, for the audit record.")] = None
+    reason: Annotated[StorableStr | None, Field(max_length=2000, description="Why, for the audit record.")] = None
 
 
 class VoidedDecisionOut(ResponseModel):

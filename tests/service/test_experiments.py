@@ -64,6 +64,11 @@ def test_duplicate_name_is_409(api: Api) -> None:
         ({"seed": -3}, "seed"),
         ({"seed": "7"}, "seed"),
         ({"extra": True}, "extra"),
+        # text PostgreSQL cannot store (NUL) or UTF-8 cannot encode (a lone surrogate)
+        ({"name": "a\u0000b"}, "NUL"),
+        ({"description": "x\u0000"}, "NUL"),
+        ({"arms": [{"name": "A\ud800", "value": 0.0}, {"name": "B", "value": 1.0}]}, "surrogate"),
+        ({"arms": [{"name": "A", "value": 0.0, "description": "\udfff"}, {"name": "B", "value": 1.0}]}, "surrogate"),
     ],
 )
 def test_invalid_config_is_422_naming_the_field(api: Api, change: dict[str, Any], field: str) -> None:
@@ -76,6 +81,15 @@ def test_invalid_config_is_422_naming_the_field(api: Api, change: dict[str, Any]
     assert field in json.dumps(body["errors"]) + body["detail"], body
     assert "nan" not in r.text.lower().replace("finite", "")
     assert api.c.get("/experiments", headers=ADMIN).json()["total"] == 0
+
+
+def test_text_outside_the_basic_plane_is_stored_as_sent(api: Api) -> None:
+    name = "steps \U0001f3c3 \u00e9tude"
+    arms = [{"name": "\U0001f4ac message", "value": 0.0, "description": "d\u00e9fi"}, {"name": "B", "value": 1.0}]
+    exp = api.create_experiment(name=name, arms=arms)
+    out = api.c.get(f"/experiments/{exp['id']}", headers=ADMIN).json()
+    assert out["name"] == name and out["arms"][0]["name"] == arms[0]["name"]
+    assert out["arms"][0]["description"] == "d\u00e9fi"
 
 
 def test_unknown_experiment_is_404(api: Api) -> None:
