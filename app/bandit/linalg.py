@@ -74,6 +74,30 @@ def _backward(low: list[list[Vec]], z: list[Vec]) -> list[Vec]:
     return x
 
 
+def _cholesky_floats(a: list[list[float]], rel_tol: float) -> tuple[list[list[float]], bool]:
+    """``_cholesky`` of one matrix on Python floats: the same IEEE operations in the same order
+    (``math.sqrt`` and numpy's sqrt are both correctly rounded), so the batch row's bits."""
+    p = len(a)
+    low = [[0.0] * p for _ in range(p)]
+    ok = True
+    for j in range(p):  # column by column
+        lj = low[j]
+        s = a[j][j]
+        for k in range(j):
+            s = s - lj[k] * lj[k]
+        good = s > rel_tol * a[j][j]
+        ok = ok and good
+        d = math.sqrt(s) if good else 1.0  # _pivot
+        lj[j] = d
+        for i in range(j + 1, p):
+            li = low[i]
+            s = a[i][j]
+            for k in range(j):
+                s = s - li[k] * lj[k]
+            li[j] = s / d
+    return low, ok
+
+
 @lru_cache(maxsize=256)
 def _float_solver(p: int, icpt: int, ridge_on: bool, features: bool) -> Callable[..., Any]:
     """The single-player form of ``_matrix`` + ``_cholesky`` + ``_forward`` + ``_backward``.
@@ -93,23 +117,7 @@ def _float_solver(p: int, icpt: int, ridge_on: bool, features: bool) -> Callable
         if ridge_on:
             for i in range(icpt, p):
                 a[i][i] = a[i][i] + ridge
-        low = [[0.0] * p for _ in range(p)]
-        ok = True
-        for j in range(p):  # _cholesky, column by column
-            lj = low[j]
-            s = a[j][j]
-            for k in range(j):
-                s = s - lj[k] * lj[k]
-            good = s > rel_tol * a[j][j]
-            ok = ok and good
-            d = math.sqrt(s) if good else 1.0  # _pivot
-            lj[j] = d
-            for i in range(j + 1, p):
-                li = low[i]
-                s = a[i][j]
-                for k in range(j):
-                    s = s - li[k] * lj[k]
-                li[j] = s / d
+        low, ok = _cholesky_floats(a, rel_tol)
         x = _backward(low, _forward(low, b))
         if not features:
             return ok, x, None, None

@@ -56,15 +56,17 @@ strategy's ``min_pulls`` exists to make its own posterior proper, which the prio
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 
 from app.bandit.config import BanditConfig, PoolingConfig
 from app.bandit.estimates import BoolArray, Estimate, FloatArray, PlayerEstimate, PlayerState, State
-from app.bandit.linalg import _backward, _cholesky, _dot, _forward
+from app.bandit.linalg import _backward, _cholesky, _cholesky_floats, _dot, _forward
 from app.bandit.mean import MeanOracle
 from app.bandit.regression import RegressionOracle
 
@@ -341,6 +343,12 @@ class PriorBatch:
     arrays: dict[str, Any]
     usable: BoolArray
 
+    @cached_property
+    def row(self) -> dict[str, Any]:
+        """Row 0's arrays as Python floats and ints (lists per arm / coefficient), for
+        ``posterior_one``; computed once per batch (the service caches a snapshot's batch)."""
+        return {key: v[0].tolist() for key, v in self.arrays.items()}
+
     @classmethod
     def of(cls, config: BanditConfig, priors: Sequence[Prior | None], repeat: int = 1) -> PriorBatch:
         """Row r gets ``priors[r // repeat]`` (None: no prior, the row decides unpooled)."""
@@ -443,41 +451,73 @@ def _regression_posterior(
     return Estimate(value, stderr, dofs, est.count, effect, effect_se, effect_dof)
 
 
-_INT_KEYS = frozenset({"count", "rows", "filled"})
-
-
-def _state_of_one(state: PlayerState) -> State:
-    """One player's ``PlayerState`` as a batch ``State`` of one row (the batch layout)."""
-    out: State = {}
-    for key, v in state.items():
-        dtype = np.int64 if key in _INT_KEYS else np.float64
-        if key in RegressionOracle.BATCH_LAST:
-            out[key] = np.array(v, dtype=dtype).reshape(-1, 1)
-        elif key == "lag":
-            out[key] = np.array(v, dtype=dtype).reshape(1, -1)
-        else:
-            out[key] = np.array([v], dtype=dtype)
-    return out
-
-
 def posterior_one(
     oracle: MeanOracle | RegressionOracle, state: PlayerState, prior: PriorBatch, with_stderr: bool
 ) -> PlayerEstimate:
-    """``posterior`` for one player: the batch code on a batch of one (elementwise, so the bits
-    of the player's row in any batch)."""
-    batch = _state_of_one(state)
-    est = posterior(oracle, batch, oracle.estimate(batch, with_stderr), prior, with_stderr)
-    count = [int(c) for c in est.count[0].tolist()]
-    value = est.value[0].tolist()
+    """``posterior`` for one player's ``PlayerState`` and a one-row ``PriorBatch``: the batch
+    code's operations in its order on Python floats, so the bits of the player's row in any
+    batch (tests/core/test_pooling.py pins it)."""
+    if not bool(prior.usable[0]):
+        return oracle.estimate_one(state, with_stderr)
+    row = prior.row
+    if isinstance(oracle, RegressionOracle):
+        return _regression_posterior_one(oracle, state, row, with_stderr)
+    count: list[int] = state["count"]
+    total: list[float] = state["sum"]
+    mean, tau2, sigma2, mean_var = row["mean"], row["tau2"], row["sigma2"], row["mean_var"]
+    k = len(count)
+    # _levels: sum_a (S_ia - n_ia m_a) / n_i, each sum left to right over the arms
+    n_i = count[0]
+    resid = total[0] - count[0] * mean[0]
+    for a in range(1, k):
+        n_i = n_i + count[a]
+        resid = resid + (total[a] - count[a] * mean[a])
+    level = resid / (n_i if n_i > 0 else 1)
+    value: list[float] = []
+    stderr: list[float] = []
+    for a in range(k):
+        m = level + mean[a]
+        n = count[a]
+        shrink = sigma2[a] / (sigma2[a] + n * tau2[a]) if n > 0 else 1.0
+        value.append(shrink * m + (1.0 - shrink) * (total[a] / n) if n > 0 else m)
+        if with_stderr:
+            stderr.append(math.sqrt(shrink * tau2[a] + shrink * shrink * mean_var[a]))
     if not with_stderr:
         return PlayerEstimate(value, None, None, count)
-    assert est.stderr is not None and est.dof is not None
-    stderr, dof = est.stderr[0].tolist(), [int(d) for d in est.dof[0].tolist()]
-    if est.effect is None:
-        return PlayerEstimate(value, stderr, dof, count)
-    assert est.effect_stderr is not None and est.effect_dof is not None
-    return PlayerEstimate(value, stderr, dof, count, float(est.effect[0]), float(est.effect_stderr[0]),
-                          int(est.effect_dof[0]))
+    return PlayerEstimate(value, stderr, [int(x) - 1 for x in row["players"]], count)
+
+
+def _regression_posterior_one(
+    oracle: RegressionOracle, state: PlayerState, row: dict[str, Any], with_stderr: bool
+) -> PlayerEstimate:
+    p, scale = oracle.n_coef, oracle.config.scale
+    lam, coef = row["lam"], row["coef"]
+    xtx: list[float] = state["xtx"]
+    xty: list[float] = state["xty"]
+    mat = [[0.0] * p for _ in range(p)]
+    for k, (i, j) in enumerate(oracle._tri):
+        mat[i][j] = xtx[k]
+    for i in range(p):
+        mat[i][i] = mat[i][i] + lam[i]
+    rhs = [xty[i] + lam[i] * coef[i] for i in range(p)]
+    low, good = _cholesky_floats(mat, oracle.REL_TOL)
+    if not good:
+        return oracle.estimate_one(state, with_stderr)
+    beta = _backward(low, _forward(low, rhs))
+    lag: list[float] = state["lag"]
+    value = oracle._predict_cols(beta, lag)
+    count: list[int] = state["count"]
+    if not with_stderr:
+        return PlayerEstimate(value, None, None, count)
+    sigma = math.sqrt(row["sigma2"])
+    head = [1.0] * oracle._icpt + list(lag)
+    stderr = []
+    for v in oracle.arm_values:
+        z = _forward(low, [*head, v])
+        stderr.append(sigma * math.sqrt(_dot(z, z)) * scale)
+    dof = int(row["players"]) - 1
+    return PlayerEstimate(value, stderr, [dof] * len(value), count, beta[p - 1] * scale,
+                          sigma / low[p - 1][p - 1] * scale, dof)
 
 
 def forced_threshold(default: int, config: BanditConfig, prior: PriorBatch) -> Any:

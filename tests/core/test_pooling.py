@@ -21,7 +21,7 @@ from app.bandit import (
     player_key,
     player_keys,
 )
-from app.bandit.pooling import posterior
+from app.bandit.pooling import posterior, posterior_one
 from tests.core.test_single_player import _batch, _bits, cases
 
 ARMS = (-0.2, -0.1, 0.0)
@@ -196,6 +196,41 @@ def test_single_player_with_a_prior_equals_batch_row(case: Any, extra: int, seed
     rows = policy.decide(batch, day, *policy.draws(player_keys(5, ids), day),
                          prior=PriorBatch.of(cfg, [prior], repeat=len(hist)))
     assert rows.probabilities.tobytes() == d.probabilities.tobytes() and rows.arms.tolist() == d.arms.tolist()
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(cases(max_t=60), st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.15]), st.booleans())
+def test_single_player_posterior_equals_the_batch_row_in_every_field(case: Any, seed: int, spread: float,
+                                                                     with_stderr: bool) -> None:
+    """posterior_one (Python floats) against posterior (numpy) on every row: value, stderr, dof,
+    count and the effect fields, bit for bit, both oracles (whatever the decision reads)."""
+    cfg, _, hist = case
+    cfg = cfg.model_copy(update={"pooling": _config({"kind": "mean"}).pooling})
+    policy = Policy(cfg)
+    rng = np.random.default_rng(seed)
+    n, t = 60, 30
+    arms = rng.integers(0, cfg.n_arms, (n, t))
+    rewards = np.rint(rng.gamma(2.8, 3100.0, (n, t)) * (1.0 + rng.uniform(-spread, spread, (n, 1))))
+    prior = fit_prior(cfg, policy.fold(arms, rewards, rng.random((n, t)) > 0.1))
+    batch_prior = PriorBatch.of(cfg, [prior])
+    a, r, o = _batch(hist)
+    state = policy.fold(a, r, o)
+    est = posterior(policy.oracle, state, policy.oracle.estimate(state, with_stderr), batch_prior, with_stderr)
+    for row, h in enumerate(hist):
+        one = posterior_one(policy.oracle, policy.fold_one(*h), batch_prior, with_stderr)
+        assert _bits(one.value) == est.value[row].tobytes()
+        assert one.count == est.count[row].tolist()
+        if not with_stderr:
+            assert one.stderr is None and est.stderr is None
+            continue
+        assert est.stderr is not None and est.dof is not None
+        assert _bits(one.stderr) == est.stderr[row].tobytes() and one.dof == est.dof[row].tolist()
+        if est.effect is None:
+            assert one.effect is None
+        else:
+            assert est.effect_stderr is not None and est.effect_dof is not None
+            assert _bits([one.effect, one.effect_stderr]) == _bits([est.effect[row], est.effect_stderr[row]])
+            assert one.effect_dof == int(est.effect_dof[row])
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
