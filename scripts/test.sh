@@ -10,7 +10,7 @@ if command -v pg_ctlcluster >/dev/null 2>&1 && ! pg_isready -q -h 127.0.0.1 -p 5
 fi
 export STRIDE_TEST_POSTGRES_URL=${STRIDE_TEST_POSTGRES_URL:-postgresql+psycopg://postgres@127.0.0.1:5432/test}
 .venv/bin/ruff check app sim tests docs/scripts
-.venv/bin/mypy app/bandit
+.venv/bin/mypy app
 set +e
 .venv/bin/python -m pytest "$@"
 rc=$?

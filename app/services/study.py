@@ -66,7 +66,8 @@ def _csv_chunk(records: list[dict[str, object]], header: bool) -> str:
 def _jsonl_line(r: dict[str, object]) -> str:
     # probabilities is stored JSON text: spliced in as it is instead of parsed and re-encoded
     probs = r["probabilities"]
-    fields = (f'"{c}":' + (json.dumps(r[c]) if c != "probabilities" else (probs or "null")) for c in EXPORT_COLUMNS)
+    spliced = probs if isinstance(probs, str) and probs else "null"
+    fields = (f'"{c}":' + (json.dumps(r[c]) if c != "probabilities" else spliced) for c in EXPORT_COLUMNS)
     return "{" + ",".join(fields) + "}\n"
 
 
