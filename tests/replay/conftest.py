@@ -1,9 +1,11 @@
 """Fixtures for the replay tests: the app in process (ASGI transport) on a SQLite file migrated
-to head by the app's own start-up, and a helper to run a coroutine against it."""
+to head by the app's own start-up, and a helper to run a coroutine against it; and a uvicorn
+process on loopback over a SQLite file or a fresh PostgreSQL database (``replay_server``)."""
 
 from __future__ import annotations
 
 import asyncio
+import os
 from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Any, TypeVar
@@ -13,6 +15,8 @@ import pytest
 
 from app.main import create_app
 from app.settings import Settings
+from sim.harness.postgres import temporary_database
+from sim.harness.server import ServerProcess
 from sim.replay.client import StrideClient
 
 ADMIN_KEY = "replay-test-admin-key"
@@ -39,3 +43,24 @@ def inprocess(tmp_path: Path) -> Iterator[InProcess[Any]]:
         return asyncio.run(_with_app(tmp_path / "stride.db", fn, concurrency))  # type: ignore[no-any-return]
 
     yield run
+
+
+@pytest.fixture
+def replay_server_env() -> dict[str, str]:
+    """Extra STRIDE_* settings of ``replay_server`` (override in a module)."""
+    return {}
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def replay_server(request: pytest.FixtureRequest, replay_server_env: dict[str, str]) -> Iterator[ServerProcess]:
+    """A uvicorn process (the replay tools' own launcher) on a SQLite file, and on a fresh database
+    of the PostgreSQL server of STRIDE_TEST_POSTGRES_URL (skipped without it)."""
+    if request.param == "sqlite":
+        with ServerProcess(env=replay_server_env) as s:
+            yield s
+        return
+    url = os.environ.get("STRIDE_TEST_POSTGRES_URL")
+    if not url:
+        pytest.skip("PostgreSQL tests need STRIDE_TEST_POSTGRES_URL (scripts/test.sh sets it)")
+    with temporary_database(url, "stride_replay") as db, ServerProcess(db, env=replay_server_env) as s:
+        yield s

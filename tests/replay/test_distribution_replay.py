@@ -5,15 +5,10 @@ decision on arms, propensities, every arm's probability and the reason."""
 from __future__ import annotations
 
 import asyncio
-import os
-from collections.abc import Iterator
-
-import pytest
 
 from app.bandit import BanditConfig
 from sim.engine import Cell
 from sim.experiments import cell, simulator
-from sim.harness.postgres import temporary_database
 from sim.harness.server import ServerProcess
 from sim.replay.client import StrideClient
 from sim.replay.run import run_replay
@@ -42,25 +37,12 @@ def cells() -> list[Cell]:
     ]
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def server(request: pytest.FixtureRequest) -> Iterator[ServerProcess]:
-    if request.param == "sqlite":
-        with ServerProcess() as s:
-            yield s
-        return
-    url = os.environ.get("STRIDE_TEST_POSTGRES_URL")
-    if not url:
-        pytest.skip("PostgreSQL tests need STRIDE_TEST_POSTGRES_URL (scripts/test.sh sets it)")
-    with temporary_database(url, "stride_replay") as db, ServerProcess(db) as s:
-        yield s
-
-
-def test_replay_of_floored_and_thompson_cells_has_zero_mismatches(server: ServerProcess) -> None:
-    assert server.url.startswith("http://127.0.0.1:")
+def test_replay_of_floored_and_thompson_cells_has_zero_mismatches(replay_server: ServerProcess) -> None:
+    assert replay_server.url.startswith("http://127.0.0.1:")
     replayed = cells()
 
     async def go() -> dict:
-        async with StrideClient(server.url, key=server.admin_key, concurrency=8) as client:
+        async with StrideClient(replay_server.url, key=replay_server.admin_key, concurrency=8) as client:
             return await run_replay(client, replayed, n_players=PLAYERS, seed=SEED, progress=False)
 
     doc = asyncio.run(go())

@@ -8,8 +8,6 @@ before."""
 from __future__ import annotations
 
 import asyncio
-import os
-from collections.abc import Iterator
 from typing import Any
 
 import pytest
@@ -17,7 +15,6 @@ import pytest
 from app.bandit import PoolingConfig
 from sim.engine import Cell
 from sim.experiments import cell, simulator
-from sim.harness.postgres import temporary_database
 from sim.harness.server import ServerProcess
 from sim.replay.client import StrideClient
 from sim.replay.run import run_replay
@@ -37,25 +34,16 @@ def cells() -> list[Cell]:
     ]
 
 
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def server(request: pytest.FixtureRequest) -> Iterator[ServerProcess]:
-    env = {"STRIDE_PRIOR_REFRESH_POLL_S": "0"}
-    if request.param == "sqlite":
-        with ServerProcess(env=env) as s:
-            yield s
-        return
-    url = os.environ.get("STRIDE_TEST_POSTGRES_URL")
-    if not url:
-        pytest.skip("PostgreSQL tests need STRIDE_TEST_POSTGRES_URL (scripts/test.sh sets it)")
-    with temporary_database(url, "stride_pooled_replay") as db, ServerProcess(db, env=env) as s:
-        yield s
+@pytest.fixture
+def replay_server_env() -> dict[str, str]:
+    return {"STRIDE_PRIOR_REFRESH_POLL_S": "0"}  # the replay asks for every snapshot itself
 
 
-def test_pooled_cohort_replay_has_zero_mismatches_against_the_engine(server: ServerProcess) -> None:
+def test_pooled_cohort_replay_has_zero_mismatches_against_the_engine(replay_server: ServerProcess) -> None:
     replayed = cells()
 
     async def go() -> dict[str, Any]:
-        async with StrideClient(server.url, key=server.admin_key, concurrency=8) as client:
+        async with StrideClient(replay_server.url, key=replay_server.admin_key, concurrency=8) as client:
             return await run_replay(client, replayed, n_players=PLAYERS, seed=SEED, progress=False)
 
     doc = asyncio.run(go())
@@ -69,11 +57,11 @@ def test_pooled_cohort_replay_has_zero_mismatches_against_the_engine(server: Ser
     assert all(row["config"]["pooling"] == {"kind": "empirical_bayes", "min_players": 2} for row in doc["cells"])
 
 
-def test_pooled_decisions_record_the_evening_snapshot(server: ServerProcess) -> None:
+def test_pooled_decisions_record_the_evening_snapshot(replay_server: ServerProcess) -> None:
     pooled = cell("thompson", simulator("stationary"), False, pooling=POOLING)
 
     async def go() -> Any:
-        async with StrideClient(server.url, key=server.admin_key, concurrency=8) as client:
+        async with StrideClient(replay_server.url, key=replay_server.admin_key, concurrency=8) as client:
             return await replay_cell(client, pooled, n_players=4, seed=SEED)
 
     result = asyncio.run(go())
