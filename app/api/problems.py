@@ -183,8 +183,9 @@ def install_problem_handlers(
     app.add_exception_handler(Exception, _unexpected)
 
 
-def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI ``responses`` entries for the given error statuses."""
+def problem_responses(*statuses: int, described: Mapping[int, str] | None = None) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` entries for the given error statuses; ``described`` replaces the
+    generic description of some of them with the endpoint's own."""
     descriptions = {
         401: "Missing, unknown or revoked API key (codes: unauthorized, invalid_key, revoked_key).",
         403: "The key's role cannot use this endpoint (code: forbidden).",
@@ -199,7 +200,7 @@ def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
     return {
         s: {
             "model": Problem,
-            "description": descriptions.get(s, HTTPStatus(s).phrase),
+            "description": (described or {}).get(s) or descriptions.get(s, HTTPStatus(s).phrase),
             "content": {MEDIA_TYPE: {}},
         }
         for s in statuses

@@ -47,13 +47,11 @@ def _json(model: DecisionOut | RewardOut, created: bool) -> Response:
     )
 
 
-_NEXT_ARM_ERRORS = problem_responses(401, 403, 409, 413, 422)
-_NEXT_ARM_ERRORS[422] = {
-    **_NEXT_ARM_ERRORS[422],
-    "description": "Invalid request (validation_error, malformed_json: e.g. a date that is not a "
+_NEXT_ARM_ERRORS = problem_responses(401, 403, 409, 413, 422, described={
+    422: "Invalid request (validation_error, malformed_json: e.g. a date that is not a "
     "calendar date YYYY-MM-DD), or a new decision's date outside the experiment's accepted dates "
     "(date_out_of_range; the problem's earliest_date and latest_date give the range). Nothing is written.",
-}
+})
 
 
 @router.post(

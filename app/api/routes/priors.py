@@ -15,15 +15,10 @@ from app.services import priors as service
 
 router = APIRouter(prefix="/experiments", tags=["experiments (admin)"])
 
-_REFRESH_ERRORS = problem_responses(401, 403, 404, 409, 413, 422, 500, 503)
-_REFRESH_ERRORS[409] = {
-    **_REFRESH_ERRORS[409],
-    "description": "The experiment's current version has no pooling (code: pooling_not_configured).",
-}
-_REFRESH_ERRORS[422] = {
-    **_REFRESH_ERRORS[422],
-    "description": "Invalid request (validation_error, malformed_json; cutoff_in_future: a cutoff after now).",
-}
+_REFRESH_ERRORS = problem_responses(401, 403, 404, 409, 413, 422, 500, 503, described={
+    409: "The experiment's current version has no pooling (code: pooling_not_configured).",
+    422: "Invalid request (validation_error, malformed_json; cutoff_in_future: a cutoff after now).",
+})
 
 
 @router.post(

@@ -16,12 +16,10 @@ from app.services import voids as service
 
 router = APIRouter(prefix="/experiments", tags=["experiments (admin)"])
 
-_ERRORS = problem_responses(401, 403, 404, 409, 413, 422)
-_ERRORS[409] = {
-    **_ERRORS[409],
-    "description": "The decision cannot be voided: it has a reward (decision_rewarded) or a later "
+_ERRORS = problem_responses(401, 403, 404, 409, 413, 422, described={
+    409: "The decision cannot be voided: it has a reward (decision_rewarded) or a later "
     "decision exists (decision_not_latest). Nothing is changed.",
-}
+})
 
 DecisionIdPath = Annotated[
     str, Path(min_length=1, max_length=64, pattern=DECISION_ID_PATTERN, description="The decision's decision_id.")
