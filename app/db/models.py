@@ -120,19 +120,11 @@ class Player(Base):
     created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
 
 
-class Decision(Base):
-    """One day's decision for a player; ``steps`` is NULL until the day's reward arrives."""
-
-    __tablename__ = "decisions"
-    __table_args__ = (
-        UniqueConstraint("player_id", "day"),
-        UniqueConstraint("player_id", "date"),
-        CheckConstraint("day >= 1", name="day_positive"),
-        CheckConstraint("steps IS NULL OR steps >= 0", name="steps_nonnegative"),
-    )
+class _DecisionColumns:
+    """The columns a decision has, in ``decisions`` and, kept for audit, in ``voided_decisions``
+    (each table declares ``player_id``, whose index differs)."""
 
     id: Mapped[str] = mapped_column(String(40), primary_key=True)
-    player_id: Mapped[int] = mapped_column(BigId, ForeignKey("players.id", ondelete="CASCADE"))
     day: Mapped[int] = mapped_column(Integer)
     date: Mapped[dt.date] = mapped_column(Date)
     arm_index: Mapped[int] = mapped_column(Integer)
@@ -152,31 +144,32 @@ class Decision(Base):
     prior_snapshot_id: Mapped[int | None] = mapped_column(BigInteger)
 
 
-class VoidedDecision(Base):
+class Decision(_DecisionColumns, Base):
+    """One day's decision for a player; ``steps`` is NULL until the day's reward arrives."""
+
+    __tablename__ = "decisions"
+    __table_args__ = (
+        UniqueConstraint("player_id", "day"),
+        UniqueConstraint("player_id", "date"),
+        CheckConstraint("day >= 1", name="day_positive"),
+        CheckConstraint("steps IS NULL OR steps >= 0", name="steps_nonnegative"),
+    )
+
+    player_id: Mapped[int] = mapped_column(BigId, ForeignKey("players.id", ondelete="CASCADE"))
+
+
+class VoidedDecision(_DecisionColumns, Base):
     """A decision an admin took out of its player's log (it had no reward and was the latest),
     kept for audit: every column of ``decisions`` as it was, plus when, by which admin key and why."""
 
     __tablename__ = "voided_decisions"
 
-    id: Mapped[str] = mapped_column(String(40), primary_key=True)
     player_id: Mapped[int] = mapped_column(
         BigId, ForeignKey("players.id", ondelete="CASCADE"), index=True
     )
-    day: Mapped[int] = mapped_column(Integer)
-    date: Mapped[dt.date] = mapped_column(Date)
-    arm_index: Mapped[int] = mapped_column(Integer)
-    propensity: Mapped[float] = mapped_column(Double)
-    forced: Mapped[bool] = mapped_column(Boolean)
-    config_version: Mapped[int] = mapped_column(Integer)
-    steps: Mapped[int | None] = mapped_column(BigInteger)
-    created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
-    rewarded_at: Mapped[dt.datetime | None] = mapped_column(Timestamp)
     voided_at: Mapped[dt.datetime] = mapped_column(Timestamp)
     voided_by: Mapped[str] = mapped_column(String(64))
-    probabilities: Mapped[list[float] | None] = mapped_column(JSON(none_as_null=True))
-    reason: Mapped[str | None] = mapped_column(String(16))
     void_reason: Mapped[str | None] = mapped_column(Text)
-    prior_snapshot_id: Mapped[int | None] = mapped_column(BigInteger)
 
 
 class PriorSnapshot(Base):
