@@ -169,18 +169,22 @@ def test_regression_prior_without_data_predicts_with_the_population_coefficients
     assert est.effect[0] == pytest.approx(b[2] * scale) and est.effect_dof[0] == prior.params["players"] - 1
 
 
+def _pooled_with_prior(cfg: BanditConfig, seed: int, spread: float, n: int, t: int) -> tuple[BanditConfig, Policy, Any]:
+    """The config with pooling, its policy, and the prior of n players x t days of the config's
+    shape (its arms and oracle): Gamma steps, each player's level shifted by up to +-spread."""
+    cfg = cfg.model_copy(update={"pooling": _config({"kind": "mean"}).pooling})
+    policy = Policy(cfg)
+    rng = np.random.default_rng(seed)
+    arms = rng.integers(0, cfg.n_arms, (n, t))
+    rewards = np.rint(rng.gamma(2.8, 3100.0, (n, t)) * (1.0 + rng.uniform(-spread, spread, (n, 1))))
+    return cfg, policy, fit_prior(cfg, policy.fold(arms, rewards, rng.random((n, t)) > 0.1))
+
+
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(cases(max_t=60), st.integers(1, 3), st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.15]))
 def test_single_player_with_a_prior_equals_batch_row(case: Any, extra: int, seed: int, spread: float) -> None:
     cfg, player, hist = case
-    cfg = cfg.model_copy(update={"pooling": _config({"kind": "mean"}).pooling})
-    policy = Policy(cfg)
-    # The prior from a population of the config's shape (its arms and oracle).
-    rng = np.random.default_rng(seed)
-    n, t = 80, 40
-    arms = rng.integers(0, cfg.n_arms, (n, t))
-    rewards = np.rint(rng.gamma(2.8, 3100.0, (n, t)) * (1.0 + rng.uniform(-spread, spread, (n, 1))))
-    prior = fit_prior(cfg, policy.fold(arms, rewards, rng.random((n, t)) > 0.1))
+    cfg, policy, prior = _pooled_with_prior(cfg, seed, spread, 80, 40)
     a, r, o = _batch(hist)
     batch = policy.fold(a, r, o)
     day = a.shape[1] + extra
@@ -205,13 +209,7 @@ def test_single_player_posterior_equals_the_batch_row_in_every_field(case: Any, 
     """posterior_one (Python floats) against posterior (numpy) on every row: value, stderr, dof,
     count and the effect fields, bit for bit, both oracles (whatever the decision reads)."""
     cfg, _, hist = case
-    cfg = cfg.model_copy(update={"pooling": _config({"kind": "mean"}).pooling})
-    policy = Policy(cfg)
-    rng = np.random.default_rng(seed)
-    n, t = 60, 30
-    arms = rng.integers(0, cfg.n_arms, (n, t))
-    rewards = np.rint(rng.gamma(2.8, 3100.0, (n, t)) * (1.0 + rng.uniform(-spread, spread, (n, 1))))
-    prior = fit_prior(cfg, policy.fold(arms, rewards, rng.random((n, t)) > 0.1))
+    cfg, policy, prior = _pooled_with_prior(cfg, seed, spread, 60, 30)
     batch_prior = PriorBatch.of(cfg, [prior])
     a, r, o = _batch(hist)
     state = policy.fold(a, r, o)
