@@ -416,17 +416,25 @@ class PriorScheduler:
         self.db, self.versions, self.clock, self.interval_s = db, versions, clock, interval_s
         self.metrics = metrics
         self._task: asyncio.Task[None] | None = None
+        self._pass: asyncio.Future[int] | None = None  # the pass running in a worker thread
         self.runs = self.failures = 0
 
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._loop(), name="prior-refresh")
 
     async def stop(self) -> None:
+        """Cancel the task, then wait for a pass already running in its worker thread: a thread
+        cannot be cancelled, and the app disposes the database right after this (a connection
+        the pass still held would be left open)."""
         if self._task is not None:
             self._task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
             self._task = None
+        if self._pass is not None:
+            with contextlib.suppress(Exception):  # its failure is logged by the pass itself
+                await self._pass
+            self._pass = None
 
     def tick(self) -> int:
         """One pass (blocking): refresh every due experiment; how many snapshots this made."""
@@ -447,9 +455,11 @@ class PriorScheduler:
         return made
 
     async def _loop(self) -> None:
+        loop = asyncio.get_running_loop()
         while True:
             try:
-                await asyncio.to_thread(self.tick)
+                self._pass = loop.run_in_executor(None, self.tick)
+                await asyncio.shield(self._pass)
             except asyncio.CancelledError:
                 raise
             except Exception:

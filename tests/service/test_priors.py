@@ -370,6 +370,35 @@ def test_the_background_task_refreshes_when_due(make_client: Callable[..., TestC
     del key
 
 
+def test_stopping_the_scheduler_waits_for_the_pass_in_its_thread(tmp_path: Path) -> None:
+    """The app disposes the database right after stopping the scheduler; a pass still running in
+    its worker thread (a thread cannot be cancelled) must have returned its connection by then."""
+    import asyncio
+    import threading
+    import time
+
+    events: list[str] = []
+    started = threading.Event()
+
+    class Slow(priors_service.PriorScheduler):
+        def tick(self) -> int:
+            started.set()
+            time.sleep(0.5)
+            events.append("pass done")
+            return 0
+
+    async def go() -> None:
+        scheduler = Slow(None, None, lambda: dt.datetime.now(dt.UTC), 60.0)  # type: ignore[arg-type]
+        scheduler.start()
+        while not started.is_set():
+            await asyncio.sleep(0.01)
+        await scheduler.stop()
+        events.append("stopped")
+
+    asyncio.run(go())
+    assert events == ["pass done", "stopped"]
+
+
 # --- the computation ---------------------------------------------------------------------------
 
 
