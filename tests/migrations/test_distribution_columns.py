@@ -9,13 +9,12 @@ import json
 from pathlib import Path
 from typing import Any
 
-import pytest
 from alembic import command
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, inspect, text
 
 from app.db.migrate import alembic_config
 from app.main import create_app
+from tests.migrations.db import columns, execute, rows
 from tests.service.conftest import ADMIN, PAPER_ARMS, make_settings
 
 REVISION, BEFORE = "0003_decision_distribution", "0002_date_window_voids"
@@ -25,40 +24,6 @@ OLD_DECISIONS = [  # (id, day, date, arm, propensity, forced, steps) of a player
     ("dec_old_2", 2, "2025-01-02", 0, 0.5, True, None),
     ("dec_old_3", 3, "2025-01-03", 1, 1.0, True, 4800),
 ]
-
-
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def empty_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
-    if request.param == "sqlite":
-        return f"sqlite:///{tmp_path / 'empty.db'}"
-    return str(request.getfixturevalue("pg_empty_url"))
-
-
-def _sql(url: str, statements: list[tuple[str, dict[str, Any]]]) -> None:
-    engine = create_engine(url)
-    try:
-        with engine.begin() as conn:
-            for sql, params in statements:
-                conn.execute(text(sql), params)
-    finally:
-        engine.dispose()
-
-
-def _rows(url: str, sql: str) -> list[tuple[Any, ...]]:
-    engine = create_engine(url)
-    try:
-        with engine.connect() as conn:
-            return [tuple(r) for r in conn.execute(text(sql))]
-    finally:
-        engine.dispose()
-
-
-def _columns(url: str) -> set[str]:
-    engine = create_engine(url)
-    try:
-        return {c["name"] for c in inspect(engine).get_columns("decisions")}
-    finally:
-        engine.dispose()
 
 
 def _populate_before(url: str) -> None:
@@ -78,7 +43,7 @@ def _populate_before(url: str) -> None:
             {"id": id_, "day": day, "date": dt.date.fromisoformat(date), "arm": arm, "p": p, "forced": forced,
              "steps": steps, "t": NOW, "rt": NOW if steps is not None else None},
         ))
-    _sql(url, statements)
+    execute(url, statements)
 
 
 _OLD_COLUMNS = "SELECT id, day, date, arm_index, propensity, forced, config_version, steps FROM decisions ORDER BY id"
@@ -92,13 +57,13 @@ def test_upgrade_keeps_null_downgrade_drops_only_the_columns(empty_url: str, tmp
     cfg = alembic_config(empty_url)
     command.upgrade(cfg, BEFORE)
     _populate_before(empty_url)
-    before = _rows(empty_url, _OLD_COLUMNS)
+    before = rows(empty_url, _OLD_COLUMNS)
     assert len(before) == 3
 
     command.upgrade(cfg, REVISION)
-    assert {"probabilities", "reason"} <= _columns(empty_url)
-    assert _rows(empty_url, _OLD_COLUMNS) == before
-    assert _rows(empty_url, "SELECT probabilities, reason FROM decisions") == [(None, None)] * 3
+    assert {"probabilities", "reason"} <= columns(empty_url, "decisions")
+    assert rows(empty_url, _OLD_COLUMNS) == before
+    assert rows(empty_url, "SELECT probabilities, reason FROM decisions") == [(None, None)] * 3
     command.upgrade(cfg, "head")
 
     with _serve(empty_url, tmp_path) as c:
@@ -114,15 +79,15 @@ def test_upgrade_keeps_null_downgrade_drops_only_the_columns(empty_url: str, tmp
         replayed = c.post("/players/p/next-arm", json={"date": "2025-01-02"}, headers=key).json()
         assert replayed["decision_id"] == "dec_old_2" and replayed["probabilities"] is None
 
-    with_new = _rows(empty_url, _OLD_COLUMNS)
+    with_new = rows(empty_url, _OLD_COLUMNS)
     command.downgrade(cfg, BEFORE)  # with data present
-    assert not {"probabilities", "reason"} & _columns(empty_url)
-    assert _rows(empty_url, _OLD_COLUMNS) == with_new  # every other value of all four decisions kept
-    assert _rows(empty_url, "SELECT count(*) FROM api_keys")[0][0] == 1
+    assert not {"probabilities", "reason"} & columns(empty_url, "decisions")
+    assert rows(empty_url, _OLD_COLUMNS) == with_new  # every other value of all four decisions kept
+    assert rows(empty_url, "SELECT count(*) FROM api_keys")[0][0] == 1
 
     command.upgrade(cfg, "head")
-    assert _rows(empty_url, _OLD_COLUMNS) == with_new
-    assert _rows(empty_url, "SELECT probabilities, reason FROM decisions") == [(None, None)] * 4
+    assert rows(empty_url, _OLD_COLUMNS) == with_new
+    assert rows(empty_url, "SELECT probabilities, reason FROM decisions") == [(None, None)] * 4
     with _serve(empty_url, tmp_path) as c:
         key = {"Authorization": f"Bearer {c.post('/experiments/1/keys', headers=ADMIN).json()['key']}"}
         items = c.get("/players/p/history", headers=key).json()["items"]

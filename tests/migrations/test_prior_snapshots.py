@@ -7,52 +7,20 @@ from __future__ import annotations
 import datetime as dt
 import json
 from pathlib import Path
-from typing import Any
 
 import pytest
 from alembic import command
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, inspect, text
+from sqlalchemy import create_engine, text
 from sqlalchemy.exc import IntegrityError
 
 from app.db.migrate import alembic_config
 from app.main import create_app
+from tests.migrations.db import columns, rows, tables
 from tests.service.conftest import ADMIN, PAPER_ARMS, make_settings
 
 REVISION, BEFORE = "0004_prior_snapshots", "0003_decision_distribution"
 NOW = dt.datetime(2025, 1, 1, tzinfo=dt.UTC)
-
-
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def empty_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
-    if request.param == "sqlite":
-        return f"sqlite:///{tmp_path / 'empty.db'}"
-    return str(request.getfixturevalue("pg_empty_url"))
-
-
-def _rows(url: str, sql: str) -> list[tuple[Any, ...]]:
-    engine = create_engine(url)
-    try:
-        with engine.connect() as conn:
-            return [tuple(r) for r in conn.execute(text(sql))]
-    finally:
-        engine.dispose()
-
-
-def _columns(url: str, table: str) -> set[str]:
-    engine = create_engine(url)
-    try:
-        return {c["name"] for c in inspect(engine).get_columns(table)}
-    finally:
-        engine.dispose()
-
-
-def _tables(url: str) -> set[str]:
-    engine = create_engine(url)
-    try:
-        return set(inspect(engine).get_table_names())
-    finally:
-        engine.dispose()
 
 
 def _populate_before(url: str) -> None:
@@ -95,15 +63,15 @@ def test_upgrade_with_data_then_downgrade_drops_only_the_snapshots(empty_url: st
     cfg = alembic_config(empty_url)
     command.upgrade(cfg, BEFORE)
     _populate_before(empty_url)
-    before = _rows(empty_url, _OLD)
-    voided = _rows(empty_url, "SELECT id, player_id, day FROM voided_decisions")
+    before = rows(empty_url, _OLD)
+    voided = rows(empty_url, "SELECT id, player_id, day FROM voided_decisions")
 
     command.upgrade(cfg, REVISION)
-    assert "prior_snapshots" in _tables(empty_url)
-    assert "prior_snapshot_id" in _columns(empty_url, "decisions") & _columns(empty_url, "voided_decisions")
-    assert _rows(empty_url, _OLD) == before
-    assert _rows(empty_url, "SELECT DISTINCT prior_snapshot_id FROM decisions") == [(None,)]
-    assert _rows(empty_url, "SELECT prior_snapshot_id FROM voided_decisions") == [(None,)]
+    assert "prior_snapshots" in tables(empty_url)
+    assert "prior_snapshot_id" in columns(empty_url, "decisions") & columns(empty_url, "voided_decisions")
+    assert rows(empty_url, _OLD) == before
+    assert rows(empty_url, "SELECT DISTINCT prior_snapshot_id FROM decisions") == [(None,)]
+    assert rows(empty_url, "SELECT prior_snapshot_id FROM voided_decisions") == [(None,)]
     command.upgrade(cfg, "head")
 
     with _serve(empty_url, tmp_path) as c:
@@ -126,16 +94,16 @@ def test_upgrade_with_data_then_downgrade_drops_only_the_snapshots(empty_url: st
                           "params, players, observations, created_at FROM prior_snapshots"))
     engine.dispose()
 
-    with_new = _rows(empty_url, _OLD)
+    with_new = rows(empty_url, _OLD)
     command.downgrade(cfg, BEFORE)  # with snapshots and pooled decisions present
-    assert "prior_snapshots" not in _tables(empty_url)
-    assert "prior_snapshot_id" not in _columns(empty_url, "decisions") | _columns(empty_url, "voided_decisions")
-    assert _rows(empty_url, _OLD) == with_new  # every other value of all 25 decisions kept
-    assert _rows(empty_url, "SELECT id, player_id, day FROM voided_decisions") == voided
+    assert "prior_snapshots" not in tables(empty_url)
+    assert "prior_snapshot_id" not in columns(empty_url, "decisions") | columns(empty_url, "voided_decisions")
+    assert rows(empty_url, _OLD) == with_new  # every other value of all 25 decisions kept
+    assert rows(empty_url, "SELECT id, player_id, day FROM voided_decisions") == voided
 
     command.upgrade(cfg, "head")
-    assert _rows(empty_url, _OLD) == with_new
-    assert _rows(empty_url, "SELECT count(*) FROM prior_snapshots") == [(0,)]
+    assert rows(empty_url, _OLD) == with_new
+    assert rows(empty_url, "SELECT count(*) FROM prior_snapshots") == [(0,)]
     with _serve(empty_url, tmp_path) as c:
         key = {"Authorization": f"Bearer {c.post('/experiments/1/keys', headers=ADMIN).json()['key']}"}
         items = c.get("/players/p1/history", headers=key).json()["items"]

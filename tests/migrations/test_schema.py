@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import pytest
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
@@ -12,33 +9,19 @@ from sqlalchemy import create_engine, inspect, text
 
 from app.db.migrate import alembic_config, head_revision
 from app.db.models import Base
+from tests.migrations.db import tables
 
 TABLES = {"experiments", "experiment_versions", "api_keys", "players", "decisions", "voided_decisions"}
-
-
-@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
-def empty_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
-    if request.param == "sqlite":
-        return f"sqlite:///{tmp_path / 'empty.db'}"
-    return str(request.getfixturevalue("pg_empty_url"))
-
-
-def _tables(url: str) -> set[str]:
-    engine = create_engine(url)
-    try:
-        return set(inspect(engine).get_table_names())
-    finally:
-        engine.dispose()
 
 
 def test_upgrade_downgrade_upgrade(empty_url: str) -> None:
     cfg = alembic_config(empty_url)
     command.upgrade(cfg, "head")
-    assert _tables(empty_url) >= TABLES | {"alembic_version"}
+    assert tables(empty_url) >= TABLES | {"alembic_version"}
     command.downgrade(cfg, "base")
-    assert _tables(empty_url) & TABLES == set()
+    assert tables(empty_url) & TABLES == set()
     command.upgrade(cfg, "head")
-    assert _tables(empty_url) >= TABLES
+    assert tables(empty_url) >= TABLES
     engine = create_engine(empty_url)
     with engine.connect() as conn:
         assert MigrationContext.configure(conn).get_current_revision() == head_revision()
