@@ -15,9 +15,11 @@ import pytest
 
 from app.main import create_app
 from app.settings import Settings
+from sim.engine import Cell
 from sim.harness.postgres import temporary_database
 from sim.harness.server import ServerProcess
 from sim.replay.client import StrideClient
+from sim.replay.run import run_replay
 
 ADMIN_KEY = "replay-test-admin-key"
 T = TypeVar("T")
@@ -64,3 +66,23 @@ def replay_server(request: pytest.FixtureRequest, replay_server_env: dict[str, s
         pytest.skip("PostgreSQL tests need STRIDE_TEST_POSTGRES_URL (scripts/test.sh sets it)")
     with temporary_database(url, "stride_replay") as db, ServerProcess(db, env=replay_server_env) as s:
         yield s
+
+
+def replay_matching_the_engine(server: ServerProcess, cells: list[Cell], n_players: int, seed: int) -> dict[str, Any]:
+    """Replay ``cells`` through ``server`` and check the result document: no failures, and every
+    decision equal to the engine's (arm, propensity, probabilities, reason, reward) and to the
+    core's recomputation. Returns the document for the caller's own checks."""
+
+    async def go() -> dict[str, Any]:
+        async with StrideClient(server.url, key=server.admin_key, concurrency=8) as client:
+            return await run_replay(client, cells, n_players=n_players, seed=seed, progress=False)
+
+    doc = asyncio.run(go())
+    assert doc["failures"] == []
+    n = len(cells) * n_players * 70
+    assert doc["equivalence"] == {
+        "decisions": n, "mismatches": 0, "propensity_mismatches": 0, "probability_mismatches": 0,
+        "reason_mismatches": 0, "reward_mismatches": 0,
+    }
+    assert doc["core_check"] == {"decisions": n, "mismatches": 0}
+    return doc

@@ -4,14 +4,11 @@ decision on arms, propensities, every arm's probability and the reason."""
 
 from __future__ import annotations
 
-import asyncio
-
 from app.bandit import BanditConfig
 from sim.engine import Cell
 from sim.experiments import cell, simulator
 from sim.harness.server import ServerProcess
-from sim.replay.client import StrideClient
-from sim.replay.run import run_replay
+from tests.replay.conftest import replay_matching_the_engine
 
 PLAYERS = 3
 SEED = 20261216
@@ -41,17 +38,6 @@ def test_replay_of_floored_and_thompson_cells_has_zero_mismatches(replay_server:
     assert replay_server.url.startswith("http://127.0.0.1:")
     replayed = cells()
 
-    async def go() -> dict:
-        async with StrideClient(replay_server.url, key=replay_server.admin_key, concurrency=8) as client:
-            return await run_replay(client, replayed, n_players=PLAYERS, seed=SEED, progress=False)
-
-    doc = asyncio.run(go())
-    assert doc["failures"] == []
-    n = len(replayed) * PLAYERS * 70
-    assert doc["equivalence"] == {
-        "decisions": n, "mismatches": 0, "propensity_mismatches": 0, "probability_mismatches": 0,
-        "reason_mismatches": 0, "reward_mismatches": 0,
-    }
-    assert doc["core_check"] == {"decisions": n, "mismatches": 0}
+    doc = replay_matching_the_engine(replay_server, replayed, PLAYERS, SEED)
     assert [row["config"]["min_propensity"] for row in doc["cells"]] == [c.config.min_propensity for c in replayed]
     assert [row["config"]["strategy"]["kind"] for row in doc["cells"]] == ["thompson", "ucbt", "thompson"]

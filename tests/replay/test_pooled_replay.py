@@ -17,8 +17,8 @@ from sim.engine import Cell
 from sim.experiments import cell, simulator
 from sim.harness.server import ServerProcess
 from sim.replay.client import StrideClient
-from sim.replay.run import run_replay
 from sim.replay.runner import replay_cell
+from tests.replay.conftest import replay_matching_the_engine
 
 PLAYERS = 6
 SEED = 20261217
@@ -42,18 +42,7 @@ def replay_server_env() -> dict[str, str]:
 def test_pooled_cohort_replay_has_zero_mismatches_against_the_engine(replay_server: ServerProcess) -> None:
     replayed = cells()
 
-    async def go() -> dict[str, Any]:
-        async with StrideClient(replay_server.url, key=replay_server.admin_key, concurrency=8) as client:
-            return await run_replay(client, replayed, n_players=PLAYERS, seed=SEED, progress=False)
-
-    doc = asyncio.run(go())
-    assert doc["failures"] == []
-    n = len(replayed) * PLAYERS * 70
-    assert doc["equivalence"] == {
-        "decisions": n, "mismatches": 0, "propensity_mismatches": 0, "probability_mismatches": 0,
-        "reason_mismatches": 0, "reward_mismatches": 0,
-    }
-    assert doc["core_check"] == {"decisions": n, "mismatches": 0}
+    doc = replay_matching_the_engine(replay_server, replayed, PLAYERS, SEED)
     assert all(row["config"]["pooling"] == {"kind": "empirical_bayes", "min_players": 2} for row in doc["cells"])
 
 
