@@ -25,6 +25,7 @@ from app.services.errors import (
     ServiceError,
     TooLarge,
     Unauthorized,
+    Unavailable,
 )
 
 __all__ = [
@@ -40,7 +41,8 @@ log = logging.getLogger("stride.api")
 
 MEDIA_TYPE = "application/problem+json"
 
-_STATUS = {ComputationFailed: 500, NotFound: 404, Conflict: 409, Invalid: 422, TooLarge: 413, Unauthorized: 401, Forbidden: 403}
+_STATUS = {ComputationFailed: 500, NotFound: 404, Conflict: 409, Invalid: 422, TooLarge: 413, Unauthorized: 401, Forbidden: 403,
+           Unavailable: 503}
 _HTTP_CODES = {
     400: "bad_request",
     401: "unauthorized",
@@ -95,7 +97,7 @@ def problem(
 def _service_error(request: Request, exc: Exception) -> ProblemResponse:
     assert isinstance(exc, ServiceError)
     status = next((s for cls, s in _STATUS.items() if isinstance(exc, cls)), 400)
-    headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
+    headers = {"WWW-Authenticate": "Bearer"} if status == 401 else {"Retry-After": "1"} if status == 503 else None
     return problem(request, status, exc.code, exc.detail, title=exc.title, headers=headers, extra=exc.extra)
 
 

@@ -13,6 +13,7 @@ __all__ = [
     "ServiceError",
     "TooLarge",
     "Unauthorized",
+    "Unavailable",
 ]
 
 
@@ -80,3 +81,11 @@ class ComputationFailed(ServiceError):
 
     code = "computation_failed"
     title = "Computation failed"
+
+
+class Unavailable(ServiceError):
+    """A part of the service the request needs stopped before answering (503, retryable; nothing
+    was stored)."""
+
+    code = "unavailable"
+    title = "Service unavailable"

@@ -11,7 +11,8 @@ read transaction and evaluates it (``run_evaluation``): the very functions the A
 run (``evaluation.load_log``, ``evaluation.evaluate_candidates``), so the answer, its 404 / 413 /
 422 problems and the decision limit are the same. Only the request (a few hundred bytes) and the
 response cross the process boundary; service errors are rebuilt with their code and fields
-(``ServiceError.__reduce__``).
+(``ServiceError.__reduce__``). A worker that dies is replaced (``EvaluationPool.submit``): the
+request it was running gets 503 ``evaluation_worker_failed``, later ones a new worker.
 
 With ``evaluate_workers`` = 0 the evaluation runs in a worker thread of the API process.
 """
@@ -29,6 +30,7 @@ from typing import Any
 from app.db.engine import Database
 from app.schemas.study import EvaluateRequest, EvaluateResponse
 from app.services import evaluation
+from app.services.errors import Unavailable
 from app.services.experiments import VersionCache
 from app.settings import Settings
 
@@ -83,18 +85,35 @@ class EvaluationPool:
             return self._executor
 
     async def submit(self, fn: Any, *args: Any) -> Any:
-        """``fn(*args)`` in a worker process, awaited without blocking the event loop. A pool whose
-        worker died (BrokenProcessPool) is replaced for the next request."""
+        """``fn(*args)`` in a worker process, awaited without blocking the event loop.
+
+        A worker that died (killed, out of memory) breaks the whole pool (``BrokenProcessPool``);
+        the broken pool is then replaced by a fresh one, started on the next use. A pool found
+        broken when the request is submitted (its worker died while idle) is replaced and the
+        request submitted to the new one; a request whose worker died while it ran is answered
+        503 ``evaluation_worker_failed`` (retryable: nothing is written, and the next request
+        gets a new worker), not run again, since its own work may be what killed the worker."""
         executor = self.executor()
-        future: Future[Any] = executor.submit(fn, *args)
+        try:
+            future: Future[Any] = executor.submit(fn, *args)
+        except BrokenProcessPool:
+            self._discard(executor)
+            executor = self.executor()
+            future = executor.submit(fn, *args)
         try:
             return await asyncio.wrap_future(future)
         except BrokenProcessPool:
-            with self._lock:
-                if self._executor is executor:
-                    self._executor = None
-            executor.shutdown(wait=False, cancel_futures=True)
-            raise
+            self._discard(executor)
+            raise Unavailable(
+                "The evaluation worker stopped before answering; retry (a new worker is started).",
+                code="evaluation_worker_failed",
+            ) from None
+
+    def _discard(self, executor: ProcessPoolExecutor) -> None:
+        with self._lock:
+            if self._executor is executor:
+                self._executor = None
+        executor.shutdown(wait=False, cancel_futures=True)
 
     async def evaluate(self, experiment_id: int, body: EvaluateRequest, max_decisions: int) -> EvaluateResponse:
         result: EvaluateResponse = await self.submit(run_evaluation, experiment_id, body, max_decisions)

@@ -1,13 +1,18 @@
 """POST /experiments/{id}/evaluate runs in a worker process: on a live server (uvicorn on
 loopback, SQLite), decisions served by the same process complete while an evaluation runs, the
 evaluation's CPU time is spent in a child process of the server, and its answer equals the one
-computed in the API process (``evaluate_workers`` = 0)."""
+computed in the API process (``evaluate_workers`` = 0). A worker killed with SIGKILL, during an
+evaluation or while idle, is replaced."""
 
 from __future__ import annotations
 
 import datetime as dt
+import os
+import signal
 import threading
+import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import httpx
@@ -58,13 +63,14 @@ def _fill(url: str, experiment_id: int) -> int:
     return int((~np.isnan(steps)).sum())
 
 
-def _setup(server: ServerProcess) -> tuple[dict[str, str], int, int, dict[str, str]]:
+def _setup(server: ServerProcess, name: str = "logged") -> tuple[dict[str, str], int, int, dict[str, str]]:
     admin = {"Authorization": f"Bearer {server.admin_key}"}
-    exp = httpx.post(f"{server.url}/experiments", json={"name": "logged", "arms": ARMS, **LOGGING}, headers=admin)
+    exp = httpx.post(f"{server.url}/experiments", json={"name": name, "arms": ARMS, **LOGGING}, headers=admin)
     assert exp.status_code == 201, exp.text
     assert server.database_url is not None
     rewarded = _fill(server.database_url, exp.json()["id"])
-    live = httpx.post(f"{server.url}/experiments", json={"name": "live", "arms": ARMS, **LOGGING}, headers=admin)
+    live = httpx.post(f"{server.url}/experiments", json={"name": f"{name} live", "arms": ARMS, **LOGGING},
+                      headers=admin)
     key = httpx.post(f"{server.url}/experiments/{live.json()['id']}/keys", headers=admin)
     assert key.status_code == 201, key.text
     return admin, exp.json()["id"], rewarded, {"Authorization": f"Bearer {key.json()['key']}"}
@@ -134,3 +140,72 @@ def test_worker_answers_like_the_api_process() -> None:
             children = len(process_tree(s.pid)) - 1  # the pool's worker (and multiprocessing's resource tracker)
             assert children >= 1 if workers == "1" else children == 0
     assert answers[0] == answers[1]
+
+
+def _pool_worker(server: ServerProcess) -> int:
+    """The pid of the server's one evaluation worker (a spawned child, not the resource tracker)."""
+    found = []
+    for pid in process_tree(server.pid)[1:]:
+        try:
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"spawn_main" in cmdline:
+            found.append(pid)
+    assert len(found) == 1, found
+    return found[0]
+
+
+def _wait_reaped(server: ServerProcess, pid: int) -> None:
+    """Until the pool has noticed ``pid`` died and joined it (it is then no longer the server's child)."""
+    deadline = time.monotonic() + 30
+    while pid in process_tree(server.pid):
+        assert time.monotonic() < deadline, f"worker {pid} still not reaped"
+        time.sleep(0.05)
+
+
+def test_an_evaluation_whose_worker_dies_gets_a_503_and_the_next_one_a_new_worker(server: ServerProcess) -> None:
+    admin, exp_id, _, _ = _setup(server, "killed in flight")
+    url = f"{server.url}/experiments/{exp_id}/evaluate"
+    body = {"candidates": CANDIDATES}
+    first = httpx.post(url, json=body, headers=admin, timeout=300)
+    assert first.status_code == 200, first.text
+    worker = _pool_worker(server)
+
+    result: dict[str, Any] = {}
+    thread = threading.Thread(target=lambda: result.update(r=httpx.post(url, json=body, headers=admin, timeout=300)))
+    idle_cpu = sample_processes([worker]).cpu_s
+    thread.start()
+    deadline = time.monotonic() + 60
+    while sample_processes([worker]).cpu_s < idle_cpu + 0.1:  # the worker is evaluating this request
+        assert thread.is_alive() and time.monotonic() < deadline, "the evaluation did not start in the worker"
+        time.sleep(0.01)
+    os.kill(worker, signal.SIGKILL)
+    thread.join()
+
+    failed = result["r"]
+    assert failed.status_code == 503, failed.text
+    assert failed.headers["content-type"].startswith("application/problem+json")
+    assert failed.headers["retry-after"] == "1"
+    assert failed.json()["code"] == "evaluation_worker_failed"
+
+    again = httpx.post(url, json=body, headers=admin, timeout=300)
+    assert again.status_code == 200, again.text
+    assert again.json() == first.json()
+    assert _pool_worker(server) != worker
+
+
+def test_a_worker_that_died_while_idle_is_replaced_before_the_next_evaluation(server: ServerProcess) -> None:
+    admin, exp_id, _, _ = _setup(server, "killed while idle")
+    url = f"{server.url}/experiments/{exp_id}/evaluate"
+    body = {"candidates": CANDIDATES[:1]}
+    first = httpx.post(url, json=body, headers=admin, timeout=300)
+    assert first.status_code == 200, first.text
+    worker = _pool_worker(server)
+    os.kill(worker, signal.SIGKILL)
+    _wait_reaped(server, worker)
+
+    again = httpx.post(url, json=body, headers=admin, timeout=300)
+    assert again.status_code == 200, again.text
+    assert again.json() == first.json()
+    assert _pool_worker(server) != worker

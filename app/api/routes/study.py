@@ -30,7 +30,10 @@ _MEDIA = {"csv": "text/csv; charset=utf-8", "jsonl": "application/x-ndjson"}
 @router.post(
     "/{experiment_id}/evaluate",
     response_model=EvaluateResponse,
-    responses=problem_responses(401, 403, 404, 413, 422),
+    responses=problem_responses(401, 403, 404, 413, 422, 503, described={
+        503: "The database is unavailable (code: database_unavailable), or the evaluation worker "
+        "stopped before answering (code: evaluation_worker_failed); retry after Retry-After seconds.",
+    }),
     summary="Off-policy evaluation of candidate policies on the logged decisions",
     description="IPS, self-normalised IPS and doubly robust estimates of mean steps per decision "
     "had each candidate made the logged decisions (docs/evaluation.md), over the decisions with a "
