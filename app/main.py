@@ -22,10 +22,10 @@ from app.db.migrate import upgrade_head
 from app.metrics import Metrics, MetricsMiddleware
 from app.services import experiments as experiments_service
 from app.services.errors import Conflict
-from app.services.evaluation_worker import EvaluationPool
 from app.services.experiments import VersionCache
 from app.services.keys import PrincipalCache
 from app.services.priors import PriorCache, PriorScheduler
+from app.services.workers import WorkerPool
 from app.settings import Settings, get_settings
 
 __all__ = ["app", "create_app", "document_settings", "telemetry_config"]
@@ -107,7 +107,8 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
         scheduler = None
         if settings.prior_refresh_poll_s > 0:
             scheduler = PriorScheduler(
-                db, app.state.versions, clock, settings.prior_refresh_poll_s, app.state.metrics
+                db, app.state.versions, clock, settings.prior_refresh_poll_s, app.state.metrics,
+                compute=app.state.worker_pool.prior_computer(),
             )
             scheduler.start()
         app.state.prior_scheduler = scheduler
@@ -116,7 +117,7 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
         finally:
             if scheduler is not None:
                 await scheduler.stop()
-            await run_in_threadpool(app.state.evaluation_pool.shutdown)
+            await run_in_threadpool(app.state.worker_pool.shutdown)
             await db.dispose_async()
             db.dispose()
 
@@ -132,7 +133,7 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
     app.state.clock = clock
     app.state.versions = VersionCache()
     app.state.priors = PriorCache()
-    app.state.evaluation_pool = EvaluationPool(settings)
+    app.state.worker_pool = WorkerPool(settings)
     app.state.metrics = Metrics()
     app.state.principals = PrincipalCache(settings.auth_cache_seconds)
     install_problem_handlers(app, authorize=authorize_invalid_request)

@@ -48,6 +48,12 @@ class Metrics:
             ["trigger", "outcome"],
             registry=self.registry,
         )
+        self.prior_computations = Counter(
+            "stride_prior_computations",
+            "Prior computations this process ran: a refresh that finds its period's snapshot already "
+            "made (by another request or process, also one it waited for) computes nothing.",
+            registry=self.registry,
+        )
         self.prior_refreshes_running = Gauge(
             "stride_prior_refreshes_running",
             "Prior snapshot refreshes computing in this process now.",

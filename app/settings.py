@@ -6,7 +6,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import AliasChoices, Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 __all__ = ["Settings", "get_settings"]
@@ -62,12 +62,14 @@ class Settings(BaseSettings):
         description="Largest experiment (decisions) POST /experiments/{id}/evaluate evaluates in one "
         "request; a larger one is refused with 413 (code evaluation_too_large).",
     )
-    evaluate_workers: int = Field(
+    worker_processes: int = Field(
         default=1, ge=0, le=64,
-        description="Processes that run POST /experiments/{id}/evaluate (reading the log and the "
-        "estimators), started on the first evaluation, so that its CPU work does not stall the "
-        "requests this process serves; evaluations beyond that many wait for one. 0 runs it in a "
-        "worker thread of the API process.",
+        validation_alias=AliasChoices("STRIDE_WORKER_PROCESSES", "STRIDE_EVALUATE_WORKERS", "worker_processes"),
+        description="Processes that run the CPU-heavy requests, POST /experiments/{id}/evaluate "
+        "(reading the log and the estimators) and the population prior's computation (manual and "
+        "scheduled refreshes), started on first use, so that their CPU work does not stall the "
+        "requests this process serves; work beyond that many waits for one. 0 runs it in worker "
+        "threads of the API process. (STRIDE_EVALUATE_WORKERS is the same setting's former name.)",
     )
     export_batch: int = Field(
         default=5_000, ge=1, le=100_000, description="Decisions per database page of the streamed export."

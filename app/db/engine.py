@@ -15,6 +15,8 @@ writers; they all use one connection kept open for them. Read transactions use a
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import logging
 import os
 import sqlite3
@@ -24,7 +26,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
 
-from sqlalchemy import Connection, Engine, create_engine, event
+from sqlalchemy import Connection, Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.ext.asyncio import AsyncEngine, create_async_engine
@@ -130,6 +132,37 @@ class Database:
             return
         with self.engine.connect() as conn, conn.begin():
             yield conn
+
+    @contextmanager
+    def process_lock(self, name: str) -> Iterator[None]:
+        """Held by one caller at a time across every process on this database (blocking): work
+        that several processes would otherwise all do (a scheduled prior's computation) is done
+        by the first, and the others find its result once they get the lock.
+
+        PostgreSQL: a session-level advisory lock keyed by a 64-bit hash of ``name``, on a
+        connection of its own in autocommit (no transaction is held open while waiting or
+        working; a process that dies releases it with its session). SQLite: an exclusive
+        ``flock`` of ``<database>-locks`` beside the database file (never the database file
+        itself: closing another descriptor of it would drop SQLite's own POSIX locks), one lock
+        for every ``name``; a process that dies releases it with its descriptor.
+        """
+        if self.is_sqlite:
+            assert self.url.database is not None
+            fd = os.open(f"{self.url.database}-locks", os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX)
+                yield
+            finally:
+                os.close(fd)  # releases the flock
+            return
+        key = int.from_bytes(hashlib.blake2b(name.encode(), digest_size=8).digest(), "big", signed=True)
+        with self.engine.connect() as conn:
+            conn = conn.execution_options(isolation_level="AUTOCOMMIT")
+            conn.execute(text("SELECT pg_advisory_lock(:k)"), {"k": key})
+            try:
+                yield
+            finally:
+                conn.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": key})
 
     async def run(self, work: Callable[[Connection], T]) -> T:
         """PostgreSQL with ``db_async``: ``work(conn)`` in one transaction, on the event loop.

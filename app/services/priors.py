@@ -13,7 +13,10 @@ Snapshots are immutable and there is one per (experiment, config version, period
 is the schedule's (``daily:YYYY-MM-DD`` for ``{"daily_at_utc_hour": H}``, cut-off at that day's
 H:00 UTC) or a manual refresh's (``manual:<cut-off, ISO 8601 UTC, microseconds>``). The insert is
 ``ON CONFLICT DO NOTHING`` on the UNIQUE constraint, so with several processes computing the
-same period exactly one row is written and the others answer it.
+same period exactly one row is written and the others answer it; the computation itself is done
+once, under the database's process lock of the period (``Database.process_lock``): the processes
+that waited for it find the snapshot made. The service computes in its worker process
+(``app.services.workers``), so the folding does not hold the GIL of the process serving decisions.
 
 Next-arm decides with the latest snapshot (highest id) of the experiment's current version:
 one indexed lookup of its id per decision, the parsed prior cached per (experiment, version)
@@ -54,6 +57,7 @@ __all__ = [
     "PLAYERS_PER_CHUNK",
     "ComputedPrior",
     "PriorCache",
+    "PriorComputer",
     "PriorScheduler",
     "Refreshed",
     "compute_prior",
@@ -100,6 +104,12 @@ class ComputedPrior:
     params: str | None
     players: int
     observations: int
+
+
+PriorComputer = Callable[[CompiledVersion, int, dt.datetime], ComputedPrior]
+"""``compute(compiled, experiment_id, cutoff)``: how ``refresh`` computes a prior (default:
+``compute_prior`` in the calling thread; the service passes one that runs it in a worker process,
+``app.services.workers``)."""
 
 
 def _concat(compiled: CompiledVersion, states: Sequence[State]) -> State:
@@ -241,13 +251,16 @@ def refresh(
     period: str | None = None,
     compiled: CompiledVersion | None = None,
     metrics: Metrics | None = None,
+    compute: PriorComputer | None = None,
 ) -> Refreshed:
     """Make the snapshot of ``period`` (default: a manual refresh at ``cutoff``, default now) for
     the experiment's current version, unless it exists; blocking (run it in a worker thread).
 
     Three short steps, each its own transaction: find the version (and an existing snapshot of
     the period), compute (a read transaction), insert (one row; a process killed before the
-    commit leaves nothing). A failure leaves the previous snapshots as they are.
+    commit leaves nothing). A failure leaves the previous snapshots as they are. The computation
+    and the insert hold the database's process lock of the period, so of several processes
+    refreshing one period only the first computes it; the others then find its snapshot.
     """
     cutoff = now if cutoff is None else cutoff
     if cutoff > now:
@@ -262,7 +275,7 @@ def refresh(
         if metrics is not None:
             metrics.prior_refreshes_running.inc()
         try:
-            done = _refresh(db, versions, experiment_id, now, cutoff, period, compiled)
+            done = _refresh(db, versions, experiment_id, now, cutoff, period, compiled, compute, metrics)
         except (NotFound, Conflict):
             raise
         except Exception:
@@ -298,6 +311,8 @@ def _refresh(
     cutoff: dt.datetime,
     period: str,
     compiled: CompiledVersion | None,
+    compute: PriorComputer | None,
+    metrics: Metrics | None,
 ) -> Refreshed:
     with db.transaction(write=False) as session:
         if compiled is None:
@@ -305,24 +320,36 @@ def _refresh(
         existing = repo.by_period(session, experiment_id, compiled.version, period)
     if existing is not None:
         return Refreshed(_out(existing), False)
-    started = time.perf_counter()
-    log.info("prior refresh of experiment %s version %s period %s started", experiment_id, compiled.version, period)
-    computed = compute_prior(db, compiled, experiment_id, cutoff)
-    with db.transaction() as session:
-        new_id = repo.insert(
-            session,
-            experiment_id=experiment_id,
-            config_version=compiled.version,
-            period=period,
-            cutoff=cutoff,
-            params=computed.params,
-            players=computed.players,
-            observations=computed.observations,
-            now=now,
+    with db.process_lock(f"prior:{experiment_id}:{compiled.version}:{period}"):
+        with db.transaction(write=False) as session:  # made by another process while this one waited?
+            existing = repo.by_period(session, experiment_id, compiled.version, period)
+        if existing is not None:
+            return Refreshed(_out(existing), False)
+        started = time.perf_counter()
+        if metrics is not None:
+            metrics.prior_computations.inc()
+        log.info(
+            "prior refresh of experiment %s version %s period %s started", experiment_id, compiled.version, period
         )
-        row = repo.get(session, new_id) if new_id is not None else repo.by_period(
-            session, experiment_id, compiled.version, period
-        )
+        if compute is None:
+            computed = compute_prior(db, compiled, experiment_id, cutoff)
+        else:
+            computed = compute(compiled, experiment_id, cutoff)
+        with db.transaction() as session:
+            new_id = repo.insert(
+                session,
+                experiment_id=experiment_id,
+                config_version=compiled.version,
+                period=period,
+                cutoff=cutoff,
+                params=computed.params,
+                players=computed.players,
+                observations=computed.observations,
+                now=now,
+            )
+            row = repo.get(session, new_id) if new_id is not None else repo.by_period(
+                session, experiment_id, compiled.version, period
+            )
     assert row is not None
     log.info(
         "prior snapshot %s of experiment %s version %s period %s: %s (%d players, %d observations, %.2f s)%s",
@@ -399,9 +426,9 @@ class PriorScheduler:
     """The in-process background task of scheduled refreshes (started in the app's lifespan).
 
     Every ``interval_s`` it looks for experiments whose current period has no snapshot and makes
-    them one at a time in a worker thread, off the event loop. Every process of a deployment runs
-    one; the UNIQUE constraint lets exactly one snapshot per period in, and a process that lost
-    reads the winner's. A failure (database down, a numerical failure) is logged and retried at
+    them one at a time from a worker thread, off the event loop (``compute``: in a worker process).
+    Every process of a deployment runs one; the first to take a period's process lock computes
+    it, the others find its snapshot (and the UNIQUE constraint lets exactly one row in). A failure (database down, a numerical failure) is logged and retried at
     the next tick; decisions keep the previous snapshot meanwhile.
     """
 
@@ -412,9 +439,10 @@ class PriorScheduler:
         clock: Callable[[], dt.datetime],
         interval_s: float,
         metrics: Metrics | None = None,
+        compute: PriorComputer | None = None,
     ) -> None:
         self.db, self.versions, self.clock, self.interval_s = db, versions, clock, interval_s
-        self.metrics = metrics
+        self.metrics, self.compute = metrics, compute
         self._task: asyncio.Task[None] | None = None
         self._pass: asyncio.Future[int] | None = None  # the pass running in a worker thread
         self.runs = self.failures = 0
@@ -447,6 +475,7 @@ class PriorScheduler:
                 done = refresh(
                     self.db, self.versions, compiled.experiment_id, now,
                     cutoff=cutoff, period=period, compiled=compiled, metrics=self.metrics,
+                    compute=self.compute,
                 )
                 made += done.created
             except Exception:  # logged by refresh(); retried at the next tick

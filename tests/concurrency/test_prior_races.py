@@ -1,7 +1,8 @@
 """Prior snapshots with several API processes on one database (uvicorn processes on loopback,
-SQLite and PostgreSQL): many simultaneous refreshes of one period make exactly one snapshot (the
-UNIQUE constraint decides; every caller gets the winner), the processes' schedulers make one
-snapshot per period, and a process killed in the middle of a refresh leaves no snapshot behind."""
+SQLite and PostgreSQL): many simultaneous refreshes of one period make exactly one snapshot (every
+caller gets the winner) and compute it once (the database's process lock: the others wait and
+find it), the processes' schedulers make and compute one snapshot per period, and a process
+killed in the middle of a refresh leaves no snapshot behind."""
 
 from __future__ import annotations
 
@@ -56,6 +57,16 @@ def _snapshots(url: str, exp_id: int) -> list[tuple[int, str, int, int, bool]]:
         engine.dispose()
 
 
+def _computations(servers: list[LiveServer]) -> int:
+    """Prior computations run by the servers' processes (``stride_prior_computations_total``)."""
+    total = 0.0
+    for s in servers:
+        body = httpx.get(f"{s.base_url}/metrics", timeout=30).text
+        total += sum(float(line.split()[-1]) for line in body.splitlines()
+                     if line.startswith("stride_prior_computations_total"))
+    return int(total)
+
+
 def _experiment(base_url: str, **extra: object) -> int:
     with httpx.Client(base_url=base_url, timeout=30) as c:
         r = c.post("/experiments", json={**POOLED, "name": f"race-{time.monotonic_ns()}", **extra},
@@ -68,7 +79,7 @@ def test_simultaneous_refreshes_of_one_period_make_one_snapshot(backend: Backend
     servers = _servers(backend, tmp_path, 3, {"STRIDE_PRIOR_REFRESH_POLL_S": "0"})
     try:
         exp_id = _experiment(servers[0].base_url)
-        populate(backend.url, exp_id, 300, 10, seed=4)
+        populate(backend.url, exp_id, 3000, 10, seed=4)  # a computation long enough to overlap
         cutoff = (dt.datetime.now(dt.UTC) - dt.timedelta(seconds=1)).isoformat()
         barrier = threading.Barrier(24)
 
@@ -80,6 +91,7 @@ def test_simultaneous_refreshes_of_one_period_make_one_snapshot(backend: Backend
 
         with ThreadPoolExecutor(24) as pool:
             answers = list(pool.map(post, range(24)))
+        computed = _computations(servers)
     finally:
         for s in servers:
             s.stop()
@@ -88,18 +100,25 @@ def test_simultaneous_refreshes_of_one_period_make_one_snapshot(backend: Backend
     assert len({a["id"] for _, a in answers}) == 1
     assert len({str(a["params"]) for _, a in answers}) == 1
     rows = _snapshots(backend.url, exp_id)
-    assert len(rows) == 1 and rows[0][2:] == (300, 3000, True)
+    assert len(rows) == 1 and rows[0][2:] == (3000, 30000, True)
+    assert computed == 1
 
 
 def test_the_schedulers_of_several_processes_make_one_snapshot_per_period(backend: Backend, tmp_path: Path) -> None:
     servers = _servers(backend, tmp_path, 3, {"STRIDE_PRIOR_REFRESH_POLL_S": "0.2"})
     try:
-        exp_id = _experiment(servers[0].base_url, prior_refresh={"daily_at_utc_hour": 0})
+        exp_id = _experiment(servers[0].base_url)
+        populate(backend.url, exp_id, 3000, 10, seed=5)  # a computation long enough to overlap
+        with httpx.Client(base_url=servers[0].base_url, timeout=30) as c:  # now the schedule starts
+            r = c.patch(f"/experiments/{exp_id}", json={"prior_refresh": {"daily_at_utc_hour": 0}},
+                        headers=admin_headers())
+            assert r.status_code == 200, r.text
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and not _snapshots(backend.url, exp_id):
             time.sleep(0.1)
         time.sleep(2.0)  # about ten more ticks of every process
         rows = _snapshots(backend.url, exp_id)
+        computed = _computations(servers)
         logs = "".join(s.log_text() for s in servers)
     finally:
         for s in servers:
@@ -109,6 +128,7 @@ def test_the_schedulers_of_several_processes_make_one_snapshot_per_period(backen
         [f"daily:{today.isoformat()}"],
         [f"daily:{(today - dt.timedelta(days=1)).isoformat()}", f"daily:{today.isoformat()}"],  # across midnight
     ), rows
+    assert computed == len(rows)
     assert "Traceback" not in logs
 
 

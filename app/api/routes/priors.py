@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Body, Query, Response, status
+from fastapi import APIRouter, Body, Query, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import TxDep
@@ -12,12 +12,15 @@ from app.api.problems import problem_responses
 from app.api.routes.experiments import ExperimentId
 from app.schemas.priors import PriorRefreshRequest, PriorSnapshotList, PriorSnapshotOut
 from app.services import priors as service
+from app.services.workers import WorkerPool
 
 router = APIRouter(prefix="/experiments", tags=["experiments (admin)"])
 
 _REFRESH_ERRORS = problem_responses(401, 403, 404, 409, 413, 422, 500, 503, described={
     409: "The experiment's current version has no pooling (code: pooling_not_configured).",
     422: "Invalid request (validation_error, malformed_json; cutoff_in_future: a cutoff after now).",
+    503: "The database is unavailable (code: database_unavailable), or the worker process computing "
+    "the prior stopped before answering (code: worker_failed); retry after Retry-After seconds.",
 })
 
 
@@ -36,17 +39,21 @@ _REFRESH_ERRORS = problem_responses(401, 403, 404, 409, 413, 422, 500, 503, desc
     "new snapshot; 200 with the one already made for this period (also when several processes or "
     "requests computed it at once: exactly one is stored). With too few data the snapshot has "
     "pooled false and decisions stay unpooled. Failures change nothing: 503 database_unavailable "
-    "(the database failed), 500 prior_computation_failed (the numbers failed); the previous "
+    "(the database failed) or worker_failed (the worker process died), 500 prior_computation_failed (the numbers failed); the previous "
     "snapshot stays in use.",
 )
 async def refresh_prior(
-    experiment_id: ExperimentId, tx: TxDep, body: Annotated[PriorRefreshRequest | None, Body()] = None
+    experiment_id: ExperimentId,
+    tx: TxDep,
+    request: Request,
+    body: Annotated[PriorRefreshRequest | None, Body()] = None,
 ) -> Response:
     now, cutoff = tx.clock(), body.cutoff if body is not None else None
     tx.write = False  # the key check only; the refresh runs its own transactions
     await tx.authorize("admin")
+    pool: WorkerPool = request.app.state.worker_pool
     done = await run_in_threadpool(service.refresh, tx.db, tx.versions, experiment_id, now, cutoff,
-                                   metrics=tx.metrics)
+                                   metrics=tx.metrics, compute=pool.prior_computer())
     return Response(
         done.snapshot.__pydantic_serializer__.to_json(done.snapshot),
         status.HTTP_201_CREATED if done.created else status.HTTP_200_OK,

@@ -1,8 +1,8 @@
 """Admin endpoints over an experiment's whole log: evaluate candidate policies, export, report.
 
-All read only. ``evaluate`` reads and computes in a worker process (``app.services.evaluation_worker``:
+All read only. ``evaluate`` reads and computes in a worker process (``app.services.workers``:
 reading the log and the estimators are CPU work that would hold this process's GIL), or with
-``evaluate_workers`` = 0 in worker threads of this process;
+``worker_processes`` = 0 in worker threads of this process;
 ``export`` streams pages read in their own short read transactions.
 """
 
@@ -20,7 +20,7 @@ from app.api.routes.experiments import ExperimentId
 from app.schemas.study import EvaluateRequest, EvaluateResponse, StudyReport
 from app.services import evaluation as evaluation_service
 from app.services import study as service
-from app.services.evaluation_worker import EvaluationPool
+from app.services.workers import WorkerPool
 
 router = APIRouter(prefix="/experiments", tags=["study (admin)"])
 
@@ -32,7 +32,7 @@ _MEDIA = {"csv": "text/csv; charset=utf-8", "jsonl": "application/x-ndjson"}
     response_model=EvaluateResponse,
     responses=problem_responses(401, 403, 404, 413, 422, 503, described={
         503: "The database is unavailable (code: database_unavailable), or the evaluation worker "
-        "stopped before answering (code: evaluation_worker_failed); retry after Retry-After seconds.",
+        "stopped before answering (code: worker_failed); retry after Retry-After seconds.",
     }),
     summary="Off-policy evaluation of candidate policies on the logged decisions",
     description="IPS, self-normalised IPS and doubly robust estimates of mean steps per decision "
@@ -42,8 +42,8 @@ _MEDIA = {"csv": "text/csv; charset=utf-8", "jsonl": "application/x-ndjson"}
 )
 async def evaluate(experiment_id: ExperimentId, body: EvaluateRequest, tx: TxDep, request: Request) -> EvaluateResponse:
     limit = tx.settings.evaluate_max_decisions
-    pool: EvaluationPool = request.app.state.evaluation_pool
-    if pool.workers == 0:
+    pool: WorkerPool = request.app.state.worker_pool
+    if pool.processes == 0:
         data = await tx.admin_read(
             lambda s: evaluation_service.load_log(s, tx.versions, experiment_id, body, limit)
         )

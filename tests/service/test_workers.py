@@ -1,8 +1,8 @@
-"""POST /experiments/{id}/evaluate runs in a worker process: on a live server (uvicorn on
-loopback, SQLite), decisions served by the same process complete while an evaluation runs, the
-evaluation's CPU time is spent in a child process of the server, and its answer equals the one
-computed in the API process (``evaluate_workers`` = 0). A worker killed with SIGKILL, during an
-evaluation or while idle, is replaced."""
+"""The CPU-heavy requests run in a worker process: on a live server (uvicorn on loopback, SQLite),
+decisions served by the same process complete while an evaluation runs, the CPU time of an
+evaluation and of a prior's computation is spent in a child process of the server, and their
+answers equal the ones computed in the API process (``worker_processes`` = 0). A worker killed
+with SIGKILL, during an evaluation, during a prior's computation or while idle, is replaced."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ import pytest
 from sqlalchemy import create_engine
 
 from app.db.models import Decision, Player
+from sim.bench.priors import populate
 from sim.harness.procs import process_tree, sample_processes
 from sim.harness.server import ServerProcess
 
@@ -78,7 +79,7 @@ def _setup(server: ServerProcess, name: str = "logged") -> tuple[dict[str, str],
 
 @pytest.fixture(scope="module")
 def server() -> Iterator[ServerProcess]:
-    with ServerProcess(env={"STRIDE_EVALUATE_WORKERS": "1"}) as s:
+    with ServerProcess(env={"STRIDE_WORKER_PROCESSES": "1"}) as s:
         yield s
 
 
@@ -126,12 +127,12 @@ def test_decisions_are_served_while_an_evaluation_runs_in_a_worker_process(serve
 
 
 def test_worker_answers_like_the_api_process() -> None:
-    """The same experiment evaluated in the worker and in the API process (evaluate_workers = 0).
+    """The same experiment evaluated in the worker and in the API process (worker_processes = 0).
     (The problems the worker raises, 404 / 413 / 422 with their fields, are in test_study.py,
     whose app runs evaluations in its worker by default.)"""
     answers = []
     for workers in ("1", "0"):
-        with ServerProcess(env={"STRIDE_EVALUATE_WORKERS": workers}) as s:
+        with ServerProcess(env={"STRIDE_WORKER_PROCESSES": workers}) as s:
             admin, exp_id, _, _ = _setup(s)
             r = httpx.post(f"{s.url}/experiments/{exp_id}/evaluate", json={"candidates": CANDIDATES},
                            headers=admin, timeout=300)
@@ -187,7 +188,7 @@ def test_an_evaluation_whose_worker_dies_gets_a_503_and_the_next_one_a_new_worke
     assert failed.status_code == 503, failed.text
     assert failed.headers["content-type"].startswith("application/problem+json")
     assert failed.headers["retry-after"] == "1"
-    assert failed.json()["code"] == "evaluation_worker_failed"
+    assert failed.json()["code"] == "worker_failed"
 
     again = httpx.post(url, json=body, headers=admin, timeout=300)
     assert again.status_code == 200, again.text
@@ -209,3 +210,73 @@ def test_a_worker_that_died_while_idle_is_replaced_before_the_next_evaluation(se
     assert again.status_code == 200, again.text
     assert again.json() == first.json()
     assert _pool_worker(server) != worker
+
+
+POOLED = {
+    "arms": ARMS, "strategy": {"kind": "thompson"}, "oracle": {"kind": "mean"}, "seed": 1,
+    "calendar": "virtual", "pooling": {"kind": "empirical_bayes"},
+}
+
+
+def _pooled(server: ServerProcess, name: str, players: int = 3000) -> tuple[dict[str, str], str]:
+    """A pooled experiment with ``players`` players x 20 rewarded days; its refresh URL."""
+    admin = {"Authorization": f"Bearer {server.admin_key}"}
+    exp = httpx.post(f"{server.url}/experiments", json={"name": name, **POOLED}, headers=admin)
+    assert exp.status_code == 201, exp.text
+    assert server.database_url is not None
+    populate(server.database_url, exp.json()["id"], players, 20, seed=3)
+    return admin, f"{server.url}/experiments/{exp.json()['id']}/priors"
+
+
+def test_a_prior_is_computed_in_the_worker_process_as_in_the_api_process() -> None:
+    cutoff = {"cutoff": "2026-06-01T00:00:00+00:00"}
+    snapshots = []
+    for processes in ("1", "0"):
+        with ServerProcess(env={"STRIDE_WORKER_PROCESSES": processes, "STRIDE_PRIOR_REFRESH_POLL_S": "0"}) as s:
+            admin, url = _pooled(s, "pooled")
+            root = s.pid
+            before_api = sample_processes([root]).cpu_s
+            r = httpx.post(url, json=cutoff, headers=admin, timeout=300)
+            assert r.status_code == 201, r.text
+            api_cpu = sample_processes([root]).cpu_s - before_api
+            if processes == "1":
+                worker = _pool_worker(s)
+                worker_cpu = sample_processes([worker]).cpu_s  # its start-up and the computation
+                assert api_cpu < worker_cpu
+            else:
+                assert process_tree(root) == [root]
+            snapshots.append(r.json())
+    assert snapshots[0]["pooled"] and snapshots[0]["players"] == 3000
+    assert {k: v for k, v in snapshots[0].items() if k != "created_at"} == {
+        k: v for k, v in snapshots[1].items() if k != "created_at"}
+
+
+def test_a_refresh_whose_worker_dies_gets_a_503_and_stores_nothing(server: ServerProcess) -> None:
+    admin, url = _pooled(server, "pooled, killed in flight", players=20_000)  # seconds of computation
+    warm = httpx.post(f"{server.url}/experiments/{_setup(server, 'warm-up')[1]}/evaluate",
+                      json={"candidates": CANDIDATES[:1]}, headers=admin, timeout=300)
+    assert warm.status_code == 200, warm.text  # the worker is up
+    worker = _pool_worker(server)
+
+    result: dict[str, Any] = {}
+    cutoff = {"cutoff": "2026-06-01T00:00:00+00:00"}
+    thread = threading.Thread(target=lambda: result.update(r=httpx.post(url, json=cutoff, headers=admin, timeout=300)))
+    idle_cpu = sample_processes([worker]).cpu_s
+    thread.start()
+    deadline = time.monotonic() + 60
+    while sample_processes([worker]).cpu_s < idle_cpu + 0.1:  # the worker is computing the prior
+        assert thread.is_alive() and time.monotonic() < deadline, "the computation did not start in the worker"
+        time.sleep(0.01)
+    os.kill(worker, signal.SIGKILL)
+    thread.join()
+
+    failed = result["r"]
+    assert failed.status_code == 503, failed.text
+    assert failed.headers["retry-after"] == "1"
+    assert failed.json()["code"] == "worker_failed"
+    listed = httpx.get(url, headers=admin, timeout=30)
+    assert listed.status_code == 200 and listed.json()["total"] == 0
+
+    again = httpx.post(url, json=cutoff, headers=admin, timeout=300)
+    assert again.status_code == 201, again.text
+    assert again.json()["pooled"] and _pool_worker(server) != worker
