@@ -1,6 +1,7 @@
 """Prior snapshot benchmark: ``python -m sim.bench.priors [--backend sqlite|postgres|both]``.
 
-For each backend, in one run:
+For each backend and each ``--worker-processes`` value (the server's ``STRIDE_WORKER_PROCESSES``;
+default 1), in one run:
 
 1. **Refresh at scale**: an experiment of ``--players`` (100,000) players x ``--days`` (70) rewarded
    decisions, inserted directly in bulk (``populate``: SQLite ``executemany`` in one transaction,
@@ -10,8 +11,9 @@ For each backend, in one run:
    with a snapshot), the same closed loop of next-arm + reward cycles (``sim.bench.loop``) on
    each, alternated ``--repeat`` times in the same server: requests/s, latency percentiles and
    the server's CPU per cycle, and the ratio pooled / unpooled.
-3. **next-arm during a refresh**: the pooled loop while a refresh of the large experiment runs in
-   the same process, against the same loop without it.
+3. **next-arm during a refresh**: the pooled loop while a refresh of the large experiment runs
+   (in the server's worker process; with ``--worker-processes 0`` in a worker thread of the API
+   process), against the same loop without it.
 
 Prints one JSON document (also written to ``--out``).
 """
@@ -193,11 +195,11 @@ def _median(values: list[float]) -> float:
     return float(statistics.median(values))
 
 
-def run_backend(backend: str, args: argparse.Namespace) -> dict[str, Any]:
+def run_backend(backend: str, args: argparse.Namespace, worker_processes: int = 1) -> dict[str, Any]:
     with contextlib.ExitStack() as stack:
         url = None if backend == "sqlite" else stack.enter_context(temporary_database(args.postgres_url, "stride_pbench"))
         env = {"STRIDE_PRIOR_REFRESH_POLL_S": "0", "STRIDE_SHED_LAG_MS": "0", "STRIDE_MAX_INFLIGHT": "100000",
-               "STRIDE_MAX_QUEUE": "100000"}
+               "STRIDE_MAX_QUEUE": "100000", "STRIDE_WORKER_PROCESSES": str(worker_processes)}
         server = stack.enter_context(ServerProcess(url, env=env, uvicorn_args=("--loop", "uvloop", "--http", "httptools")))
         admin = stack.enter_context(httpx.Client(base_url=server.url, headers={"Authorization": f"Bearer {server.admin_key}"},
                                                  timeout=60))
@@ -251,6 +253,7 @@ def run_backend(backend: str, args: argparse.Namespace) -> dict[str, Any]:
         s_on, s_off, s_during, s_quiet = summary(on), summary(off), summary(during), summary(quiet)
         return {
             "backend": backend,
+            "worker_processes": worker_processes,
             "refresh": {"players": args.players, "days": args.days, "decisions": args.players * args.days,
                         "insert_s": round(insert_s, 2), "refresh_s": [round(s, 2) for s in refresh_s],
                         "median_s": round(_median(refresh_s), 2), "snapshot_players": snaps[0]["players"],
@@ -276,11 +279,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--connections", type=int, default=8)
     parser.add_argument("--loop-players", type=int, default=200)
     parser.add_argument("--postgres-url", default=os.environ.get("STRIDE_TEST_POSTGRES_URL", DEFAULT_URL))
+    parser.add_argument("--worker-processes", type=int, nargs="+", default=[1],
+                        help="STRIDE_WORKER_PROCESSES of the server, one run per value (0: the refresh "
+                        "in a worker thread of the API process)")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     backends = ["sqlite", "postgres"] if args.backend == "both" else [args.backend]
     doc = {"started": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "args": {
-        k: v for k, v in vars(args).items() if k not in ("out", "postgres_url")}, "results": [run_backend(b, args) for b in backends]}
+        k: v for k, v in vars(args).items() if k not in ("out", "postgres_url")}, "results": [
+        run_backend(b, args, w) for b in backends for w in args.worker_processes]}
     text = json.dumps(doc, indent=2)
     print(text)
     if args.out:
