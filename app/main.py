@@ -28,7 +28,7 @@ from app.services.priors import PriorCache, PriorScheduler
 from app.services.workers import WorkerPool
 from app.settings import Settings, get_settings
 
-__all__ = ["app", "create_app", "document_settings", "telemetry_config"]
+__all__ = ["app", "configure_logging", "create_app", "document_settings", "telemetry_config"]
 
 log = logging.getLogger("stride")
 
@@ -95,9 +95,24 @@ def document_settings(app: FastAPI, settings: Settings) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
+def configure_logging(level: str) -> None:
+    """The ``stride`` loggers at ``level``, to standard error with time, level and logger name,
+    unless logging is configured already (a root handler, as pytest or a --log-config sets, or a
+    handler of ours from an earlier app in this process). Under plain uvicorn only uvicorn's own
+    loggers have handlers, so without this the service's INFO lines were dropped and its
+    warnings printed bare by logging's last-resort handler."""
+    log.setLevel(level)
+    if log.handlers or logging.getLogger().handlers:
+        return
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    log.addHandler(handler)
+
+
 def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> FastAPI:
     """``clock``: the service's now (timezone-aware), for decisions' dates and timestamps."""
     settings = settings or get_settings()
+    configure_logging(settings.log_level)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -103,6 +103,13 @@ class Settings(BaseSettings):
         description="A request that waited longer than this for its turn on the event loop is shed "
         "with 503 instead of processed; 0 turns it off.",
     )
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = Field(
+        default="INFO",
+        description="Level of the service's own log (the `stride` loggers: experiments applied at "
+        "start-up, prior refreshes, database and unexpected errors), written to standard error "
+        "unless the process's logging is configured otherwise (e.g. uvicorn --log-config with a "
+        "root handler).",
+    )
     opentelemetry: bool = Field(
         default=False,
         description="FastAPI's native OpenTelemetry spans, metrics and logs (for a deployment that "

@@ -129,6 +129,7 @@ def test_the_schedulers_of_several_processes_make_one_snapshot_per_period(backen
         [f"daily:{(today - dt.timedelta(days=1)).isoformat()}", f"daily:{today.isoformat()}"],  # across midnight
     ), rows
     assert computed == len(rows)
+    assert logs.count("INFO stride.priors: prior snapshot") == len(rows)  # the service's log, one line a snapshot
     assert "Traceback" not in logs
 
 
