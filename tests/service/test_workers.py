@@ -165,30 +165,36 @@ def _wait_reaped(server: ServerProcess, pid: int) -> None:
         time.sleep(0.05)
 
 
+def _post_and_kill_the_worker(server: ServerProcess, url: str, body: dict[str, Any],
+                              admin: dict[str, str]) -> int:
+    """POST ``body`` to ``url``, SIGKILL the server's worker once it is working on it (its CPU
+    time rose), check the request's 503 ``worker_failed``; the killed worker's pid."""
+    worker = _pool_worker(server)
+    result: dict[str, Any] = {}
+    thread = threading.Thread(target=lambda: result.update(r=httpx.post(url, json=body, headers=admin, timeout=300)))
+    idle_cpu = sample_processes([worker]).cpu_s
+    thread.start()
+    deadline = time.monotonic() + 60
+    while sample_processes([worker]).cpu_s < idle_cpu + 0.1:
+        assert thread.is_alive() and time.monotonic() < deadline, "the request did not start in the worker"
+        time.sleep(0.01)
+    os.kill(worker, signal.SIGKILL)
+    thread.join()
+    failed: httpx.Response = result["r"]
+    assert failed.status_code == 503, failed.text
+    assert failed.headers["content-type"].startswith("application/problem+json")
+    assert failed.headers["retry-after"] == "1"
+    assert failed.json()["code"] == "worker_failed"
+    return worker
+
+
 def test_an_evaluation_whose_worker_dies_gets_a_503_and_the_next_one_a_new_worker(server: ServerProcess) -> None:
     admin, exp_id, _, _ = _setup(server, "killed in flight")
     url = f"{server.url}/experiments/{exp_id}/evaluate"
     body = {"candidates": CANDIDATES}
     first = httpx.post(url, json=body, headers=admin, timeout=300)
     assert first.status_code == 200, first.text
-    worker = _pool_worker(server)
-
-    result: dict[str, Any] = {}
-    thread = threading.Thread(target=lambda: result.update(r=httpx.post(url, json=body, headers=admin, timeout=300)))
-    idle_cpu = sample_processes([worker]).cpu_s
-    thread.start()
-    deadline = time.monotonic() + 60
-    while sample_processes([worker]).cpu_s < idle_cpu + 0.1:  # the worker is evaluating this request
-        assert thread.is_alive() and time.monotonic() < deadline, "the evaluation did not start in the worker"
-        time.sleep(0.01)
-    os.kill(worker, signal.SIGKILL)
-    thread.join()
-
-    failed = result["r"]
-    assert failed.status_code == 503, failed.text
-    assert failed.headers["content-type"].startswith("application/problem+json")
-    assert failed.headers["retry-after"] == "1"
-    assert failed.json()["code"] == "worker_failed"
+    worker = _post_and_kill_the_worker(server, url, body, admin)
 
     again = httpx.post(url, json=body, headers=admin, timeout=300)
     assert again.status_code == 200, again.text
@@ -256,24 +262,8 @@ def test_a_refresh_whose_worker_dies_gets_a_503_and_stores_nothing(server: Serve
     warm = httpx.post(f"{server.url}/experiments/{_setup(server, 'warm-up')[1]}/evaluate",
                       json={"candidates": CANDIDATES[:1]}, headers=admin, timeout=300)
     assert warm.status_code == 200, warm.text  # the worker is up
-    worker = _pool_worker(server)
-
-    result: dict[str, Any] = {}
     cutoff = {"cutoff": "2026-06-01T00:00:00+00:00"}
-    thread = threading.Thread(target=lambda: result.update(r=httpx.post(url, json=cutoff, headers=admin, timeout=300)))
-    idle_cpu = sample_processes([worker]).cpu_s
-    thread.start()
-    deadline = time.monotonic() + 60
-    while sample_processes([worker]).cpu_s < idle_cpu + 0.1:  # the worker is computing the prior
-        assert thread.is_alive() and time.monotonic() < deadline, "the computation did not start in the worker"
-        time.sleep(0.01)
-    os.kill(worker, signal.SIGKILL)
-    thread.join()
-
-    failed = result["r"]
-    assert failed.status_code == 503, failed.text
-    assert failed.headers["retry-after"] == "1"
-    assert failed.json()["code"] == "worker_failed"
+    worker = _post_and_kill_the_worker(server, url, cutoff, admin)
     listed = httpx.get(url, headers=admin, timeout=30)
     assert listed.status_code == 200 and listed.json()["total"] == 0
 
