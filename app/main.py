@@ -99,7 +99,7 @@ def configure_logging(level: str) -> None:
     """The ``stride`` loggers at ``level``, to standard error with time, level and logger name,
     unless logging is configured already (a root handler, as pytest or a --log-config sets, or a
     handler of ours from an earlier app in this process). Under plain uvicorn only uvicorn's own
-    loggers have handlers, so without this the service's INFO lines were dropped and its
+    loggers have handlers: without this the service's INFO lines would be dropped and its
     warnings printed bare by logging's last-resort handler."""
     log.setLevel(level)
     if log.handlers or logging.getLogger().handlers:

@@ -428,8 +428,9 @@ class PriorScheduler:
     Every ``interval_s`` it looks for experiments whose current period has no snapshot and makes
     them one at a time from a worker thread, off the event loop (``compute``: in a worker process).
     Every process of a deployment runs one; the first to take a period's process lock computes
-    it, the others find its snapshot (and the UNIQUE constraint lets exactly one row in). A failure (database down, a numerical failure) is logged and retried at
-    the next tick; decisions keep the previous snapshot meanwhile.
+    it, the others find its snapshot (and the UNIQUE constraint lets exactly one row in). A
+    failure (database down, a numerical failure, the worker process died) is logged and retried
+    at the next tick; decisions keep the previous snapshot meanwhile.
     """
 
     def __init__(

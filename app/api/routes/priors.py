@@ -37,10 +37,10 @@ _REFRESH_ERRORS = problem_responses(401, 403, 404, 409, 413, 422, 500, 503, desc
     "(default now) and stores it as an immutable snapshot of period manual:<cutoff>; later decisions "
     "of the current version use it (decisions made meanwhile use the previous snapshot). 201 with the "
     "new snapshot; 200 with the one already made for this period (also when several processes or "
-    "requests computed it at once: exactly one is stored). With too few data the snapshot has "
-    "pooled false and decisions stay unpooled. Failures change nothing: 503 database_unavailable "
-    "(the database failed) or worker_failed (the worker process died), 500 prior_computation_failed (the numbers failed); the previous "
-    "snapshot stays in use.",
+    "requests asked for it at once: the first computes it, the others wait and answer it). "
+    "With too few data the snapshot has pooled false and decisions stay unpooled. Failures change nothing: 503 database_unavailable "
+    "(the database failed) or worker_failed (the worker process died), 500 "
+    "prior_computation_failed (the numbers failed); the previous snapshot stays in use.",
 )
 async def refresh_prior(
     experiment_id: ExperimentId,
