@@ -21,6 +21,7 @@ import pytest
 from sqlalchemy import create_engine
 
 from app.db.models import Decision, Player
+from app.settings import Settings
 from sim.bench.priors import populate
 from sim.harness.procs import process_tree, sample_processes
 from sim.harness.server import ServerProcess
@@ -270,3 +271,11 @@ def test_a_refresh_whose_worker_dies_gets_a_503_and_stores_nothing(server: Serve
     again = httpx.post(url, json=cutoff, headers=admin, timeout=300)
     assert again.status_code == 201, again.text
     assert again.json()["pooled"] and _pool_worker(server) != worker
+
+
+def test_the_worker_processes_setting_also_reads_its_former_name(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("STRIDE_EVALUATE_WORKERS", "0")
+    assert Settings().worker_processes == 0
+    monkeypatch.setenv("STRIDE_WORKER_PROCESSES", "3")  # the current name wins
+    assert Settings().worker_processes == 3
+    assert Settings(worker_processes=2).worker_processes == 2
