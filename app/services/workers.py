@@ -26,7 +26,6 @@ from __future__ import annotations
 import asyncio
 import datetime as dt
 import multiprocessing
-import os
 import threading
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -39,7 +38,7 @@ from app.services.errors import Unavailable
 from app.services.experiments import CompiledVersion, VersionCache
 from app.settings import Settings
 
-__all__ = ["WorkerPool", "run_evaluation", "run_prior", "worker_pid"]
+__all__ = ["WorkerPool", "run_evaluation", "run_prior"]
 
 _db: Database | None = None
 _versions = VersionCache()
@@ -79,11 +78,6 @@ def run_prior(experiment_id: int, version: int, cutoff: dt.datetime) -> priors.C
     with db.transaction(write=False) as session:
         compiled = _versions.get(session, experiment_id, version)
     return priors.compute_prior(db, compiled, experiment_id, cutoff)
-
-
-def worker_pid() -> int:
-    """The process id of the worker that runs it (for checks that the work leaves the API process)."""
-    return os.getpid()
 
 
 class WorkerPool:
