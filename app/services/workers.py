@@ -41,7 +41,7 @@ from app.settings import Settings
 __all__ = ["WorkerPool", "run_evaluation", "run_prior"]
 
 _db: Database | None = None
-_versions = VersionCache()
+_versions = VersionCache()  # this worker's compiled versions (immutable, so shared by its requests)
 
 
 def _worker_settings(settings: Settings) -> Settings:
@@ -68,7 +68,7 @@ def _database() -> Database:
 def run_evaluation(experiment_id: int, request: EvaluateRequest, max_decisions: int) -> EvaluateResponse:
     """In a worker: read the experiment's log in one read transaction and evaluate ``request``."""
     with _database().transaction(write=False) as session:
-        data = evaluation.load_log(session, VersionCache(), experiment_id, request, max_decisions)
+        data = evaluation.load_log(session, _versions, experiment_id, request, max_decisions)
     return evaluation.evaluate_candidates(data, request.candidates)
 
 
