@@ -8,8 +8,7 @@ from typing import Annotated, Literal
 from pydantic import Field, StrictBool, StrictInt, model_validator
 
 from app.bandit import BanditConfig, OracleConfig, StrategyConfig
-from app.bandit.config import MAX_ABS_ARM_VALUE, MAX_ARMS, MAX_FORCED_PULLS, MIN_ARMS
-from app.bandit.pooling import PoolingConfig
+from app.bandit.config import MAX_ABS_ARM_VALUE, MAX_ARMS, MAX_FORCED_PULLS, MIN_ARMS, PoolingConfig
 from app.schemas.common import RequestModel, ResponseModel, StorableStr
 
 __all__ = [

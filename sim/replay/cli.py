@@ -84,9 +84,10 @@ def _add_replay(subparsers: Any) -> None:
     rp.add_argument("--simulator", choices=("stationary", "pattern"), default="pattern")
     rp.add_argument("--reading", choices=("window", "literal"), default="window",
                     help="the pattern simulator's reading (see sim.simulators)")
-    rp.add_argument("--strategy", choices=STRATEGIES, default="egreedy_reg")
+    rp.add_argument("--strategy", choices=(*STRATEGIES, "thompson", "thompson_reg"), default="egreedy_reg")
     rp.add_argument("--param", type=float,
-                    help="the strategy's C or epsilon (default: Table 5's value for the simulator)")
+                    help="the strategy's C, epsilon or Thompson's posterior scale (default: Table 5's value "
+                    "for the simulator; Thompson: sim.experiments.THOMPSON_SCALE)")
     rp.add_argument("--forced", action="store_true", help="forced exploration: four pulls per arm (else one)")
     rp.add_argument("--min-propensity", type=_rate, default=0.0, metavar="F",
                     help="every cell's probability floor (0 <= F <= 1/K; default 0: none)")
@@ -103,12 +104,12 @@ def _add_replay(subparsers: Any) -> None:
     rp.add_argument("--horizon", type=_positive, default=70, help="days per player (the paper: 70)")
     rp.add_argument("--start-date", type=dt.date.fromisoformat, default=dt.date(2026, 1, 1),
                     help="calendar date of study day 1 (YYYY-MM-DD)")
-    for name, what in [("skip", "players skip a day (no next-arm, no reward)"),
+    for name, what in [("skip", "a player skips a day (no next-arm, no reward)"),
                        ("drop", "a day's reward never arrives"),
                        ("late", "a day's reward arrives one day late"),
                        ("retry", "next-arm is asked twice for the same date"),
                        ("duplicate", "a reward is posted twice")]:
-        rp.add_argument(f"--{name}-rate", type=_rate, default=0.0, metavar="P", help=f"probability a {what}")
+        rp.add_argument(f"--{name}-rate", type=_rate, default=0.0, metavar="P", help=f"probability that {what}")
     rp.add_argument("--no-equivalence", action="store_true", help="skip the engine comparison")
     rp.add_argument("--workers", type=_positive, default=1, help="uvicorn workers of a self-started server")
     rp.add_argument("--database-url", help="database of a self-started server (default: temporary SQLite)")

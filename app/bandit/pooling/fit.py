@@ -1,0 +1,249 @@
+"""Fitting the population prior from a batch of players' oracle states (``fit_prior``,
+``fit_priors``): the method-of-moments estimators of the package docstring, with order-free sums
+over the players."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from app.bandit.config import BanditConfig, PoolingConfig
+from app.bandit.estimates import BoolArray, FloatArray, State
+from app.bandit.linalg import _backward, _cholesky, _dot, _forward
+from app.bandit.pooling.prior import Prior
+from app.bandit.regression import RegressionOracle
+
+__all__ = ["BACKFIT", "fit_prior", "fit_priors"]
+
+_DEFAULT = PoolingConfig.model_validate({})
+
+
+# --- sums over players ------------------------------------------------------------------------
+
+BACKFIT = 4  # backfitting sweeps of the mean oracle's player levels and arm means
+
+
+def _psum(x: FloatArray) -> FloatArray:
+    """Sum over the last axis (the players of each group) of the terms sorted ascending, added
+    left to right: the bits depend on the multiset of terms only."""
+    return np.add.accumulate(np.sort(x, axis=-1), axis=-1)[..., -1]
+
+
+def _arm_sum(x: Any) -> Any:
+    """Sum over the last axis (the arms) left to right, arm by arm."""
+    total = x[..., 0]
+    for a in range(1, x.shape[-1]):
+        total = total + x[..., a]
+    return total
+
+
+def _dersimonian_laird(y: FloatArray, v: FloatArray, valid: BoolArray, total: Callable[[FloatArray], FloatArray],
+                       expand: Callable[[FloatArray], FloatArray]) -> tuple[FloatArray, ...]:
+    """(m, tau2, V) from estimates y with variances v; ``total`` sums terms over the players (and
+    whatever else is pooled), ``expand`` broadcasts its result back against the terms.
+
+    Invalid entries contribute nothing. Where fewer than 2 are valid the result is NaN.
+    """
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        y = np.where(valid, y, 0.0)
+        v = np.where(valid, v, 1.0)
+        w = np.where(valid, 1.0 / v, 0.0)
+        s1 = total(w)
+        s2 = total(w * w)
+        m_fe = total(w * y) / s1
+        dev = y - expand(m_fe)
+        q = total(np.where(valid, w * dev * dev, 0.0))
+        k = total(valid.astype(np.float64))
+        denom = s1 - s2 / s1
+        tau2 = np.maximum((q - (k - 1)) / denom, 0.0)
+        tau2 = np.where((k >= 2) & (denom > 0.0), tau2, np.nan)
+        ws = np.where(valid, 1.0 / (v + expand(tau2)), 0.0)
+        s1s = total(ws)
+        m = total(ws * y) / s1s
+        return m, tau2, 1.0 / s1s
+
+
+def _last(t: FloatArray) -> FloatArray:
+    return t[..., None]
+
+
+def _players_last(x: Any, group: int) -> Any:
+    """A batch-first (n, J) state entry as (G, J, group): groups of players, players last."""
+    return np.ascontiguousarray(x.reshape(x.shape[0] // group, group, x.shape[1]).transpose(0, 2, 1))
+
+
+# --- fitting ------------------------------------------------------------------------------------
+
+
+def fit_prior(config: BanditConfig, state: State) -> Prior | None:
+    """The prior estimated from a batch of players' oracle states (one row per player, as
+    ``Policy(config).fold`` / ``update`` give them); None when there are too few data."""
+    n = state["count"].shape[0]
+    if n == 0:
+        return None
+    return fit_priors(config, state, n)[0]
+
+
+def fit_priors(config: BanditConfig, state: State, group: int) -> list[Prior | None]:
+    """``fit_prior`` of each group of ``group`` consecutive rows (the row count a multiple of it):
+    the same bits as ``fit_prior`` on that group's rows alone."""
+    n = state["count"].shape[0]
+    if group < 1 or n % group:
+        raise ValueError("the batch must hold whole groups")
+    pooling = config.pooling or _DEFAULT
+    if config.oracle.kind == "mean":
+        return _fit_mean(state, group, pooling.min_players)
+    oracle = RegressionOracle(config.oracle, config.arm_values)  # type: ignore[arg-type]
+    return _fit_regression(oracle, state, group, pooling.min_players)
+
+
+def _levels(total: Any, count: Any, mean: Any) -> Any:
+    """Each player's level alpha_i: the mean of its rewards less their arms' means,
+    sum_a (S_ia - n_ia m_a) / n_i (0 without observations); arms on the last axis, ``mean``
+    broadcasting against ``total``."""
+    n_i = _arm_sum(count)
+    return _arm_sum(total - count * mean) / np.where(n_i > 0, n_i, 1)
+
+
+def _canonical(state: State, group: int) -> tuple[FloatArray, ...]:
+    """The mean oracle's (count, sum, sumsq) as float (N, G, K) arrays, each group's players in a
+    canonical order, so that the order they came in is lost: sorted on the sum of their sums of
+    squares, players of equal key by their rows' contents (equal rows are interchangeable)."""
+    n, k = state["count"].shape
+    rows = np.concatenate([state["count"].astype(np.float64), state["sum"], state["sumsq"]], axis=1)
+    key = _arm_sum(state["sumsq"]).reshape(-1, group)
+    offsets = (np.arange(n // group) * group)[:, None]
+    order = (np.argsort(key, axis=1, kind="stable") + offsets).ravel()
+    sorted_key = key.ravel()[order].reshape(-1, group)
+    tied = np.flatnonzero((sorted_key[:, 1:] == sorted_key[:, :-1]).ravel())
+    if tied.size:  # equal keys: fine if the rows are equal too (bit for bit), else order by content
+        pos = (tied // (group - 1)) * group + tied % (group - 1)
+        bits = rows.view(np.uint64)
+        if (bits[order[pos]] != bits[order[pos + 1]]).any():
+            groups = np.arange(n) // group
+            order = np.lexsort([*(bits[:, j] for j in reversed(range(3 * k))), groups])
+    x = np.ascontiguousarray(rows.take(order, axis=0).reshape(n // group, group, 3 * k).transpose(1, 0, 2))
+    return x[..., :k], x[..., k : 2 * k], x[..., 2 * k :]
+
+
+def _ssum(x: FloatArray) -> FloatArray:
+    """Sum over axis 0 (the players, in canonical order), row after row: (N, G, J) -> (G, J).
+
+    numpy adds the rows of a C-contiguous array one after the other, the same operations
+    whatever G, unless the trailing axes collapse to a single element (then it may sum pairwise);
+    such a sum is taken beside a column of zeros."""
+    if x[0].size == 1:
+        return np.add.reduce(np.concatenate([x, np.zeros_like(x)], axis=-1), axis=0)[..., :1]
+    return np.add.reduce(x, axis=0)
+
+
+def _fit_mean(state: State, group: int, min_players: int) -> list[Prior | None]:
+    count, total, sumsq = _canonical(state, group)  # (N, G, K)
+    seen = count > 0
+    safe_n = np.where(seen, count, 1)
+    ybar = total / safe_n
+    ss = np.where(count > 1, np.maximum(sumsq - total * ybar, 0.0), 0.0)
+    n_a = count.sum(axis=0)  # (G, K) whole numbers: exact
+    n_i = _arm_sum(count)  # (N, G)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        dof_a = (count - 1).clip(0).sum(axis=0)
+        ss_a = _ssum(ss)
+        sigma2 = ss_a / dof_a  # (G, K)
+        sigma2_all = _arm_sum(ss_a) / dof_a.sum(axis=-1)  # (G,)
+        # Backfitting of y = alpha_i + m_a: the arms' means given the players' levels and back.
+        mean = _ssum(total) / n_a
+        for _ in range(BACKFIT):
+            alpha = _levels(total, count, mean)
+            mean = _ssum(total - count * alpha[..., None]) / n_a
+        shift = _ssum((n_i * _levels(total, count, mean))[..., None])[:, 0] / n_i.sum(axis=0)
+        mean = mean + shift[:, None]  # the levels average 0 over the observations
+        # Each arm's contrast with the player's other observations, and its sampling variance.
+        resid = total - count * mean
+        others = n_i[..., None] - count
+        safe_o = np.where(others > 0, others, 1)
+        contrast = resid / safe_n - (_arm_sum(resid)[..., None] - resid) / safe_o
+        var = sigma2 / safe_n + sigma2_all[:, None] / safe_o
+        # one spread for all arms: every (player, arm) contrast of the group
+        _, tau, _ = _dersimonian_laird(contrast, var, seen & (others > 0), lambda x: _arm_sum(_ssum(x)),
+                                       lambda t: t[:, None])
+        tau2 = np.repeat(tau[:, None], count.shape[-1], axis=1)  # (G, K)
+        w = np.where(seen, 1.0 / (sigma2 / safe_n + tau2), 0.0)
+        var_m = 1.0 / _ssum(w)
+    k = seen.sum(axis=0)
+    good = (k >= min_players) & (sigma2 > 0.0) & np.isfinite(sigma2) & np.isfinite(mean) & np.isfinite(tau2)
+    good &= np.isfinite(var_m) & (var_m > 0.0)
+    usable = good.all(axis=-1)
+    players = (n_i > 0).sum(axis=0)
+    observations = n_a.sum(axis=-1)
+    out: list[Prior | None] = []
+    for g in range(usable.shape[0]):
+        if not usable[g]:
+            out.append(None)
+            continue
+        params = {
+            "oracle": "mean",
+            "mean": mean[g].tolist(),
+            "tau2": tau2[g].tolist(),
+            "mean_var": var_m[g].tolist(),
+            "sigma2": sigma2[g].tolist(),
+            "players": [int(x) for x in k[g].tolist()],
+        }
+        out.append(Prior(params, int(players[g]), int(observations[g])))
+    return out
+
+
+def _fit_regression(oracle: RegressionOracle, state: State, group: int, min_players: int) -> list[Prior | None]:
+    p = oracle.n_coef
+    low, ok = _cholesky(oracle._matrix(state), oracle.REL_TOL)
+    xty = list(state["xty"])
+    beta = _backward(low, _forward(low, xty))
+    resid_dof = state["rows"] - p
+    if oracle.config.ridge == 0.0:
+        ok = ok & (state["rows"] > p)
+    rss = np.maximum(state["yty"] - _dot(xty, beta), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s2 = rss / np.where(resid_dof > 0, resid_dof, 1)
+    valid = ok & (resid_dof > 0) & (s2 > 0.0)
+    n = valid.shape[0]
+    unit = [np.zeros(n) for _ in range(p)]
+    inv_diag = []
+    for j in range(p):  # (A^-1)_jj = |L^-1 e_j|^2
+        e = list(unit)
+        e[j] = np.ones(n)
+        z = _forward(low, e)
+        inv_diag.append(_dot(z, z))
+    y = np.stack(beta, axis=1)  # (n, p)
+    v = s2[:, None] * np.stack(inv_diag, axis=1)
+    g_count = n // group
+    cols = valid[:, None] & np.isfinite(y) & np.isfinite(v) & (v > 0.0)
+    every = cols.all(axis=1)
+    cols = cols & every[:, None]
+    m, tau2, var_b = _dersimonian_laird(_players_last(y, group), _players_last(v, group), _players_last(cols, group),
+                                        _psum, _last)
+    used = every.reshape(g_count, group)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sigma2 = _psum(np.where(used, rss.reshape(g_count, group), 0.0)) / np.where(
+            used, resid_dof.reshape(g_count, group), 0).sum(axis=1)
+    k = used.sum(axis=1)
+    spread = tau2 + var_b
+    usable = (k >= min_players) & (sigma2 > 0.0) & np.isfinite(sigma2)
+    usable &= (np.isfinite(m) & np.isfinite(spread) & (spread > 0.0)).all(axis=1)
+    rows = np.where(used, state["rows"].reshape(g_count, group), 0).sum(axis=1)
+    out: list[Prior | None] = []
+    for g in range(g_count):
+        if not usable[g]:
+            out.append(None)
+            continue
+        params = {
+            "oracle": "regression",
+            "coef": m[g].tolist(),
+            "tau2": tau2[g].tolist(),
+            "coef_var": var_b[g].tolist(),
+            "sigma2": float(sigma2[g]),
+            "players": int(k[g]),
+        }
+        out.append(Prior(params, int(k[g]), int(rows[g])))
+    return out
+

@@ -1,0 +1,159 @@
+"""The pooled posterior: a prior combined with each player's own observations, for a batch
+(``posterior``) and for one player (``posterior_one``, the same bits), and the forced phase's
+threshold with a prior (``forced_threshold``)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from app.bandit.config import BanditConfig
+from app.bandit.estimates import Estimate, PlayerEstimate, PlayerState, State
+from app.bandit.linalg import _backward, _cholesky, _cholesky_floats, _dot, _forward
+from app.bandit.mean import MeanOracle
+from app.bandit.pooling.fit import _levels
+from app.bandit.pooling.prior import PriorBatch
+from app.bandit.regression import RegressionOracle
+
+__all__ = ["forced_threshold", "posterior", "posterior_one"]
+
+
+# --- the posterior ------------------------------------------------------------------------------
+
+
+def posterior(
+    oracle: MeanOracle | RegressionOracle, state: State, est: Estimate, prior: PriorBatch, with_stderr: bool
+) -> Estimate:
+    """The posterior estimate of every row: the pooled numbers where the prior is usable, the
+    oracle's own ``est`` (bit for bit) elsewhere."""
+    if isinstance(oracle, RegressionOracle):
+        return _regression_posterior(oracle, state, est, prior, with_stderr)
+    a = prior.arrays
+    count = state["count"]
+    seen = count > 0
+    safe_n = np.where(seen, count, 1)
+    tau2, sigma2 = a["tau2"], a["sigma2"]
+    ok = prior.usable[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        m = _levels(state["sum"], count, a["mean"])[:, None] + a["mean"]  # the player's prior means
+        shrink = np.where(seen, sigma2 / (sigma2 + count * tau2), 1.0)
+        ybar = state["sum"] / safe_n
+        value = np.where(ok, np.where(seen, shrink * m + (1.0 - shrink) * ybar, m), est.value)
+        if not with_stderr:
+            return Estimate(value, None, None, est.count)
+        assert est.stderr is not None and est.dof is not None
+        se = np.sqrt(shrink * tau2 + shrink * shrink * a["mean_var"])
+    stderr = np.where(ok, se, est.stderr)
+    dof = np.where(ok, a["players"] - 1, est.dof)
+    return Estimate(value, stderr, dof, est.count)
+
+
+def _regression_posterior(
+    oracle: RegressionOracle, state: State, est: Estimate, prior: PriorBatch, with_stderr: bool
+) -> Estimate:
+    p, scale = oracle.n_coef, oracle.config.scale
+    a = prior.arrays
+    lam, coef = a["lam"], a["coef"]
+    mat: list[list[Any]] = [[np.zeros(0)] * p for _ in range(p)]
+    for k, (i, j) in enumerate(oracle._tri):
+        mat[i][j] = state["xtx"][k]
+    for i in range(p):
+        mat[i][i] = mat[i][i] + lam[:, i]
+    rhs = [state["xty"][i] + lam[:, i] * coef[:, i] for i in range(p)]
+    low, good = _cholesky(mat, oracle.REL_TOL)
+    beta = _backward(low, _forward(low, rhs))
+    use = prior.usable & good
+    value = np.where(use[:, None], oracle._predict(beta, state["lag"]), est.value)
+    if not with_stderr:
+        return Estimate(value, None, None, est.count)
+    assert est.stderr is not None and est.dof is not None
+    sigma = np.sqrt(a["sigma2"])
+    lag = state["lag"]
+    cols = []
+    for v in oracle.arm_values:
+        z = _forward(low, oracle._features(lag, np.full(lag.shape[0], v)))
+        cols.append(sigma * np.sqrt(_dot(z, z)) * scale)
+    dof = a["players"] - 1
+    stderr = np.where(use[:, None], np.stack(cols, axis=1), est.stderr)
+    dofs = np.where(use[:, None], dof[:, None], est.dof)
+    effect = np.where(use, beta[p - 1] * scale, 0.0 if est.effect is None else est.effect)
+    effect_se = np.where(use, sigma / low[p - 1][p - 1] * scale, np.inf if est.effect_stderr is None else est.effect_stderr)
+    effect_dof = np.where(use, dof, 0 if est.effect_dof is None else est.effect_dof)
+    return Estimate(value, stderr, dofs, est.count, effect, effect_se, effect_dof)
+
+
+def posterior_one(
+    oracle: MeanOracle | RegressionOracle, state: PlayerState, prior: PriorBatch, with_stderr: bool
+) -> PlayerEstimate:
+    """``posterior`` for one player's ``PlayerState`` and a one-row ``PriorBatch``: the batch
+    code's operations in its order on Python floats, so the bits of the player's row in any
+    batch (tests/core/test_pooling.py pins it)."""
+    if not bool(prior.usable[0]):
+        return oracle.estimate_one(state, with_stderr)
+    row = prior.row
+    if isinstance(oracle, RegressionOracle):
+        return _regression_posterior_one(oracle, state, row, with_stderr)
+    count: list[int] = state["count"]
+    total: list[float] = state["sum"]
+    mean, tau2, sigma2, mean_var = row["mean"], row["tau2"], row["sigma2"], row["mean_var"]
+    k = len(count)
+    # _levels: sum_a (S_ia - n_ia m_a) / n_i, each sum left to right over the arms
+    n_i = count[0]
+    resid = total[0] - count[0] * mean[0]
+    for a in range(1, k):
+        n_i = n_i + count[a]
+        resid = resid + (total[a] - count[a] * mean[a])
+    level = resid / (n_i if n_i > 0 else 1)
+    value: list[float] = []
+    stderr: list[float] = []
+    for a in range(k):
+        m = level + mean[a]
+        n = count[a]
+        shrink = sigma2[a] / (sigma2[a] + n * tau2[a]) if n > 0 else 1.0
+        value.append(shrink * m + (1.0 - shrink) * (total[a] / n) if n > 0 else m)
+        if with_stderr:
+            stderr.append(math.sqrt(shrink * tau2[a] + shrink * shrink * mean_var[a]))
+    if not with_stderr:
+        return PlayerEstimate(value, None, None, count)
+    return PlayerEstimate(value, stderr, [int(x) - 1 for x in row["players"]], count)
+
+
+def _regression_posterior_one(
+    oracle: RegressionOracle, state: PlayerState, row: dict[str, Any], with_stderr: bool
+) -> PlayerEstimate:
+    p, scale = oracle.n_coef, oracle.config.scale
+    lam, coef = row["lam"], row["coef"]
+    xtx: list[float] = state["xtx"]
+    xty: list[float] = state["xty"]
+    mat = [[0.0] * p for _ in range(p)]
+    for k, (i, j) in enumerate(oracle._tri):
+        mat[i][j] = xtx[k]
+    for i in range(p):
+        mat[i][i] = mat[i][i] + lam[i]
+    rhs = [xty[i] + lam[i] * coef[i] for i in range(p)]
+    low, good = _cholesky_floats(mat, oracle.REL_TOL)
+    if not good:
+        return oracle.estimate_one(state, with_stderr)
+    beta = _backward(low, _forward(low, rhs))
+    lag: list[float] = state["lag"]
+    value = oracle._predict_cols(beta, lag)
+    count: list[int] = state["count"]
+    if not with_stderr:
+        return PlayerEstimate(value, None, None, count)
+    sigma = math.sqrt(row["sigma2"])
+    head = [1.0] * oracle._icpt + list(lag)
+    stderr = []
+    for v in oracle.arm_values:
+        z = _forward(low, [*head, v])
+        stderr.append(sigma * math.sqrt(_dot(z, z)) * scale)
+    dof = int(row["players"]) - 1
+    return PlayerEstimate(value, stderr, [dof] * len(value), count, beta[p - 1] * scale,
+                          sigma / low[p - 1][p - 1] * scale, dof)
+
+
+def forced_threshold(default: int, config: BanditConfig, prior: PriorBatch) -> Any:
+    """The forced phase's pulls per arm, per row (shape (n or 1, 1)): the config's
+    ``forced_pulls`` where the row has a prior, else ``default`` (the policy's)."""
+    return np.where(prior.usable, config.forced_pulls, default)[:, None]
