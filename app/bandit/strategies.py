@@ -15,7 +15,7 @@ from functools import lru_cache
 
 import numpy as np
 import numpy.typing as npt
-from scipy import stats
+from scipy import special
 
 from app.bandit.config import EDecrConfig, EGreedyConfig, UCB1Config, UCBTConfig
 from app.bandit.oracles import Estimate, PlayerEstimate
@@ -95,12 +95,16 @@ class UCB1:
 
 @lru_cache(maxsize=64)
 def _t_table(confidence: float, normal_beyond_df: int) -> FloatArray:
-    """t*[df] for df = 0..normal_beyond_df + 1; df = 0 is +inf, the last entry the normal quantile."""
+    """t*[df] for df = 0..normal_beyond_df + 1; df = 0 is +inf, the last entry the normal quantile.
+
+    ``special.stdtrit`` and ``special.ndtri`` are the functions ``scipy.stats.t.ppf`` and
+    ``scipy.stats.norm.ppf`` evaluate (the same bits, tests/core/test_algorithms.py), without
+    importing ``scipy.stats``, which would cost every process start about a second of CPU."""
     df = np.arange(1, normal_beyond_df + 1)
     table = np.empty(normal_beyond_df + 2)
     table[0] = np.inf
-    table[1 : normal_beyond_df + 1] = stats.t.ppf(confidence, df)
-    table[-1] = stats.norm.ppf(confidence)
+    table[1 : normal_beyond_df + 1] = special.stdtrit(df, confidence)
+    table[-1] = special.ndtri(confidence)
     table.flags.writeable = False
     return table
 

@@ -72,6 +72,15 @@ def test_student_t_critical_against_scipy() -> None:
     assert student_t_critical(np.array([0]))[0] == np.inf
 
 
+@pytest.mark.parametrize("confidence", [0.5, 0.8, 0.9, 0.95, 0.975, 0.99, 0.995, 0.999, 0.9999, 0.7342])
+def test_student_t_critical_is_scipy_stats_bit_for_bit(confidence: float) -> None:
+    dof = np.arange(0, 260)
+    crit = student_t_critical(dof, confidence=confidence, normal_beyond_df=200)
+    expected = np.where(dof > 200, stats.norm.ppf(confidence), stats.t.ppf(confidence, np.maximum(dof, 1)))
+    expected[0] = np.inf
+    assert crit.tobytes() == expected.tobytes()
+
+
 def test_edecr_exploration_probability() -> None:
     s = EDecr(EDecrConfig(epsilon=0.7))
     assert s.explore_probability(1) == 1.0
