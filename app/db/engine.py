@@ -24,14 +24,16 @@ import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from sqlalchemy import Connection, Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import DBAPIError
-from sqlalchemy.ext.asyncio import AsyncEngine, create_async_engine
 
 from app.settings import Settings
+
+if TYPE_CHECKING:  # imported where a PostgreSQL engine is made: SQLite never loads it (nor greenlet)
+    from sqlalchemy.ext.asyncio import AsyncEngine
 
 __all__ = ["Database"]
 
@@ -56,6 +58,8 @@ class Database:
         self.async_engine: AsyncEngine | None = None
         if not self.is_sqlite and settings.db_async:
             # the same URL: SQLAlchemy picks psycopg's asyncio connection for an AsyncEngine
+            from sqlalchemy.ext.asyncio import create_async_engine
+
             self.async_engine = create_async_engine(self.url, **_pool_options(settings))
         if self.is_sqlite and settings.sqlite_checkpoint_s > 0:
             assert self.url.database is not None

@@ -10,7 +10,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
 from pydantic import TypeAdapter, ValidationError
 from sqlalchemy import Connection
 from sqlalchemy.exc import IntegrityError
@@ -267,7 +266,12 @@ _FILE_ADAPTER = TypeAdapter(list[ExperimentCreate])
 def parse_experiments_file(path: Path) -> list[ExperimentCreate]:
     """A JSON or YAML file holding a list of experiments, or {"experiments": [...]}."""
     text = path.read_text()
-    data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
+    if path.suffix.lower() == ".json":
+        data = json.loads(text)
+    else:
+        import yaml  # only for a YAML experiments file: a process start without one skips it
+
+        data = yaml.safe_load(text)
     if isinstance(data, dict) and "experiments" in data:
         data = data["experiments"]
     return _FILE_ADAPTER.validate_python(data)

@@ -1,6 +1,7 @@
 """What the service's process start imports: ``import app.main`` in a fresh interpreter loads
-none of the heavy modules the service does not need to answer (scipy.stats, matplotlib, dask,
-the simulators), so every server start, restart and worker process stays cheap. The CPU figure
+none of the modules the service does not need to answer (scipy.stats, matplotlib, dask, the
+simulators; the asyncio engine, needed only on PostgreSQL; yaml, only for a YAML experiments
+file), so every server start, restart and worker process stays cheap. The CPU figure
 itself is a benchmark (docs/benchmarks.md, docs/scripts/cold_start_bench.py), not a test."""
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
 HEAVY_PACKAGES = {"matplotlib", "dask", "distributed", "pandas", "sim", "hypothesis", "schemathesis"}
-HEAVY_MODULES = ("scipy.stats",)
+HEAVY_MODULES = ("scipy.stats", "sqlalchemy.ext.asyncio", "yaml")
 
 
 def test_importing_the_service_loads_no_heavy_module() -> None:
