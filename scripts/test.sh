@@ -1,5 +1,8 @@
 #!/usr/bin/env bash
-# Installs the project and runs the test suite (what CI runs). Extra arguments go to pytest.
+# Installs the project and runs the test suite (what CI runs). Extra arguments go to pytest, e.g.
+# -m "not slow" for the fast tier. pytest runs on every core (pytest-xdist; STRIDE_TEST_WORKERS
+# sets the number, 0 runs in one process), each test module on one worker so that its module
+# fixtures (live servers, replayed experiments) are built once, and prints the 25 slowest tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/bootstrap.sh
@@ -12,7 +15,7 @@ export STRIDE_TEST_POSTGRES_URL=${STRIDE_TEST_POSTGRES_URL:-postgresql+psycopg:/
 .venv/bin/ruff check app sim tests docs/scripts
 .venv/bin/mypy app
 set +e
-.venv/bin/python -m pytest "$@"
+.venv/bin/python -m pytest -n "${STRIDE_TEST_WORKERS:-auto}" --dist loadscope --durations=25 "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then

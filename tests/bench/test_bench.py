@@ -51,6 +51,7 @@ def test_settings_become_stride_variables() -> None:
         settings_env(["MAX_QUEUE"])
 
 
+@pytest.mark.slow
 def test_a_short_run_on_sqlite_reports_both_sides(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "bench.json"
     rc = cli.main(["--backend", "sqlite", "--seconds", "0.5", "--warmup", "0.2", "--repeat", "1", "--players", "20",

@@ -78,6 +78,7 @@ def experiment(stride_client: ModuleType, admin: Any) -> Any:
     return r.parsed
 
 
+@pytest.mark.slow
 def test_every_operation_and_schema_is_generated(stride_client: ModuleType) -> None:
     operations = [op["operationId"] for ops in DOCUMENT["paths"].values() for op in ops.values()]
     generated = _operations(stride_client)
@@ -212,6 +213,7 @@ def test_second_generators_models_accept_the_live_answers(
     assert request.oracle is None and isinstance(request.strategy, dm.UCBTConfig)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("java") is None, reason="openapi-generator needs a Java runtime (17+)")
 def test_openapi_generator_finds_no_issue() -> None:
     """openapi-generator (the jar bundled by the openapi-generator-cli package) validates the document."""

@@ -133,6 +133,7 @@ def _history(http: httpx.Client, player: str) -> list[dict[str, Any]]:
     return items
 
 
+@pytest.mark.slow
 def test_typescript_backend_plays_seventy_days(backend: Path, stride_server: ServerProcess) -> None:
     assert NODE is not None
     run = _run([NODE, backend, stride_server.url], cwd=backend.parent, timeout=300,

@@ -57,6 +57,7 @@ class Callers:
         return await asyncio.gather(*tasks)
 
 
+@pytest.mark.slow
 def test_64_simultaneous_next_arm_calls_make_one_decision(server: LiveServer, key: str) -> None:
     async def main() -> None:
         async with Callers(server.base_url, key, 64) as callers:
@@ -77,6 +78,7 @@ def test_64_simultaneous_next_arm_calls_make_one_decision(server: LiveServer, ke
     asyncio.run(main())
 
 
+@pytest.mark.slow
 def test_32_simultaneous_rewards(server: LiveServer, key: str) -> None:
     async def main(api: httpx.Client) -> None:
         async with Callers(server.base_url, key, 32) as callers:

@@ -63,6 +63,7 @@ def _scalar(db_url: str, sql: str) -> Any:
     return value
 
 
+@pytest.mark.slow
 def test_simultaneous_next_arm_for_one_player_day_gives_one_decision(server: ServerProcess, db_url: str) -> None:
     key = _setup(server.url)
     results = _all_at_once(
@@ -77,6 +78,7 @@ def test_simultaneous_next_arm_for_one_player_day_gives_one_decision(server: Ser
     assert _scalar(db_url, "SELECT count(*) FROM players") == 1
 
 
+@pytest.mark.slow
 def test_simultaneous_next_arm_for_many_dates_keeps_days_consistent(server: ServerProcess, db_url: str) -> None:
     """16 dates at once for one new player, three times: each request gets its date's decision or
     409 date_before_latest, never a 5xx (a deadlock or exhausted retries showed up here 1 in 3
@@ -103,6 +105,7 @@ def test_simultaneous_next_arm_for_many_dates_keeps_days_consistent(server: Serv
         assert {d["decision_id"] for d in ok} == {h["decision_id"] for h in hist}
 
 
+@pytest.mark.slow
 def test_simultaneous_different_rewards_have_one_winner(server: ServerProcess, db_url: str) -> None:
     key = _setup(server.url)
     with httpx.Client(base_url=server.url) as c:
@@ -122,6 +125,7 @@ def test_simultaneous_different_rewards_have_one_winner(server: ServerProcess, d
     assert _scalar(db_url, "SELECT steps FROM decisions") == winner
 
 
+@pytest.mark.slow
 def test_simultaneous_same_reward_is_idempotent(server: ServerProcess) -> None:
     key = _setup(server.url)
     with httpx.Client(base_url=server.url) as c:
@@ -135,6 +139,7 @@ def test_simultaneous_same_reward_is_idempotent(server: ServerProcess) -> None:
     assert statuses == {201: 1, 200: N_THREADS - 1}, statuses
 
 
+@pytest.mark.slow
 def test_mixed_load_has_no_errors(server: ServerProcess, db_url: str) -> None:
     key = _setup(server.url, strategy={"kind": "ucbt"}, oracle={"kind": "mean"})
     days = 12

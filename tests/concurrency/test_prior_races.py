@@ -75,6 +75,7 @@ def _experiment(base_url: str, **extra: object) -> int:
         return int(r.json()["id"])
 
 
+@pytest.mark.slow
 def test_simultaneous_refreshes_of_one_period_make_one_snapshot(backend: Backend, tmp_path: Path) -> None:
     servers = _servers(backend, tmp_path, 3, {"STRIDE_PRIOR_REFRESH_POLL_S": "0"})
     try:
@@ -104,6 +105,7 @@ def test_simultaneous_refreshes_of_one_period_make_one_snapshot(backend: Backend
     assert computed == 1
 
 
+@pytest.mark.slow
 def test_the_schedulers_of_several_processes_make_one_snapshot_per_period(backend: Backend, tmp_path: Path) -> None:
     servers = _servers(backend, tmp_path, 3, {"STRIDE_PRIOR_REFRESH_POLL_S": "0.2"})
     try:
@@ -133,6 +135,7 @@ def test_the_schedulers_of_several_processes_make_one_snapshot_per_period(backen
     assert "Traceback" not in logs
 
 
+@pytest.mark.slow
 def test_a_process_killed_during_a_refresh_leaves_no_snapshot(tmp_path_factory: pytest.TempPathFactory,
                                                                tmp_path: Path) -> None:
     backend = make_backend("sqlite", tmp_path_factory, "rel_prior_kill")

@@ -89,6 +89,7 @@ def _run(base: str, key: dict[str, str], exp_id: int, rewards: bool) -> tuple[se
     return created, seen
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rewards", [False, True], ids=["voids", "voids+rewards"])
 def test_voids_racing_next_arms_keep_the_log_whole(db_url: str, rewards: bool) -> None:
     body = experiment_body()

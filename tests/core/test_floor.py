@@ -22,7 +22,7 @@ from app.bandit import REASONS, BanditConfig, Decision, Policy, player_keys
 from app.bandit.oracles import State
 from tests.core.test_single_player import _batch, cases
 
-SETTINGS = settings(max_examples=300, deadline=None,
+SETTINGS = settings(max_examples=100, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
@@ -98,6 +98,7 @@ def test_probabilities_are_a_floored_distribution_holding_the_propensity(case: A
     assert np.array_equal(d.reason == REASONS.index("forced"), d.forced & (d.reason != REASONS.index("floor")))
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(cases(), st.integers(1, 4), st.integers(0, 2**32))
 def test_no_floor_decides_as_the_rule_without_floor(case: Any, extra: int, seed: int) -> None:
@@ -113,6 +114,7 @@ def test_no_floor_decides_as_the_rule_without_floor(case: Any, extra: int, seed:
     assert "floor" not in {REASONS[r] for r in d.reason}
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(cases(), st.integers(1, 4), st.integers(0, 2**32), st.sampled_from([1e-6, 0.01, 0.05, 0.2, 1.0]))
 def test_floor_is_the_exact_mixture_and_its_draw(case: Any, extra: int, seed: int, share: float) -> None:

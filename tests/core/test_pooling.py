@@ -180,6 +180,7 @@ def _pooled_with_prior(cfg: BanditConfig, seed: int, spread: float, n: int, t: i
     return cfg, policy, fit_prior(cfg, policy.fold(arms, rewards, rng.random((n, t)) > 0.1))
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(cases(max_t=60), st.integers(1, 3), st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.15]))
 def test_single_player_with_a_prior_equals_batch_row(case: Any, extra: int, seed: int, spread: float) -> None:
@@ -202,6 +203,7 @@ def test_single_player_with_a_prior_equals_batch_row(case: Any, extra: int, seed
     assert rows.probabilities.tobytes() == d.probabilities.tobytes() and rows.arms.tolist() == d.arms.tolist()
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(cases(max_t=60), st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.15]), st.booleans())
 def test_single_player_posterior_equals_the_batch_row_in_every_field(case: Any, seed: int, spread: float,

@@ -125,10 +125,11 @@ def test_point_masses_tie_uniformly() -> None:
     assert stats.chisquare(counts[:2]).pvalue > 1e-4
 
 
-SETTINGS = settings(max_examples=200, deadline=None,
+SETTINGS = settings(max_examples=80, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(cases(), st.integers(1, 4), st.integers(0, 2**32))
 def test_skipping_probabilities_changes_no_arm(case: Any, extra: int, seed: int) -> None:

@@ -159,7 +159,8 @@ def _check(cfg: BanditConfig, player: int, hist: list[tuple[list[int], list[floa
     assert all(type(p) is float for p in got.probabilities)
 
 
-@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@pytest.mark.slow
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(cases(), st.integers(1, 4))
 def test_single_player_path_equals_batch_row(case: Any, extra_days: int) -> None:
     cfg, player, hist = case

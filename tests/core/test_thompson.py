@@ -81,6 +81,7 @@ def test_independent_t_matches_monte_carlo(case: tuple[tuple[float, ...], ...]) 
     assert np.all(np.abs(freq - got) < 5 * se + 1e-6), (freq, got)
 
 
+@pytest.mark.slow
 def test_regression_posterior_matches_monte_carlo_of_the_coefficients() -> None:
     """A fitted regression oracle's distribution == argmax frequencies of predictions made with
     coefficient vectors drawn from the multivariate-t posterior (arms correlated through beta)."""

@@ -90,6 +90,7 @@ def _table(page: Any, selector: str) -> list[list[str]]:
     )
 
 
+@pytest.mark.slow
 def test_dashboard_in_chromium(chromium: str, server: ServerProcess, experiment: int, tmp_path: Path) -> None:
     from playwright.sync_api import sync_playwright
 

@@ -20,6 +20,7 @@ N_PLAYERS = 1
 SEED = 20260101
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("forced", [False, True], ids=["no-forced", "forced"])
 @pytest.mark.parametrize("sim_name", ["stationary", "pattern"])
 def test_replay_equals_engine_for_every_strategy(inprocess, sim_name: str, forced: bool) -> None:
@@ -42,6 +43,7 @@ def test_replay_equals_engine_for_every_strategy(inprocess, sim_name: str, force
         assert 3000 < row["overall"] < 20000 and 3000 < row["last7"] < 30000
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("strategy", "sim_name", "forced"), [("egreedy_reg", "pattern", True), ("edecr_reg", "stationary", False)]
 )
@@ -57,6 +59,7 @@ def test_replay_equals_engine_with_more_players(inprocess, strategy: str, sim_na
     assert doc["equivalence"]["mismatches"] == 0 and doc["equivalence"]["propensity_mismatches"] == 0
 
 
+@pytest.mark.slow
 def test_engine_comparison_detects_a_different_policy(inprocess) -> None:
     """The check can fail: a replay of one config compared with the engine run of another."""
     played = cell("egreedy_reg", simulator("pattern"), False)

@@ -45,6 +45,7 @@ def missing(player: int, day: int) -> bool:
     return day > 2 and np.random.default_rng([player, day, 99]).random() < 0.125
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("strategy", "oracle", "floor"), COMBOS, ids=[f"{s['kind']}-{o['kind']}-f{f:g}" for s, o, f in COMBOS]
 )

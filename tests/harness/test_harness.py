@@ -38,6 +38,7 @@ def test_a_server_that_cannot_start_says_why() -> None:
         UvicornProcess("sim.bench.no_such_module:app", ready_path=None, startup_timeout=30).start()
 
 
+@pytest.mark.slow
 def test_the_service_on_temporary_sqlite_is_migrated_and_ready() -> None:
     with ServerProcess() as server:
         assert server.backend == "sqlite"

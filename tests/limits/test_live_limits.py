@@ -51,6 +51,7 @@ def _raw_oversized(port: int, path: str, key: str, size: int) -> tuple[bytes, in
             return b"", sent
 
 
+@pytest.mark.slow
 def test_oversized_bodies_are_413_and_memory_does_not_grow(server: LiveServer, exp: tuple[int, str]) -> None:
     _, key = exp
     with httpx.Client(base_url=server.base_url, timeout=30) as api:
@@ -133,6 +134,7 @@ def test_history_pages_are_capped(server: LiveServer, exp: tuple[int, str]) -> N
         assert len(api.get("/players/pager", headers=bearer(key)).json()["recent"]) <= 14
 
 
+@pytest.mark.slow
 def test_per_key_rate_limit_answers_429_with_retry_after(backend: Backend, tmp_path: Path) -> None:
     env = {"STRIDE_RATE_LIMIT_PER_S": "0.5", "STRIDE_RATE_LIMIT_BURST": "8"}  # slow refill: robust to a slow host
     with LiveServer(backend.url, tmp_path / "server.log", env=env) as server, \

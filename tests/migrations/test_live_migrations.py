@@ -61,6 +61,7 @@ def _populate(server: LiveServer, tag: str, players: int = 3, days: int = 4) -> 
         assert api.get("/readyz").status_code == 200
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
 def test_downgrade_and_upgrade_every_step_with_data_present(
     kind: str, tmp_path: Path, tmp_path_factory: pytest.TempPathFactory
@@ -102,6 +103,7 @@ def test_downgrade_and_upgrade_every_step_with_data_present(
         backend.close()
 
 
+@pytest.mark.slow
 def test_service_refuses_to_serve_an_unmigrated_database(tmp_path: Path) -> None:
     """readyz says so (503 migrations_pending) when the schema is not at head and start-up
     migration is off; with start-up migration on, the service migrates an empty file itself."""

@@ -59,6 +59,7 @@ def _serve(url: str, tmp_path: Path) -> TestClient:
     return TestClient(create_app(make_settings(url, tmp_path, migrate_on_startup=False, prior_refresh_poll_s=0)))
 
 
+@pytest.mark.slow
 def test_upgrade_with_data_then_downgrade_drops_only_the_snapshots(empty_url: str, tmp_path: Path) -> None:
     cfg = alembic_config(empty_url)
     command.upgrade(cfg, BEFORE)

@@ -70,6 +70,7 @@ def _assert_not_found_like_absent(r: httpx.Response, leaks: list[str], path: str
         assert s not in r.text, (path, s, r.text)
 
 
+@pytest.mark.slow
 def test_foreign_and_random_ids_answer_404_and_reveal_nothing(api: httpx.Client, world: dict) -> None:
     _, ka, _ = world["a"]
     leaks = _secrets_of_b(world)

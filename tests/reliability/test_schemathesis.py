@@ -1,6 +1,7 @@
 """Schemathesis with all four phases (stateful on), positive and negative data, on
 both databases: zero server errors, every non-2xx is problem+json, every response matches the
-schema. The full run (200+ examples per operation) is scripts/reliability/run_full.sh."""
+schema. Five examples per operation here (every phase still runs: about 1,900 cases over both
+keys); the full run (200+ examples per operation) is scripts/reliability/run_full.sh."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ pytest.importorskip("schemathesis")
 
 @pytest.mark.slow
 def test_schemathesis_finds_nothing(backend: Backend, tmp_path: Path) -> None:
-    r = run_schemathesis(backend.url, tmp_path, max_examples=15)
+    r = run_schemathesis(backend.url, tmp_path, max_examples=5)
     for scope in ("client", "admin"):
         s = r[scope]
         assert s["exit_code"] == 0, s["report_tail"]

@@ -14,6 +14,7 @@ import uuid
 from dataclasses import dataclass, field
 
 import httpx
+import pytest
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import (
@@ -217,6 +218,7 @@ class ServiceModel(RuleBasedStateMachine):
                 self._check_history(e, player)
 
 
+@pytest.mark.slow
 def test_service_matches_the_model(server: LiveServer) -> None:
     ServiceModel.base_url = server.base_url
     run_state_machine_as_test(

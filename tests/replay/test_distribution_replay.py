@@ -4,6 +4,8 @@ decision on arms, propensities, every arm's probability and the reason."""
 
 from __future__ import annotations
 
+import pytest
+
 from app.bandit import BanditConfig
 from sim.engine import Cell
 from sim.experiments import cell, simulator
@@ -34,6 +36,7 @@ def cells() -> list[Cell]:
     ]
 
 
+@pytest.mark.slow
 def test_replay_of_floored_and_thompson_cells_has_zero_mismatches(replay_server: ServerProcess) -> None:
     assert replay_server.url.startswith("http://127.0.0.1:")
     replayed = cells()

@@ -35,6 +35,7 @@ def test_plan_is_deterministic_exclusive_and_near_its_rates() -> None:
         Faults(skip=1.5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("faults", "exercised"),
     [

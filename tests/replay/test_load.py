@@ -31,6 +31,7 @@ def server() -> Iterator[ServerProcess]:
         yield s
 
 
+@pytest.mark.slow
 def test_short_ramp_with_a_generator_process_reports_ceiling_resources_and_overload(server: ServerProcess) -> None:
     o = LoadOptions(**SHORT, overload=(2.0,), generators=1)  # type: ignore[arg-type]
     doc = asyncio.run(run_load(server.url, server.admin_key, o, server.root_pid))
@@ -75,6 +76,7 @@ def _phase(url: str, admin_key: str, o: LoadOptions, rate: float, seconds: float
     return asyncio.run(go())
 
 
+@pytest.mark.slow
 def test_sustained_phase_in_process_has_no_errors_and_dates_keep_advancing(server: ServerProcess) -> None:
     # 10 players at 40 cycles/s: each player is visited about 4 times a second, so without the
     # schedule's guard a slow answer would let a later date overtake an earlier one.
@@ -86,6 +88,7 @@ def test_sustained_phase_in_process_has_no_errors_and_dates_keep_advancing(serve
         assert len(raw["lat"]["cycle"]) == 40 and raw["retired_players"] == 0
 
 
+@pytest.mark.slow
 def test_overload_is_shed_with_fast_problem_json_and_no_timeouts() -> None:
     # On SQLite a request runs on the event loop without yielding, so the in-flight limit never
     # trips; the lag shedder does (here at 1 ms of loop lag instead of 250).
@@ -100,6 +103,7 @@ def test_overload_is_shed_with_fast_problem_json_and_no_timeouts() -> None:
     assert shed[len(shed) // 2] < 0.25  # a shed answer comes back without waiting for work
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("STRIDE_TEST_POSTGRES_URL"), reason="STRIDE_TEST_POSTGRES_URL is not set")
 def test_sustained_phase_on_postgres_with_two_workers_has_no_errors() -> None:
     with temporary_database(os.environ["STRIDE_TEST_POSTGRES_URL"], "stride_load") as db, ServerProcess(db, workers=2, env=NO_LAG_SHEDDING) as s:

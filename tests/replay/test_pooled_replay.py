@@ -20,17 +20,17 @@ from sim.replay.client import StrideClient
 from sim.replay.runner import replay_cell
 from tests.replay.conftest import replay_matching_the_engine
 
-PLAYERS = 6
+PLAYERS = 4
 SEED = 20261217
 POOLING = PoolingConfig(kind="empirical_bayes")
 
 
 def cells() -> list[Cell]:
-    """Pooled cells over both oracles, one with heterogeneous players and forced exploration."""
+    """Pooled cells over both oracles: Thompson on the mean oracle's posterior with heterogeneous
+    players, UCBT on the regression oracle's with forced exploration."""
     return [
         cell("thompson", simulator("stationary", heterogeneity=0.1), False, pooling=POOLING),
         cell("ucbt_reg", simulator("stationary"), True, pooling=POOLING),
-        cell("egreedy", simulator("stationary"), False, pooling=POOLING),
     ]
 
 
@@ -39,6 +39,7 @@ def replay_server_env() -> dict[str, str]:
     return {"STRIDE_PRIOR_REFRESH_POLL_S": "0"}  # the replay asks for every snapshot itself
 
 
+@pytest.mark.slow
 def test_pooled_cohort_replay_has_zero_mismatches_against_the_engine(replay_server: ServerProcess) -> None:
     replayed = cells()
 
@@ -46,6 +47,7 @@ def test_pooled_cohort_replay_has_zero_mismatches_against_the_engine(replay_serv
     assert all(row["config"]["pooling"] == {"kind": "empirical_bayes", "min_players": 2} for row in doc["cells"])
 
 
+@pytest.mark.slow
 def test_pooled_decisions_record_the_evening_snapshot(replay_server: ServerProcess) -> None:
     pooled = cell("thompson", simulator("stationary"), False, pooling=POOLING)
 

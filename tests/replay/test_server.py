@@ -29,6 +29,7 @@ def server() -> Iterator[ServerProcess]:
         yield s
 
 
+@pytest.mark.slow
 def test_replay_through_a_uvicorn_process_with_non_decision_faults(server: ServerProcess) -> None:
     """Retried next-arm and duplicate rewards do not change decisions: the engine still agrees."""
     cells = [cell("ucbt", simulator("stationary"), True), cell("edecr_reg", simulator("pattern"), False)]
@@ -48,6 +49,7 @@ def test_replay_through_a_uvicorn_process_with_non_decision_faults(server: Serve
     assert sample.processes >= 1 and sample.cpu_s > 0 and sample.rss_bytes > 10 * 2**20
 
 
+@pytest.mark.slow
 def test_server_process_stops_and_cleans_up() -> None:
     with ServerProcess() as s:
         tmp, proc = s._tmp, s.proc
@@ -56,6 +58,7 @@ def test_server_process_stops_and_cleans_up() -> None:
     assert not Path(tmp).exists()
 
 
+@pytest.mark.slow
 def test_cli_replay_starts_its_own_server_and_writes_results(tmp_path: Path) -> None:
     out = tmp_path / "out"
     env = {k: v for k, v in os.environ.items() if not k.startswith("STRIDE_")}
@@ -108,6 +111,7 @@ def test_cli_reports_a_wrong_admin_key_as_a_failure(server: ServerProcess, tmp_p
     assert rc == 1 and "401" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_short_load_run_reports_ceiling_latency_and_server_resources(server: ServerProcess) -> None:
     options = LoadOptions(duration=1.0, step_duration=0.5, start_rate=20, max_rate=30, ramp_factor=1.5,
                           overload=1.5, players=50, connections=16, timeout=5, warmup=0.2, progress=False)

@@ -92,6 +92,7 @@ def test_compose_wiring() -> None:
     assert "STRIDE_ADMIN_KEY" in api["environment"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
 def test_container_command_migrates_and_serves(backend: str, tmp_path: Path, request: pytest.FixtureRequest) -> None:
     url = f"sqlite:///{tmp_path / 'c.db'}" if backend == "sqlite" else str(request.getfixturevalue("pg_empty_url"))
@@ -120,6 +121,7 @@ def test_alembic_cli_upgrade_head(tmp_path: Path) -> None:
     assert f"{head_revision()} (head)" in out.stdout, out.stdout + out.stderr
 
 
+@pytest.mark.slow
 def test_run_sh_prints_keys_and_a_working_curl(tmp_path: Path) -> None:
     port = free_port()
     env = _env(

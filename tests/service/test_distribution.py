@@ -159,6 +159,7 @@ def test_appending_arms_beyond_the_floor_is_422(api: Api, db_url: str) -> None:
     assert r.status_code == 200 and r.json()["version"] == 2
 
 
+@pytest.mark.slow
 def test_load_experiments_reads_min_propensity(api: Api, db_url: str, tmp_path: Path) -> None:
     """``python -m app.cli load-experiments`` takes the floor from a YAML file; a bad one writes nothing."""
     spec = [experiment_body(name="floored", min_propensity=0.05), experiment_body(name="plain")]

@@ -353,6 +353,7 @@ def test_the_schedule_makes_one_snapshot_per_period(make_client: Callable[..., T
     assert _count(db_url, "SELECT count(*) FROM prior_snapshots") == 2
 
 
+@pytest.mark.slow
 def test_the_background_task_refreshes_when_due(make_client: Callable[..., TestClient], db_url: str) -> None:
     api = Api(make_client(prior_refresh_poll_s=0.2))
     exp_id, key = api.experiment_with_key(pooling=POOLED, prior_refresh={"daily_at_utc_hour": 0}, **THOMPSON_MEAN)
@@ -437,6 +438,7 @@ def _histories(n_players: int, n_days: int, seed: int = 5) -> list[tuple[str, li
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("oracle", [{"kind": "mean"}, {"kind": "regression", "lags": 3}], ids=["mean", "regression"])
 def test_the_same_rows_in_another_order_give_the_same_bits(
     api: Api, db_url: str, tmp_path: Path, oracle: dict[str, Any]

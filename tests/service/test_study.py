@@ -213,6 +213,7 @@ def test_evaluate_unsupported_target_is_not_identifiable(api: Api, client: TestC
     assert c["dm"]["estimate"] is not None
 
 
+@pytest.mark.slow
 def test_evaluate_leaves_out_decisions_without_a_distribution(client: TestClient, study: Any, db_url: str) -> None:
     exp_id, history = study
     engine = create_engine(db_url)

@@ -84,6 +84,7 @@ def server() -> Iterator[ServerProcess]:
         yield s
 
 
+@pytest.mark.slow
 def test_decisions_are_served_while_an_evaluation_runs_in_a_worker_process(server: ServerProcess) -> None:
     admin, exp_id, rewarded, client = _setup(server)
     url = f"{server.url}/experiments/{exp_id}/evaluate"
@@ -127,6 +128,7 @@ def test_decisions_are_served_while_an_evaluation_runs_in_a_worker_process(serve
     assert served_during >= 1
 
 
+@pytest.mark.slow
 def test_worker_answers_like_the_api_process() -> None:
     """The same experiment evaluated in the worker and in the API process (worker_processes = 0).
     (The problems the worker raises, 404 / 413 / 422 with their fields, are in test_study.py,
@@ -189,6 +191,7 @@ def _post_and_kill_the_worker(server: ServerProcess, url: str, body: dict[str, A
     return worker
 
 
+@pytest.mark.slow
 def test_an_evaluation_whose_worker_dies_gets_a_503_and_the_next_one_a_new_worker(server: ServerProcess) -> None:
     admin, exp_id, _, _ = _setup(server, "killed in flight")
     url = f"{server.url}/experiments/{exp_id}/evaluate"
@@ -203,6 +206,7 @@ def test_an_evaluation_whose_worker_dies_gets_a_503_and_the_next_one_a_new_worke
     assert _pool_worker(server) != worker
 
 
+@pytest.mark.slow
 def test_a_worker_that_died_while_idle_is_replaced_before_the_next_evaluation(server: ServerProcess) -> None:
     admin, exp_id, _, _ = _setup(server, "killed while idle")
     url = f"{server.url}/experiments/{exp_id}/evaluate"
@@ -235,6 +239,7 @@ def _pooled(server: ServerProcess, name: str, players: int = 3000) -> tuple[dict
     return admin, f"{server.url}/experiments/{exp.json()['id']}/priors"
 
 
+@pytest.mark.slow
 def test_a_prior_is_computed_in_the_worker_process_as_in_the_api_process() -> None:
     cutoff = {"cutoff": "2026-06-01T00:00:00+00:00"}
     snapshots = []
@@ -258,6 +263,7 @@ def test_a_prior_is_computed_in_the_worker_process_as_in_the_api_process() -> No
         k: v for k, v in snapshots[1].items() if k != "created_at"}
 
 
+@pytest.mark.slow
 def test_a_refresh_whose_worker_dies_gets_a_503_and_stores_nothing(server: ServerProcess) -> None:
     admin, url = _pooled(server, "pooled, killed in flight", players=20_000)  # seconds of computation
     warm = httpx.post(f"{server.url}/experiments/{_setup(server, 'warm-up')[1]}/evaluate",

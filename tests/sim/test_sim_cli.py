@@ -22,6 +22,7 @@ def reproduced(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_results_json_schema(reproduced: Path) -> None:
     doc = json.loads((reproduced / "results.json").read_text())
     assert set(doc) == {"runs", "seed", "horizon", "cells"}

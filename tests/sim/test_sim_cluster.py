@@ -43,6 +43,7 @@ def _same_files(a: Path, b: Path) -> None:
         assert (a / name).read_bytes() == (b / name).read_bytes(), name
 
 
+@pytest.mark.slow
 def test_reproduce_on_a_cluster_writes_the_local_pool_bytes(
     cluster: LocalCluster, local_reproduce: Path, tmp_path: Path
 ) -> None:
@@ -50,6 +51,7 @@ def test_reproduce_on_a_cluster_writes_the_local_pool_bytes(
     _same_files(local_reproduce, tmp_path)
 
 
+@pytest.mark.slow
 def test_tune_on_a_cluster_writes_the_local_pool_bytes(cluster: LocalCluster, tmp_path: Path) -> None:
     local, remote = tmp_path / "local.json", tmp_path / "cluster.json"
     assert main([*TUNE, "--workers", "2", "--json", str(local)]) == 0
@@ -57,6 +59,7 @@ def test_tune_on_a_cluster_writes_the_local_pool_bytes(cluster: LocalCluster, tm
     assert local.read_bytes() == remote.read_bytes()
 
 
+@pytest.mark.slow
 def test_a_killed_worker_does_not_change_the_result(
     cluster: LocalCluster, local_reproduce: Path, tmp_path: Path
 ) -> None:
@@ -113,6 +116,7 @@ def test_an_unreachable_scheduler_is_a_clear_error(
         f"python -m sim {command}: cannot reach the Dask scheduler at tcp://127.0.0.1:9")
 
 
+@pytest.mark.slow
 def test_a_lost_scheduler_ends_the_command_with_an_error(tmp_path: Path) -> None:
     log = tmp_path / "scheduler.log"
     addr_file = tmp_path / "scheduler.json"
@@ -157,6 +161,7 @@ def _wait_for(ready: Callable[[], bool], timeout: float = 60) -> None:
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_the_local_pool_imports_no_dask(tmp_path: Path) -> None:
     code = (
         "import sys\n"

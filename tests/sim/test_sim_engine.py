@@ -27,6 +27,7 @@ def reference() -> list[CellResult]:
     return run(CELLS, 3, 3 * BLOCK + 100, chunk=BLOCK, keep_arms=True)
 
 
+@pytest.mark.slow
 def test_workers_do_not_change_results(reference: list[CellResult]) -> None:
     _same(reference, run(CELLS, 3, 3 * BLOCK + 100, chunk=BLOCK, workers=2, keep_arms=True))
 
