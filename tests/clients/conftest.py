@@ -71,12 +71,8 @@ def stride_client(stride_server: ServerProcess, tmp_path_factory: pytest.TempPat
     package = _import_from(out, PACKAGE)
     # Its models and api subpackages loaded now, so that no test depends on another having
     # imported them first (``stride_client.models`` is not an attribute until it is imported).
-    sys.path.insert(0, str(out))
-    try:
-        importlib.import_module(f"{PACKAGE}.models")
-        importlib.import_module(f"{PACKAGE}.api")
-    finally:
-        sys.path.remove(str(out))
+    _import_from(out, f"{PACKAGE}.models")
+    _import_from(out, f"{PACKAGE}.api")
     yield package
     _forget(PACKAGE)
 
