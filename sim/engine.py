@@ -52,8 +52,8 @@ from app.bandit import (
 from app.bandit.thompson import warm_quantiles
 from sim.simulators import BLOCK, Simulator
 
-__all__ = ["DEFAULT_CHUNK", "LAST_DAYS", "Cell", "CellResult", "Shared", "Trajectories", "play", "run", "shared_streams",
-           "trajectories"]
+__all__ = ["DEFAULT_CHUNK", "LAST_DAYS", "Cell", "CellResult", "Shared", "Trajectories", "enrollment_starts", "play", "run",
+           "shared_streams", "trajectories"]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -122,10 +122,18 @@ class _Shared:
     shifts: dict[Simulator, FloatArray | None] | None = None
     cohort: int | None = None
     refresh_days: int = 1
+    enroll_days: int = 1
+
+
+def enrollment_starts(n: int, cohort: int, enroll_days: int) -> IntArray:
+    """Each run's first calendar day, 0-based, for runs forming whole cohorts: the player at
+    position p of its cohort starts on day floor(p * enroll_days / cohort), so a cohort enrolls
+    evenly over ``enroll_days`` days (1: everyone on day 0)."""
+    return (np.arange(n, dtype=np.int64) % cohort) * enroll_days // cohort
 
 
 def _shared(cells: Sequence[Cell], seed: int, run_ids: IntArray, cohort: int | None = None,
-            refresh_days: int = 1) -> _Shared:
+            refresh_days: int = 1, enroll_days: int = 1) -> _Shared:
     horizon = _horizon(cells)
     keys = player_keys(seed, [str(i) for i in run_ids.tolist()])
     u_coin = np.empty((horizon, run_ids.size))
@@ -138,7 +146,7 @@ def _shared(cells: Sequence[Cell], seed: int, run_ids: IntArray, cohort: int | N
     sims = dict.fromkeys(c.simulator for c in cells)
     streams = {sim: sim.streams(seed, run_ids) for sim in sims}
     shifts = {sim: sim.shifts(seed, run_ids) for sim in sims}
-    return _Shared(u_coin, u_pick, u_draw, streams, shifts, cohort, refresh_days)
+    return _Shared(u_coin, u_pick, u_draw, streams, shifts, cohort, refresh_days, enroll_days)
 
 
 def _horizon(cells: Sequence[Cell]) -> int:
@@ -157,6 +165,9 @@ def _play(cell: Cell, shared: _Shared, with_probabilities: bool = False) -> Iter
     pooled = cell.config.pooling is not None
     if pooled and shared.cohort is None:
         raise ValueError(f"cell {cell.name!r} pools across players: run it in cohort mode")
+    if shared.enroll_days > 1:
+        yield from _play_enrolled(cell, shared, policy, with_probabilities)
+        return
     state = policy.init(steps.shape[1])
     draws = shared.u_draw.get(cell.config.n_arms) if policy.samples else None
     prior: PriorBatch | None = None
@@ -170,6 +181,54 @@ def _play(cell: Cell, shared: _Shared, with_probabilities: bool = False) -> Iter
             priors = fit_priors(cell.config, state, shared.cohort)
             prior = None if all(p is None for p in priors) else PriorBatch.of(cell.config, priors, shared.cohort)
         yield d, rewards
+
+
+def _play_enrolled(cell: Cell, shared: _Shared, policy: Policy, with_probabilities: bool
+                   ) -> Iterator[tuple[Decision, FloatArray]]:
+    """``_play`` for rolling enrollment (``enroll_days`` > 1, cohort mode): a calendar-day loop in
+    which each player plays its study days 1..h from its start day (``enrollment_starts``) on; the
+    players who share a start share the study day and decide as one batch, with the prior fitted
+    at the end of the last refresh day from every player of the cohort with data. Yields the
+    decisions by study day, as ``_play`` does."""
+    assert shared.cohort is not None
+    steps, adjust = shared.streams[cell.simulator]
+    shifts = None if shared.shifts is None else shared.shifts[cell.simulator]
+    h, n = steps.shape
+    k = cell.config.n_arms
+    starts = enrollment_starts(n, shared.cohort, shared.enroll_days)
+    groups = {int(s): np.flatnonzero(starts == s) for s in np.unique(starts)}
+    draws = shared.u_draw.get(k) if policy.samples else None
+    arms = np.zeros((h, n), dtype=np.int64)
+    rewards = np.zeros((h, n))
+    forced = np.zeros((h, n), dtype=bool)
+    reason = np.zeros((h, n), dtype=np.int8)
+    probs = np.zeros((h, n, k)) if with_probabilities else None
+    state = policy.init(n)
+    prior: PriorBatch | None = None
+    for c in range(1, int(starts.max()) + h + 1):  # calendar day c
+        today = np.zeros(n, dtype=np.int64)
+        observed = np.zeros(n, dtype=bool)
+        for s, idx in groups.items():
+            t = c - s
+            if not 1 <= t <= h:
+                continue
+            d = policy.decide(policy.rows(state, idx), t, shared.u_coin[t - 1, idx], shared.u_pick[t - 1, idx],
+                              None if draws is None else draws[t - 1, idx], None if prior is None else prior.rows(idx),
+                              with_probabilities=with_probabilities)
+            r = cell.simulator.rewards(steps[t - 1, idx], adjust[t - 1, idx], d.arms,
+                                       None if shifts is None else shifts[idx])
+            arms[t - 1, idx], rewards[t - 1, idx], forced[t - 1, idx], reason[t - 1, idx] = d.arms, r, d.forced, d.reason
+            if probs is not None:
+                assert d.probabilities is not None
+                probs[t - 1, idx] = d.probabilities
+            today[idx], observed[idx] = d.arms, True
+        state = policy.update(state, today, rewards[np.clip(c - 1 - starts, 0, h - 1), np.arange(n)], observed)
+        if cell.config.pooling is not None and c % shared.refresh_days == 0:
+            priors = fit_priors(cell.config, state, shared.cohort)
+            prior = None if all(p is None for p in priors) else PriorBatch.of(cell.config, priors, shared.cohort)
+    for t in range(h):
+        p = None if probs is None else probs[t]
+        yield Decision(arms[t], None if p is None else p[np.arange(n), arms[t]], forced[t], p, reason[t]), rewards[t]
 
 
 # The engine's shared streams and day loop, for tools that check a re-implementation against it
@@ -203,11 +262,12 @@ class _Mode:
     keep_arms: bool = False
     cohort: int | None = None
     refresh_days: int = 1
+    enroll_days: int = 1
 
 
 def _chunk(cells: Sequence[Cell], seed: int, mode: _Mode, first: int, n: int) -> _ChunkOut:
     run_ids = np.arange(first, first + n, dtype=np.int64)
-    shared = _shared(cells, seed, run_ids, mode.cohort, mode.refresh_days)
+    shared = _shared(cells, seed, run_ids, mode.cohort, mode.refresh_days, mode.enroll_days)
     keep_arms = mode.keep_arms
     h = _horizon(cells)
     out: _ChunkOut = []
@@ -279,6 +339,7 @@ def run(
     scheduler: str | None = None,
     cohort: int | None = None,
     refresh_days: int = 1,
+    enroll_days: int = 1,
 ) -> list[CellResult]:
     """Play ``runs`` runs (ids 0..runs-1) of every cell; results in the order of ``cells``.
 
@@ -288,7 +349,9 @@ def run(
     (``sim.cluster``). None of these changes any result. ``progress``: a tqdm bar on stderr
     (None: when stderr is a terminal and there is more than one chunk). ``keep_arms`` keeps
     every chosen arm (runs x h bytes per cell): for small ``runs``. ``cohort``: cohort mode (see
-    the module docstring; ``runs`` a multiple of it), the prior refreshed every ``refresh_days``.
+    the module docstring; ``runs`` a multiple of it), the prior refreshed every ``refresh_days``;
+    ``enroll_days`` > 1: each cohort enrolls over that many days (``enrollment_starts``), the
+    prior refreshed on calendar days from every player with data.
     """
     if runs < 1 or not cells:
         raise ValueError("need at least one run and one cell")
@@ -297,6 +360,8 @@ def run(
         raise ValueError("cohort mode needs runs a positive multiple of the cohort size")
     if refresh_days < 1:
         raise ValueError("refresh_days must be >= 1")
+    if enroll_days < 1 or (enroll_days > 1 and cohort is None):
+        raise ValueError("enroll_days must be >= 1, and > 1 only in cohort mode")
     if chunk is None:
         chunk = DEFAULT_CHUNK if cohort is None else max(1, DEFAULT_CHUNK // cohort) * cohort
     if chunk < group or chunk % group:
@@ -309,7 +374,7 @@ def run(
     if progress is None:
         progress = len(spans) > 1 and sys.stderr.isatty()
     outs: list[_ChunkOut] = [[] for _ in spans]
-    mode = _Mode(keep_arms, cohort, refresh_days)
+    mode = _Mode(keep_arms, cohort, refresh_days, enroll_days)
     with _chunks(list(cells), seed, mode, spans, workers, scheduler) as results, tqdm(
             total=runs, unit="run", unit_scale=True, file=sys.stderr, disable=not progress,
             desc=f"{len(cells)} cells") as bar:
@@ -341,7 +406,7 @@ def _combine(cell: Cell, parts: list[tuple[FloatArray, FloatArray, Any]], runs: 
 
 
 def trajectories(cell: Cell, seed: int, run_ids: Sequence[int] | IntArray, cohort: int | None = None,
-                 refresh_days: int = 1) -> Trajectories:
+                 refresh_days: int = 1, enroll_days: int = 1) -> Trajectories:
     """Every decision of the given runs of ``cell``: what ``run`` computes for them, in any batch.
 
     The replay client compares these decision by decision with what the service decided for the
@@ -351,7 +416,9 @@ def trajectories(cell: Cell, seed: int, run_ids: Sequence[int] | IntArray, cohor
     ids = np.asarray(run_ids, dtype=np.int64)
     if cohort is not None and (cohort < 1 or ids.size % cohort):
         raise ValueError("the run ids must form whole cohorts")
-    shared = _shared([cell], seed, ids, cohort, refresh_days)
+    if enroll_days > 1 and cohort is None:
+        raise ValueError("rolling enrollment needs cohort mode")
+    shared = _shared([cell], seed, ids, cohort, refresh_days, enroll_days)
     days = list(_play(cell, shared, with_probabilities=True))
     return Trajectories(
         arms=np.stack([d.arms for d, _ in days], axis=1),

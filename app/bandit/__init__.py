@@ -8,6 +8,7 @@ from app.bandit.config import (
     BanditConfig,
     EDecrConfig,
     EGreedyConfig,
+    KnowledgeGradientConfig,
     MeanOracleConfig,
     OracleConfig,
     PoolingConfig,
@@ -29,7 +30,7 @@ from app.bandit.rng import (
     posterior_uniform_list,
     posterior_uniforms,
 )
-from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, student_t_critical
+from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, KnowledgeGradient, student_t_critical
 from app.bandit.thompson import Thompson
 
 __all__ = [
@@ -45,6 +46,8 @@ __all__ = [
     "EGreedy",
     "EGreedyConfig",
     "Estimate",
+    "KnowledgeGradient",
+    "KnowledgeGradientConfig",
     "MeanOracle",
     "MeanOracleConfig",
     "OracleConfig",

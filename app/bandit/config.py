@@ -20,6 +20,7 @@ __all__ = [
     "BanditConfig",
     "EDecrConfig",
     "EGreedyConfig",
+    "KnowledgeGradientConfig",
     "MeanOracleConfig",
     "OracleConfig",
     "PoolingConfig",
@@ -109,8 +110,26 @@ class ThompsonConfig(_StrictConfig):
     min_pulls: int = Field(2, ge=2, le=1000)
 
 
+class KnowledgeGradientConfig(_StrictConfig):
+    """The knowledge gradient for a known horizon (``app.bandit.strategies.KnowledgeGradient``).
+
+    Score ``value_a + (horizon - t) * KG_a``: the arm's estimate plus what one more observation
+    of it is expected to add to the best estimate, once for every study day left after today
+    (t the 1-based day). KG_a = s~_a f(-|value_a - max_{b != a} value_b| / s~_a), with
+    f(z) = z Phi(z) + phi(z) and s~_a = stderr_a^2 / sqrt(stderr_a^2 + noise_a^2), the standard
+    deviation of the change one observation makes to the arm's estimate (noise_a: one
+    observation's standard deviation). Exploration therefore fades as the study's end nears and
+    stops on its last day (the arm with the best estimate). Deterministic: the decision's
+    distribution is the argmax's (ties shared), exact.
+    """
+
+    kind: Literal["kg"] = "kg"
+    horizon: int = Field(70, ge=1, le=100_000)
+
+
 StrategyConfig = Annotated[
-    EGreedyConfig | EDecrConfig | UCB1Config | UCBTConfig | ThompsonConfig, Field(discriminator="kind")
+    EGreedyConfig | EDecrConfig | UCB1Config | UCBTConfig | ThompsonConfig | KnowledgeGradientConfig,
+    Field(discriminator="kind"),
 ]
 
 
@@ -169,6 +188,14 @@ class PoolingConfig(_StrictConfig):
     player's own observations; every strategy then uses the posterior's value, stderr and degrees
     of freedom in place of the oracle's.
 
+    ``model`` (mean oracle; the regression oracle has one model): ``"levels"``, each player's
+    level is its own observations' (docs/pooling.md, "The model"), or ``"effects"``, a level and
+    an effect per arm are both random effects whose variances are estimated, and the player's
+    posterior splits what its observations of an arm say between its level (shared by all its
+    arms) and that arm's own effect ("Personalization" in docs/pooling.md). Under "levels" a
+    player who pulls one arm reads everything it sees as its level, so its other arms follow that
+    arm up and down and it never leaves the population's best arm; "effects" lets it.
+
     ``min_players``: an arm's (or a coefficient's) prior is estimated only from at least this many
     players with data for it; below it that arm keeps the player's unpooled estimate, and a prior
     with no usable arm is not made at all (decisions stay unpooled).
@@ -176,6 +203,7 @@ class PoolingConfig(_StrictConfig):
 
     kind: Literal["empirical_bayes"] = "empirical_bayes"
     min_players: int = Field(2, ge=2, le=1_000_000)
+    model: Literal["levels", "effects", "arms"] = "levels"
 
 
 # --- a whole bandit ---------------------------------------------------------------------------
@@ -208,6 +236,13 @@ class BanditConfig(_Config):
         if arms and value > 1.0 / len(arms):
             raise ValueError(f"min_propensity must be at most 1/K = 1/{len(arms)} (K arms)")
         return value
+
+    @model_validator(mode="after")
+    def _pooling_model_fits_the_oracle(self) -> BanditConfig:
+        if self.pooling is not None and self.pooling.model != "levels" and self.oracle.kind != "mean":
+            raise ValueError(f"pooling model {self.pooling.model!r} needs the mean oracle (the regression "
+                             "oracle pools its coefficients with the \"levels\" model)")
+        return self
 
     @model_validator(mode="after")
     def _finite_values(self) -> BanditConfig:

@@ -34,6 +34,9 @@ class Estimate:
     O_a, the only feature in which the arms differ, shape (n,): ``effect`` (reward per unit O),
     ``effect_stderr`` and ``effect_dof`` (0 where the fit is not used or has no residual
     degrees of freedom); None from the mean oracle.
+
+    ``noise``: the standard deviation of one observation of each arm, (n, K), where the
+    estimate knows it (the pooled posterior of the "effects" model); else None.
     """
 
     value: FloatArray
@@ -43,6 +46,7 @@ class Estimate:
     effect: FloatArray | None = None
     effect_stderr: FloatArray | None = None
     effect_dof: IntArray | None = None
+    noise: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -58,6 +62,7 @@ class PlayerEstimate:
     effect: float | None = None
     effect_stderr: float | None = None
     effect_dof: int | None = None
+    noise: list[float] | None = None
 
 
 def _maximum(a: float, b: float) -> float:

@@ -46,6 +46,10 @@ class MeanOracle:
             "sumsq": np.zeros((n, k)),
         }
 
+    def rows(self, state: State, idx: IntArray) -> State:
+        """The state of the rows ``idx`` (a copy)."""
+        return {key: v[idx] for key, v in state.items()}
+
     def update(self, state: State, arms: IntArray, rewards: FloatArray, observed: BoolArray) -> State:
         hit = _onehot(arms, self.n_arms, observed)
         r = rewards[:, None]

@@ -55,6 +55,7 @@ from app.bandit.config import (
     BanditConfig,
     EDecrConfig,
     EGreedyConfig,
+    KnowledgeGradientConfig,
     MeanOracleConfig,
     RegressionOracleConfig,
     ThompsonConfig,
@@ -70,18 +71,19 @@ from app.bandit.rng import (
     posterior_uniform_list,
     posterior_uniforms,
 )
-from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy
+from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy, KnowledgeGradient
 from app.bandit.thompson import Thompson
 
 __all__ = ["ORACLES", "REASONS", "STRATEGIES", "Decision", "PlayerDecision", "Policy"]
 
-Strategy = EGreedy | EDecr | UCB1 | UCBT | Thompson
+Strategy = EGreedy | EDecr | UCB1 | UCBT | Thompson | KnowledgeGradient
 STRATEGIES: dict[str, type[Strategy]] = {
     EGreedyConfig.model_fields["kind"].default: EGreedy,
     EDecrConfig.model_fields["kind"].default: EDecr,
     UCB1Config.model_fields["kind"].default: UCB1,
     UCBTConfig.model_fields["kind"].default: UCBT,
     ThompsonConfig.model_fields["kind"].default: Thompson,
+    KnowledgeGradientConfig.model_fields["kind"].default: KnowledgeGradient,
 }
 ORACLES: dict[str, type[Oracle]] = {
     MeanOracleConfig.model_fields["kind"].default: MeanOracle,
@@ -189,6 +191,10 @@ class Policy:
 
     def fold(self, arms: IntArray, rewards: FloatArray, observed: BoolArray) -> State:
         return self.oracle.fold(arms, rewards, observed)
+
+    def rows(self, state: State, idx: IntArray) -> State:
+        """The state of the players (rows) ``idx``: a batch of its own, to decide for them alone."""
+        return self.oracle.rows(state, idx)
 
     def decide(
         self, state: State, day: int, u_coin: FloatArray, u_pick: FloatArray, u_draw: FloatArray | None = None,

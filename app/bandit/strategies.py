@@ -17,10 +17,10 @@ import numpy as np
 import numpy.typing as npt
 from scipy import special
 
-from app.bandit.config import EDecrConfig, EGreedyConfig, UCB1Config, UCBTConfig
+from app.bandit.config import EDecrConfig, EGreedyConfig, KnowledgeGradientConfig, UCB1Config, UCBTConfig
 from app.bandit.oracles import Estimate, PlayerEstimate
 
-__all__ = ["UCB1", "UCBT", "EDecr", "EGreedy", "Strategy", "student_t_critical"]
+__all__ = ["UCB1", "UCBT", "EDecr", "EGreedy", "KnowledgeGradient", "Strategy", "student_t_critical"]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -152,4 +152,57 @@ class UCBT:
         ]
 
 
-Strategy = EGreedy | EDecr | UCB1 | UCBT
+class KnowledgeGradient:
+    """Score ``value_a + (horizon - t)+ * KG_a`` (``KnowledgeGradientConfig``): the online
+    knowledge gradient (Ryzhov, Powell and Frazier 2012) with the study's known horizon.
+
+    An arm without a finite stderr (never or once observed, unpooled) scores +inf, so it is
+    tried first. Each arm's one-observation noise is the estimate's ``noise`` where it has one
+    (the pooled "effects" posterior), else ``stderr * sqrt(n_a)`` (the mean oracle's sample
+    standard deviation).
+    """
+
+    min_pulls = 0
+    needs_stderr = True
+    samples = False
+
+    def __init__(self, config: KnowledgeGradientConfig) -> None:
+        self.config = config
+
+    def explore_probability(self, day: int) -> float:
+        return 0.0
+
+    def scores(self, est: Estimate, day: int) -> FloatArray:
+        assert est.stderr is not None
+        value, se = est.value, est.stderr
+        left = float(max(self.config.horizon - day, 0))
+        k = value.shape[1]
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            var = se * se
+            noise2 = var * np.maximum(est.count, 1)
+            if est.noise is not None:  # NaN: a row without it (unpooled in a pooled batch)
+                noise2 = np.where(np.isnan(est.noise), noise2, est.noise * est.noise)
+            step = var / np.sqrt(var + noise2)  # s~: sd of the change one observation makes
+            out = np.empty_like(value)
+            for a in range(k):
+                others = [value[:, b] for b in range(k) if b != a]
+                rival = others[0]
+                for o in others[1:]:
+                    rival = np.maximum(rival, o)
+                z = -np.abs(value[:, a] - rival) / step[:, a]
+                gain = step[:, a] * (z * special.ndtr(z) + np.exp(-0.5 * z * z) / _SQRT_2PI)
+                gain = np.where(step[:, a] > 0.0, gain, 0.0)
+                out[:, a] = value[:, a] + left * gain
+        return np.where(np.isfinite(se) & np.isfinite(value), out, np.inf)
+
+    def scores_one(self, est: PlayerEstimate, day: int) -> list[float]:
+        """``scores`` on a batch of one (numpy's exp and ndtr, so the batch row's bits)."""
+        assert est.stderr is not None
+        one = Estimate(np.array([est.value]), np.array([est.stderr]), None, np.array([est.count]),
+                       noise=None if est.noise is None else np.array([est.noise]))
+        return [float(x) for x in self.scores(one, day)[0]]
+
+
+_SQRT_2PI = math.sqrt(2.0 * math.pi)
+
+Strategy = EGreedy | EDecr | UCB1 | UCBT | KnowledgeGradient

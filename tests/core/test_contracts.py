@@ -16,6 +16,7 @@ from app.bandit import (
     BanditConfig,
     EDecrConfig,
     EGreedyConfig,
+    KnowledgeGradientConfig,
     MeanOracleConfig,
     OracleConfig,
     Policy,
@@ -36,6 +37,7 @@ STRATEGY_SAMPLES = {
     "ucb1": [UCB1Config(c=2500.0)],
     "ucbt": [UCBTConfig()],
     "thompson": [ThompsonConfig(), ThompsonConfig(scale=0.5, min_pulls=3)],
+    "kg": [KnowledgeGradientConfig(), KnowledgeGradientConfig(horizon=5)],
 }
 ORACLE_SAMPLES = {
     "mean": [MeanOracleConfig()],

@@ -169,10 +169,13 @@ def test_regression_prior_without_data_predicts_with_the_population_coefficients
     assert est.effect[0] == pytest.approx(b[2] * scale) and est.effect_dof[0] == prior.params["players"] - 1
 
 
-def _pooled_with_prior(cfg: BanditConfig, seed: int, spread: float, n: int, t: int) -> tuple[BanditConfig, Policy, Any]:
-    """The config with pooling, its policy, and the prior of n players x t days of the config's
-    shape (its arms and oracle): Gamma steps, each player's level shifted by up to +-spread."""
-    cfg = cfg.model_copy(update={"pooling": _config({"kind": "mean"}).pooling})
+def _pooled_with_prior(cfg: BanditConfig, seed: int, spread: float, n: int, t: int,
+                       model: str = "levels") -> tuple[BanditConfig, Policy, Any]:
+    """The config with pooling (``model`` for the mean oracle), its policy, and the prior of n
+    players x t days of the config's shape (its arms and oracle): Gamma steps, each player's
+    level shifted by up to +-spread."""
+    model = model if cfg.oracle.kind == "mean" else "levels"
+    cfg = BanditConfig.model_validate({**cfg.model_dump(), "pooling": {"kind": "empirical_bayes", "model": model}})
     policy = Policy(cfg)
     rng = np.random.default_rng(seed)
     arms = rng.integers(0, cfg.n_arms, (n, t))
@@ -182,10 +185,12 @@ def _pooled_with_prior(cfg: BanditConfig, seed: int, spread: float, n: int, t: i
 
 @pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-@given(cases(max_t=60), st.integers(1, 3), st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.15]))
-def test_single_player_with_a_prior_equals_batch_row(case: Any, extra: int, seed: int, spread: float) -> None:
+@given(cases(max_t=60), st.integers(1, 3), st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.15]),
+       st.sampled_from(["levels", "effects", "arms"]))
+def test_single_player_with_a_prior_equals_batch_row(case: Any, extra: int, seed: int, spread: float,
+                                                     model: str) -> None:
     cfg, player, hist = case
-    cfg, policy, prior = _pooled_with_prior(cfg, seed, spread, 80, 40)
+    cfg, policy, prior = _pooled_with_prior(cfg, seed, spread, 80, 40, model)
     a, r, o = _batch(hist)
     batch = policy.fold(a, r, o)
     day = a.shape[1] + extra
@@ -205,13 +210,14 @@ def test_single_player_with_a_prior_equals_batch_row(case: Any, extra: int, seed
 
 @pytest.mark.slow
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-@given(cases(max_t=60), st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.15]), st.booleans())
+@given(cases(max_t=60), st.integers(0, 2**32 - 1), st.sampled_from([0.0, 0.15]), st.booleans(),
+       st.sampled_from(["levels", "effects", "arms"]))
 def test_single_player_posterior_equals_the_batch_row_in_every_field(case: Any, seed: int, spread: float,
-                                                                     with_stderr: bool) -> None:
+                                                                     with_stderr: bool, model: str) -> None:
     """posterior_one (Python floats) against posterior (numpy) on every row: value, stderr, dof,
     count and the effect fields, bit for bit, both oracles (whatever the decision reads)."""
     cfg, _, hist = case
-    cfg, policy, prior = _pooled_with_prior(cfg, seed, spread, 60, 30)
+    cfg, policy, prior = _pooled_with_prior(cfg, seed, spread, 60, 30, model)
     batch_prior = PriorBatch.of(cfg, [prior])
     a, r, o = _batch(hist)
     state = policy.fold(a, r, o)
@@ -225,6 +231,10 @@ def test_single_player_posterior_equals_the_batch_row_in_every_field(case: Any, 
             continue
         assert est.stderr is not None and est.dof is not None
         assert _bits(one.stderr) == est.stderr[row].tobytes() and one.dof == est.dof[row].tolist()
+        if est.noise is None or one.noise is None:
+            assert est.noise is None or prior is None or not np.isfinite(est.noise[row]).any()
+        else:
+            assert _bits(one.noise) == est.noise[row].tobytes()
         if est.effect is None:
             assert one.effect is None
         else:

@@ -42,6 +42,7 @@ STRATEGIES = st.one_of(
         min_pulls=st.integers(2, 4),
     ),
     st.builds(dict, kind=st.just("thompson"), scale=st.sampled_from([0.5, 1.0, 3.0]), min_pulls=st.integers(2, 3)),
+    st.builds(dict, kind=st.just("kg"), horizon=st.sampled_from([1, 10, 70])),
 )
 ORACLES = st.one_of(
     st.just({"kind": "mean"}),

@@ -94,6 +94,8 @@ def fit_priors(config: BanditConfig, state: State, group: int) -> list[Prior | N
         raise ValueError("the batch must hold whole groups")
     pooling = config.pooling or _DEFAULT
     if config.oracle.kind == "mean":
+        if pooling.model != "levels":
+            return _fit_mean_effects(state, group, pooling.min_players, pooling.model == "effects")
         return _fit_mean(state, group, pooling.min_players)
     oracle = RegressionOracle(config.oracle, config.arm_values)  # type: ignore[arg-type]
     return _fit_regression(oracle, state, group, pooling.min_players)
@@ -139,6 +141,18 @@ def _ssum(x: FloatArray) -> FloatArray:
     return np.add.reduce(x, axis=0)
 
 
+def _arm_means(total: FloatArray, count: FloatArray, n_a: FloatArray, n_i: FloatArray) -> FloatArray:
+    """m_a (G, K) by backfitting y = alpha_i + m_a: the arms' means given the players' levels and
+    back, ``BACKFIT`` sweeps from the pooled arm means, then shifted so that the levels average 0
+    over the observations."""
+    mean = _ssum(total) / n_a
+    for _ in range(BACKFIT):
+        alpha = _levels(total, count, mean)
+        mean = _ssum(total - count * alpha[..., None]) / n_a
+    shift = _ssum((n_i * _levels(total, count, mean))[..., None])[:, 0] / n_i.sum(axis=0)
+    return mean + shift[:, None]
+
+
 def _fit_mean(state: State, group: int, min_players: int) -> list[Prior | None]:
     count, total, sumsq = _canonical(state, group)  # (N, G, K)
     seen = count > 0
@@ -152,13 +166,7 @@ def _fit_mean(state: State, group: int, min_players: int) -> list[Prior | None]:
         ss_a = _ssum(ss)
         sigma2 = ss_a / dof_a  # (G, K)
         sigma2_all = _arm_sum(ss_a) / dof_a.sum(axis=-1)  # (G,)
-        # Backfitting of y = alpha_i + m_a: the arms' means given the players' levels and back.
-        mean = _ssum(total) / n_a
-        for _ in range(BACKFIT):
-            alpha = _levels(total, count, mean)
-            mean = _ssum(total - count * alpha[..., None]) / n_a
-        shift = _ssum((n_i * _levels(total, count, mean))[..., None])[:, 0] / n_i.sum(axis=0)
-        mean = mean + shift[:, None]  # the levels average 0 over the observations
+        mean = _arm_means(total, count, n_a, n_i)
         # Each arm's contrast with the player's other observations, and its sampling variance.
         resid = total - count * mean
         others = n_i[..., None] - count
@@ -186,6 +194,92 @@ def _fit_mean(state: State, group: int, min_players: int) -> list[Prior | None]:
             "oracle": "mean",
             "mean": mean[g].tolist(),
             "tau2": tau2[g].tolist(),
+            "mean_var": var_m[g].tolist(),
+            "sigma2": sigma2[g].tolist(),
+            "players": [int(x) for x in k[g].tolist()],
+        }
+        out.append(Prior(params, int(players[g]), int(observations[g])))
+    return out
+
+
+def _fit_mean_effects(state: State, group: int, min_players: int, with_levels: bool) -> list[Prior | None]:
+    """The "effects" model (``with_levels``) and the "arms" model (no level): y_iat = m_a +
+    alpha_i + d_ia + e, alpha_i ~ (0, s^2), d_ia ~ (0, tau^2) (docs/pooling.md, "Personalization").
+
+    - sigma_a^2: the pooled within-player variance of arm a; an arm no player has pulled twice
+      takes the value pooled over the arms, and before any player has pulled any arm twice, the
+      spread of single observations about their arm's mean (an upper reading);
+    - m_a: the backfitted means of the "levels" model, then re-weighted as a random-effects mean
+      (each player's z_ia = ybar_ia - m_a with weight 1 / (e_ia + T), e_ia = sigma_a^2 / n_ia);
+    - T = s^2 + tau^2: DerSimonian-Laird on every (player, arm) z_ia with variance e_ia;
+    - s^2 = Cov(z_ia, z_ir) over the players' arms a other than their most pulled arm r (weights
+      1 / ((T + e_ia)(T + e_ir))): the two means' noise is independent, so the products estimate
+      the level variance without a noise correction; clipped to [0, T]; 0 in the "arms" model;
+    - tau^2 = T - s^2; a spread without enough terms to estimate it is 0 (the first days' prior
+      pools the arm means alone).
+    """
+    count, total, sumsq = _canonical(state, group)  # (N, G, K)
+    seen = count > 0
+    safe_n = np.where(seen, count, 1)
+    ybar = total / safe_n
+    ss = np.where(count > 1, np.maximum(sumsq - total * ybar, 0.0), 0.0)
+    n_a = count.sum(axis=0)
+    n_i = _arm_sum(count)
+    n_arms = count.shape[-1]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        dof_a = (count - 1).clip(0).sum(axis=0)
+        ss_a = _ssum(ss)
+        sigma2_all = _arm_sum(ss_a) / dof_a.sum(axis=-1)  # (G,)
+        # Before any player has two pulls of an arm: the spread of single observations about
+        # their arm's pooled mean, an upper reading of sigma^2 (it holds the players' spread too).
+        first = _ssum(total) / n_a
+        dev = np.where(seen, ybar - first, 0.0)
+        single = _arm_sum(_ssum(np.where(seen, dev * dev, 0.0))) / (_arm_sum(seen.sum(axis=0)) - n_arms)
+        sigma2_all = np.where(dof_a.sum(axis=-1) > 0, sigma2_all, single)
+        sigma2 = np.where(dof_a > 0, ss_a / dof_a, sigma2_all[:, None])
+        mean = _arm_means(total, count, n_a, n_i)
+        z = np.where(seen, ybar - mean, 0.0)
+        e = sigma2 / safe_n
+        every = lambda x: _arm_sum(_ssum(x))  # noqa: E731 - a sum over players and arms
+        _, total_var, _ = _dersimonian_laird(z, e, seen, every, lambda t: t[:, None])
+        total_var = np.where(np.isfinite(total_var), total_var, 0.0)
+        # The arms' means re-weighted as a random-effects mean: each player's mean counts with
+        # 1 / (e_ia + T), so a player who pulls an arm often (because it suits it) weighs at most
+        # 1 / T, not its number of pulls (the selection the players' own choices bring in).
+        w = np.where(seen, 1.0 / (e + total_var[:, None]), 0.0)
+        mean = mean + _ssum(w * z) / _ssum(w)
+        z = np.where(seen, ybar - mean, 0.0)
+        # s_alpha^2 = Cov(z_ia, z_ir) over players, r the player's most pulled arm, a != r: the
+        # noise of the two means is independent, so the products need no correction for it.
+        ref = np.argmax(count, axis=-1)[..., None]  # the first of ties
+        z_ref = np.take_along_axis(z, ref, axis=-1)
+        e_ref = np.take_along_axis(e, ref, axis=-1)
+        pair = seen & (np.arange(n_arms) != ref)
+        t = total_var[:, None]
+        wp = np.where(pair, 1.0 / ((t + e) * (t + e_ref)), 0.0)
+        level_var = every(wp * z * z_ref) / every(wp)
+        level_var = np.clip(np.where(np.isfinite(level_var), level_var, 0.0), 0.0, total_var)
+        if not with_levels:
+            level_var = np.zeros_like(total_var)
+        tau2 = total_var - level_var
+        var_m = 1.0 / _ssum(w)
+    k = seen.sum(axis=0)
+    good = (k >= min_players) & (sigma2 > 0.0) & np.isfinite(sigma2) & np.isfinite(mean)
+    good &= np.isfinite(var_m) & (var_m > 0.0)
+    usable = good.all(axis=-1)
+    players = (n_i > 0).sum(axis=0)
+    observations = n_a.sum(axis=-1)
+    out: list[Prior | None] = []
+    for g in range(usable.shape[0]):
+        if not usable[g]:
+            out.append(None)
+            continue
+        params = {
+            "oracle": "mean",
+            "model": "effects" if with_levels else "arms",
+            "mean": mean[g].tolist(),
+            "tau2": [float(tau2[g])] * n_arms,
+            "level_var": float(level_var[g]),
             "mean_var": var_m[g].tolist(),
             "sigma2": sigma2[g].tolist(),
             "players": [int(x) for x in k[g].tolist()],

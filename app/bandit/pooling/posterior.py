@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from app.bandit.config import BanditConfig
-from app.bandit.estimates import Estimate, PlayerEstimate, PlayerState, State
+from app.bandit.estimates import Estimate, PlayerEstimate, PlayerState, State, _row_sum
 from app.bandit.linalg import _backward, _cholesky, _cholesky_floats, _dot, _forward
 from app.bandit.mean import MeanOracle
 from app.bandit.pooling.fit import _levels
@@ -30,6 +30,8 @@ def posterior(
     oracle's own ``est`` (bit for bit) elsewhere."""
     if isinstance(oracle, RegressionOracle):
         return _regression_posterior(oracle, state, est, prior, with_stderr)
+    if prior.model != "levels":
+        return _effects_posterior(state, est, prior, with_stderr)
     a = prior.arrays
     count = state["count"]
     seen = count > 0
@@ -48,6 +50,43 @@ def posterior(
     stderr = np.where(ok, se, est.stderr)
     dof = np.where(ok, a["players"] - 1, est.dof)
     return Estimate(value, stderr, dof, est.count)
+
+
+def _effects_posterior(state: State, est: Estimate, prior: PriorBatch, with_stderr: bool) -> Estimate:
+    """The "effects" (and "arms", s^2 = 0) model's posterior of theta_ia = m_a + alpha_i + d_ia
+    (docs/pooling.md, "Personalization"):
+
+        w_a = 1 / (tau^2 + sigma_a^2 / n_a)  (0 without pulls),  z_a = ybar_a - m_a
+        alpha = s^2 sum_a w_a z_a / (1 + s^2 sum_a w_a)      (the level's posterior mean)
+        k_a = tau^2 w_a,  value_a = m_a + (1 - k_a) alpha + k_a z_a
+        stderr_a^2 = (1 - k_a)^2 V_a + (1 - k_a) tau^2,  noise_a = sigma_a
+
+    (s^2 the level variance; sums over the arms left to right). The stderr leaves out the level's
+    own uncertainty, which every arm of the player shares (as the "levels" model does): it does
+    not bear on which arm is best, and counted in it made the knowledge gradient and UCB explore
+    arms whose difference from the best one was already known."""
+    a = prior.arrays
+    count = state["count"]
+    seen = count > 0
+    safe_n = np.where(seen, count, 1)
+    tau2, sigma2, level_var, mean = a["tau2"], a["sigma2"], a["level_var"][:, None], a["mean"]
+    ok = prior.usable[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.where(seen, 1.0 / (tau2 + sigma2 / safe_n), 0.0)
+        z = np.where(seen, state["sum"] / safe_n - mean, 0.0)
+        denom = 1.0 + level_var * _row_sum(w)[:, None]
+        level = level_var * _row_sum(w * z)[:, None] / denom
+        share = tau2 * w
+        value = np.where(ok, mean + (1.0 - share) * level + share * z, est.value)
+        if not with_stderr:
+            return Estimate(value, None, None, est.count)
+        assert est.stderr is not None and est.dof is not None
+        keep = 1.0 - share
+        se = np.sqrt(keep * keep * a["mean_var"] + keep * tau2)
+    stderr = np.where(ok, se, est.stderr)
+    dof = np.where(ok, a["players"] - 1, est.dof)
+    noise = np.where(ok, np.sqrt(sigma2) + np.zeros_like(se), np.nan)
+    return Estimate(value, stderr, dof, est.count, noise=noise)
 
 
 def _regression_posterior(
@@ -95,6 +134,8 @@ def posterior_one(
     row = prior.row
     if isinstance(oracle, RegressionOracle):
         return _regression_posterior_one(oracle, state, row, with_stderr)
+    if prior.model != "levels":
+        return _effects_posterior_one(state, row, with_stderr)
     count: list[int] = state["count"]
     total: list[float] = state["sum"]
     mean, tau2, sigma2, mean_var = row["mean"], row["tau2"], row["sigma2"], row["mean_var"]
@@ -118,6 +159,35 @@ def posterior_one(
     if not with_stderr:
         return PlayerEstimate(value, None, None, count)
     return PlayerEstimate(value, stderr, [int(x) - 1 for x in row["players"]], count)
+
+
+def _effects_posterior_one(state: PlayerState, row: dict[str, Any], with_stderr: bool) -> PlayerEstimate:
+    """``_effects_posterior`` for one player, the batch's operations in its order on floats."""
+    count: list[int] = state["count"]
+    total: list[float] = state["sum"]
+    mean, tau2, sigma2, mean_var = row["mean"], row["tau2"], row["sigma2"], row["mean_var"]
+    level_var: float = row["level_var"]
+    k = len(count)
+    w = [1.0 / (tau2[a] + sigma2[a] / count[a]) if count[a] > 0 else 0.0 for a in range(k)]
+    z = [total[a] / count[a] - mean[a] if count[a] > 0 else 0.0 for a in range(k)]
+    sw, swz = w[0], w[0] * z[0]
+    for a in range(1, k):
+        sw = sw + w[a]
+        swz = swz + w[a] * z[a]
+    denom = 1.0 + level_var * sw
+    level = level_var * swz / denom
+    value: list[float] = []
+    stderr: list[float] = []
+    for a in range(k):
+        share = tau2[a] * w[a]
+        value.append(mean[a] + (1.0 - share) * level + share * z[a])
+        if with_stderr:
+            keep = 1.0 - share
+            stderr.append(math.sqrt(keep * keep * mean_var[a] + keep * tau2[a]))
+    if not with_stderr:
+        return PlayerEstimate(value, None, None, count)
+    noise = [math.sqrt(s) for s in sigma2]
+    return PlayerEstimate(value, stderr, [int(x) - 1 for x in row["players"]], count, noise=noise)
 
 
 def _regression_posterior_one(

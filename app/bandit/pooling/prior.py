@@ -24,7 +24,8 @@ class Prior:
 
     ``params``: the estimated parameters, JSON types only (``"oracle"`` names the oracle kind;
     mean oracle: per-arm lists ``mean`` (m_a), ``tau2``, ``mean_var`` (V_a), ``sigma2``,
-    ``players`` (k_a); regression oracle: per-coefficient lists ``coef`` (b_j), ``tau2``,
+    ``players`` (k_a), and for the "effects" model ``"model": "effects"`` and the players' level
+    variance ``level_var`` (a float); regression oracle: per-coefficient lists ``coef`` (b_j), ``tau2``,
     ``coef_var`` (V_j) in the oracle's scaled units, and ``sigma2``, ``players`` (k)).
     ``players``: players that contributed; ``observations``: their observed rewards.
     """
@@ -57,6 +58,7 @@ class PriorBatch:
     oracle: str
     arrays: dict[str, Any]
     usable: BoolArray
+    model: str = "levels"
 
     @cached_property
     def row(self) -> dict[str, Any]:
@@ -64,14 +66,23 @@ class PriorBatch:
         ``posterior_one``; computed once per batch (the service caches a snapshot's batch)."""
         return {key: v[0].tolist() for key, v in self.arrays.items()}
 
+    def rows(self, idx: Any) -> PriorBatch:
+        """The priors of the rows ``idx`` (a batch-wide prior, leading axis 1, stays as it is)."""
+        if self.usable.shape[0] == 1:
+            return self
+        return PriorBatch(self.oracle, {k: v[idx] for k, v in self.arrays.items()}, self.usable[idx], self.model)
+
     @classmethod
     def of(cls, config: BanditConfig, priors: Sequence[Prior | None], repeat: int = 1) -> PriorBatch:
         """Row r gets ``priors[r // repeat]`` (None: no prior, the row decides unpooled)."""
         kind = config.oracle.kind
+        model = _model(config)
         vectors: tuple[str, ...]
         scalars: tuple[str, ...]
         if kind == "mean":
             width, vectors, scalars = config.n_arms, ("mean", "tau2", "mean_var", "sigma2", "players"), ()
+            if model != "levels":
+                scalars = ("level_var",)
         else:
             width = RegressionOracle(config.oracle, config.arm_values).n_coef  # type: ignore[arg-type]
             vectors, scalars = ("coef", "tau2", "coef_var"), ("sigma2", "players")
@@ -80,6 +91,8 @@ class PriorBatch:
             params = {} if prior is None else prior.params
             if prior is not None and params.get("oracle") != kind:
                 raise ValueError(f"a prior of the {params.get('oracle')!r} oracle for a {kind!r} oracle")
+            if prior is not None and kind == "mean" and params.get("model", "levels") != model:
+                raise ValueError(f"a prior of the {params.get('model', 'levels')!r} model for the {model!r} model")
             for key in vectors:
                 value = params.get(key, [0] * width)
                 if len(value) != width:
@@ -95,7 +108,15 @@ class PriorBatch:
                 spread = arrays["tau2"] + arrays["coef_var"]
                 arrays["lam"] = np.where(usable[:, None], arrays["sigma2"][:, None] / np.where(
                     usable[:, None], spread, 1.0), 0.0)
-        return cls(kind, arrays, usable)
+        return cls(kind, arrays, usable, model)
+
+
+def _model(config: BanditConfig) -> str:
+    """The pooling model of the config: its ``PoolingConfig.model`` for the mean oracle, "levels"
+    without pooling (a prior passed to an unpooled config) or for the regression oracle."""
+    if config.oracle.kind != "mean" or config.pooling is None:
+        return "levels"
+    return config.pooling.model
 
 
 def as_batch(config: BanditConfig, prior: Prior | PriorBatch) -> PriorBatch:
