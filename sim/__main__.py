@@ -139,30 +139,45 @@ def cmd_beyond(a: argparse.Namespace) -> int:
 
 
 def cmd_pooled(a: argparse.Namespace) -> int:
-    from sim.pooled import POOLED_STRATEGIES, cohort_bound, pooled_cells, results_json, write_report
+    from sim.pooled import (
+        PERSONALIZED,
+        POOLED_STRATEGIES,
+        cohort_bound,
+        cohort_fixed_arm,
+        pooled_cells,
+        results_json,
+        write_report,
+    )
 
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     hs = _floats(a.heterogeneity)
-    strategies = a.strategies or list(POOLED_STRATEGIES)
-    cells = pooled_cells(hs, strategies, not a.continuous)
+    strategies = list(POOLED_STRATEGIES) if a.strategies is None else [s for s in a.strategies if s]
+    personalized = list(PERSONALIZED) if a.personalized is None else [s for s in a.personalized if s]
+    cells = pooled_cells(hs, strategies, not a.continuous, personalized=personalized)
     chunk = a.chunk if a.chunk is not None else max(1, DEFAULT_CHUNK // a.cohort) * a.cohort
     t0 = time.perf_counter()
-    results = run(cells, a.seed, a.runs, workers=a.workers, chunk=chunk, scheduler=a.scheduler,
-                  progress=False if a.no_progress else None, cohort=a.cohort, refresh_days=a.refresh_days)
+    results = {}
+    for days in sorted({int(x) for x in a.enroll_days.split(",")}):
+        results[days] = run(cells, a.seed, a.runs, workers=a.workers, chunk=chunk, scheduler=a.scheduler,
+                            progress=False if a.no_progress else None, cohort=a.cohort, refresh_days=a.refresh_days,
+                            enroll_days=days)
     engine_s = time.perf_counter() - t0
-    bounds = {(name, h): cohort_bound(simulator(name, integer=not a.continuous, heterogeneity=h), a.seed, a.runs,
-                                      a.cohort, chunk)
-              for name in SIMULATORS for h in hs}
+    sims = {(name, h): simulator(name, integer=not a.continuous, heterogeneity=h) for name in SIMULATORS for h in hs}
+    bounds = {k: cohort_bound(sim, a.seed, a.runs, a.cohort, chunk) for k, sim in sims.items()}
+    fixed = {k: cohort_fixed_arm(sim, a.seed, a.runs, a.cohort, chunk) for k, sim in sims.items()}
     elapsed = time.perf_counter() - t0
-    settings = {"rewards": "continuous" if a.continuous else "integer steps", "forced exploration": "no (1 pull)",
+    n_cells = len(cells) * len(results)
+    settings = {"rewards": "continuous" if a.continuous else "integer steps",
+                "forced exploration": "no (1 pull); the personalizing cells none",
                 "prior refreshed every": f"{a.refresh_days} day(s)", "workers": a.workers, "chunk": chunk,
-                "time": f"{elapsed:.1f} s ({engine_s:.1f} s engine for {len(cells)} cells, "
-                        f"{a.runs * 70 * len(cells) / engine_s / 1e6:.2f} M decisions/s)"}
-    data = results_json(results, bounds, a.runs, a.cohort, a.seed, settings)
+                "enrollment windows (days)": ", ".join(str(d) for d in results),
+                "time": f"{elapsed:.1f} s ({engine_s:.1f} s engine for {n_cells} cells, "
+                        f"{a.runs * 70 * n_cells / engine_s / 1e6:.2f} M decisions/s)"}
+    data = results_json(results, bounds, fixed, a.runs, a.cohort, a.seed, settings)
     (out / "results.json").write_text(json.dumps(data, indent=2) + "\n")
     write_report(out / "report.md", data)
-    print(f"{len(cells)} cells x {a.runs:,} runs in {elapsed:.1f} s; peak RSS {_peak_rss_mb():.0f} MB; "
+    print(f"{n_cells} cells x {a.runs:,} runs in {elapsed:.1f} s; peak RSS {_peak_rss_mb():.0f} MB; "
           f"wrote {out}/results.json, report.md")
     return 0
 
@@ -289,7 +304,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--heterogeneity", default="0,0.1,0.2", help="comma-separated h (each player's arm shift "
                    "~ U(-h, h))")
     p.add_argument("--refresh-days", type=int, default=1, help="recompute the prior every k days")
-    p.add_argument("--strategies", type=lambda s: s.split(","), help="default: the paper's and thompson")
+    p.add_argument("--strategies", type=lambda s: s.split(","),
+                   help="unpooled and pooled cells (default: the paper's and thompson; '' for none)")
+    p.add_argument("--personalized", type=lambda s: s.split(","),
+                   help="personalizing cells, strategy:model (default: " + ",".join(("kg:arms", "kg:effects",
+                   "greedy:arms", "greedy:effects")) + "; '' for none)")
+    p.add_argument("--enroll-days", default="1", help="comma-separated enrollment windows in days (1: every "
+                   "cohort starts together; 56: over 8 weeks); each window runs every cell")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=DEFAULT_WORKERS)
     add_scheduler_option(p)

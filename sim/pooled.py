@@ -3,34 +3,57 @@
 For both simulators and each heterogeneity h (``Simulator.heterogeneity``), the paper's
 strategies (Table 5's parameters, no forced exploration) and Thompson sampling are played
 unpooled and pooled (``PoolingConfig``: an empirical-Bayes prior per cohort, refreshed after
-every study day) on the same runs in the engine's cohort mode, next to the per-player
-always-best-arm bound (every day the arm whose expected reward is highest for that player).
-Every standard error is over cohorts.
+every study day) on the same runs in the engine's cohort mode, beside the personalizing cells
+(``PERSONALIZED``: a strategy over an arm-effect pooling model, no forced phase), next to two
+baselines: the per-player always-best-arm bound (every day the arm whose expected reward is
+highest for that player) and the population-best fixed arm (every player, every day, the arm
+best on average: what an A/B test would roll out). Each cell's share of the personalization
+headroom is (cell - fixed) / (bound - fixed). Cohorts start together or enroll over
+``enroll_days`` days (the engine's rolling enrollment). Every standard error is over cohorts.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from app.bandit import PoolingConfig
+from app.bandit import BanditConfig, PoolingConfig
 from sim.engine import LAST_DAYS, Cell, CellResult
 from sim.experiments import SIMULATORS, STRATEGIES, cell, simulator
-from sim.simulators import Simulator
+from sim.simulators import ARM_HIGH, ARM_LOW, ARM_VALUES, Simulator
 
-__all__ = ["POOLED_STRATEGIES", "Bound", "cohort_bound", "pooled_cells", "results_json", "write_report"]
+__all__ = ["PERSONALIZED", "POOLED_STRATEGIES", "Bound", "cohort_bound", "cohort_fixed_arm", "personalized_cell",
+           "pooled_cells", "results_json", "write_report"]
 
 POOLED_STRATEGIES = (*STRATEGIES, "thompson")
 POOLING = PoolingConfig(kind="empirical_bayes")
+# Personalizing cells, "<strategy>:<pooling model>": the knowledge gradient with the study's
+# horizon or the greedy choice (epsilon-greedy at 0) over the "arms" / "effects" posterior, with
+# no forced phase (a new player starts on what the population's prior says is best).
+PERSONALIZED = ("kg:arms", "kg:effects", "greedy:arms", "greedy:effects")
+_PERSONAL_STRATEGY = {"kg": lambda sim: {"kind": "kg", "horizon": sim.horizon},
+                      "greedy": lambda sim: {"kind": "egreedy", "epsilon": 0.0}}
+
+
+def personalized_cell(name: str, sim: Simulator) -> Cell:
+    """The cell of a ``PERSONALIZED`` name in ``sim`` (named ``name``)."""
+    strategy, _, model = name.partition(":")
+    if strategy not in _PERSONAL_STRATEGY or model not in ("arms", "effects", "levels"):
+        raise ValueError(f"unknown personalizing cell {name!r} (strategy:model, e.g. kg:arms)")
+    config = BanditConfig(arm_values=ARM_VALUES, strategy=_PERSONAL_STRATEGY[strategy](sim), forced_pulls=0,
+                          pooling={"kind": "empirical_bayes", "model": model})
+    return Cell(name, sim, config)
 
 
 def pooled_cells(heterogeneity: Sequence[float], strategies: Sequence[str] = POOLED_STRATEGIES,
-                 integer: bool = True, pooling: PoolingConfig = POOLING) -> list[Cell]:
-    """(simulator, h, strategy, unpooled then pooled) cells, in that order."""
+                 integer: bool = True, pooling: PoolingConfig = POOLING,
+                 personalized: Sequence[str] = PERSONALIZED) -> list[Cell]:
+    """(simulator, h, strategy, unpooled then pooled) cells, then each personalizing cell, in
+    that order per (simulator, h)."""
     out = []
     for name in SIMULATORS:
         for h in heterogeneity:
@@ -38,6 +61,7 @@ def pooled_cells(heterogeneity: Sequence[float], strategies: Sequence[str] = POO
             for s in strategies:
                 out.append(cell(s, sim, False))
                 out.append(cell(s, sim, False, pooling=pooling))
+            out.extend(personalized_cell(p, sim) for p in personalized)
     return out
 
 
@@ -51,6 +75,18 @@ class Bound:
 def cohort_bound(sim: Simulator, seed: int, runs: int, cohort: int, chunk: int) -> Bound:
     """Each run plays its own best arm (``Simulator.best_arms``) every day on the engine's streams
     of runs 0..runs-1; mean and SE over the cohorts' means."""
+    return _cohort_means(sim, seed, runs, cohort, chunk, sim.best_arms)
+
+
+def cohort_fixed_arm(sim: Simulator, seed: int, runs: int, cohort: int, chunk: int) -> Bound:
+    """Every run plays the population's best arm (the highest mean adjustment; the players' shifts
+    average 0) every day: mean and SE over the cohorts' means."""
+    best = int(np.argmax((ARM_LOW + ARM_HIGH) / 2))
+    return _cohort_means(sim, seed, runs, cohort, chunk, lambda shifts, n: np.full(n, best, dtype=np.int64))
+
+
+def _cohort_means(sim: Simulator, seed: int, runs: int, cohort: int, chunk: int,
+                  choose: Callable[[Any, int], Any]) -> Bound:
     per_chunk = max(1, chunk // cohort) * cohort
     means: list[list[float]] = [[], []]
     for first in range(0, runs, per_chunk):
@@ -58,7 +94,7 @@ def cohort_bound(sim: Simulator, seed: int, runs: int, cohort: int, chunk: int) 
         ids = np.arange(first, first + n)
         steps, adjust = sim.range_streams(seed, first, n)
         shifts = sim.shifts(seed, ids)
-        best = sim.best_arms(shifts, n)
+        best = choose(shifts, n)
         rewards = np.stack([sim.rewards(steps[t], adjust[t], best, shifts) for t in range(steps.shape[0])])
         overall, last = rewards.sum(axis=0) / steps.shape[0], rewards[-LAST_DAYS:].sum(axis=0) / LAST_DAYS
         for s in range(0, n, cohort):
@@ -74,26 +110,47 @@ def cohort_bound(sim: Simulator, seed: int, runs: int, cohort: int, chunk: int) 
     return Bound(*mean_se(means[0]), *mean_se(means[1]))
 
 
-def _entry(r: CellResult) -> dict[str, Any]:
+def _model(r: CellResult) -> str | None:
+    pooling = r.cell.config.pooling
+    return None if pooling is None else pooling.model
+
+
+def _entry(r: CellResult, enroll_days: int, bound: Bound, fixed: Bound) -> dict[str, Any]:
+    room = bound.overall - fixed.overall
     return {"simulator": r.cell.simulator.name, "heterogeneity": r.cell.simulator.heterogeneity,
-            "strategy": r.cell.name, "pooled": r.cell.config.pooling is not None,
-            "overall": r.overall, "overall_se": r.overall_se, "last7": r.last7, "last7_se": r.last7_se}
+            "enroll_days": enroll_days, "strategy": r.cell.name, "pooled": r.cell.config.pooling is not None,
+            "model": _model(r), "overall": r.overall, "overall_se": r.overall_se, "last7": r.last7,
+            "last7_se": r.last7_se, "headroom_share": (r.overall - fixed.overall) / room if room > 0 else None}
 
 
-def results_json(results: Sequence[CellResult], bounds: dict[tuple[str, float], Bound], runs: int, cohort: int,
-                 seed: int, settings: dict[str, Any]) -> dict[str, Any]:
-    bound: dict[str, dict[str, float]] = {}
-    detail: dict[str, dict[str, dict[str, float]]] = {}
-    for (sim, h), b in bounds.items():
-        bound.setdefault(sim, {})[repr(h)] = b.overall
-        detail.setdefault(sim, {})[repr(h)] = vars(b)
-    return {"runs": runs, "cohort": cohort, "cohorts": runs // cohort, "seed": seed, "settings": settings,
-            "cells": [_entry(r) for r in results], "bound": bound, "bound_detail": detail}
+def results_json(results: dict[int, Sequence[CellResult]], bounds: dict[tuple[str, float], Bound],
+                 fixed: dict[tuple[str, float], Bound], runs: int, cohort: int, seed: int,
+                 settings: dict[str, Any]) -> dict[str, Any]:
+    """``results``: the cells' results by enrollment window (1: every cohort starts together);
+    ``bounds`` / ``fixed``: the per-player bound and the population-best fixed arm by
+    (simulator, h), the same for every enrollment (each player's streams are by study day)."""
+    out: dict[str, Any] = {"runs": runs, "cohort": cohort, "cohorts": runs // cohort, "seed": seed,
+                           "settings": settings, "cells": []}
+    for name, table in (("bound", bounds), ("fixed_arm", fixed)):
+        out[name] = {}
+        out[f"{name}_detail"] = {}
+        for (sim, h), b in table.items():
+            out[name].setdefault(sim, {})[repr(h)] = b.overall
+            out[f"{name}_detail"].setdefault(sim, {})[repr(h)] = vars(b)
+    for days, cells in results.items():
+        for r in cells:
+            key = (r.cell.simulator.name, r.cell.simulator.heterogeneity)
+            out["cells"].append(_entry(r, days, bounds[key], fixed[key]))
+    return out
 
 
 def _z(a: dict[str, Any], b: dict[str, Any]) -> float:
     se = math.hypot(a["overall_se"], b["overall_se"])
     return (a["overall"] - b["overall"]) / se if se > 0 else math.inf
+
+
+def _share(c: dict[str, Any]) -> str:
+    return "" if c["headroom_share"] is None else f"{100 * c['headroom_share']:+.1f} %"
 
 
 def write_report(path: Path, data: dict[str, Any]) -> None:
@@ -102,31 +159,37 @@ def write_report(path: Path, data: dict[str, Any]) -> None:
              f"{data['cohort']:,}, seed {data['seed']}", ""]
     lines += [f"- {k}: {v}" for k, v in data["settings"].items()] + [""]
     lines += ["Standard errors (in brackets) are over cohorts. Gap: the cell's overall mean relative to the "
-              "per-player always-best-arm bound.", ""]
+              "per-player always-best-arm bound. Fixed arm: every player the population's best arm every day. "
+              "Headroom share: (cell - fixed arm) / (bound - fixed arm). vs fixed: the difference in combined SE. "
+              "Enrollment: 1 day, every cohort starts together; d days, each cohort's players start on days "
+              "spread evenly over d days.", ""]
     for sim in SIMULATORS:
         for h_key, b in data["bound_detail"].get(sim, {}).items():
             h = float(h_key)
-            here = [c for c in cells if c["simulator"] == sim and c["heterogeneity"] == h]
-            lines += [f"## {sim} simulator, h = {h:g}", "",
-                      f"Bound: {b['overall']:.1f} ({b['overall_se']:.1f}), last 7 days {b['last7']:.1f} "
-                      f"({b['last7_se']:.1f}).", "",
-                      "| strategy | pooled | overall (SE) | last 7 (SE) | gap to bound | pooled - unpooled (z) |",
-                      "| --- | --- | --- | --- | --- | --- |"]
-            for c in here:
-                twin = next((o for o in here if o["strategy"] == c["strategy"] and not o["pooled"]), None)
-                diff = (f"{c['overall'] - twin['overall']:+.1f} ({_z(c, twin):+.1f})"
-                        if c["pooled"] and twin is not None else "")
-                lines.append(f"| {c['strategy']} | {'yes' if c['pooled'] else 'no'} | {c['overall']:.1f} "
-                             f"({c['overall_se']:.1f}) | {c['last7']:.1f} ({c['last7_se']:.1f}) | "
-                             f"{100 * (c['overall'] / b['overall'] - 1):+.2f} % | {diff} |")
-            pooled = [c for c in here if c["pooled"]]
-            unpooled = [c for c in here if not c["pooled"]]
-            if pooled and unpooled:
-                bp = max(pooled, key=lambda c: c["overall"])
-                bu = max(unpooled, key=lambda c: c["overall"])
-                gap = 100 * (1 - bp["overall"] / b["overall"])
-                lines += ["", f"Best pooled: {bp['strategy']} {bp['overall']:.1f}, {gap:.2f} % below the bound"
-                          f"{' (target at h = 0: within 1 %)' if h == 0 else ''}; best unpooled: {bu['strategy']} "
-                          f"{bu['overall']:.1f}; difference {bp['overall'] - bu['overall']:+.1f} = {_z(bp, bu):+.1f} "
-                          f"combined SE (target: not below -2).", ""]
+            f = data["fixed_arm_detail"][sim][h_key]
+            fixed_cell = {"overall": f["overall"], "overall_se": f["overall_se"]}
+            for days in sorted({c["enroll_days"] for c in cells}):
+                here = [c for c in cells if c["simulator"] == sim and c["heterogeneity"] == h
+                        and c["enroll_days"] == days]
+                if not here:
+                    continue
+                lines += [f"## {sim} simulator, h = {h:g}, enrollment over {days} day{'s' if days > 1 else ''}", "",
+                          f"Bound: {b['overall']:.1f} ({b['overall_se']:.1f}); fixed arm: {f['overall']:.1f} "
+                          f"({f['overall_se']:.1f}); headroom {b['overall'] - f['overall']:.1f}.", "",
+                          "| strategy | pooled | overall (SE) | last 7 (SE) | gap to bound | headroom share "
+                          "| vs fixed (z) | pooled - unpooled (z) |",
+                          "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+                for c in here:
+                    twin = next((o for o in here if o["strategy"] == c["strategy"] and not o["pooled"]), None)
+                    diff = (f"{c['overall'] - twin['overall']:+.1f} ({_z(c, twin):+.1f})"
+                            if c["pooled"] and twin is not None else "")
+                    pooled = "no" if not c["pooled"] else c["model"] if c["model"] != "levels" else "yes"
+                    lines.append(f"| {c['strategy']} | {pooled} | {c['overall']:.1f} ({c['overall_se']:.1f}) | "
+                                 f"{c['last7']:.1f} ({c['last7_se']:.1f}) | "
+                                 f"{100 * (c['overall'] / b['overall'] - 1):+.2f} % | {_share(c)} | "
+                                 f"{c['overall'] - f['overall']:+.1f} ({_z(c, fixed_cell):+.1f}) | {diff} |")
+                top = max(here, key=lambda c: c["overall"])
+                lines += ["", f"Best: {top['strategy']} {top['overall']:.1f}, {_z(top, fixed_cell):+.1f} combined SE "
+                          f"against the fixed arm, {100 * (1 - top['overall'] / b['overall']):.2f} % below the "
+                          f"bound{', headroom share ' + _share(top) if top['headroom_share'] is not None else ''}.", ""]
     path.write_text("\n".join(lines) + "\n")

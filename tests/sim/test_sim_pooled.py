@@ -13,7 +13,7 @@ from sim.__main__ import main
 from sim.beyond import bound
 from sim.engine import CellResult, run, trajectories
 from sim.experiments import cell, simulator
-from sim.pooled import cohort_bound
+from sim.pooled import cohort_bound, cohort_fixed_arm
 from sim.simulators import ARM_HIGH, ARM_LOW, BLOCK, Simulator
 
 POOL = PoolingConfig(kind="empirical_bayes")
@@ -153,23 +153,46 @@ def test_pooled_cells_need_cohort_mode() -> None:
         run(CELLS[:1], 0, 100, cohort=30)
 
 
-def test_sim_pooled_cli_writes_the_cells_and_the_bounds(tmp_path: Path) -> None:
+@pytest.mark.slow
+def test_sim_pooled_cli_writes_the_cells_and_the_baselines(tmp_path: Path) -> None:
     assert main(["pooled", "--runs", "120", "--cohort", "40", "--heterogeneity", "0,0.2", "--seed", "3",
-                 "--strategies", "ucbt,egreedy_reg", "--workers", "1", "--no-progress", "--out", str(tmp_path)]) == 0
+                 "--strategies", "ucbt,egreedy_reg", "--personalized", "kg:arms", "--enroll-days", "1,10",
+                 "--workers", "1", "--no-progress", "--out", str(tmp_path)]) == 0
     doc = json.loads((tmp_path / "results.json").read_text())
     assert (doc["runs"], doc["cohort"], doc["cohorts"], doc["seed"]) == (120, 40, 3, 3)
-    keys = {(c["simulator"], c["heterogeneity"], c["strategy"], c["pooled"]) for c in doc["cells"]}
-    assert keys == {(s, h, x, p) for s in ("stationary", "pattern") for h in (0.0, 0.2)
-                    for x in ("ucbt", "egreedy_reg") for p in (False, True)}
+    keys = {(c["simulator"], c["heterogeneity"], c["enroll_days"], c["strategy"], c["pooled"]) for c in doc["cells"]}
+    assert keys == {(s, h, e, x, p) for s in ("stationary", "pattern") for h in (0.0, 0.2) for e in (1, 10)
+                    for x, p in [("ucbt", False), ("ucbt", True), ("egreedy_reg", False), ("egreedy_reg", True),
+                                 ("kg:arms", True)]}
     for c in doc["cells"]:
-        assert set(c) == {"simulator", "heterogeneity", "strategy", "pooled", "overall", "overall_se", "last7",
-                          "last7_se"}
+        assert set(c) == {"simulator", "heterogeneity", "enroll_days", "strategy", "pooled", "model", "overall",
+                          "overall_se", "last7", "last7_se", "headroom_share"}
         assert 6000 < c["overall"] < 11000 and c["overall_se"] > 0
-    assert set(doc["bound"]) == {"stationary", "pattern"}
+        assert c["model"] == ("arms" if c["strategy"] == "kg:arms" else "levels" if c["pooled"] else None)
+        h_key = repr(c["heterogeneity"])
+        bound, fixed = doc["bound"][c["simulator"]][h_key], doc["fixed_arm"][c["simulator"]][h_key]
+        if c["heterogeneity"] == 0.0:  # everyone's best arm is the population's: no headroom
+            assert bound == fixed and c["headroom_share"] is None
+        else:
+            assert bound > fixed
+            assert c["headroom_share"] == pytest.approx((c["overall"] - fixed) / (bound - fixed))
+    assert set(doc["bound"]) == set(doc["fixed_arm"]) == {"stationary", "pattern"}
     for sim, by_h in doc["bound"].items():
         assert set(by_h) == {"0.0", "0.2"}
         for h, b in by_h.items():
             here = [c["overall"] for c in doc["cells"] if c["simulator"] == sim and c["heterogeneity"] == float(h)]
             assert b > max(here) - 3 * doc["bound_detail"][sim][h]["overall_se"]
     report = (tmp_path / "report.md").read_text()
-    assert "## stationary simulator, h = 0.2" in report and "gap to bound" in report and "Best pooled" in report
+    assert "## stationary simulator, h = 0.2, enrollment over 10 days" in report
+    assert "headroom share" in report and "fixed arm" in report
+
+
+def test_the_fixed_arm_baseline_plays_the_population_best_arm() -> None:
+    sim = simulator("stationary", heterogeneity=0.2)
+    fixed = cohort_fixed_arm(sim, 2, 200, 50, 200)
+    steps, adjust = sim.range_streams(2, 0, 200)
+    shifts = sim.shifts(2, np.arange(200))
+    daily = np.stack([sim.rewards(steps[t], adjust[t], np.full(200, 2), shifts) for t in range(70)])
+    means = daily.mean(axis=0).reshape(4, 50).mean(axis=1)
+    assert fixed.overall == pytest.approx(means.mean(), rel=1e-12)
+    assert fixed.overall_se == pytest.approx(means.std(ddof=1) / 2, rel=1e-9)
