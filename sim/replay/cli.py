@@ -94,6 +94,11 @@ def _add_replay(subparsers: Any) -> None:
     rp.add_argument("--pooling", action="store_true",
                     help="learn across players (empirical-Bayes prior): the players of a cell are one cohort, "
                     "a prior snapshot is asked for at each day's end, and the engine comparison runs cohort mode")
+    rp.add_argument("--personalized", metavar="STRATEGY:MODEL",
+                    help="replay a personalizing cell of `sim pooled` (e.g. kg:arms, greedy:effects) instead of "
+                         "--strategy")
+    rp.add_argument("--enroll-days", type=_positive, default=1, metavar="D",
+                    help="the players enroll over D calendar days (a pooling cell's cohort; 1: all on day 1)")
     rp.add_argument("--heterogeneity", type=float, default=0.0, metavar="H",
                     help="per-player arm shifts U(-H, H) of the simulator (0: the paper's simulators)")
     rp.add_argument("--paper", action="store_true", help="replay all 24 cells of Tables 3 and 4")
@@ -166,6 +171,10 @@ def _add_load(subparsers: Any) -> None:
 def _cells(args: argparse.Namespace) -> list[Any]:
     if args.paper:
         cells = paper_cells(reading=args.reading)
+    elif args.personalized:
+        from sim.pooled import personalized_cell
+
+        cells = [personalized_cell(args.personalized, simulator(args.simulator, args.reading))]
     else:
         cells = [cell(args.strategy, simulator(args.simulator, args.reading), args.forced, param=args.param)]
     if args.horizon != 70:
@@ -195,6 +204,9 @@ def replay_command(args: argparse.Namespace) -> int:
     except ValueError as exc:  # e.g. a floor above 1/K (pydantic's ValidationError is a ValueError)
         print(f"replay: invalid cell configuration: {exc}", file=sys.stderr)
         return 2
+    if args.enroll_days > 1 and any(c.config.pooling is None for c in cells):
+        print("replay: --enroll-days needs a pooling cell (--pooling or --personalized)", file=sys.stderr)
+        return 2
     with ExitStack() as stack:
         if args.url:
             if not args.admin_key:
@@ -211,7 +223,7 @@ def replay_command(args: argparse.Namespace) -> int:
             async with StrideClient(url, key=key, concurrency=args.concurrency) as client:
                 return await run_replay(client, cells, n_players=args.players, seed=args.seed, faults=faults,
                                         start=args.start_date, progress=False if args.no_progress else None,
-                                        equivalence=not args.no_equivalence)
+                                        equivalence=not args.no_equivalence, enroll_days=args.enroll_days)
 
         try:
             doc = asyncio.run(go())

@@ -60,7 +60,8 @@ def compare_with_engine(result: CellReplay) -> Equivalence:
         raise ValueError("the engine comparison needs a fault-free replay (every day decided and rewarded)")
     # A pooling cell's players are one cohort whose prior the service refreshed at every day's end:
     # the engine's cohort mode with a daily refresh.
-    cohort: dict[str, int] = {"cohort": n, "refresh_days": 1} if result.pooled else {}
+    cohort: dict[str, int] = ({"cohort": n, "refresh_days": 1, "enroll_days": result.enroll_days}
+                              if result.pooled else {})
     engine = trajectories(result.cell, result.seed, result.run_ids, **cohort)  # shapes (n, h), (n, h, K)
     k = result.cell.config.n_arms
     arms = result.arms_by_day().T

@@ -76,13 +76,14 @@ class _Tally:
 
 
 def _document(tally: _Tally, rows: list[dict[str, Any]], perf: dict[str, Any], faults: Faults, *,
-              n_players: int, seed: int, horizon: int, start: dt.date) -> dict[str, Any]:
+              n_players: int, seed: int, horizon: int, start: dt.date, enroll_days: int = 1) -> dict[str, Any]:
     engine_eq, failures = tally.engine_eq, tally.failures
     doc: dict[str, Any] = {
         "runs": n_players,
         "seed": seed,
         "horizon": horizon,
         "start_date": start.isoformat(),
+        "enroll_days": enroll_days,
         "cells": rows,
         "equivalence": engine_eq.as_dict() if tally.compare else None,
         "core_check": {"decisions": tally.core_total, "mismatches": tally.core_bad},
@@ -114,8 +115,10 @@ async def run_replay(
     start: dt.date = DEFAULT_START,
     progress: bool | None = None,
     equivalence: bool = True,
+    enroll_days: int = 1,
 ) -> dict[str, Any]:
-    """Replay ``cells`` and return the results document; ``failures`` lists every defect found."""
+    """Replay ``cells`` and return the results document; ``failures`` lists every defect found.
+    ``enroll_days`` > 1: each cell's players enroll over that many days (pooling cells)."""
     if n_players < 1 or not cells:
         raise ValueError("need at least one player and one cell")
     faults = faults or Faults()
@@ -137,7 +140,7 @@ async def run_replay(
             }
             try:
                 result = await replay_cell(client, cell, n_players=n_players, seed=seed, faults=faults,
-                                           start=start, progress=bar.update)
+                                           start=start, progress=bar.update, enroll_days=enroll_days)
             except ReplayCheckError as exc:
                 tally.failures.append(str(exc))
                 rows.append({**row, "error": str(exc).splitlines()[0]})
@@ -147,4 +150,5 @@ async def run_replay(
     finally:
         bar.close()
     perf = client.recorder.summary(time.perf_counter() - started)
-    return _document(tally, rows, perf, faults, n_players=n_players, seed=seed, horizon=horizon, start=start)
+    return _document(tally, rows, perf, faults, n_players=n_players, seed=seed, horizon=horizon, start=start,
+                     enroll_days=enroll_days)

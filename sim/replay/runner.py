@@ -28,7 +28,7 @@ import numpy.typing as npt
 
 from app.bandit import REASONS, BanditConfig, Policy, player_keys
 from app.bandit.pooling import Prior
-from sim.engine import Cell
+from sim.engine import Cell, enrollment_starts
 from sim.experiments import FORCED_PULLS
 from sim.replay.client import ApiError, StrideClient
 from sim.replay.faults import FaultPlan, Faults
@@ -79,7 +79,7 @@ def cell_label(cell: Cell) -> str:
 class SentDecision:
     """One decision as the client saw it, and the reward it sent for it."""
 
-    calendar_day: int
+    calendar_day: int  # the player's own calendar day (its first day 1; the calendar's with one start)
     date: dt.date
     day: int
     decision_id: str
@@ -110,6 +110,7 @@ class CellReplay:
     # A pooling cell: the prior snapshots the service made at each day's end (id -> the
     # snapshot as answered); its players form one cohort.
     priors: dict[int, dict[str, Any]] = field(default_factory=dict)
+    enroll_days: int = 1  # the players enrolled over this many calendar days (one cohort)
 
     @property
     def pooled(self) -> bool:
@@ -131,7 +132,8 @@ class CellReplay:
         return out
 
     def rewards_by_calendar_day(self) -> FloatArray:
-        """Reward posted for calendar day d (row d - 1) per player; NaN where none was posted."""
+        """Reward posted for the player's own calendar day d (row d - 1; its first day is 1) per
+        player; NaN where none was posted."""
         out = np.full((self.horizon, len(self.run_ids)), np.nan)
         for j, log in enumerate(self.logs):
             for d in log:
@@ -176,8 +178,10 @@ class _CellRun:
     """One cell's replay in progress: each player's sent decisions, the late rewards held back,
     the problems found and the fault counts."""
 
-    def __init__(self, client: StrideClient, key: str, ids: list[int], plan: FaultPlan, start: dt.date) -> None:
+    def __init__(self, client: StrideClient, key: str, ids: list[int], plan: FaultPlan, start: dt.date,
+                 starts: IntArray, horizon: int) -> None:
         self.client, self.key, self.ids, self.plan, self.start = client, key, ids, plan, start
+        self.starts, self.horizon = starts, horizon
         n = len(ids)
         self.logs: list[list[SentDecision]] = [[] for _ in range(n)]
         self.pending: list[SentDecision | None] = [None] * n
@@ -185,16 +189,26 @@ class _CellRun:
         self.checks = {"retried_next_arm": 0, "duplicate_rewards": 0, "late_rewards": 0, "dropped_rewards": 0,
                        "skipped_days": 0}
 
+    def own_day(self, j: int, d: int) -> int | None:
+        """Player ``j``'s day of its own study calendar on calendar day ``d`` (1 on the day it
+        starts), None outside its ``horizon`` days."""
+        u = d - int(self.starts[j])
+        return u if 1 <= u <= self.horizon else None
+
     async def ask(self, j: int, d: int) -> SentDecision | None:
-        """Player ``j``'s next-arm on calendar day ``d`` (unless skipped; retried if planned)."""
+        """Player ``j``'s next-arm on calendar day ``d`` (unless skipped or not enrolled that day;
+        retried if planned)."""
         client, key, plan, problems = self.client, self.key, self.plan, self.problems
-        if plan.skip[d - 1, j]:
+        u = self.own_day(j, d)
+        if u is None:
+            return None
+        if plan.skip[u - 1, j]:
             self.checks["skipped_days"] += 1
             return None
         pid = str(self.ids[j])
         date = self.start + dt.timedelta(days=d - 1)
         out = await client.next_arm(pid, date, key=key)
-        if plan.retry[d - 1, j]:
+        if plan.retry[u - 1, j]:
             again = await client.next_arm(pid, date, key=key)
             self.checks["retried_next_arm"] += 1
             if not _same_decision(out, again):
@@ -204,7 +218,7 @@ class _CellRun:
         if out["day"] != expected_day or out.get("date", date.isoformat()) != date.isoformat():
             problems.append(f"player {pid} {date}: day {out['day']} date {out.get('date')}, expected day {expected_day}")
         sent = SentDecision(
-            calendar_day=d, date=date, day=int(out["day"]), decision_id=str(out["decision_id"]),
+            calendar_day=u, date=date, day=int(out["day"]), decision_id=str(out["decision_id"]),
             arm=int(out["arm"]["index"]), propensity=float(out["propensity"]), forced=bool(out.get("forced", False)),
             config_version=int(out["config_version"]), probabilities=_floats(out.get("probabilities")),
             reason=out.get("reason"), known_before=tuple(x.sent for x in log),
@@ -229,7 +243,8 @@ class _CellRun:
                 problems.append(f"player {pid} day {dec.day}: duplicate reward post answered {status} {body}")
 
     async def reward(self, j: int, d: int, dec: SentDecision | None) -> None:
-        """Post a reward held back from an earlier day, then day ``d``'s (dropped, held or sent)."""
+        """Post a reward held back from an earlier day, then the reward of calendar day ``d``'s
+        decision (dropped, held or sent)."""
         plan = self.plan
         late = self.pending[j]
         if late is not None:
@@ -238,12 +253,13 @@ class _CellRun:
             await self.post(j, late, bool(plan.duplicate[late.calendar_day - 1, j]))
         if dec is None:
             return
-        if plan.drop[d - 1, j]:
+        u = dec.calendar_day
+        if plan.drop[u - 1, j]:
             self.checks["dropped_rewards"] += 1
-        elif plan.late[d - 1, j]:
+        elif plan.late[u - 1, j]:
             self.pending[j] = dec
         else:
-            await self.post(j, dec, bool(plan.duplicate[d - 1, j]))
+            await self.post(j, dec, bool(plan.duplicate[u - 1, j]))
 
     async def day(self, d: int, simulator: Simulator, base: FloatArray, adjust: FloatArray,
                   shifts: FloatArray | None = None) -> None:
@@ -254,8 +270,9 @@ class _CellRun:
         present = [j for j in range(n) if decisions[j] is not None]
         if present:
             cols = np.array(present)
+            rows = np.array([decisions[j].calendar_day - 1 for j in present])  # type: ignore[union-attr]
             arms = np.array([decisions[j].arm for j in present], dtype=np.int64)  # type: ignore[union-attr]
-            steps = simulator.rewards(base[d - 1, cols], adjust[d - 1, cols], arms,
+            steps = simulator.rewards(base[rows, cols], adjust[rows, cols], arms,
                                       None if shifts is None else shifts[cols])
             for j, s in zip(present, steps, strict=True):
                 decisions[j].steps = int(s)  # type: ignore[union-attr]
@@ -274,8 +291,13 @@ async def replay_cell(
     name: str | None = None,
     progress: Callable[[int], object] | None = None,
     check_history: bool = True,
+    enroll_days: int = 1,
 ) -> CellReplay:
     """Replay ``cell`` for ``n_players`` virtual players through the API ``client`` talks to.
+
+    ``enroll_days`` > 1: the players enroll over that many calendar days as the engine's rolling
+    enrollment spreads one cohort (``sim.engine.enrollment_starts``), each then playing its own
+    ``horizon`` days; a pooling cell's snapshot is asked for at the end of every calendar day.
 
     ``client`` carries the admin key. Raises ``ReplayCheckError`` on any answer that breaks the
     API's promises (a retried next-arm that differs, a duplicate reward that is not idempotent,
@@ -295,20 +317,22 @@ async def replay_cell(
     exp_id = int(experiment["id"])
     key = await client.create_key(exp_id, label="replay")
 
-    run = _CellRun(client, key, ids, plan, start)
+    starts = enrollment_starts(n, n, enroll_days)
+    run = _CellRun(client, key, ids, plan, start, starts, horizon)
     priors: dict[int, dict[str, Any]] = {}
     pooled = cell.config.pooling is not None
-    for d in range(1, horizon + 1):
+    last = int(starts.max()) + horizon
+    for d in range(1, last + 1):
         await run.day(d, simulator, base, adjust, shifts)
-        if pooled and d < horizon:  # the day's end: every reward of the day is in
+        if pooled and d < last:  # the day's end: every reward of the day is in
             snap = await client.refresh_priors(exp_id)
             priors[int(snap["id"])] = snap
         if progress is not None:
             progress(n)
     # The last day's late rewards arrive after it.
-    await asyncio.gather(*(run.reward(j, horizon + 1, None) for j in range(n) if run.pending[j] is not None))
+    await asyncio.gather(*(run.reward(j, last + 1, None) for j in range(n) if run.pending[j] is not None))
 
-    result = CellReplay(cell, ids, seed, horizon, exp_id, run.logs, plan.counts(), run.checks, priors)
+    result = CellReplay(cell, ids, seed, horizon, exp_id, run.logs, plan.counts(), run.checks, priors, enroll_days)
     problems = run.problems
     if check_history:
         problems += await read_back(client, result, key)

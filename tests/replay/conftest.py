@@ -68,14 +68,16 @@ def replay_server(request: pytest.FixtureRequest, replay_server_env: dict[str, s
         yield s
 
 
-def replay_matching_the_engine(server: ServerProcess, cells: list[Cell], n_players: int, seed: int) -> dict[str, Any]:
+def replay_matching_the_engine(server: ServerProcess, cells: list[Cell], n_players: int, seed: int,
+                               enroll_days: int = 1) -> dict[str, Any]:
     """Replay ``cells`` through ``server`` and check the result document: no failures, and every
     decision equal to the engine's (arm, propensity, probabilities, reason, reward) and to the
     core's recomputation. Returns the document for the caller's own checks."""
 
     async def go() -> dict[str, Any]:
         async with StrideClient(server.url, key=server.admin_key, concurrency=8) as client:
-            return await run_replay(client, cells, n_players=n_players, seed=seed, progress=False)
+            return await run_replay(client, cells, n_players=n_players, seed=seed, progress=False,
+                                    enroll_days=enroll_days)
 
     doc = asyncio.run(go())
     assert doc["failures"] == []

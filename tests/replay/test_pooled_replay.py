@@ -16,6 +16,7 @@ from app.bandit import PoolingConfig
 from sim.engine import Cell
 from sim.experiments import cell, simulator
 from sim.harness.server import ServerProcess
+from sim.pooled import personalized_cell
 from sim.replay.client import StrideClient
 from sim.replay.runner import replay_cell
 from tests.replay.conftest import replay_matching_the_engine
@@ -44,7 +45,21 @@ def test_pooled_cohort_replay_has_zero_mismatches_against_the_engine(replay_serv
     replayed = cells()
 
     doc = replay_matching_the_engine(replay_server, replayed, PLAYERS, SEED)
-    assert all(row["config"]["pooling"] == {"kind": "empirical_bayes", "min_players": 2} for row in doc["cells"])
+    assert all(row["config"]["pooling"] == {"kind": "empirical_bayes", "min_players": 2, "model": "levels"}
+               for row in doc["cells"])
+
+
+@pytest.mark.slow
+def test_personalizing_cells_enrolled_over_days_have_zero_mismatches(replay_server: ServerProcess) -> None:
+    """The knowledge gradient over the "arms" posterior and the greedy choice over the "effects"
+    posterior, heterogeneous players who enroll over 6 days (the snapshot asked for at the end of
+    every calendar day): every decision equals the engine's rolling enrollment."""
+    sim = simulator("stationary", heterogeneity=0.2)
+    replayed = [personalized_cell("kg:arms", sim), personalized_cell("greedy:effects", sim)]
+    doc = replay_matching_the_engine(replay_server, replayed, 6, SEED, enroll_days=6)
+    assert doc["enroll_days"] == 6
+    assert [row["config"]["pooling"]["model"] for row in doc["cells"]] == ["arms", "effects"]
+    assert [row["config"]["strategy"]["kind"] for row in doc["cells"]] == ["kg", "egreedy"]
 
 
 @pytest.mark.slow
