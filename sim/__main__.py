@@ -235,6 +235,9 @@ def cmd_tune(a: argparse.Namespace) -> int:
     return 0
 
 
+POOLING_ON = PoolingConfig(kind="empirical_bayes")
+
+
 def cmd_bench(a: argparse.Namespace) -> int:
     sim = simulator("stationary", integer=not a.continuous)
     rates: dict[str, float] = {}
@@ -242,22 +245,29 @@ def cmd_bench(a: argparse.Namespace) -> int:
     print(f"{a.runs:,} runs x 70 days, stationary simulator, no forced exploration, {where}, "
           f"median of {a.repeat}; wall-clock decisions/s (decisions per CPU-second in brackets)"
           + (f"; cohort mode, cohorts of {a.cohort:,}, each strategy unpooled then pooled" if a.cohort else ""))
+    if any(":" in s for s in a.strategies) and not a.cohort:
+        print("bench: a personalizing cell (strategy:model) needs --cohort", file=sys.stderr)
+        return 2
+    from sim.pooled import personalized_cell
+
     variants = [(s, None) for s in a.strategies] if not a.cohort else [
-        (s, pool) for s in a.strategies for pool in (None, PoolingConfig(kind="empirical_bayes"))]
+        (s, pool) for s in a.strategies
+        for pool in ((POOLING_ON,) if ":" in s else (None, POOLING_ON))]
     for s, pool in variants:
-        label = s if not a.cohort else f"{s}{' pooled' if pool else ''}"
+        label = s if not a.cohort or ":" in s else f"{s}{' pooled' if pool else ''}"
+        one = personalized_cell(s, sim) if ":" in s else cell(s, sim, False, pooling=pool)
         walls, cpus = [], []
         for _ in range(a.repeat):
             c0 = _cpu()
             t0 = time.perf_counter()
-            run([cell(s, sim, False, pooling=pool)], a.seed, a.runs, workers=a.workers,
+            run([one], a.seed, a.runs, workers=a.workers,
                 chunk=a.chunk if not a.cohort else max(1, a.chunk // a.cohort) * a.cohort, progress=False,
-                scheduler=a.scheduler, cohort=a.cohort, refresh_days=a.refresh_days)
+                scheduler=a.scheduler, cohort=a.cohort, refresh_days=a.refresh_days, enroll_days=a.enroll_days)
             walls.append(time.perf_counter() - t0)
             cpus.append(_cpu() - c0)
         decisions = a.runs * sim.horizon
         rates[label] = decisions / statistics.median(walls)
-        ratio = f"  x{rates[label] / rates[s]:.2f} of unpooled" if pool else ""
+        ratio = f"  x{rates[label] / rates[s]:.2f} of unpooled" if pool and ":" not in s else ""
         print(f"  {label:20} {rates[label] / 1e6:7.2f} M/s  ({decisions / statistics.median(cpus) / 1e6:.2f} M/CPU-s)"
               f"{ratio}")
     print(f"peak RSS {_peak_rss_mb():.0f} MB")
@@ -345,6 +355,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--strategies", type=lambda s: s.split(","), default=list(STRATEGIES))
     p.add_argument("--cohort", type=int, help="cohort mode: each strategy unpooled and pooled, cohorts of this size")
     p.add_argument("--refresh-days", type=int, default=1, help="cohort mode: the prior's refresh period")
+    p.add_argument("--enroll-days", type=int, default=1, help="cohort mode: each cohort enrolls over this many days")
     p.add_argument("--json")
     p.set_defaults(func=cmd_bench)
 

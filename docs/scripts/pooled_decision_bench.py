@@ -33,11 +33,16 @@ from app.services.players import compute_decision
 from app.settings import Settings
 
 ARMS = [{"name": "A", "value": -0.2}, {"name": "B", "value": -0.1}, {"name": "C", "value": 0.0}]
-PAIRS = [
-    ({"kind": "thompson"}, {"kind": "mean"}),
-    ({"kind": "ucbt"}, {"kind": "mean"}),
-    ({"kind": "egreedy", "epsilon": 0.11}, {"kind": "regression", "lags": 7}),
-    ({"kind": "thompson"}, {"kind": "regression", "lags": 7}),
+LEVELS: dict[str, Any] = {"kind": "empirical_bayes"}
+# (strategy, oracle, pooling, forced pulls): the personalizing cells of `sim pooled` last.
+PAIRS: list[tuple[dict[str, Any], dict[str, Any], dict[str, Any], int]] = [
+    ({"kind": "thompson"}, {"kind": "mean"}, LEVELS, 1),
+    ({"kind": "ucbt"}, {"kind": "mean"}, LEVELS, 1),
+    ({"kind": "egreedy", "epsilon": 0.11}, {"kind": "regression", "lags": 7}, LEVELS, 1),
+    ({"kind": "thompson"}, {"kind": "regression", "lags": 7}, LEVELS, 1),
+    ({"kind": "kg"}, {"kind": "mean"}, {"kind": "empirical_bayes", "model": "arms"}, 0),
+    ({"kind": "kg"}, {"kind": "mean"}, {"kind": "empirical_bayes", "model": "effects"}, 0),
+    ({"kind": "ucbt"}, {"kind": "mean"}, {"kind": "empirical_bayes", "model": "arms"}, 0),
 ]
 
 
@@ -70,12 +75,17 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=400)
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--days", type=int, nargs="+", default=[5, 70])
+    parser.add_argument("--models", nargs="+", default=["levels", "arms", "effects"],
+                        help="only the pairs pooling with these models")
     args = parser.parse_args()
-    print(f"{'strategy/oracle':28} {'days':>4} {'unpooled us':>12} {'pooled us':>10} {'ratio':>6}")
-    for strategy, oracle in PAIRS:
-        base = {"arms": ARMS, "strategy": strategy, "oracle": oracle, "forced_pulls": 1, "seed": 3}
+    print(f"{'strategy/oracle/model':28} {'days':>4} {'unpooled us':>12} {'pooled us':>10} {'ratio':>6}")
+    for strategy, oracle, pooling, forced in PAIRS:
+        model = pooling.get("model", "levels")
+        if model not in args.models:
+            continue
+        base = {"arms": ARMS, "strategy": strategy, "oracle": oracle, "forced_pulls": forced, "seed": 3}
         plain = compile_version(1, 1, base)
-        pooled = compile_version(1, 1, {**base, "pooling": {"kind": "empirical_bayes"}})
+        pooled = compile_version(1, 1, {**base, "pooling": pooling})
         prior = _population(pooled, 2000, 30)
         assert prior is not None
         batch = as_batch(pooled.policy.config, prior)
@@ -86,7 +96,8 @@ def main() -> None:
                 off.append(_time(lambda c=plain, lg=log: compute_decision(c, "p-1", lg), args.calls))
                 on.append(_time(lambda c=pooled, lg=log, b=batch: compute_decision(c, "p-1", lg, b), args.calls))
             a, b = statistics.median(off) * 1e6, statistics.median(on) * 1e6
-            print(f"{strategy['kind'] + '/' + oracle['kind']:28} {days:>4} {a:12.1f} {b:10.1f} {b / a:6.2f}")
+            label = f"{strategy['kind']}/{oracle['kind']}/{model}"
+            print(f"{label:28} {days:>4} {a:12.1f} {b:10.1f} {b / a:6.2f}")
 
     with tempfile.TemporaryDirectory() as tmp:
         url = f"sqlite:///{Path(tmp) / 'bench.db'}"

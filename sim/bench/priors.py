@@ -213,6 +213,24 @@ def run_backend(backend: str, args: argparse.Namespace, worker_processes: int = 
             refresh_s.append(s)
             snaps.append(snap)
         assert all(s["params"] == snaps[0]["params"] for s in snaps)  # the same rows: the same prior
+        by_model = {"levels": [round(x, 2) for x in refresh_s]}
+        for model in (m for m in args.models if m != "levels"):  # the same rows, a new config version
+            r = admin.patch(f"/experiments/{big}", json={"pooling": {"kind": "empirical_bayes", "model": model}})
+            r.raise_for_status()
+            times = []
+            for _ in range(args.repeat):
+                t, snap = _refresh(admin, big)
+                assert snap["pooled"] and snap["players"] == args.players
+                times.append(round(t, 2))
+            by_model[model] = times
+        if args.refresh_only:
+            return {"backend": backend, "worker_processes": worker_processes,
+                    "refresh": {"players": args.players, "days": args.days, "insert_s": round(insert_s, 2),
+                                "refresh_s_by_model": by_model,
+                                "median_s_by_model": {m: _median(v) for m, v in by_model.items()}}}
+        if len(by_model) > 1:  # the loops below run with the levels model
+            r = admin.patch(f"/experiments/{big}", json={"pooling": {"kind": "empirical_bayes"}})
+            r.raise_for_status()
 
         pooled_id, pooled_key = _experiment(admin, f"on-{secrets.token_hex(3)}", pooled=True)
         plain_id, plain_key = _experiment(admin, f"off-{secrets.token_hex(3)}", pooled=False)
@@ -282,6 +300,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--worker-processes", type=int, nargs="+", default=[1],
                         help="STRIDE_WORKER_PROCESSES of the server, one run per value (0: the refresh "
                         "in a worker thread of the API process)")
+    parser.add_argument("--models", nargs="+", default=["levels"], choices=["levels", "arms", "effects"],
+                        help="pooling models whose refresh of the same rows is timed (a new config version each)")
+    parser.add_argument("--refresh-only", action="store_true", help="time the refreshes, skip the next-arm loops")
     parser.add_argument("--out", type=Path)
     args = parser.parse_args(argv)
     backends = ["sqlite", "postgres"] if args.backend == "both" else [args.backend]
