@@ -85,6 +85,8 @@ def results_json(results: Sequence[CellResult], bounds: dict[str, Bound], runs: 
         "cells": [_entry(r) for r in results],
         "bound": {k: b.overall for k, b in bounds.items()},
         "bound_detail": {k: vars(b) for k, b in bounds.items()},
+        # the population-best fixed arm: with players alike, the always-best-arm policy itself
+        "fixed_arm": {k: b.overall for k, b in bounds.items()},
         "paper_best": {s: dict(zip(("forced", "strategy", "printed_overall"), paper_best(s), strict=True))
                        for s in SIMULATORS},
     }
@@ -106,7 +108,9 @@ def write_report(path: Path, data: dict[str, Any], settings: dict[str, str]) -> 
                   f"Paper's best printed cell: {best['strategy']} ({'forced' if best['forced'] else 'no forced'}), "
                   f"printed {printed:.1f}; here {best['overall']:.1f} ({best['overall_se']:.1f}). "
                   f"Always-best-arm bound: {b['overall']:.1f} ({b['overall_se']:.1f}), last 7 days "
-                  f"{b['last7']:.1f} ({b['last7_se']:.1f}).", "",
+                  f"{b['last7']:.1f} ({b['last7_se']:.1f}). The population-best fixed arm (every player C "
+                  "every day) is the same policy here: the paper's players respond alike, so there is no "
+                  "personalization headroom (`sim pooled` reports it for players who differ).", "",
                   "| forced | strategy | f | overall (SE) | last 7 (SE) | vs paper best here | vs printed | vs bound |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for c in (c for c in cells if c["simulator"] == sim):

@@ -16,6 +16,7 @@ def test_beyond_outputs(tmp_path: Path) -> None:
                  "--no-progress"]) == 0
     doc = json.loads((tmp_path / "results.json").read_text())
     assert set(doc["bound"]) == {"stationary", "pattern"}
+    assert doc["fixed_arm"] == doc["bound"]  # players alike: the population's best arm is everyone's
     cells = doc["cells"]
     keys = {(c["simulator"], c["forced"], c["strategy"], c["min_propensity"]) for c in cells if not c["paper_best"]}
     assert keys == {(s, f, x, m) for s in ("stationary", "pattern") for f in (False, True) for x in BEYOND
@@ -27,7 +28,7 @@ def test_beyond_outputs(tmp_path: Path) -> None:
             + 4 * c["overall_se"]
     assert sum(c["paper_best"] for c in cells) == 2
     report = (tmp_path / "report.md").read_text()
-    assert "Price of the floor" in report and "vs bound" in report
+    assert "Price of the floor" in report and "vs bound" in report and "population-best fixed arm" in report
 
 
 def test_paper_best_is_the_printed_maximum() -> None:
