@@ -154,7 +154,8 @@ def cmd_pooled(a: argparse.Namespace) -> int:
     hs = _floats(a.heterogeneity)
     strategies = list(POOLED_STRATEGIES) if a.strategies is None else [s for s in a.strategies if s]
     personalized = list(PERSONALIZED) if a.personalized is None else [s for s in a.personalized if s]
-    cells = pooled_cells(hs, strategies, not a.continuous, personalized=personalized)
+    names = SIMULATORS if a.simulators is None else tuple(a.simulators.split(","))
+    cells = pooled_cells(hs, strategies, not a.continuous, personalized=personalized, simulators=names)
     chunk = a.chunk if a.chunk is not None else max(1, DEFAULT_CHUNK // a.cohort) * a.cohort
     t0 = time.perf_counter()
     results = {}
@@ -163,7 +164,7 @@ def cmd_pooled(a: argparse.Namespace) -> int:
                             progress=False if a.no_progress else None, cohort=a.cohort, refresh_days=a.refresh_days,
                             enroll_days=days)
     engine_s = time.perf_counter() - t0
-    sims = {(name, h): simulator(name, integer=not a.continuous, heterogeneity=h) for name in SIMULATORS for h in hs}
+    sims = {(name, h): simulator(name, integer=not a.continuous, heterogeneity=h) for name in names for h in hs}
     bounds = {k: cohort_bound(sim, a.seed, a.runs, a.cohort, chunk) for k, sim in sims.items()}
     fixed = {k: cohort_fixed_arm(sim, a.seed, a.runs, a.cohort, chunk) for k, sim in sims.items()}
     elapsed = time.perf_counter() - t0
@@ -317,8 +318,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--strategies", type=lambda s: s.split(","),
                    help="unpooled and pooled cells (default: the paper's and thompson; '' for none)")
     p.add_argument("--personalized", type=lambda s: s.split(","),
-                   help="personalizing cells, strategy:model (default: " + ",".join(("kg:arms", "kg:effects",
-                   "greedy:arms", "greedy:effects")) + "; '' for none)")
+                   help="personalizing cells, strategy:model[:min_players] (default: kg:arms:100,"
+                   "kg:effects:100,greedy:effects:100; '' for none)")
+    p.add_argument("--simulators", help="comma-separated (default: stationary,pattern)")
     p.add_argument("--enroll-days", default="1", help="comma-separated enrollment windows in days (1: every "
                    "cohort starts together; 56: over 8 weeks); each window runs every cell")
     p.add_argument("--seed", type=int, default=0)

@@ -31,33 +31,36 @@ __all__ = ["PERSONALIZED", "POOLED_STRATEGIES", "Bound", "cohort_bound", "cohort
 
 POOLED_STRATEGIES = (*STRATEGIES, "thompson")
 POOLING = PoolingConfig(kind="empirical_bayes")
-# Personalizing cells, "<strategy>:<pooling model>": the knowledge gradient with the study's
-# horizon or the greedy choice (epsilon-greedy at 0) over the "arms" / "effects" posterior, with
-# no forced phase (a new player starts on what the population's prior says is best).
-PERSONALIZED = ("kg:arms", "kg:effects", "greedy:arms", "greedy:effects")
+# Personalizing cells, "<strategy>:<pooling model>[:<min_players>]": the knowledge gradient
+# with the study's horizon or the greedy choice (epsilon-greedy at 0) over the "arms" / "effects"
+# posterior, with no forced phase (a new player starts on what the population's prior says is
+# best); min_players (default 2) players with data for every arm before a prior is used.
+PERSONALIZED = ("kg:arms:100", "kg:effects:100", "greedy:effects:100")
 _PERSONAL_STRATEGY = {"kg": lambda sim: {"kind": "kg", "horizon": sim.horizon},
                       "greedy": lambda sim: {"kind": "egreedy", "epsilon": 0.0}}
 
 
 def personalized_cell(name: str, sim: Simulator) -> Cell:
-    """The cell of a ``PERSONALIZED`` name in ``sim`` (named ``name``)."""
-    strategy, _, model = name.partition(":")
-    if strategy not in _PERSONAL_STRATEGY or model not in ("arms", "effects", "levels"):
-        raise ValueError(f"unknown personalizing cell {name!r} (strategy:model, e.g. kg:arms)")
+    """The cell of a ``PERSONALIZED``-style name in ``sim`` (named ``name``)."""
+    strategy, model, *rest = name.split(":") + ([] if ":" in name else [""])
+    if strategy not in _PERSONAL_STRATEGY or model not in ("arms", "effects", "levels") or len(rest) > 1 or (
+            rest and not rest[0].isdigit()):
+        raise ValueError(f"unknown personalizing cell {name!r} (strategy:model[:min_players], e.g. kg:arms:100)")
+    pooling = {"kind": "empirical_bayes", "model": model, "min_players": int(rest[0]) if rest else 2}
     config = BanditConfig(arm_values=ARM_VALUES, strategy=_PERSONAL_STRATEGY[strategy](sim), forced_pulls=0,
-                          pooling={"kind": "empirical_bayes", "model": model})
+                          pooling=pooling)
     return Cell(name, sim, config)
 
 
 def pooled_cells(heterogeneity: Sequence[float], strategies: Sequence[str] = POOLED_STRATEGIES,
                  integer: bool = True, pooling: PoolingConfig = POOLING,
-                 personalized: Sequence[str] = PERSONALIZED) -> list[Cell]:
+                 personalized: Sequence[str] = PERSONALIZED, simulators: Sequence[str] = SIMULATORS) -> list[Cell]:
     """(simulator, h, strategy, unpooled then pooled) cells, then each personalizing cell, in
     that order per (simulator, h)."""
     out = []
-    for name in SIMULATORS:
+    for name in simulators:
         for h in heterogeneity:
-            sim = simulator(name, integer=integer, heterogeneity=h)
+            sim = simulator(name, integer=integer, heterogeneity=h)  # type: ignore[arg-type]
             for s in strategies:
                 out.append(cell(s, sim, False))
                 out.append(cell(s, sim, False, pooling=pooling))
