@@ -32,12 +32,13 @@ __all__ = ["PERSONALIZED", "POOLED_STRATEGIES", "Bound", "cohort_bound", "cohort
 POOLED_STRATEGIES = (*STRATEGIES, "thompson")
 POOLING = PoolingConfig(kind="empirical_bayes")
 # Personalizing cells, "<strategy>:<pooling model>[:<min_players>]": the knowledge gradient
-# with the study's horizon or the greedy choice (epsilon-greedy at 0) over the "arms" / "effects"
-# posterior, with no forced phase (a new player starts on what the population's prior says is
+# with the study's horizon, the greedy choice (epsilon-greedy at 0), UCBT or Thompson sampling
+# (their defaults) over the "arms" / "effects" posterior, with no forced phase (a new player starts on what the population's prior says is
 # best); min_players (default 2) players with data for every arm before a prior is used.
 PERSONALIZED = ("kg:arms:100", "kg:effects:100", "greedy:effects:100")
 _PERSONAL_STRATEGY = {"kg": lambda sim: {"kind": "kg", "horizon": sim.horizon},
-                      "greedy": lambda sim: {"kind": "egreedy", "epsilon": 0.0}}
+                      "greedy": lambda sim: {"kind": "egreedy", "epsilon": 0.0},
+                      "ucbt": lambda sim: {"kind": "ucbt"}, "thompson": lambda sim: {"kind": "thompson"}}
 
 
 def personalized_cell(name: str, sim: Simulator) -> Cell:
