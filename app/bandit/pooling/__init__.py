@@ -32,6 +32,14 @@ own observations and the prior's m, 0 without any), B = sigma_a^2 / (sigma_a^2 +
 uncertainty of the arm relative to the player's level, which is common to all arms and so does
 not bear on which arm is best), dof = k_a - 1, k_a the players with pulls of a.
 
+**Mean oracle, "effects" and "arms" models** (``PoolingConfig.model``; "levels" is the model
+above). Both the level variance s^2 and the arm-effect variance tau^2 are estimated (the
+"arms" model fixes s^2 = 0), the arm means are re-weighted as a random-effects mean, and a prior
+exists from a cohort's second day; the posterior splits what a player's observations of an arm
+say between its level and that arm's own effect, so a player whose best arm disappoints it can
+leave that arm (``fit._fit_mean_effects``, ``posterior._effects_posterior``; docs/pooling.md,
+"Personalization").
+
 **Regression oracle.** Each coefficient j of the players' own fits (players whose fit is used
 and has residual degrees of freedom; estimate beta_ij, sampling variance
 v_ij = s_i^2 (X_i'X_i)^-1_jj) goes through the same DerSimonian-Laird estimator, giving b_j,
