@@ -1,4 +1,6 @@
-"""Command line: ``python -m app.cli {migrate,create-admin-key,revoke-key,load-experiments,bootstrap-demo,openapi}``."""
+"""Command line: ``python -m app.cli {migrate,create-key,create-admin-key,revoke-key,load-experiments,bootstrap-demo,openapi}``.
+
+Writes made here are recorded in the audit log with key id ``cli`` and role admin."""
 
 from __future__ import annotations
 
@@ -13,8 +15,11 @@ from pathlib import Path
 from app.db import Database
 from app.db.migrate import upgrade_head
 from app.schemas.experiments import ExperimentCreate
+from app.services import audit
 from app.services import experiments as experiments_service
 from app.services import keys as keys_service
+from app.services.audit import CLI, Actor
+from app.services.errors import ServiceError
 from app.settings import Settings, get_settings
 
 DEMO_EXPERIMENT = {
@@ -48,13 +53,48 @@ def cmd_migrate(settings: Settings, _: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_create_admin_key(settings: Settings, args: argparse.Namespace) -> int:
+CLI_ACTOR = Actor(CLI, "admin")
+
+
+def cmd_create_key(settings: Settings, args: argparse.Namespace) -> int:
+    role, experiment_id = args.role, args.experiment
+    if role == "admin" and experiment_id is not None:
+        print("an admin key belongs to no experiment: leave out --experiment", file=sys.stderr)
+        return 2
+    if role in ("manager", "client") and experiment_id is None:
+        print(f"a {role} key belongs to one experiment: give --experiment ID", file=sys.stderr)
+        return 2
+    expires_at = None
+    if args.expires_at is not None:
+        try:
+            expires_at = dt.datetime.fromisoformat(args.expires_at)
+        except ValueError:
+            expires_at = None
+        if expires_at is None or expires_at.tzinfo is None:
+            print("--expires-at needs a UTC offset, e.g. 2027-01-01T00:00:00+00:00", file=sys.stderr)
+            return 2
     db = _db(settings)
-    with db.transaction() as session:
-        created = keys_service.create_key(session, "admin", None, args.label, _now())
-    db.dispose()
-    print(f"admin key (shown once, stored hashed; id {created.id}):\n{created.key}")
+    try:
+        with db.transaction() as session:
+            if experiment_id is not None:
+                experiments_service.require_experiment(session, experiment_id)
+            created = keys_service.create_key(
+                session, role, experiment_id, args.label, _now(), expires_at=expires_at, actor=CLI_ACTOR
+            )
+    except ServiceError as exc:
+        print(exc.detail, file=sys.stderr)
+        return 1
+    finally:
+        db.dispose()
+    scope = "every experiment" if experiment_id is None else f"experiment {experiment_id}"
+    until = f", expires {expires_at.isoformat()}" if expires_at else ""
+    print(f"{role} key for {scope} (shown once, stored hashed; id {created.id}{until}):\n{created.key}")
     return 0
+
+
+def cmd_create_admin_key(settings: Settings, args: argparse.Namespace) -> int:
+    args.role, args.experiment, args.expires_at = "admin", None, None
+    return cmd_create_key(settings, args)
 
 
 def cmd_revoke_key(settings: Settings, args: argparse.Namespace) -> int:
@@ -66,7 +106,10 @@ def cmd_revoke_key(settings: Settings, args: argparse.Namespace) -> int:
         if row is None:
             print(f"no key {args.key_id}", file=sys.stderr)
             return 1
-        repo.revoke_key(session, args.key_id, _now())
+        now = _now()
+        changed = repo.revoke_key(session, args.key_id, now)
+        audit.record(session, CLI_ACTOR, now, "key.revoke", row.experiment_id, args.key_id, changed=changed,
+                     role=row.role)
     db.dispose()
     print(f"revoked {args.key_id}")
     return 0
@@ -75,7 +118,7 @@ def cmd_revoke_key(settings: Settings, args: argparse.Namespace) -> int:
 def cmd_load_experiments(settings: Settings, args: argparse.Namespace) -> int:
     db = _db(settings)
     with db.transaction() as session:
-        for exp, outcome in experiments_service.load_experiments_file(session, Path(args.file), _now()):
+        for exp, outcome in experiments_service.load_experiments_file(session, Path(args.file), _now(), CLI_ACTOR):
             print(f"{exp.name}: id {exp.id}, version {exp.version} ({outcome})")
     db.dispose()
     return 0
@@ -106,7 +149,7 @@ def cmd_bootstrap_demo(settings: Settings, args: argparse.Namespace) -> int:
     admin_key, admin_source = _admin_key(settings, db)
     with db.transaction() as session:
         exp, outcome = experiments_service.upsert_experiment(
-            session, ExperimentCreate.model_validate(DEMO_EXPERIMENT), _now()
+            session, ExperimentCreate.model_validate(DEMO_EXPERIMENT), _now(), CLI_ACTOR
         )
         client = keys_service.create_key(session, "client", exp.id, "demo client key", _now())
     db.dispose()
@@ -157,6 +200,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m app.cli", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("migrate", help="alembic upgrade head").set_defaults(func=cmd_migrate)
+    p = sub.add_parser("create-key", help="store a new key of any role (hashed) and print it once")
+    p.add_argument("--role", required=True, choices=keys_service.ROLES)
+    p.add_argument("--experiment", type=int, default=None,
+                   help="the experiment the key belongs to (manager, client: required; analyst: omit for all)")
+    p.add_argument("--label", default=None)
+    p.add_argument("--expires-at", default=None, help="ISO 8601 with a UTC offset; default: never")
+    p.set_defaults(func=cmd_create_key)
     p = sub.add_parser("create-admin-key", help="store a new admin key (hashed) and print it once")
     p.add_argument("--label", default=None)
     p.set_defaults(func=cmd_create_admin_key)

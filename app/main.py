@@ -16,11 +16,12 @@ from app.api.deps import Clock, authorize_invalid_request, utc_now
 from app.api.limits import LimitsMiddleware
 from app.api.openapi import install_client_openapi, operation_id
 from app.api.problems import install_problem_handlers, install_problem_openapi
-from app.api.routes import dashboard, experiments, health, players, priors, study, voids
+from app.api.routes import access, dashboard, experiments, health, players, priors, study, voids
 from app.db import Database
 from app.db.migrate import upgrade_head
 from app.metrics import Metrics, MetricsMiddleware
 from app.services import experiments as experiments_service
+from app.services.audit import Actor
 from app.services.errors import Conflict
 from app.services.experiments import VersionCache
 from app.services.keys import PrincipalCache
@@ -32,14 +33,19 @@ __all__ = ["app", "configure_logging", "create_app", "document_settings", "telem
 
 log = logging.getLogger("stride")
 
+# Who loaded the experiments of STRIDE_EXPERIMENTS_FILE at startup, in the audit log.
+EXPERIMENTS_FILE = Actor("STRIDE_EXPERIMENTS_FILE", "admin")
+
 DESCRIPTION = """
 Stride decides, per player and day, which intervention an exergame shows, with a short-horizon
 bandit (the core in `app.bandit`), and learns from the day's step count.
 
-* Admin key (`STRIDE_ADMIN_KEY`, or one stored by `python -m app.cli create-admin-key`): manage
-  experiments and issue client keys.
-* Client key (one experiment): every `/players/...` call is scoped to its experiment; ids of other
-  experiments answer 404 as if they did not exist.
+* Key roles (each operation lists the roles it accepts under `x-roles`): admin (everything;
+  `STRIDE_ADMIN_KEY` or `python -m app.cli create-key`), manager (one experiment: its config, its
+  client and analyst keys, voids, prior refreshes), analyst (read only, one experiment or all),
+  client (the `/players/...` calls of one experiment). A key of one experiment gets 404 for any
+  other, as if it did not exist; a role an endpoint does not accept gets 403 `role_forbidden`.
+* Writes made with a key (not the players' own calls) are recorded in the experiment's audit log.
 * Errors are RFC 9457 `application/problem+json` with a stable `code`.
 """
 
@@ -52,7 +58,7 @@ def _startup(settings: Settings, db: Database) -> None:
             try:
                 with db.transaction() as session:
                     loaded = experiments_service.load_experiments_file(
-                        session, settings.experiments_file, dt.datetime.now(dt.UTC)
+                        session, settings.experiments_file, dt.datetime.now(dt.UTC), EXPERIMENTS_FILE
                     )
                 break
             except Conflict:  # another worker process loaded the same file at the same moment
@@ -174,6 +180,7 @@ def create_app(settings: Settings | None = None, clock: Clock = utc_now) -> Fast
     app.include_router(voids.router)
     app.include_router(priors.router)
     app.include_router(study.router)
+    app.include_router(access.router)
     app.include_router(health.router)
     app.include_router(dashboard.router)
     return app

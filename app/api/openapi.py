@@ -13,6 +13,8 @@ Rules applied to the whole document, so that fields and routes added later follo
 - Every operation that takes a key declares the refusals every such request can meet, 429
   (rate limit) and 503 (overloaded, database unavailable), as problem+json, so generated
   clients have an error model for them.
+- Every operation that takes a key names the roles it accepts (``x-roles``, and a last line of
+  its description), from the one table in ``app.api.roles``.
 - Each operationId is the route function's name (``create_key``), so generated methods are named
   by it rather than by FastAPI's path-derived id; FastAPI warns about a duplicate.
 """
@@ -27,6 +29,7 @@ from fastapi import FastAPI
 from fastapi.routing import APIRoute
 
 from app.api.problems import MEDIA_TYPE
+from app.api.roles import ENDPOINT_ROLES, roles_line
 
 __all__ = [
     "OPTIONAL_BODY_NOTE",
@@ -126,6 +129,17 @@ def _declare_refusals(doc: dict[str, Any]) -> None:
                 )
 
 
+def _declare_roles(doc: dict[str, Any]) -> None:
+    for ops in doc.get("paths", {}).values():
+        for op in ops.values():
+            roles = ENDPOINT_ROLES.get(op.get("operationId", ""))
+            if roles is None:
+                continue
+            op["x-roles"] = list(roles)
+            line = roles_line(op["operationId"])
+            op["description"] = f"{op['description']}\n\n{line}" if op.get("description") else line
+
+
 def install_client_openapi(app: FastAPI) -> None:
     """Apply the rules above to the app's document (after the other document hooks)."""
     base = app.openapi
@@ -137,6 +151,7 @@ def install_client_openapi(app: FastAPI) -> None:
         _move_defaults(doc)
         _plain_optional_bodies(doc)
         _declare_refusals(doc)
+        _declare_roles(doc)
         app.openapi_schema = doc
         return doc
 

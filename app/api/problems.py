@@ -189,9 +189,11 @@ def problem_responses(*statuses: int, described: Mapping[int, str] | None = None
     """OpenAPI ``responses`` entries for the given error statuses; ``described`` replaces the
     generic description of some of them with the endpoint's own."""
     descriptions = {
-        401: "Missing, unknown or revoked API key (codes: unauthorized, invalid_key, revoked_key).",
-        403: "The key's role cannot use this endpoint (code: forbidden).",
-        404: "Not found, or belongs to another experiment.",
+        401: "Missing, unknown, revoked or expired API key (codes: unauthorized, invalid_key, revoked_key, "
+        "expired_key).",
+        403: "The key's role cannot use this endpoint (code: role_forbidden; the x-roles of the operation "
+        "lists the roles it accepts).",
+        404: "Not found, or belongs to another experiment than the key's.",
         409: "Conflict with the stored state.",
         413: "Request body too large (code: payload_too_large), or an evaluation over more "
         "decisions than STRIDE_EVALUATE_MAX_DECISIONS (code: evaluation_too_large).",
@@ -228,7 +230,7 @@ def install_problem_openapi(app: FastAPI) -> None:
         doc.setdefault("components", {}).setdefault("securitySchemes", {})[SECURITY_SCHEME] = {
             "type": "http",
             "scheme": "bearer",
-            "description": "Authorization: Bearer <admin or client key>",
+            "description": "Authorization: Bearer <key> (roles admin, manager, analyst, client)",
         }
         for ops in doc.get("paths", {}).values():
             for op in ops.values():

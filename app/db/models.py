@@ -29,6 +29,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 __all__ = [
     "ApiKey",
+    "AuditEntry",
     "Base",
     "Decision",
     "Experiment",
@@ -87,13 +88,16 @@ class ExperimentVersion(Base):
 
 
 class ApiKey(Base):
-    """An API key, stored as a public prefix (to find it) and the SHA-256 of the whole key."""
+    """An API key, stored as a public prefix (to find it) and the SHA-256 of the whole key. Its
+    role decides what it may call (app.api.roles); admin keys are global, manager and client
+    keys belong to one experiment, an analyst key to one experiment or (NULL) to all."""
 
     __tablename__ = "api_keys"
     __table_args__ = (
-        CheckConstraint("role IN ('admin', 'client')", name="role"),
+        CheckConstraint("role IN ('admin', 'manager', 'analyst', 'client')", name="role"),
         CheckConstraint(
-            "(role = 'admin' AND experiment_id IS NULL) OR (role = 'client' AND experiment_id IS NOT NULL)",
+            "(role = 'admin' AND experiment_id IS NULL) OR role = 'analyst' "
+            "OR (role IN ('manager', 'client') AND experiment_id IS NOT NULL)",
             name="scope",
         ),
     )
@@ -108,6 +112,30 @@ class ApiKey(Base):
     label: Mapped[str | None] = mapped_column(String(200))
     created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
     revoked_at: Mapped[dt.datetime | None] = mapped_column(Timestamp)
+    expires_at: Mapped[dt.datetime | None] = mapped_column(Timestamp)  # NULL: never expires
+
+
+class AuditEntry(Base):
+    """One write to an experiment's study made with a key (not a player's own call): when, by
+    which key and role, what (``action``), on which object, the config version before and after,
+    and a few facts as JSON. Append only: the service inserts rows and never updates or deletes
+    one; they go with their experiment only (``ON DELETE CASCADE``). ``experiment_id`` is NULL
+    for a write outside any experiment (a global key made on the command line)."""
+
+    __tablename__ = "audit_log"
+    __table_args__ = (Index("ix_audit_log_experiment", "experiment_id", "id"),)
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    at: Mapped[dt.datetime] = mapped_column(Timestamp)
+    experiment_id: Mapped[int | None] = mapped_column(BigId, ForeignKey("experiments.id", ondelete="CASCADE"))
+    key_id: Mapped[str] = mapped_column(String(40))
+    role: Mapped[str] = mapped_column(String(16))
+    action: Mapped[str] = mapped_column(String(32))
+    object_id: Mapped[str | None] = mapped_column(String(64))
+    version_before: Mapped[int | None] = mapped_column(Integer)
+    version_after: Mapped[int | None] = mapped_column(Integer)
+    changed: Mapped[bool] = mapped_column(Boolean)  # false: the request succeeded changing nothing
+    detail: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True))
 
 
 class Player(Base):

@@ -6,7 +6,7 @@ import datetime as dt
 from dataclasses import dataclass
 from typing import Any, cast
 
-from sqlalchemy import Connection, Table, bindparam, func, select, update
+from sqlalchemy import Connection, Table, bindparam, func, select, true, update
 
 from app.db.models import ApiKey, Experiment, ExperimentVersion
 from app.repositories._util import utc
@@ -70,6 +70,7 @@ class KeyRow:
     label: str | None
     created_at: dt.datetime
     revoked_at: dt.datetime | None
+    expires_at: dt.datetime | None = None
 
 
 def _experiment_query() -> Any:
@@ -132,9 +133,13 @@ def get_experiment_by_name(session: Connection, name: str) -> ExperimentRow | No
     return _experiment(row) if row else None
 
 
-def list_experiments(session: Connection, limit: int, offset: int) -> tuple[list[ExperimentRow], int]:
-    rows = session.execute(_experiment_query().order_by(_exp.c.id).limit(limit).offset(offset)).all()
-    total = session.execute(select(func.count()).select_from(_exp)).scalar_one()
+def list_experiments(
+    session: Connection, limit: int, offset: int, only: int | None = None
+) -> tuple[list[ExperimentRow], int]:
+    """A page of experiments by id, and how many there are; ``only``: that one experiment's id."""
+    where = _exp.c.id == only if only is not None else true()
+    rows = session.execute(_experiment_query().where(where).order_by(_exp.c.id).limit(limit).offset(offset)).all()
+    total = session.execute(select(func.count()).select_from(_exp).where(where)).scalar_one()
     return [_experiment(r) for r in rows], int(total)
 
 
@@ -184,6 +189,7 @@ _KEY_COLUMNS = (
     _key.c.label,
     _key.c.created_at,
     _key.c.revoked_at,
+    _key.c.expires_at,
 )
 
 
@@ -197,6 +203,7 @@ def _keyrow(row: Any) -> KeyRow:
         row.label,
         utc(row.created_at),
         utc(row.revoked_at),  # type: ignore[arg-type]
+        utc(row.expires_at),  # type: ignore[arg-type]
     )
 
 
@@ -210,6 +217,7 @@ def insert_key(
     experiment_id: int | None,
     label: str | None,
     now: dt.datetime,
+    expires_at: dt.datetime | None = None,
 ) -> KeyRow:
     session.execute(
         _key.insert().values(
@@ -220,9 +228,10 @@ def insert_key(
             experiment_id=experiment_id,
             label=label,
             created_at=now,
+            expires_at=expires_at,
         )
     )
-    return KeyRow(key_id, prefix, key_hash, role, experiment_id, label, now, None)
+    return KeyRow(key_id, prefix, key_hash, role, experiment_id, label, now, None, expires_at)
 
 
 @dataclass(frozen=True)
@@ -240,6 +249,7 @@ class AuthRow:
     calendar: str | None = None
     max_days_ahead: int | None = None
     max_days_behind: int | None = None
+    expires_at: dt.datetime | None = None
 
 
 _FIND_KEY = (
@@ -254,6 +264,7 @@ _FIND_KEY = (
         _exp.c.calendar,
         _exp.c.max_days_ahead,
         _exp.c.max_days_behind,
+        _key.c.expires_at,
     )
     .select_from(_key.outerjoin(_exp, _exp.c.id == _key.c.experiment_id))
     .where(_key.c.prefix == bindparam("prefix"))
@@ -264,7 +275,7 @@ def find_key(session: Connection, prefix: str) -> AuthRow | None:
     row = session.execute(_FIND_KEY, {"prefix": prefix}).first()
     if row is None:
         return None
-    return AuthRow(row[0], row[1], row[2], row[3], row[4] is not None, row[5], utc(row[6]), *row[7:10])
+    return AuthRow(row[0], row[1], row[2], row[3], row[4] is not None, row[5], utc(row[6]), *row[7:10], utc(row[10]))
 
 
 def find_key_by_hash(session: Connection, key_hash: str) -> KeyRow | None:
@@ -286,7 +297,9 @@ def list_keys(session: Connection, experiment_id: int) -> list[KeyRow]:
     return [_keyrow(r) for r in rows]
 
 
-def revoke_key(session: Connection, key_id: str, now: dt.datetime) -> None:
-    session.execute(
+def revoke_key(session: Connection, key_id: str, now: dt.datetime) -> bool:
+    """Revoke the key unless it is revoked already; True if this call revoked it."""
+    result = session.execute(
         update(_key).where((_key.c.id == key_id) & _key.c.revoked_at.is_(None)).values(revoked_at=now)
     )
+    return bool(result.rowcount)

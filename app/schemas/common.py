@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, StrictInt
 
-__all__ = ["IsoDate", "PlayerId", "RequestModel", "ResponseModel", "StorableStr", "StrictInt"]
+__all__ = ["IsoDate", "PlayerId", "RequestModel", "ResponseModel", "StorableStr", "StrictInt", "timestamp_text"]
 
 _DATE = re.compile(r"\d{4}-\d{2}-\d{2}")
 
@@ -23,6 +23,13 @@ def _iso_date(value: Any) -> Any:
         return dt.date.fromisoformat(value)
     except ValueError as exc:
         raise ValueError(f"invalid calendar date: {exc}") from None
+
+
+def timestamp_text(value: Any) -> Any:
+    """An ISO 8601 timestamp string only (pydantic would read a number as Unix seconds)."""
+    if not isinstance(value, str | dt.datetime):
+        raise ValueError("must be an ISO 8601 timestamp string with a UTC offset")
+    return value
 
 
 _UNSTORABLE = re.compile("[\x00\ud800-\udfff]")

@@ -5,11 +5,11 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Literal
 
-from pydantic import Field, StrictBool, StrictInt, model_validator
+from pydantic import AwareDatetime, BeforeValidator, Field, StrictBool, StrictInt, model_validator
 
 from app.bandit import BanditConfig, OracleConfig, StrategyConfig
 from app.bandit.config import MAX_ABS_ARM_VALUE, MAX_ARMS, MAX_FORCED_PULLS, MIN_ARMS, PoolingConfig
-from app.schemas.common import RequestModel, ResponseModel, StorableStr
+from app.schemas.common import RequestModel, ResponseModel, StorableStr, timestamp_text
 
 __all__ = [
     "ApiKeyCreate",
@@ -22,6 +22,8 @@ __all__ = [
     "ExperimentOut",
     "ExperimentUpdate",
     "ExperimentVersionOut",
+    "KeyRole",
+    "OwnKey",
     "PriorRefresh",
 ]
 
@@ -245,19 +247,39 @@ class ExperimentVersionOut(ResponseModel):
     created_at: dt.datetime
 
 
+KeyRole = Literal["admin", "manager", "analyst", "client"]
+
+
 class ApiKeyCreate(RequestModel):
     label: Annotated[StorableStr | None, Field(max_length=200)] = None
+    role: Literal["client", "analyst", "manager"] = Field(
+        "client",
+        description="client: the /players/... calls; analyst: read the study; manager: manage the "
+        "experiment. A manager key issues client and analyst keys only.",
+    )
+    expires_at: Annotated[AwareDatetime, BeforeValidator(timestamp_text)] | None = Field(
+        None,
+        description="When the key stops working (ISO 8601 with a UTC offset; after now, else 422 "
+        "expires_in_past); null: never. An expired key answers 401 expired_key.",
+    )
 
 
 class ApiKeyOut(ResponseModel):
     id: str
     prefix: str = Field(description="The public start of the key, to recognise it.")
-    role: Literal["admin", "client"]
-    experiment_id: int | None
+    role: KeyRole
+    experiment_id: int | None = Field(description="The experiment the key belongs to; null: every experiment.")
     label: str | None
     created_at: dt.datetime
     revoked_at: dt.datetime | None
     revoked: StrictBool
+    expires_at: dt.datetime | None = Field(description="When the key stops working; null: never.")
+
+
+class OwnKey(ApiKeyOut):
+    """The calling key, and the operations (operationIds) its role may call."""
+
+    operations: list[str] = Field(description="The operationIds this key's role is accepted by.")
 
 
 class ApiKeyCreated(ApiKeyOut):

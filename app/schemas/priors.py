@@ -7,20 +7,13 @@ from typing import Annotated, Any
 
 from pydantic import AwareDatetime, BeforeValidator, Field
 
-from app.schemas.common import RequestModel, ResponseModel
+from app.schemas.common import RequestModel, ResponseModel, timestamp_text
 
 __all__ = ["PriorRefreshRequest", "PriorSnapshotList", "PriorSnapshotOut"]
 
 
-def _timestamp_text(value: Any) -> Any:
-    # An ISO 8601 timestamp string only (pydantic would read a number as Unix seconds).
-    if not isinstance(value, str | dt.datetime):
-        raise ValueError("must be an ISO 8601 timestamp string with a UTC offset")
-    return value
-
-
 class PriorRefreshRequest(RequestModel):
-    cutoff: Annotated[AwareDatetime, BeforeValidator(_timestamp_text)] | None = Field(
+    cutoff: Annotated[AwareDatetime, BeforeValidator(timestamp_text)] | None = Field(
         None,
         description="Use the rewards logged up to this instant (with a UTC offset; not in the future). "
         "Default: now. The snapshot's period is manual:<cutoff in UTC, to the microsecond>, so the same "

@@ -25,6 +25,8 @@ from app.schemas.experiments import (
     ExperimentUpdate,
     ExperimentVersionOut,
 )
+from app.services import audit
+from app.services.audit import Actor
 from app.services.errors import Conflict, Invalid, NotFound
 
 __all__ = [
@@ -124,7 +126,8 @@ def _stored(cfg: ExperimentConfig) -> dict[str, Any]:
     return cfg.model_dump(mode="json")
 
 
-def create_experiment(session: Connection, body: ExperimentCreate, now: dt.datetime) -> ExperimentOut:
+def create_experiment(session: Connection, body: ExperimentCreate, now: dt.datetime, actor: Actor) -> ExperimentOut:
+    """Create the experiment at version 1; ``actor`` made it (the audit log's row)."""
     if repo.get_experiment_by_name(session, body.name) is not None:
         raise Conflict(f"an experiment named {body.name!r} exists", code="experiment_exists")
     cfg = ExperimentConfig.model_validate(body.model_dump(include=set(_VERSIONED)))
@@ -138,6 +141,7 @@ def create_experiment(session: Connection, body: ExperimentCreate, now: dt.datet
     repo.insert_version(session, exp_id, 1, _stored(cfg), now)
     row = repo.get_experiment(session, exp_id)
     assert row is not None
+    audit.record(session, actor, now, "experiment.create", exp_id, exp_id, after=1, name=body.name)
     return _out(row)
 
 
@@ -160,8 +164,9 @@ def current_version(session: Connection, experiment_id: int) -> int:
     return _require(session, experiment_id).current_version
 
 
-def list_experiments(session: Connection, limit: int, offset: int) -> ExperimentList:
-    rows, total = repo.list_experiments(session, limit, offset)
+def list_experiments(session: Connection, limit: int, offset: int, only: int | None = None) -> ExperimentList:
+    """A page of the experiments by id; ``only``: just that one (a key of one experiment)."""
+    rows, total = repo.list_experiments(session, limit, offset, only)
     return ExperimentList(items=[_out(r) for r in rows], total=total, limit=limit, offset=offset)
 
 
@@ -187,9 +192,10 @@ def get_version(session: Connection, experiment_id: int, version: int) -> Experi
 
 
 def update_experiment(
-    session: Connection, experiment_id: int, body: ExperimentUpdate, now: dt.datetime
+    session: Connection, experiment_id: int, body: ExperimentUpdate, now: dt.datetime, actor: Actor
 ) -> ExperimentOut:
-    """Apply the fields given; a changed config becomes version current + 1 (later decisions use it)."""
+    """Apply the fields given; a changed config becomes version current + 1 (later decisions use
+    it). ``actor`` made the change (the audit log's row: the fields given, the versions)."""
     row = _require(session, experiment_id)
     given = body.model_fields_set
     meta: dict[str, Any] = {}
@@ -226,10 +232,16 @@ def update_experiment(
         )
     if meta:
         repo.update_metadata(session, experiment_id, meta, now)
-    if _stored(new) != _stored(old):
+    versioned = _stored(new) != _stored(old)
+    if versioned:
         if not repo.bump_version(session, experiment_id, row.current_version, now):
             raise Conflict("the experiment was updated concurrently; retry", code="concurrent_update")
         repo.insert_version(session, experiment_id, row.current_version + 1, _stored(new), now)
+    after = row.current_version + 1 if versioned else row.current_version
+    audit.record(
+        session, actor, now, "experiment.update", experiment_id, experiment_id, before=row.current_version,
+        after=after, changed=bool(meta) or versioned, fields=sorted(given), metadata=sorted(meta),
+    )
     return _out(_require(session, experiment_id))
 
 
@@ -248,15 +260,15 @@ def _merged_config(merged: dict[str, Any]) -> ExperimentConfig:
 
 
 def upsert_experiment(
-    session: Connection, body: ExperimentCreate, now: dt.datetime
+    session: Connection, body: ExperimentCreate, now: dt.datetime, actor: Actor
 ) -> tuple[ExperimentOut, str]:
     """Create by name, or update to this config; returns the experiment and created|updated|unchanged."""
     row = repo.get_experiment_by_name(session, body.name)
     if row is None:
-        return create_experiment(session, body, now), "created"
+        return create_experiment(session, body, now, actor), "created"
     update = ExperimentUpdate.model_validate(body.model_dump(exclude={"name"}, exclude_unset=False))
     before = row.current_version
-    out = update_experiment(session, row.id, update, now)
+    out = update_experiment(session, row.id, update, now, actor)
     return out, "updated" if out.version != before else "unchanged"
 
 
@@ -277,5 +289,7 @@ def parse_experiments_file(path: Path) -> list[ExperimentCreate]:
     return _FILE_ADAPTER.validate_python(data)
 
 
-def load_experiments_file(session: Connection, path: Path, now: dt.datetime) -> list[tuple[ExperimentOut, str]]:
-    return [upsert_experiment(session, body, now) for body in parse_experiments_file(path)]
+def load_experiments_file(
+    session: Connection, path: Path, now: dt.datetime, actor: Actor
+) -> list[tuple[ExperimentOut, str]]:
+    return [upsert_experiment(session, body, now, actor) for body in parse_experiments_file(path)]

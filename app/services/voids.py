@@ -19,7 +19,9 @@ from sqlalchemy import Connection
 from app.repositories import players as players_repo
 from app.repositories import voids as repo
 from app.schemas.voids import VoidedDecisionOut
+from app.services import audit
 from app.services import experiments as experiments_service
+from app.services.audit import Actor
 from app.services.errors import Conflict, NotFound
 from app.services.experiments import VersionCache
 from app.services.players import _out
@@ -45,12 +47,32 @@ def void_decision(
     experiment_id: int,
     player_id: str,
     decision_id: str,
-    voided_by: str,
+    actor: Actor,
     reason: str | None,
     now: dt.datetime,
 ) -> VoidedDecisionOut:
     """Move the player's latest decision, if it has no reward, to the audit table (idempotent:
-    voiding it again answers the same record). NotFound / Conflict otherwise, nothing changed."""
+    voiding it again answers the same record), recorded in the audit log as made by ``actor``.
+    NotFound / Conflict otherwise, nothing changed."""
+    out, changed = _void(session, versions, experiment_id, player_id, decision_id, actor.key_id, reason, now)
+    audit.record(
+        session, actor, now, "decision.void", experiment_id, decision_id, changed=changed,
+        player_id=player_id, reason=reason,
+    )
+    return out
+
+
+def _void(
+    session: Connection,
+    versions: VersionCache,
+    experiment_id: int,
+    player_id: str,
+    decision_id: str,
+    voided_by: str,
+    reason: str | None,
+    now: dt.datetime,
+) -> tuple[VoidedDecisionOut, bool]:
+    """The void's record, and whether this call made it (False: voided already)."""
     experiments_service.require_experiment(session, experiment_id)
     player = players_repo.get_player(session, experiment_id, player_id)
     if player is None:
@@ -59,7 +81,7 @@ def void_decision(
     if row is None:
         done = repo.get_voided(session, player.id, decision_id)
         if done is not None:
-            return _voided_out(session, versions, experiment_id, player_id, done)
+            return _voided_out(session, versions, experiment_id, player_id, done), False
         raise NotFound(f"player {player_id!r} has no decision {decision_id!r}", code="decision_not_found")
     if row.steps is not None:
         raise _rewarded(decision_id, row.steps)
@@ -76,7 +98,7 @@ def void_decision(
         if now_row is None:  # voided by a concurrent void (then answer its record), or erased
             done = repo.get_voided(session, player.id, decision_id)
             if done is not None:
-                return _voided_out(session, versions, experiment_id, player_id, done)
+                return _voided_out(session, versions, experiment_id, player_id, done), False
             raise NotFound(f"player {player_id!r} has no decision {decision_id!r}", code="decision_not_found")
         raise _rewarded(decision_id, now_row.steps)
     latest = repo.latest_day(session, player.id)
@@ -85,7 +107,7 @@ def void_decision(
     repo.insert_voided(session, deleted, now, voided_by, reason)
     return _voided_out(
         session, versions, experiment_id, player_id, repo.VoidedRow(deleted, now, voided_by, reason)
-    )
+    ), True
 
 
 def _rewarded(decision_id: str, steps: int | None) -> Conflict:

@@ -96,10 +96,11 @@ def main() -> None:
         try:
             with db.transaction() as s:
                 from app.schemas.experiments import ExperimentCreate
+                from app.services.audit import CLI, Actor
                 from app.services.experiments import create_experiment
 
                 body = {"name": "b", "arms": ARMS, "strategy": {"kind": "thompson"}, "pooling": {"kind": "empirical_bayes"}}
-                create_experiment(s, ExperimentCreate.model_validate(body), now)
+                create_experiment(s, ExperimentCreate.model_validate(body), now, Actor(CLI, "admin"))
             compiled = compile_version(1, 1, {"arms": ARMS, "strategy": {"kind": "thompson"},
                                              "pooling": {"kind": "empirical_bayes"}})
             priors_service.refresh(db, _Versions(compiled), 1, now)

@@ -176,7 +176,7 @@ def test_errors_are_read_through_the_generated_problem_model(
         )
         _problem(stride_client, earlier, 409, "date_before_latest")
         forbidden = _api(stride_client, "list_experiments").sync_detailed(client=game)
-        _problem(stride_client, forbidden, 403, "admin_key_required")
+        _problem(stride_client, forbidden, 403, "role_forbidden")
     missing = _api(stride_client, "get_experiment").sync_detailed(2**62, client=admin)
     _problem(stride_client, missing, 404, "experiment_not_found")
     with stride_client.Client(base_url=stride_server.url) as anonymous:

@@ -166,9 +166,9 @@ def test_missing_or_wrong_key_is_401(api: Api) -> None:
 
 def test_client_key_cannot_administer_and_admin_cannot_play(api: Api) -> None:
     exp_id, key = api.experiment_with_key()
-    assert_problem(api.c.get("/experiments", headers=key), 403, "admin_key_required")
-    assert_problem(api.c.post(f"/experiments/{exp_id}/keys", headers=key), 403, "admin_key_required")
-    assert_problem(api.c.post("/players/p/next-arm", headers=ADMIN), 403, "client_key_required")
+    assert_problem(api.c.get("/experiments", headers=key), 403, "role_forbidden")
+    assert_problem(api.c.post(f"/experiments/{exp_id}/keys", headers=key), 403, "role_forbidden")
+    assert_problem(api.c.post("/players/p/next-arm", headers=ADMIN), 403, "role_forbidden")
 
 
 def test_key_is_checked_before_the_request_is_validated(api: Api) -> None:
@@ -187,8 +187,8 @@ def test_key_is_checked_before_the_request_is_validated(api: Api) -> None:
         assert_problem(api.c.post("/players/p/next-arm", json={"date": "yesterday"}, headers=headers), 401, code)
         assert_problem(api.c.get("/players/" + "x" * 200, headers=headers), 401, code)
     # the wrong kind of key: 403, still before 422
-    assert_problem(api.c.patch(f"/experiments/{exp_id}", json=bad_patch, headers=key), 403, "admin_key_required")
-    assert_problem(api.c.post("/players/p/rewards", json=bad_reward, headers=ADMIN), 403, "client_key_required")
+    assert_problem(api.c.patch(f"/experiments/{exp_id}", json=bad_patch, headers=key), 403, "role_forbidden")
+    assert_problem(api.c.post("/players/p/rewards", json=bad_reward, headers=ADMIN), 403, "role_forbidden")
     # the right key: the validation error itself, and nothing changed
     assert_problem(api.c.patch(f"/experiments/{exp_id}", json=bad_patch, headers=ADMIN), 422, "validation_error")
     as_json = {"Content-Type": "application/json"}

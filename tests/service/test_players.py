@@ -298,7 +298,7 @@ def test_errors_never_leak_internals(api: Api, monkeypatch: pytest.MonkeyPatch) 
 
 
 def test_admin_endpoints_see_no_player_routes_without_client_key(api: Api) -> None:
-    assert_problem(api.c.get("/players/p", headers=ADMIN), 403, "client_key_required")
+    assert_problem(api.c.get("/players/p", headers=ADMIN), 403, "role_forbidden")
 
 
 @pytest.mark.postgres

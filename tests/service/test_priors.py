@@ -173,8 +173,8 @@ def test_bad_input_is_refused_and_changes_nothing(api: Api, db_url: str) -> None
     url = f"/experiments/{exp_id}/priors"
     assert_problem(api.c.post(url), 401, "unauthorized")
     assert_problem(api.c.post(url, headers={"Authorization": "Bearer nope_x"}), 401, "invalid_key")
-    assert_problem(api.c.post(url, headers=key), 403, "admin_key_required")
-    assert_problem(api.c.get(url, headers=key), 403, "admin_key_required")
+    assert_problem(api.c.post(url, headers=key), 403, "role_forbidden")
+    assert_problem(api.c.get(url, headers=key), 403, "role_forbidden")
     assert_problem(api.c.post("/experiments/999999/priors", headers=ADMIN), 404, "experiment_not_found")
     assert_problem(api.c.get("/experiments/999999/priors", headers=ADMIN), 404, "experiment_not_found")
     assert_problem(api.c.post(f"/experiments/{plain_id}/priors", headers=ADMIN), 409, "pooling_not_configured")

@@ -250,7 +250,7 @@ def test_study_endpoints_refuse_bad_requests(make_client: Callable[..., TestClie
         ("get", f"/experiments/{exp_id}/export", {}),
         ("get", f"/experiments/{exp_id}/report", {}),
     ):
-        assert_problem(getattr(client, method)(path, headers=key, **kw), 403, "admin_key_required")
+        assert_problem(getattr(client, method)(path, headers=key, **kw), 403, "role_forbidden")
         assert_problem(getattr(client, method)(path, **kw), 401, "unauthorized")
         assert_problem(getattr(client, method)(path.replace(f"/{exp_id}/", "/99999/"), headers=ADMIN, **kw),
                        404, "experiment_not_found")

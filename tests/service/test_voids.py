@@ -134,7 +134,7 @@ def test_void_refusals_change_nothing(api: Api, db_url: str) -> None:
     assert_problem(_void(api, exp_id, "p", o1["decision_id"]), 404, "decision_not_found")  # another experiment's
     assert_problem(_void(api, other_exp, "q", q1["decision_id"]), 404, "player_not_found")
     assert_problem(_void(api, 10**6, "p", d2["decision_id"]), 404, "experiment_not_found")
-    assert_problem(_void(api, exp_id, "q", q1["decision_id"], headers=key), 403, "admin_key_required")
+    assert_problem(_void(api, exp_id, "q", q1["decision_id"], headers=key), 403, "role_forbidden")
     assert_problem(_void(api, exp_id, "q", q1["decision_id"], headers={}), 401, "unauthorized")
     assert_problem(_void(api, exp_id, "q", q1["decision_id"], reason="x" * 2001), 422, "validation_error")
     assert_problem(_void(api, exp_id, "bad id!", q1["decision_id"]), 422, "validation_error")

@@ -1,4 +1,4 @@
-"""Admin endpoints: experiments, their versions and client keys."""
+"""Experiments, their versions and keys (roles per endpoint: app.api.roles)."""
 
 from __future__ import annotations
 
@@ -21,8 +21,9 @@ from app.schemas.experiments import (
 )
 from app.services import experiments as service
 from app.services import keys as keys_service
+from app.services.keys import Principal
 
-router = APIRouter(prefix="/experiments", tags=["experiments (admin)"])
+router = APIRouter(prefix="/experiments", tags=["experiments"])
 
 # Ids and versions beyond the columns' range (BIGINT ids, INTEGER versions) are refused with 422
 # instead of reaching the database, where they would overflow into a 500.
@@ -39,18 +40,21 @@ VersionNo = Annotated[int, Path(ge=1, le=2**31 - 1)]
 )
 async def create_experiment(body: ExperimentCreate, tx: TxDep) -> ExperimentOut:
     now = tx.clock()
-    return await tx.admin(lambda s: service.create_experiment(s, body, now))
+    return await tx.run_as(lambda s, p: service.create_experiment(s, body, now, p.actor))
 
 
 @router.get(
-    "", response_model=ExperimentList, responses=problem_responses(401, 403, 422), summary="List experiments"
+    "",
+    response_model=ExperimentList,
+    responses=problem_responses(401, 403, 422),
+    summary="List experiments (a key of one experiment: that one)",
 )
 async def list_experiments(
     tx: TxDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 100,
     offset: Annotated[int, Query(ge=0, le=2**63 - 1)] = 0,
 ) -> ExperimentList:
-    return await tx.admin(lambda s: service.list_experiments(s, limit, offset))
+    return await tx.run_as(lambda s, p: service.list_experiments(s, limit, offset, p.experiment_id))
 
 
 @router.get(
@@ -60,7 +64,7 @@ async def list_experiments(
     summary="Read an experiment (its current version)",
 )
 async def get_experiment(experiment_id: ExperimentId, tx: TxDep) -> ExperimentOut:
-    return await tx.admin(lambda s: service.get_experiment(s, experiment_id))
+    return await tx.run(lambda s: service.get_experiment(s, experiment_id))
 
 
 @router.patch(
@@ -73,7 +77,7 @@ async def get_experiment(experiment_id: ExperimentId, tx: TxDep) -> ExperimentOu
 )
 async def update_experiment(experiment_id: ExperimentId, body: ExperimentUpdate, tx: TxDep) -> ExperimentOut:
     now = tx.clock()
-    return await tx.admin(lambda s: service.update_experiment(s, experiment_id, body, now))
+    return await tx.run_as(lambda s, p: service.update_experiment(s, experiment_id, body, now, p.actor))
 
 
 @router.get(
@@ -83,49 +87,58 @@ async def update_experiment(experiment_id: ExperimentId, body: ExperimentUpdate,
     summary="Read one config version of an experiment",
 )
 async def get_version(experiment_id: ExperimentId, version: VersionNo, tx: TxDep) -> ExperimentVersionOut:
-    return await tx.admin(lambda s: service.get_version(s, experiment_id, version))
+    return await tx.run(lambda s: service.get_version(s, experiment_id, version))
 
 
 @router.post(
     "/{experiment_id}/keys",
     status_code=status.HTTP_201_CREATED,
     response_model=ApiKeyCreated,
-    responses=problem_responses(401, 403, 404, 413, 422),
-    summary="Issue a client key for this experiment (the key is shown only here)",
+    responses=problem_responses(401, 403, 404, 413, 422, described={
+        403: "The key's role cannot use this endpoint, or a manager key asked for a manager key "
+        "(code: role_forbidden).",
+        422: "Invalid request (validation_error, malformed_json; expires_in_past: expires_at not after now).",
+    }),
+    summary="Issue a client, analyst or manager key for this experiment (the key is shown only here)",
 )
 async def create_key(
     experiment_id: ExperimentId, tx: TxDep, body: Annotated[ApiKeyCreate | None, Body()] = None
 ) -> ApiKeyCreated:
-    now, label = tx.clock(), body.label if body else None
+    now, body = tx.clock(), body or ApiKeyCreate.model_validate({})
 
-    def work(session: Connection) -> ApiKeyCreated:
+    def work(session: Connection, p: Principal) -> ApiKeyCreated:
         service.require_experiment(session, experiment_id)
-        return keys_service.create_key(session, "client", experiment_id, label, now)
+        return keys_service.create_key(
+            session, body.role, experiment_id, body.label, now, expires_at=body.expires_at, actor=p.actor
+        )
 
-    return await tx.admin(work)
+    return await tx.run_as(work)
 
 
 @router.get(
     "/{experiment_id}/keys",
     response_model=list[ApiKeyOut],
     responses=problem_responses(401, 403, 404, 422),
-    summary="List the experiment's client keys (without the keys themselves)",
+    summary="List the experiment's keys, of every role (without the keys themselves)",
 )
 async def list_keys(experiment_id: ExperimentId, tx: TxDep) -> list[ApiKeyOut]:
     def work(session: Connection) -> list[ApiKeyOut]:
         service.require_experiment(session, experiment_id)
-        return keys_service.list_client_keys(session, experiment_id)
+        return keys_service.list_keys(session, experiment_id)
 
-    return await tx.admin(work)
+    return await tx.run(work)
 
 
 @router.delete(
     "/{experiment_id}/keys/{key_id}",
     status_code=status.HTTP_204_NO_CONTENT,
-    responses=problem_responses(401, 403, 404, 422),
-    summary="Revoke a client key (idempotent)",
+    responses=problem_responses(401, 403, 404, 422, described={
+        403: "The key's role cannot use this endpoint, or a manager key asked to revoke a manager "
+        "key (code: role_forbidden).",
+    }),
+    summary="Revoke a key of this experiment (idempotent)",
 )
 async def revoke_key(experiment_id: ExperimentId, key_id: str, tx: TxDep) -> Response:
     now = tx.clock()
-    await tx.admin(lambda s: keys_service.revoke_client_key(s, experiment_id, key_id, now))
+    await tx.run_as(lambda s, p: keys_service.revoke_key(s, experiment_id, key_id, now, p.actor))
     return Response(status_code=status.HTTP_204_NO_CONTENT)

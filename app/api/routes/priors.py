@@ -1,4 +1,4 @@
-"""Admin endpoints: the experiment's prior snapshots (population priors of pooled experiments)."""
+"""The experiment's prior snapshots (population priors of pooled experiments)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from app.schemas.priors import PriorRefreshRequest, PriorSnapshotList, PriorSnap
 from app.services import priors as service
 from app.services.workers import WorkerPool
 
-router = APIRouter(prefix="/experiments", tags=["experiments (admin)"])
+router = APIRouter(prefix="/experiments", tags=["experiments"])
 
 _REFRESH_ERRORS = problem_responses(401, 403, 404, 409, 413, 422, 500, 503, described={
     409: "The experiment's current version has no pooling (code: pooling_not_configured).",
@@ -50,10 +50,10 @@ async def refresh_prior(
 ) -> Response:
     now, cutoff = tx.clock(), body.cutoff if body is not None else None
     tx.write = False  # the key check only; the refresh runs its own transactions
-    await tx.authorize("admin")
+    principal = await tx.authorize()
     pool: WorkerPool = request.app.state.worker_pool
     done = await run_in_threadpool(service.refresh, tx.db, tx.versions, experiment_id, now, cutoff,
-                                   metrics=tx.metrics, compute=pool.prior_computer())
+                                   metrics=tx.metrics, compute=pool.prior_computer(), actor=principal.actor)
     return Response(
         done.snapshot.__pydantic_serializer__.to_json(done.snapshot),
         status.HTTP_201_CREATED if done.created else status.HTTP_200_OK,
@@ -76,4 +76,4 @@ async def list_priors(
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
     offset: Annotated[int, Query(ge=0, le=2**63 - 1)] = 0,
 ) -> PriorSnapshotList:
-    return await tx.admin(lambda s: service.list_snapshots(s, experiment_id, version, limit, offset))
+    return await tx.run(lambda s: service.list_snapshots(s, experiment_id, version, limit, offset))

@@ -1,4 +1,4 @@
-"""Admin endpoints over an experiment's whole log: evaluate candidate policies, export, report.
+"""Endpoints over an experiment's whole log: evaluate candidate policies, export, report.
 
 All read only. ``evaluate`` reads and computes in a worker process (``app.services.workers``:
 reading the log and the estimators are CPU work that would hold this process's GIL), or with
@@ -8,21 +8,25 @@ reading the log and the estimators are CPU work that would hold this process's G
 
 from __future__ import annotations
 
+from contextlib import AbstractContextManager
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
+from sqlalchemy import Connection
 from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import TxDep
 from app.api.problems import problem_responses
 from app.api.routes.experiments import ExperimentId
 from app.schemas.study import EvaluateRequest, EvaluateResponse, StudyReport
+from app.services import audit as audit_service
 from app.services import evaluation as evaluation_service
+from app.services import experiments as experiments_service
 from app.services import study as service
 from app.services.workers import WorkerPool
 
-router = APIRouter(prefix="/experiments", tags=["study (admin)"])
+router = APIRouter(prefix="/experiments", tags=["study"])
 
 _MEDIA = {"csv": "text/csv; charset=utf-8", "jsonl": "application/x-ndjson"}
 
@@ -44,38 +48,49 @@ async def evaluate(experiment_id: ExperimentId, body: EvaluateRequest, tx: TxDep
     limit = tx.settings.evaluate_max_decisions
     pool: WorkerPool = request.app.state.worker_pool
     if pool.processes == 0:
-        data = await tx.admin_read(
+        data = await tx.read(
             lambda s: evaluation_service.load_log(s, tx.versions, experiment_id, body, limit)
         )
         return await run_in_threadpool(evaluation_service.evaluate_candidates, data, body.candidates)
-    await tx.authorize("admin")  # 401 / 403 here; the worker answers 404 / 413 / 422 as above would
+    await tx.authorize()  # 401 / 403 / 404 of another experiment here; the worker answers 404 / 413 / 422 as above would
     return await pool.evaluate(experiment_id, body, limit)
 
 
 @router.get(
     "/{experiment_id}/export",
     responses={
-        200: {"description": "One row per decision, streamed.",
+        200: {"description": "One row per decision (or per audit log row), streamed.",
               "content": {"text/csv": {}, "application/x-ndjson": {}}},
         **problem_responses(401, 403, 404, 422),
     },
     response_class=StreamingResponse,
-    summary="Export every decision of the experiment (CSV or JSON Lines, streamed)",
-    description="Columns: " + ", ".join(service.EXPORT_COLUMNS) + ". In CSV, probabilities is a JSON "
-    "list and a missing value an empty field; rows in (player, day) order.",
+    summary="Export every decision, or the audit log, of the experiment (CSV or JSON Lines, streamed)",
+    description="records=decisions (default): columns " + ", ".join(service.EXPORT_COLUMNS) + ". In CSV, "
+    "probabilities is a JSON list and a missing value an empty field; rows in (player, day) order. "
+    "records=audit: the experiment's audit log, columns " + ", ".join(audit_service.AUDIT_COLUMNS) + " "
+    "(in CSV, detail is JSON text), oldest first.",
 )
 async def export(
     experiment_id: ExperimentId,
     tx: TxDep,
     request: Request,
     format: Annotated[Literal["csv", "jsonl"], Query(description="csv or jsonl")] = "csv",
+    records: Annotated[
+        Literal["decisions", "audit"], Query(description="decisions (the log) or audit (the audit log)")
+    ] = "decisions",
 ) -> StreamingResponse:
-    names = await tx.admin(lambda s: service.arm_names_by_version(s, tx.versions, experiment_id))
     db = request.app.state.db
-    chunks = service.export_chunks(
-        lambda: db.transaction(write=False), experiment_id, names, format, tx.settings.export_batch
-    )
-    filename = f"experiment-{experiment_id}-decisions.{format}"
+
+    def read() -> AbstractContextManager[Connection]:
+        return db.transaction(write=False)  # type: ignore[no-any-return]
+
+    if records == "audit":
+        await tx.run(lambda s: experiments_service.require_experiment(s, experiment_id))
+        chunks = audit_service.export_chunks(read, experiment_id, format, tx.settings.export_batch)
+    else:
+        names = await tx.run(lambda s: service.arm_names_by_version(s, tx.versions, experiment_id))
+        chunks = service.export_chunks(read, experiment_id, names, format, tx.settings.export_batch)
+    filename = f"experiment-{experiment_id}-{records}.{format}"
     return StreamingResponse(
         chunks, media_type=_MEDIA[format], headers={"Content-Disposition": f'attachment; filename="{filename}"'}
     )
@@ -88,4 +103,4 @@ async def export(
     summary="The study report: per version and study day, and per arm",
 )
 async def report(experiment_id: ExperimentId, tx: TxDep) -> StudyReport:
-    return await tx.admin_read(lambda s: service.report(s, tx.versions, experiment_id))
+    return await tx.read(lambda s: service.report(s, tx.versions, experiment_id))

@@ -1,4 +1,4 @@
-"""Admin endpoint: void a player's latest decision (a decision made for a wrong date)."""
+"""Void a player's latest decision (a decision made for a wrong date)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from app.schemas.common import DECISION_ID_PATTERN
 from app.schemas.voids import VoidedDecisionOut, VoidRequest
 from app.services import voids as service
 
-router = APIRouter(prefix="/experiments", tags=["experiments (admin)"])
+router = APIRouter(prefix="/experiments", tags=["experiments"])
 
 _ERRORS = problem_responses(401, 403, 404, 409, 413, 422, described={
     409: "The decision cannot be voided: it has a reward (decision_rewarded) or a later "
@@ -32,7 +32,7 @@ DecisionIdPath = Annotated[
     responses=_ERRORS,
     summary="Void the player's latest decision while it has no reward (it leaves the log; kept for audit)",
     description="For a decision made for a wrong date (a typo, a device clock that jumped). The decision "
-    "moves to an audit record (when, by which admin key, the optional reason) and leaves the player's "
+    "moves to an audit record (when, by which key, the optional reason; and a row of the audit log) and leaves the player's "
     "log: the history and summary no longer show it, and the next next-arm decides that study day "
     "again for the date it is asked for. Only the latest decision of the player, and only while it has "
     "no reward: later decisions were computed from it, and a reward is data (409 decision_not_latest, "
@@ -47,8 +47,6 @@ async def void_decision(
     body: Annotated[VoidRequest | None, Body()] = None,
 ) -> VoidedDecisionOut:
     now, reason = tx.clock(), body.reason if body else None
-    return await tx.admin_as(
-        lambda s, p: service.void_decision(
-            s, tx.versions, experiment_id, player_id, decision_id, p.key_id or "STRIDE_ADMIN_KEY", reason, now
-        )
+    return await tx.run_as(
+        lambda s, p: service.void_decision(s, tx.versions, experiment_id, player_id, decision_id, p.actor, reason, now)
     )

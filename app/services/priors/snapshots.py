@@ -19,6 +19,8 @@ from app.repositories import experiments as experiments_repo
 from app.repositories import priors as repo
 from app.repositories.priors import SnapshotRow
 from app.schemas.priors import PriorSnapshotList, PriorSnapshotOut
+from app.services import audit
+from app.services.audit import Actor
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.experiments import CompiledVersion, VersionCache
 from app.services.priors.compute import PriorComputer, compute_prior
@@ -77,6 +79,7 @@ def refresh(
     compiled: CompiledVersion | None = None,
     metrics: Metrics | None = None,
     compute: PriorComputer | None = None,
+    actor: Actor | None = None,
 ) -> Refreshed:
     """Make the snapshot of ``period`` (default: a manual refresh at ``cutoff``, default now) for
     the experiment's current version, unless it exists; blocking (run it in a worker thread).
@@ -86,6 +89,9 @@ def refresh(
     commit leaves nothing). A failure leaves the previous snapshots as they are. The computation
     and the insert hold the database's process lock of the period, so of several processes
     refreshing one period only the first computes it; the others then find its snapshot.
+    ``actor``: the key that asked (a manual refresh): its audit row is written in the insert's
+    transaction, or, when the snapshot existed already, in a transaction of its own (changed
+    false); None (the schedule): no audit row.
     """
     cutoff = now if cutoff is None else cutoff
     if cutoff > now:
@@ -100,7 +106,7 @@ def refresh(
         if metrics is not None:
             metrics.prior_refreshes_running.inc()
         try:
-            done = _refresh(db, versions, experiment_id, now, cutoff, period, compiled, compute, metrics)
+            done = _refresh(db, versions, experiment_id, now, cutoff, period, compiled, compute, metrics, actor)
         except (NotFound, Conflict):
             raise
         except Exception:
@@ -138,18 +144,19 @@ def _refresh(
     compiled: CompiledVersion | None,
     compute: PriorComputer | None,
     metrics: Metrics | None,
+    actor: Actor | None,
 ) -> Refreshed:
     with db.transaction(write=False) as session:
         if compiled is None:
             compiled = _target(session, versions, experiment_id)
         existing = repo.by_period(session, experiment_id, compiled.version, period)
     if existing is not None:
-        return Refreshed(_out(existing), False)
+        return _existing(db, existing, now, actor)
     with db.process_lock(f"prior:{experiment_id}:{compiled.version}:{period}"):
         with db.transaction(write=False) as session:  # made by another process while this one waited?
             existing = repo.by_period(session, experiment_id, compiled.version, period)
         if existing is not None:
-            return Refreshed(_out(existing), False)
+            return _existing(db, existing, now, actor)
         started = time.perf_counter()
         if metrics is not None:
             metrics.prior_computations.inc()
@@ -175,13 +182,31 @@ def _refresh(
             row = repo.get(session, new_id) if new_id is not None else repo.by_period(
                 session, experiment_id, compiled.version, period
             )
-    assert row is not None
+            assert row is not None
+            if actor is not None:
+                _record(session, row, now, actor, changed=new_id is not None)
     log.info(
         "prior snapshot %s of experiment %s version %s period %s: %s (%d players, %d observations, %.2f s)%s",
         row.id, experiment_id, compiled.version, period, "pooled" if row.params else "no prior (too few data)",
         row.players, row.observations, time.perf_counter() - started, "" if new_id else "; another process won",
     )
     return Refreshed(_out(row), new_id is not None)
+
+
+def _record(session: Connection, row: SnapshotRow, now: dt.datetime, actor: Actor, changed: bool) -> None:
+    audit.record(
+        session, actor, now, "prior.refresh", row.experiment_id, row.id, before=row.config_version,
+        after=row.config_version, changed=changed, period=row.period, cutoff=row.cutoff.isoformat(),
+        pooled=row.params is not None,
+    )
+
+
+def _existing(db: Database, row: SnapshotRow, now: dt.datetime, actor: Actor | None) -> Refreshed:
+    """The snapshot of the period made already: answered (and, asked by a key, recorded)."""
+    if actor is not None:
+        with db.transaction() as session:
+            _record(session, row, now, actor, changed=False)
+    return Refreshed(_out(row), False)
 
 
 def list_snapshots(
