@@ -111,7 +111,7 @@ class RequestTx:
         roles = ENDPOINT_ROLES.get(self.operation or "", ())
         if p.role not in roles:
             raise Forbidden(
-                f"a {p.role} key cannot call this endpoint (it accepts: {', '.join(roles) or 'no key'})",
+                f"this endpoint does not accept {p.role} keys (it accepts: {', '.join(roles) or 'none'})",
                 code="role_forbidden",
             )
         if self.experiment_id is not None and p.experiment_id is not None and p.experiment_id != self.experiment_id:
