@@ -1,4 +1,4 @@
-"""Command line: ``python -m app.cli {migrate,create-key,create-admin-key,revoke-key,load-experiments,bootstrap-demo,openapi}``.
+"""Command line: ``python -m app.cli {migrate,create-key,create-admin-key,revoke-key,load-experiments,bootstrap-demo,openapi,roles}``.
 
 Writes made here are recorded in the audit log with key id ``cli`` and role admin."""
 
@@ -196,6 +196,39 @@ def cmd_openapi(settings: Settings, args: argparse.Namespace) -> int:
     return 0
 
 
+ROLES_START, ROLES_END = "<!-- roles table: python -m app.cli roles -->", "<!-- end of roles table -->"
+
+
+def roles_text(settings: Settings) -> str:
+    """The endpoint x role table (app.api.roles) as docs/service.md includes it."""
+    from app.api.roles import roles_markdown
+
+    doc = json.loads(openapi_text(settings))
+    paths = {op["operationId"]: {"method": method.upper(), "path": path}
+             for path, ops in doc["paths"].items() for method, op in ops.items()}
+    return roles_markdown(paths)
+
+
+def with_roles_table(markdown: str, table: str) -> str:
+    """``markdown`` with the text between the roles table's markers replaced by ``table``."""
+    head, start, rest = markdown.partition(ROLES_START)
+    _, end, tail = rest.partition(ROLES_END)
+    if not start or not end:
+        raise ValueError(f"no {ROLES_START} ... {ROLES_END} section")
+    return f"{head}{ROLES_START}\n{table}{ROLES_END}{tail}"
+
+
+def cmd_roles(settings: Settings, args: argparse.Namespace) -> int:
+    table = roles_text(settings)
+    if args.docs == "-":
+        sys.stdout.write(table)
+        return 0
+    path = Path(args.docs)
+    path.write_text(with_roles_table(path.read_text(encoding="utf-8"), table), encoding="utf-8")
+    print(f"wrote the roles table into {args.docs}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m app.cli", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -222,6 +255,9 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("openapi", help="write the OpenAPI document the app serves (default: docs/openapi.json)")
     p.add_argument("--output", default="docs/openapi.json", help="a file, or - for standard output")
     p.set_defaults(func=cmd_openapi)
+    p = sub.add_parser("roles", help="write the endpoint x role table into docs/service.md")
+    p.add_argument("--docs", default="docs/service.md", help="the Markdown file, or - for standard output")
+    p.set_defaults(func=cmd_roles)
     args = parser.parse_args(argv)
     return int(args.func(get_settings(), args))
 

@@ -66,13 +66,13 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
+    left = op.get_bind().execute(sa.text(
+        "SELECT count(*) FROM api_keys WHERE role NOT IN ('admin', 'client')")).scalar()
+    if left:  # checked before anything changes (SQLite's DDL is not rolled back)
+        raise RuntimeError(f"{left} manager or analyst keys exist; delete them before downgrading")
     with op.batch_alter_table('audit_log', schema=None) as batch_op:
         batch_op.drop_index('ix_audit_log_experiment')
     op.drop_table('audit_log')
-    left = op.get_bind().execute(sa.text(
-        "SELECT count(*) FROM api_keys WHERE role NOT IN ('admin', 'client')")).scalar()
-    if left:
-        raise RuntimeError(f"{left} manager or analyst keys exist; delete them before downgrading")
     _checks(ROLE_OLD, SCOPE_OLD)
     with op.batch_alter_table('api_keys', schema=None) as batch_op:
         batch_op.drop_column('expires_at')

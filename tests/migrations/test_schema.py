@@ -11,7 +11,7 @@ from app.db.migrate import alembic_config, head_revision
 from app.db.models import Base
 from tests.migrations.db import tables
 
-TABLES = {"experiments", "experiment_versions", "api_keys", "players", "decisions", "voided_decisions"}
+TABLES = {"experiments", "experiment_versions", "api_keys", "players", "decisions", "voided_decisions", "audit_log"}
 
 
 def test_upgrade_downgrade_upgrade(empty_url: str) -> None:

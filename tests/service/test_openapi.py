@@ -100,7 +100,8 @@ def test_every_keyed_operation_declares_its_problems(served: dict[str, Any]) -> 
         assert re.fullmatch(r"[a-z][a-z0-9_]*", op["operationId"]), op["operationId"]
         if not op.get("security"):
             continue
-        for status in ("401", "403", "422", "429", "503"):
+        takes_input = bool(op.get("parameters") or op.get("requestBody"))  # else it cannot be a 422
+        for status in ("401", "403", "422", "429", "503") if takes_input else ("401", "403", "429", "503"):
             content = op["responses"][status]["content"]
             assert content == {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}, (
                 method, path, status)
