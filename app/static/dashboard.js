@@ -1,13 +1,17 @@
-// Stride study dashboard: signs in with the admin key (kept in this tab's sessionStorage and sent
-// only as a bearer header to this origin), reads GET /experiments/{id}/report and draws it as
-// inline SVG; runs POST /experiments/{id}/evaluate for candidate policies.
+// Stride study dashboard: signs in with an admin, manager or analyst key (kept in this tab's
+// sessionStorage and sent only as a bearer header to this origin), reads GET /experiments/{id}/report
+// and draws it as inline SVG; runs POST /experiments/{id}/evaluate for candidate policies; lists the
+// experiment's keys and audit log. GET /key says what the key's role may call: the page shows only that.
 "use strict";
 
-const KEY = "stride.adminKey";
+const KEY = "stride.key";
 const COLORS = ["#4e79a7", "#f28e2b", "#59a14f", "#e15759", "#76b7b2", "#edc948", "#b07aa1", "#9c755f"];
 const SVG = "http://www.w3.org/2000/svg";
 const $ = (id) => document.getElementById(id);
 let report = null;
+let me = null; // GET /key: the key's role and the operations it may call
+
+function can(operation) { return Boolean(me && me.operations.includes(operation)); }
 
 function say(text) { $("message").textContent = text || ""; }
 
@@ -160,10 +164,32 @@ async function loadExperiment() {
   $("candidates").value = JSON.stringify([own, greedy], null, 1);
   table($("evaluation"), [], []);
   $("evaluation-summary").textContent = "";
+  if (can("list_keys")) {
+    const keys = await api(`/experiments/${id}/keys`);
+    table($("keys"), ["Id", "Role", "Label", "Created", "Expires", "Revoked"],
+      keys.map((k) => [k.id, k.role, k.label || "", k.created_at, k.expires_at || "never", k.revoked ? "yes" : "no"]));
+  }
+  if (can("list_audit")) {
+    const audit = await api(`/experiments/${id}/audit?limit=500`);
+    table($("audit"), ["When", "Key", "Role", "Action", "Object", "Version", "Changed"],
+      audit.items.reverse().map((a) => [a.at, a.key_id, a.role, a.action, a.object_id || "",
+        a.version_before === a.version_after ? fmt(a.version_after, 0) : `${fmt(a.version_before, 0)} → ${fmt(a.version_after, 0)}`,
+        a.changed ? "yes" : "no"]));
+  }
   show();
 }
 
 async function start() {
+  me = await api("/key");
+  if (!can("report")) {
+    throw Object.assign(new Error(`A ${me.role} key cannot read the study: sign in with an admin, manager or analyst key.`),
+      { status: 403 });
+  }
+  $("whoami").textContent = `${me.role} key ${me.id}` + (me.experiment_id === null ? "" : ` (experiment #${me.experiment_id})`) +
+    (me.expires_at ? `, expires ${me.expires_at}` : "");
+  $("evaluate-section").hidden = !can("evaluate");
+  $("keys-section").hidden = !can("list_keys");
+  $("audit-section").hidden = !can("list_audit");
   const list = await api("/experiments?limit=500");
   $("signin").hidden = true;
   $("session").hidden = false;
@@ -201,6 +227,7 @@ function guard(fn) {
 
 function signOut() {
   sessionStorage.removeItem(KEY);
+  me = null;
   $("signin").hidden = false;
   $("session").hidden = true;
   $("main").hidden = true;

@@ -4,7 +4,8 @@ against a live server (uvicorn on loopback) holding a replayed experiment.
 Signs in with the admin key, checks the charts are drawn from the report's data, the numbers shown
 equal GET /experiments/{id}/report's, the evaluation form shows POST /experiments/{id}/evaluate's
 result, the key stays in sessionStorage (no cookie, not in the URL), the CSP blocks other origins,
-and the console stays clean. Saves a screenshot (its path is printed; STRIDE_DASHBOARD_SCREENSHOT
+and the console stays clean; with an analyst key the study reads the same and the keys (which
+the role cannot list) are hidden, with a client key the page refuses to sign in. Saves a screenshot (its path is printed; STRIDE_DASHBOARD_SCREENSHOT
 names a second copy, e.g. docs/dashboard.png).
 """
 
@@ -167,7 +168,7 @@ def test_dashboard_in_chromium(chromium: str, server: ServerProcess, experiment:
             assert str(evaluation["decisions"]) in page.text_content("#evaluation-summary")
 
             # the key: in this tab's sessionStorage only
-            assert page.evaluate("sessionStorage.getItem('stride.adminKey')") == server.admin_key
+            assert page.evaluate("sessionStorage.getItem('stride.key')") == server.admin_key
             assert page.evaluate("document.cookie") == "" and context.cookies() == []
             assert server.admin_key not in page.url
 
@@ -186,5 +187,47 @@ def test_dashboard_in_chromium(chromium: str, server: ServerProcess, experiment:
                    })"""
             )
             assert blocked == "connect-src"
+        finally:
+            context.close()
+
+
+@pytest.mark.slow
+def test_dashboard_with_an_analyst_key_hides_what_it_cannot_do(
+    chromium: str, server: ServerProcess, experiment: int, tmp_path: Path
+) -> None:
+    from playwright.sync_api import sync_playwright
+
+    admin = {"Authorization": f"Bearer {server.admin_key}"}
+    made = {role: httpx.post(f"{server.url}/experiments/{experiment}/keys", json={"role": role}, headers=admin).json()
+            for role in ("analyst", "client")}
+    report = httpx.get(f"{server.url}/experiments/{experiment}/report", headers=admin).json()
+    audit = httpx.get(f"{server.url}/experiments/{experiment}/audit", headers=admin).json()
+    console: list[str] = []
+    with sync_playwright() as pw:
+        context = pw.chromium.launch_persistent_context(
+            str(tmp_path / "profile"), executable_path=chromium, headless=True, args=CHROMIUM_FLAGS,
+        )
+        try:
+            page = context.new_page()
+            page.on("pageerror", lambda e: console.append(f"pageerror: {e}"))
+            page.goto(f"{server.url}/dashboard")
+            page.fill("#key", made["analyst"]["key"])
+            page.click("#signin button")
+            page.wait_for_selector("#chart-arms rect.bar")
+            assert page.text_content("#summary dd[data-key=decisions]") == str(report["decisions"])
+            assert f"analyst key {made['analyst']['id']}" in page.text_content("#whoami")
+            assert page.is_visible("#evaluate-section") and page.is_visible("#audit-section")
+            assert not page.is_visible("#keys-section")  # an analyst cannot list keys
+            rows = _table(page, "#audit")
+            assert [r[3] for r in rows] == [i["action"] for i in reversed(audit["items"])]
+            assert rows[0][2] == "admin" and rows[0][3] == "key.create"
+            page.click("#signout")
+
+            page.fill("#key", made["client"]["key"])
+            page.click("#signin button")
+            page.wait_for_function("document.getElementById('message').textContent.includes('client key')")
+            assert page.is_visible("#signin") and not page.is_visible("#main")
+            assert page.evaluate("sessionStorage.getItem('stride.key')") is None
+            assert console == [], console
         finally:
             context.close()
