@@ -192,10 +192,12 @@ def get_version(session: Connection, experiment_id: int, version: int) -> Experi
 
 
 def update_experiment(
-    session: Connection, experiment_id: int, body: ExperimentUpdate, now: dt.datetime, actor: Actor
+    session: Connection, experiment_id: int, body: ExperimentUpdate, now: dt.datetime, actor: Actor,
+    record_unchanged: bool = True,
 ) -> ExperimentOut:
     """Apply the fields given; a changed config becomes version current + 1 (later decisions use
-    it). ``actor`` made the change (the audit log's row: the fields given, the versions)."""
+    it). ``actor`` made the change (the audit log's row: the fields given, the versions; for an
+    update that changes nothing, only with ``record_unchanged``)."""
     row = _require(session, experiment_id)
     given = body.model_fields_set
     meta: dict[str, Any] = {}
@@ -238,10 +240,12 @@ def update_experiment(
             raise Conflict("the experiment was updated concurrently; retry", code="concurrent_update")
         repo.insert_version(session, experiment_id, row.current_version + 1, _stored(new), now)
     after = row.current_version + 1 if versioned else row.current_version
-    audit.record(
-        session, actor, now, "experiment.update", experiment_id, experiment_id, before=row.current_version,
-        after=after, changed=bool(meta) or versioned, fields=sorted(given), metadata=sorted(meta),
-    )
+    changed = bool(meta) or versioned
+    if changed or record_unchanged:
+        audit.record(
+            session, actor, now, "experiment.update", experiment_id, experiment_id, before=row.current_version,
+            after=after, changed=changed, fields=sorted(given), metadata=sorted(meta),
+        )
     return _out(_require(session, experiment_id))
 
 
@@ -262,13 +266,14 @@ def _merged_config(merged: dict[str, Any]) -> ExperimentConfig:
 def upsert_experiment(
     session: Connection, body: ExperimentCreate, now: dt.datetime, actor: Actor
 ) -> tuple[ExperimentOut, str]:
-    """Create by name, or update to this config; returns the experiment and created|updated|unchanged."""
+    """Create by name, or update to this config; returns the experiment and created|updated|unchanged.
+    An experiment left unchanged writes no audit row (a file loaded again at every start)."""
     row = repo.get_experiment_by_name(session, body.name)
     if row is None:
         return create_experiment(session, body, now, actor), "created"
     update = ExperimentUpdate.model_validate(body.model_dump(exclude={"name"}, exclude_unset=False))
     before = row.current_version
-    out = update_experiment(session, row.id, update, now, actor)
+    out = update_experiment(session, row.id, update, now, actor, record_unchanged=False)
     return out, "updated" if out.version != before else "unchanged"
 
 

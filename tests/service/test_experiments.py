@@ -259,3 +259,9 @@ def test_experiments_file_at_startup(make_client: Any, tmp_path: Path, fmt: str)
         ("from-file", 2, "edecr"),
         ("second", 1, "ucbt"),
     ]
+    # the audit log: the creation and the change, by the startup file; a reload that changed nothing: no row
+    audit = c3.get(f"/experiments/{items[0]['id']}/audit", headers=ADMIN).json()["items"]
+    assert [(a["key_id"], a["action"], a["version_before"], a["version_after"]) for a in audit] == [
+        ("STRIDE_EXPERIMENTS_FILE", "experiment.create", None, 1),
+        ("STRIDE_EXPERIMENTS_FILE", "experiment.update", 1, 2),
+    ]
