@@ -199,11 +199,14 @@ def test_pooling_and_schedule_are_versioned(api: Api) -> None:
     r = api.c.patch(url, json={"pooling": {"kind": "empirical_bayes", "min_players": 3},
                                "prior_refresh": {"daily_at_utc_hour": 3}}, headers=ADMIN)
     assert r.status_code == 200, r.text
-    assert r.json()["version"] == 2 and r.json()["pooling"] == {"kind": "empirical_bayes", "min_players": 3}
+    assert r.json()["version"] == 2
+    assert r.json()["pooling"] == {"kind": "empirical_bayes", "min_players": 3, "model": "levels"}
     assert api.c.get(f"{url}/versions/1", headers=ADMIN).json()["pooling"] is None
     assert api.c.get(f"{url}/versions/2", headers=ADMIN).json()["prior_refresh"] == {"daily_at_utc_hour": 3}
     for bad in ({"prior_refresh": {"daily_at_utc_hour": 24}}, {"prior_refresh": {"daily_at_utc_hour": "3"}},
-                {"pooling": {"kind": "nope"}}, {"pooling": {"kind": "empirical_bayes", "min_players": 1}}):
+                {"pooling": {"kind": "nope"}}, {"pooling": {"kind": "empirical_bayes", "min_players": 1}},
+                {"pooling": {"kind": "empirical_bayes", "model": "levels2"}},
+                {"oracle": {"kind": "regression"}, "pooling": {"kind": "empirical_bayes", "model": "arms"}}):
         assert_problem(api.c.patch(url, json=bad, headers=ADMIN), 422, "validation_error")
     off = api.c.patch(url, json={"pooling": None}, headers=ADMIN).json()
     assert off["version"] == 3 and off["pooling"] is None and off["prior_refresh"] == {"daily_at_utc_hour": 3}
