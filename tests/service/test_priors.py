@@ -87,8 +87,13 @@ def _stored_params(db_url: str, snapshot_id: int) -> str | None:
         engine.dispose()
 
 
-def test_refresh_then_decisions_use_and_record_the_snapshot(api: Api, db_url: str) -> None:
-    body = experiment_body(pooling=POOLED, **THOMPSON_MEAN)
+PERSONAL = {"strategy": {"kind": "kg", "horizon": 30}, "oracle": {"kind": "mean"}, "forced_pulls": 0,
+            "pooling": {"kind": "empirical_bayes", "model": "arms"}}
+
+
+@pytest.mark.parametrize("config", [{"pooling": POOLED, **THOMPSON_MEAN}, PERSONAL], ids=["thompson-levels", "kg-arms"])
+def test_refresh_then_decisions_use_and_record_the_snapshot(api: Api, db_url: str, config: dict[str, Any]) -> None:
+    body = experiment_body(**config)
     exp_id, key = api.experiment_with_key(**{k: v for k, v in body.items() if k != "name"})
     players = [f"p{i}" for i in range(8)]
     before = [d for day in range(1, 6) for d in _play_day(api, key, players, day)]
@@ -100,6 +105,7 @@ def test_refresh_then_decisions_use_and_record_the_snapshot(api: Api, db_url: st
     assert snap["pooled"] is True and snap["experiment_id"] == exp_id and snap["config_version"] == 1
     assert snap["players"] == 8 and snap["observations"] == 40
     assert snap["period"].startswith("manual:") and snap["params"]["params"]["oracle"] == "mean"
+    assert snap["params"]["params"].get("model", "levels") == config["pooling"].get("model", "levels")
     params = _stored_params(db_url, snap["id"])
     assert params is not None and json.loads(params) == snap["params"]
 
