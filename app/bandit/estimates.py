@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Estimate", "PlayerEstimate", "PlayerState", "State"]
+__all__ = ["Estimate", "PlayerEstimate", "PlayerState", "State", "columns", "columns_one"]
 
 State = dict[str, npt.NDArray[Any]]
 # One player's state (the single-player path): the keys of State, values as Python ints, floats
@@ -85,3 +85,43 @@ def _pick(weights: FloatArray, total: FloatArray, u: FloatArray) -> IntArray:
         cum = cum + weights[:, a]
         idx += cum <= target
     return idx
+
+
+def _sum_one(x: list[float]) -> float:
+    """``_row_sum`` of one row: the same left-to-right additions."""
+    total = x[0]
+    for v in x[1:]:
+        total = total + v
+    return total
+
+
+def _pick_one(weights: list[float], total: float, u: float) -> int:
+    """``_pick`` for one row: the same cumulative sums and comparisons."""
+    target = u * total
+    cum = weights[0]
+    idx = int(cum <= target)
+    for a in range(1, len(weights) - 1):
+        cum = cum + weights[a]
+        idx += cum <= target
+    return idx
+
+
+def columns(est: Estimate, rows: IntArray, cols: IntArray) -> Estimate:
+    """The estimate of ``rows`` on the arms ``cols`` (the per-row effect fields by row only)."""
+    def per_arm(x: npt.NDArray[Any] | None) -> Any:
+        return None if x is None else x[rows][:, cols]
+
+    def per_row(x: npt.NDArray[Any] | None) -> Any:
+        return None if x is None else x[rows]
+
+    return Estimate(per_arm(est.value), per_arm(est.stderr), per_arm(est.dof), per_arm(est.count),
+                    per_row(est.effect), per_row(est.effect_stderr), per_row(est.effect_dof))
+
+
+def columns_one(est: PlayerEstimate, cols: list[int]) -> PlayerEstimate:
+    """``columns`` for one player."""
+    def pick(x: list[Any] | None) -> Any:
+        return None if x is None else [x[c] for c in cols]
+
+    return PlayerEstimate(pick(est.value), pick(est.stderr), pick(est.dof), pick(est.count),
+                          est.effect, est.effect_stderr, est.effect_dof)

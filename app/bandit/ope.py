@@ -92,7 +92,9 @@ class LoggedDecisions:
     reward is known (it is in the history of the player's later decisions, and the decision is
     evaluated); ``propensity``: the logging probability of the logged arm; ``probabilities``
     (n, T, K): the logging policy's whole distribution (NaN where unknown); ``valid``: the
-    position is a decision (False for the padding after a shorter player's last day).
+    position is a decision (False for the padding after a shorter player's last day);
+    ``available`` (n, T, K): the arms the logged decision was made among (None: every arm), on
+    which each target's distribution is computed as well.
     """
 
     arms: IntArray
@@ -101,6 +103,7 @@ class LoggedDecisions:
     propensity: FloatArray
     probabilities: FloatArray
     valid: BoolArray | None = None
+    available: BoolArray | None = None
 
     def __post_init__(self) -> None:
         shape = self.arms.shape
@@ -112,6 +115,8 @@ class LoggedDecisions:
                 raise ValueError(f"{name} must have the shape of arms, {shape}")
         if self.probabilities.shape[:2] != shape or self.probabilities.ndim != 3:
             raise ValueError(f"probabilities must be (n_players, T, K) with (n_players, T) = {shape}")
+        if self.available is not None and self.available.shape != self.probabilities.shape:
+            raise ValueError("available must have the shape of probabilities")
 
     @property
     def used(self) -> BoolArray:
@@ -173,7 +178,10 @@ def target_view(
     seen_sum, seen_n = np.zeros(n), np.zeros(n)
     low, high = np.full(n, np.inf), np.full(n, -np.inf)
     for t in range(horizon):
-        target = policy.decide(state, t + 1, zeros, zeros, halves).probabilities
+        mask = None if log.available is None else log.available[:, t]
+        if mask is not None:  # padding positions have no available set: every arm
+            mask = mask | ~mask.any(axis=1, keepdims=True)
+        target = policy.decide(state, t + 1, zeros, zeros, halves, available=mask).probabilities
         assert target is not None
         probabilities[:, t] = target
         value = oracle.estimate(state).value

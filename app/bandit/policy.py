@@ -26,6 +26,9 @@ Decision rule, per player (``reason`` names the branch, see ``REASONS``):
 A sampling strategy (Thompson) replaces steps 2 and 3: the arm with the largest posterior draw
 ("sample"; see ``app.bandit.thompson``), its distribution P(arm has the largest draw).
 
+Unavailable arms (``available``, a mask over the batch and arm axes) and the fallback (reason
+"fallback": the rule could not compute) are in ``app.bandit.available``.
+
 The rule's distribution p is, in phase 1, the quota shares; else
 ``p_a = e_t / K + (1 - e_t) * [a is a maximiser] / (number of maximisers)`` (a sampling
 strategy: its posterior probabilities). ``with_probabilities=False`` skips computing p (the
@@ -51,6 +54,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from app.bandit.available import fallback, restricted, unusable, unusable_one
 from app.bandit.config import (
     BanditConfig,
     EDecrConfig,
@@ -61,7 +65,15 @@ from app.bandit.config import (
     UCB1Config,
     UCBTConfig,
 )
-from app.bandit.estimates import Estimate, _maximum, _pick, _row_sum
+from app.bandit.estimates import (
+    Estimate,
+    _maximum,
+    _pick,
+    _pick_one,
+    _row_sum,
+    _sum_one,
+    columns_one,
+)
 from app.bandit.oracles import MeanOracle, Oracle, PlayerEstimate, PlayerState, RegressionOracle, State
 from app.bandit.pooling import Prior, PriorBatch, as_batch, forced_threshold, posterior, posterior_one
 from app.bandit.rng import (
@@ -73,7 +85,7 @@ from app.bandit.rng import (
 from app.bandit.strategies import UCB1, UCBT, EDecr, EGreedy
 from app.bandit.thompson import Thompson
 
-__all__ = ["ORACLES", "REASONS", "STRATEGIES", "Decision", "PlayerDecision", "Policy"]
+__all__ = ["ORACLES", "REASONS", "RESTRICTED_SUFFIX", "STRATEGIES", "Decision", "PlayerDecision", "Policy", "reason_name"]
 
 Strategy = EGreedy | EDecr | UCB1 | UCBT | Thompson
 STRATEGIES: dict[str, type[Strategy]] = {
@@ -100,8 +112,18 @@ REASONS: tuple[str, ...] = (
     "exploit",  # the highest score, ties shared uniformly
     "sample",  # a draw from the strategy's own distribution (Thompson sampling)
     "floor",  # the min_propensity floor's uniform draw
+    "fallback",  # the rule could not compute (a non-finite value): uniform over the available arms
 )
-FORCED, EXPLORE, EXPLOIT, SAMPLE, FLOOR = range(len(REASONS))
+FORCED, EXPLORE, EXPLOIT, SAMPLE, FLOOR, FALLBACK = range(len(REASONS))
+
+# Appended to the reason's name when the decision was made among fewer than all arms.
+RESTRICTED_SUFFIX = ":avail"
+
+
+def reason_name(reason: int, restricted: bool = False) -> str:
+    """The logged name of a ``Decision.reason`` index; ``restricted``: the row's available arms
+    were fewer than all (``"exploit:avail"``)."""
+    return REASONS[reason] + RESTRICTED_SUFFIX if restricted else REASONS[reason]
 
 
 @dataclass(frozen=True)
@@ -129,25 +151,6 @@ class PlayerDecision:
     forced: bool
     probabilities: tuple[float, ...]
     reason: str
-
-
-def _sum_one(x: list[float]) -> float:
-    """``_row_sum`` of one row: the same left-to-right additions."""
-    total = x[0]
-    for v in x[1:]:
-        total = total + v
-    return total
-
-
-def _pick_one(weights: list[float], total: float, u: float) -> int:
-    """``_pick`` for one row: the same cumulative sums and comparisons."""
-    target = u * total
-    cum = weights[0]
-    idx = int(cum <= target)
-    for a in range(1, len(weights) - 1):
-        cum = cum + weights[a]
-        idx += cum <= target
-    return idx
 
 
 class Policy:
@@ -193,36 +196,76 @@ class Policy:
     def decide(
         self, state: State, day: int, u_coin: FloatArray, u_pick: FloatArray, u_draw: FloatArray | None = None,
         prior: Prior | PriorBatch | None = None, *, with_probabilities: bool = True,
+        available: BoolArray | None = None,
     ) -> Decision:
         """The decisions of day ``day``; ``prior`` (one ``Prior`` for every row, or a
         ``PriorBatch`` of one per row) replaces the oracle's estimates by the pooled posterior's
-        (``app.bandit.pooling``); None decides from each player's own observations alone."""
+        (``app.bandit.pooling``); None decides from each player's own observations alone.
+
+        ``available`` (n, K) bool: the arms each row may choose (None: all; a row needs at least
+        one). A row with fewer arms is decided by the rule on the sub-problem of its available
+        arms (see ``restricted``); the others are decided exactly as without ``available``.
+        With probabilities, a row whose distribution is not finite is replaced by the fallback
+        (``fallback``)."""
         if day < 1:
             raise ValueError("day is 1-based")
         if self.strategy.samples and u_draw is None:
             raise ValueError("a sampling strategy needs u_draw, the posterior uniforms (rng.posterior_uniforms)")
-        k = self.n_arms
-        floor = self.config.min_propensity
+        with np.errstate(invalid="ignore", over="ignore"):  # a non-finite fit: the fallback below
+            est = self.oracle.estimate(state, with_stderr=self.strategy.needs_stderr)
+            pulls: Any = self.forced_pulls
+            if prior is not None:
+                batch = as_batch(self.config, prior)
+                est = posterior(self.oracle, state, est, batch, self.strategy.needs_stderr)
+                pulls = forced_threshold(self.forced_pulls, self.config, batch)
+        if available is not None and available.all():
+            available = None
+        if available is None:
+            arms, probabilities, forced, reason = self._rule(
+                est, state["count"], pulls, day, u_coin, u_pick, u_draw, self.config.arm_values,
+                self.config.min_propensity, with_probabilities)
+        else:
+            arms, probabilities, forced, reason = restricted(
+                self._rule, self.config, est, state["count"], pulls, day, u_coin, u_pick, u_draw, available,
+                with_probabilities)
+        bad = np.asarray(unusable(est) & ~forced)
+        if probabilities is not None:
+            bad = bad | ~np.isfinite(probabilities).all(axis=1)
+        if bad.any():
+            mask = np.ones((arms.shape[0], self.n_arms), dtype=bool) if available is None else available
+            f_arms, f_probabilities = self.fallback(u_pick, mask)
+            arms = np.where(bad, f_arms, arms)
+            if probabilities is not None:
+                probabilities = np.where(bad[:, None], f_probabilities, probabilities)
+            reason = np.where(bad, np.int8(FALLBACK), reason)
+        propensity = None if probabilities is None else probabilities[np.arange(arms.shape[0]), arms]
+        return Decision(arms, propensity, forced, probabilities, reason)
+
+    def fallback(self, u_pick: FloatArray, available: BoolArray) -> tuple[IntArray, FloatArray]:
+        """The fallback decision where the rule cannot compute (``available.fallback``)."""
+        return fallback(u_pick, available)
+
+    def _rule(
+        self, est: Estimate, count: IntArray, pulls: Any, day: int, u_coin: FloatArray, u_pick: FloatArray,
+        u_draw: FloatArray | None, arm_values: tuple[float, ...], floor: float, with_probabilities: bool,
+    ) -> tuple[IntArray, FloatArray | None, BoolArray, npt.NDArray[np.int8]]:
+        """The decision rule (module docstring) over the arms of ``arm_values`` (all K, or a
+        row group's available ones): (arms, probabilities or None, forced, reason)."""
+        k = len(arm_values)
         if floor:  # u_coin < K f: the floor's uniform arm; else the rule below on u_coin rescaled
             kf = k * floor
             floored = u_coin < kf
             u_coin = (u_coin - kf) / (1.0 - kf) if kf < 1.0 else np.zeros_like(u_coin)
-        est = self.oracle.estimate(state, with_stderr=self.strategy.needs_stderr)
-        pulls: Any = self.forced_pulls
-        if prior is not None:
-            batch = as_batch(self.config, prior)
-            est = posterior(self.oracle, state, est, batch, self.strategy.needs_stderr)
-            pulls = forced_threshold(self.forced_pulls, self.config, batch)
         uniform = np.minimum((u_pick * k).astype(np.int64), k - 1)
-        quota = np.maximum(pulls - state["count"], 0).astype(np.float64)
+        quota = np.maximum(pulls - count, 0).astype(np.float64)
         quota_total = _row_sum(quota)
         forced = quota_total > 0
         probabilities: FloatArray | None = None
         if self.strategy.samples:
             assert u_draw is not None
-            arms = self.strategy.choose(est, self.config.arm_values, u_draw, u_pick)  # type: ignore[union-attr]
+            arms = self.strategy.choose(est, arm_values, u_draw, u_pick)  # type: ignore[union-attr]
             if with_probabilities:  # the distribution where the forced phase does not override it
-                probabilities = self.strategy.distribution(est, self.config.arm_values, ~forced)  # type: ignore[union-attr]
+                probabilities = self.strategy.distribution(est, arm_values, ~forced)  # type: ignore[union-attr]
             reason = np.full(arms.shape, SAMPLE, dtype=np.int8)
         else:
             arms, probabilities, reason = self._explore_or_exploit(est, day, u_coin, u_pick, uniform,
@@ -240,15 +283,14 @@ class Policy:
             if probabilities is not None:
                 probabilities = floor + (1.0 - kf) * probabilities
             reason = np.where(floored, np.int8(FLOOR), reason)
-        propensity = None if probabilities is None else probabilities[np.arange(arms.shape[0]), arms]
-        return Decision(arms, propensity, forced, probabilities, reason)
+        return arms, probabilities, forced, reason
 
     def _explore_or_exploit(
         self, est: Estimate, day: int, u_coin: FloatArray, u_pick: FloatArray, uniform: IntArray,
         with_probabilities: bool = True,
     ) -> tuple[IntArray, FloatArray | None, npt.NDArray[np.int8]]:
         """Steps 2 and 3 of the rule: (arms, p over the arms (n, K) or None, reason)."""
-        k = self.n_arms
+        k = est.value.shape[1]
         scores = self.strategy.scores(est, day)  # type: ignore[union-attr]
         scores = np.where(np.isnan(scores), -np.inf, scores)
         top = scores[:, 0]
@@ -273,41 +315,94 @@ class Policy:
 
     def decide_one(
         self, state: PlayerState, day: int, u_coin: float, u_pick: float, u_draw: Sequence[float] | None = None,
-        prior: Prior | PriorBatch | None = None,
+        prior: Prior | PriorBatch | None = None, available: Sequence[bool] | None = None,
     ) -> PlayerDecision:
         """``decide`` for one player (a ``PlayerState`` and float uniforms), step by step.
 
         During forced exploration the batch path's estimate and greedy choice are discarded, so
         they are not computed. With a ``prior`` (a ``Prior``, or a one-row ``PriorBatch`` made once
         with ``PriorBatch.of(config, [prior])`` to reuse) the posterior is the batch code's on a
-        batch of one (``pooling.posterior_one``).
+        batch of one (``pooling.posterior_one``). ``available`` (K bools, None: all) restricts the
+        choice as ``decide``'s; the reason's name then ends with ``RESTRICTED_SUFFIX``. A rule
+        that cannot compute (a non-finite distribution, or an arithmetic error the batch path
+        meets as NaN) gives the fallback (``fallback_one``).
         """
         if day < 1:
             raise ValueError("day is 1-based")
         if self.strategy.samples and u_draw is None:
             raise ValueError("a sampling strategy needs u_draw, the posterior uniforms (rng.posterior_uniform_list)")
-        k = self.n_arms
-        floor = self.config.min_propensity
-        kf = k * floor
-        uniform = min(int(u_pick * k), k - 1)
         pulls = self.forced_pulls
         batch = None if prior is None else as_batch(self.config, prior)
         if batch is not None:
             pulls = int(forced_threshold(self.forced_pulls, self.config, batch)[0, 0])
-        quota = [float(max(pulls - c, 0)) for c in state["count"]]
+        k = self.n_arms
+        cols = None if available is None or all(available) else [a for a in range(k) if available[a]]
+        if cols is not None and not cols:
+            raise ValueError("at least one arm must be available")
+        try:
+            if cols is None:
+                d = self._rule_one(state, state["count"], pulls, batch, day, u_coin, u_pick, u_draw,
+                                   self.config.arm_values, self.config.min_propensity, None)
+            else:
+                sub = self._rule_one(state, [state["count"][c] for c in cols], pulls, batch, day, u_coin, u_pick,
+                                     None if u_draw is None else [u_draw[c] for c in cols],
+                                     tuple(self.config.arm_values[c] for c in cols),
+                                     min(self.config.min_propensity, 1.0 / len(cols)), cols)
+                full = [0.0] * k
+                for c, p in zip(cols, sub.probabilities, strict=True):
+                    full[c] = p
+                d = PlayerDecision(cols[sub.arm], sub.propensity, sub.forced, tuple(full),
+                                   sub.reason + RESTRICTED_SUFFIX)
+            if all(math.isfinite(p) for p in d.probabilities):
+                return d
+            forced = d.forced
+        except (ArithmeticError, ValueError):  # the batch path's forced flag is the quota's alone
+            counts = state["count"] if cols is None else [state["count"][c] for c in cols]
+            forced = any(pulls - c > 0 for c in counts)
+        return self.fallback_one(u_pick, available, forced)
+
+    def fallback_one(self, u_pick: float, available: Sequence[bool] | None = None,
+                     forced: bool = False) -> PlayerDecision:
+        """``fallback`` for one player (``available`` None: all arms): reason ``fallback``."""
+        k = self.n_arms
+        weights = [1.0] * k if available is None else [1.0 if ok else 0.0 for ok in available]
+        total = _sum_one(weights)
+        arm = _pick_one(weights, total, u_pick)
+        probabilities = tuple(w / total for w in weights)
+        restricted = available is not None and not all(available)
+        return PlayerDecision(arm, probabilities[arm], forced, probabilities, reason_name(FALLBACK, restricted))
+
+    def _rule_one(
+        self, state: PlayerState, count: Sequence[int], pulls: int, batch: PriorBatch | None, day: int,
+        u_coin: float, u_pick: float, u_draw: Sequence[float] | None, arm_values: tuple[float, ...],
+        floor: float, cols: list[int] | None,
+    ) -> PlayerDecision:
+        """``_rule`` for one player over the arms of ``arm_values`` (``cols``: their indices among
+        the K arms, None: all); the arm and probabilities are over those arms."""
+        k = len(arm_values)
+        kf = k * floor
+        uniform = min(int(u_pick * k), k - 1)
+
+        def estimate(with_stderr: bool) -> PlayerEstimate:
+            est = self._estimate_one(state, with_stderr, batch)
+            if unusable_one(est):
+                raise ArithmeticError("the oracle's estimate is not usable")
+            return est if cols is None else columns_one(est, cols)
+
+        quota = [float(max(pulls - c, 0)) for c in count]
         quota_total = _sum_one(quota)
         forced = quota_total > 0
         if forced:  # the batch path's forced pull overrides whatever it chose otherwise
             arm, reason = _pick_one(quota, quota_total, u_pick), "forced"
             probabilities = [q / quota_total for q in quota]
         elif self.strategy.samples:
-            est = self._estimate_one(state, True, batch)
+            est = estimate(True)
             assert u_draw is not None
-            probabilities = self.strategy.distribution_one(est, self.config.arm_values)  # type: ignore[union-attr]
-            arm = self.strategy.choose_one(est, self.config.arm_values, list(u_draw), u_pick)  # type: ignore[union-attr]
+            probabilities = self.strategy.distribution_one(est, arm_values)  # type: ignore[union-attr]
+            arm = self.strategy.choose_one(est, arm_values, list(u_draw), u_pick)  # type: ignore[union-attr]
             reason = "sample"
         else:
-            est = self._estimate_one(state, self.strategy.needs_stderr, batch)
+            est = estimate(self.strategy.needs_stderr)
             scores = [-math.inf if s != s else s for s in self.strategy.scores_one(est, day)]  # type: ignore[union-attr]
             top = scores[0]
             for s in scores[1:]:

@@ -142,6 +142,9 @@ class _DecisionColumns:
     # key: snapshots are immutable and never deleted apart from their experiment, and the check
     # would cost every decision's insert an index lookup.
     prior_snapshot_id: Mapped[int | None] = mapped_column(BigInteger)
+    # The arm indices the decision was made among (JSON list, index order); NULL: every arm of its
+    # config version.
+    available_arms: Mapped[list[int] | None] = mapped_column(JSON(none_as_null=True))
 
 
 class Decision(_DecisionColumns, Base):

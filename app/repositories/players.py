@@ -63,6 +63,7 @@ class DecisionRow:
     probabilities: tuple[float, ...] | None = None  # None: made before the distribution was logged
     reason: str | None = None
     prior_snapshot_id: int | None = None  # the prior snapshot it was pooled with (None: none)
+    available_arms: tuple[int, ...] | None = None  # the arms it was made among (None: all)
 
 
 @dataclass(frozen=True)
@@ -155,6 +156,7 @@ _DECISION_COLUMNS = (
     _dec.c.probabilities,
     _dec.c.reason,
     _dec.c.prior_snapshot_id,
+    _dec.c.available_arms,
 )
 
 
@@ -174,6 +176,7 @@ def _decision(row: Any) -> DecisionRow:
         None if row.probabilities is None else tuple(row.probabilities),
         row.reason,
         row.prior_snapshot_id,
+        None if row.available_arms is None else tuple(row.available_arms),
     )
 
 
@@ -344,6 +347,7 @@ def insert_decision(session: Connection, row: DecisionRow, previous_id: str | No
                 "probabilities": None if row.probabilities is None else list(row.probabilities),
                 "reason": row.reason,
                 "prior_snapshot_id": row.prior_snapshot_id,
+                "available_arms": None if row.available_arms is None else list(row.available_arms),
                 "previous_id": previous_id,
             },
         )

@@ -7,6 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, StrictBool, StrictInt
 
+from app.bandit.config import MAX_ARMS
 from app.schemas.common import DECISION_ID_PATTERN, IsoDate, RequestModel, ResponseModel
 
 __all__ = [
@@ -25,6 +26,14 @@ class NextArmRequest(RequestModel):
     date: IsoDate | None = Field(
         None, description="The player's local calendar day (YYYY-MM-DD); default: today in UTC."
     )
+    available_arms: Annotated[list[Annotated[str, Field(min_length=1, max_length=100)]], Field(
+        min_length=1, max_length=MAX_ARMS,
+        description="The names of the arms that can be shown to the player on this date (default: every "
+        "arm). A new decision is made among these only: the other arms get probability 0, the floor applies "
+        "among these, the reason ends with ':avail' and the set is stored with the decision. An empty list or "
+        "an unknown name is refused with 422 (unknown_arm) and nothing is written. A date already decided is "
+        "answered with its decision whatever this field says.",
+    )] | None = None
 
 
 class RewardRequest(RequestModel):
@@ -64,7 +73,9 @@ class DecisionOut(ResponseModel):
         description="Which branch of the policy chose the arm: forced (forced exploration's quota draw), "
         "explore (the strategy's uniform exploration), exploit (the highest score, ties shared), sample (a "
         "draw from the strategy's posterior, Thompson sampling), floor (the min_propensity floor's uniform "
-        "draw); null for decisions made before the reason was logged.",
+        "draw), fallback (the policy could not compute, e.g. a non-finite estimate: uniform over the "
+        "available arms); with the suffix ':avail' when the decision was made among fewer than all arms "
+        "(available_arms); null for decisions made before the reason was logged.",
     )
     forced: bool = Field(description="Chosen by forced exploration.")
     config_version: int
@@ -72,6 +83,11 @@ class DecisionOut(ResponseModel):
         None,
         description="The prior snapshot (GET /experiments/{id}/priors) the decision was pooled with; null: "
         "decided without one (pooling off, or no snapshot of its config version yet).",
+    )
+    available_arms: list[str] | None = Field(
+        None,
+        description="The names of the arms the decision was made among (index order); null: every arm of its "
+        "config version.",
     )
     steps: int | None = Field(None, description="The day's reward, once posted.")
     created_at: dt.datetime

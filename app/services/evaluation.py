@@ -92,6 +92,7 @@ def load_log(
     prop = np.empty(total)
     ver = np.empty(total, np.int64)
     probs = np.full((total, k), np.nan)
+    avail = np.ones((total, k), dtype=bool)
     n = 0
     for part in repo.evaluation_rows(session, experiment_id):
         m = len(part)
@@ -102,9 +103,20 @@ def load_log(
         steps[n:n + m] = np.array(cols[3], dtype=float)  # None -> NaN
         prop[n:n + m], ver[n:n + m] = cols[4], cols[6]
         _fill_probabilities(probs[n:n + m], cols[5])
+        _fill_available(avail[n:n + m], cols[7])
         n += m
     return _arrays(experiment_id, body.version, arm_values, pid[:n], day[:n], arm[:n], steps[:n],
-                   prop[:n], ver[:n], probs[:n])
+                   prop[:n], ver[:n], probs[:n], avail[:n])
+
+
+def _fill_available(out: np.ndarray, texts: tuple[str | None, ...]) -> None:
+    """The rows' available-arm JSON lists (indices) into the boolean ``out`` (rows, K), which is
+    all True where a row has none (every arm); indices beyond K are not the target's arms."""
+    k = out.shape[1]
+    for j, text in enumerate(texts):
+        if text is not None:
+            out[j] = False
+            out[j, [i for i in json.loads(text) if i < k]] = True
 
 
 def _fill_probabilities(out: np.ndarray, texts: tuple[str | None, ...]) -> None:
@@ -126,6 +138,7 @@ def _fill_probabilities(out: np.ndarray, texts: tuple[str | None, ...]) -> None:
 def _arrays(
     experiment_id: int, version: int | None, arm_values: tuple[float, ...], pid: np.ndarray, day: np.ndarray,
     arm: np.ndarray, steps: np.ndarray, prop: np.ndarray, ver: np.ndarray, probs: np.ndarray,
+    avail: np.ndarray | None = None,
 ) -> EvaluationInput:
     """Rows (ordered by player and day, days 1..n without gaps) into (players, T) arrays."""
     k = len(arm_values)
@@ -151,8 +164,12 @@ def _arrays(
     propensity = grid(np.where(evaluated, prop, 1.0), 1.0, np.float64)
     full = np.full((*shape, k), np.nan)
     full[row, col] = probs
-    history = ope.LoggedDecisions(arms, rewards, grid(rewarded, False, bool), propensity, full, valid)
-    subset = ope.LoggedDecisions(arms, rewards, grid(evaluated, False, bool), propensity, full, valid)
+    available = None
+    if avail is not None and not avail.all():
+        available = np.ones((*shape, k), dtype=bool)
+        available[row, col] = avail
+    history = ope.LoggedDecisions(arms, rewards, grid(rewarded, False, bool), propensity, full, valid, available)
+    subset = ope.LoggedDecisions(arms, rewards, grid(evaluated, False, bool), propensity, full, valid, available)
     excluded = int((rewarded & ~has_probs & (ver == version if version is not None else True)).sum())
     return EvaluationInput(experiment_id, version, arm_values, history, subset, excluded)
 

@@ -8,6 +8,7 @@ simulation engine does. Nothing else is kept, so late rewards are used from the 
 from __future__ import annotations
 
 import datetime as dt
+import logging
 import uuid
 from dataclasses import dataclass
 
@@ -20,13 +21,14 @@ from app.repositories.players import DecisionRow, PlayerLog
 from app.schemas.players import ArmRef, ArmStats, DecisionOut, HistoryPage, PlayerSummary, RewardOut
 from app.services import experiments as experiments_service
 from app.services.dates import DateWindow
-from app.services.errors import Conflict, NotFound
+from app.services.errors import Conflict, Invalid, NotFound
 from app.services.experiments import CompiledVersion, VersionCache
 from app.services.priors import PriorCache
 
 __all__ = [
     "NextArm",
     "Reward",
+    "available_indices",
     "compute_decision",
     "delete_player",
     "history",
@@ -34,6 +36,8 @@ __all__ = [
     "post_reward",
     "summary",
 ]
+
+_LOG = logging.getLogger(__name__)
 
 # The prior cache of callers that pass none (tools, tests); the app passes its own.
 _PRIORS = PriorCache()
@@ -66,10 +70,12 @@ class Computed:
 
 
 def compute_decision(
-    compiled: CompiledVersion, player_id: str, log: PlayerLog, prior: PriorBatch | None = None
+    compiled: CompiledVersion, player_id: str, log: PlayerLog, prior: PriorBatch | None = None,
+    available: tuple[int, ...] | None = None,
 ) -> Computed:
     """The core's decision for day ``len(log) + 1`` given the player's log (ordered by day) and,
-    with pooling, the prior of the snapshot in use (None: unpooled).
+    with pooling, the prior of the snapshot in use (None: unpooled), among the arm indices
+    ``available`` (None: all; the core's ``available`` mask).
 
     Uses the core's single-player path (``Policy.fold_one``, ``Policy.draws_one``,
     ``Policy.decide_one``): bit for bit the batch path's decision for this player (pinned by
@@ -83,9 +89,31 @@ def compute_decision(
         [s is not None for s in steps],
     )
     day = len(log) + 1
+    mask = None if available is None else [a in available for a in range(policy.n_arms)]
     d = policy.decide_one(state, day, *policy.draws_one(player_key(compiled.config.seed, player_id), day),
-                          prior=prior)
+                          prior=prior, available=mask)
     return Computed(d.arm, d.propensity, d.forced, d.probabilities, d.reason)
+
+
+def available_indices(compiled: CompiledVersion, names: list[str] | None) -> tuple[int, ...] | None:
+    """The arm indices of ``names`` in index order (None: every arm); 422 unknown_arm for a name
+    the version does not have (before anything is written). All arms named is None: the same
+    decision as without the field."""
+    if names is None:
+        return None
+    index = {name: i for i, name in enumerate(compiled.arm_names)}
+    unknown = sorted({n for n in names if n not in index})
+    if unknown:
+        raise Invalid(f"unknown arm(s) {', '.join(map(repr, unknown))}; the experiment's arms are "
+                      f"{', '.join(map(repr, compiled.arm_names))}", code="unknown_arm", unknown_arms=unknown)
+    chosen = tuple(sorted({index[n] for n in names}))
+    if len(chosen) == len(compiled.arm_names):
+        return None
+    floor = compiled.config.min_propensity
+    if floor > 1.0 / len(chosen):
+        _LOG.warning("min_propensity %g > 1/%d available arms: lowered to 1/%d for this decision (experiment %d)",
+                     floor, len(chosen), len(chosen), compiled.experiment_id)
+    return chosen
 
 
 def _arm_name(compiled: CompiledVersion, index: int) -> str:
@@ -105,6 +133,7 @@ def _out(row: DecisionRow, player_id: str, compiled: CompiledVersion) -> Decisio
         forced=row.forced,
         config_version=row.config_version,
         prior_snapshot_id=row.prior_snapshot_id,
+        available_arms=None if row.available_arms is None else [_arm_name(compiled, i) for i in row.available_arms],
         steps=row.steps,
         created_at=row.created_at,
         rewarded_at=row.rewarded_at,
@@ -127,6 +156,7 @@ def next_arm(
     now: dt.datetime,
     window: DateWindow | None = None,
     priors: PriorCache | None = None,
+    available_arms: list[str] | None = None,
 ) -> NextArm:
     """Get or create the player's decision for ``date`` (idempotent per player and date).
 
@@ -134,8 +164,13 @@ def next_arm(
     uses it, an existing one keeps its own. ``window``: the dates accepted for a new decision
     (None: all); a date already decided is answered whatever the window, so retries keep working.
     With pooling in the version, the decision uses the version's latest prior snapshot (one
-    indexed lookup; ``priors`` caches the parsed prior) and records its id.
+    indexed lookup; ``priors`` caches the parsed prior) and records its id. ``available_arms``: the
+    names of the arms a new decision is made among (None: all; ``available_indices``), checked
+    before anything is written.
     """
+    available = None
+    if available_arms is not None:
+        available = available_indices(versions.get(session, experiment_id, current_version), available_arms)
     pid, log = repo.player_log(session, experiment_id, player_id)
     if window is not None and date not in window and not _decided(log, date):
         raise window.refusal(date)  # before anything is written
@@ -164,7 +199,7 @@ def next_arm(
         snapshot_id, prior = None, None
         if compiled.config.pooling is not None:
             snapshot_id, prior = (priors or _PRIORS).latest(session, compiled)
-        computed = compute_decision(compiled, player_id, log, prior)
+        computed = compute_decision(compiled, player_id, log, prior, available)
         row = DecisionRow(
             id="dec_" + uuid.uuid4().hex,
             player_id=pid,
@@ -180,6 +215,7 @@ def next_arm(
             probabilities=computed.probabilities,
             reason=computed.reason,
             prior_snapshot_id=snapshot_id,
+            available_arms=available,
         )
         if repo.insert_decision(session, row, log.last_id):
             return NextArm(_out(row, player_id, compiled), True, experiment_id)

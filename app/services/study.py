@@ -26,8 +26,9 @@ __all__ = ["EXPORT_COLUMNS", "arm_names_by_version", "export_chunks", "report"]
 
 EXPORT_COLUMNS = (
     "player_id", "day", "date", "arm_index", "arm_name", "probabilities", "propensity", "reason",
-    "config_version", "steps", "created_at", "rewarded_at",
+    "config_version", "steps", "created_at", "rewarded_at", "available_arms",
 )
+_JSON_TEXT = ("probabilities", "available_arms")  # stored JSON text, spliced into a JSON line as it is
 
 
 def arm_names_by_version(session: Connection, versions: VersionCache, experiment_id: int) -> dict[int, tuple[str, ...]]:
@@ -51,6 +52,7 @@ def _record(row: repo.ExportRow, names: dict[int, tuple[str, ...]]) -> dict[str,
         "arm_name": _arm_name(names, row.config_version, row.arm_index), "probabilities": row.probabilities,
         "propensity": row.propensity, "reason": row.reason, "config_version": row.config_version,
         "steps": row.steps, "created_at": _iso(row.created_at), "rewarded_at": _iso(row.rewarded_at),
+        "available_arms": row.available_arms,
     }
 
 
@@ -64,10 +66,15 @@ def _csv_chunk(records: list[dict[str, object]], header: bool) -> str:
 
 
 def _jsonl_line(r: dict[str, object]) -> str:
-    # probabilities is stored JSON text: spliced in as it is instead of parsed and re-encoded
-    probs = r["probabilities"]
-    spliced = probs if isinstance(probs, str) and probs else "null"
-    fields = (f'"{c}":' + (json.dumps(r[c]) if c != "probabilities" else spliced) for c in EXPORT_COLUMNS)
+    # probabilities and available_arms are stored JSON text: spliced in as they are instead of
+    # parsed and re-encoded
+    def value(c: str) -> str:
+        v = r[c]
+        if c in _JSON_TEXT:
+            return v if isinstance(v, str) and v else "null"
+        return json.dumps(v)
+
+    fields = (f'"{c}":' + value(c) for c in EXPORT_COLUMNS)
     return "{" + ",".join(fields) + "}\n"
 
 

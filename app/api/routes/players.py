@@ -50,7 +50,8 @@ def _json(model: DecisionOut | RewardOut, created: bool) -> Response:
 _NEXT_ARM_ERRORS = problem_responses(401, 403, 409, 413, 422, described={
     422: "Invalid request (validation_error, malformed_json: e.g. a date that is not a "
     "calendar date YYYY-MM-DD), or a new decision's date outside the experiment's accepted dates "
-    "(date_out_of_range; the problem's earliest_date and latest_date give the range). Nothing is written.",
+    "(date_out_of_range; the problem's earliest_date and latest_date give the range), or an available_arms "
+    "name the experiment does not have (unknown_arm). Nothing is written.",
 })
 
 
@@ -81,11 +82,12 @@ async def next_arm(
     now = tx.clock()
     today = now.astimezone(dt.UTC).date()
     date = body.date if body is not None and body.date is not None else today
+    available = body.available_arms if body is not None else None
     ahead, behind = tx.settings.max_days_ahead, tx.settings.max_days_behind
     result = await tx.client(
         lambda s, c: service.next_arm(
             s, tx.versions, c.experiment_id, c.current_version, player_id, date, now,
-            c.dates.window(today, ahead, behind), tx.priors,
+            c.dates.window(today, ahead, behind), tx.priors, available,
         )
     )
     if result.created:

@@ -1,0 +1,72 @@
+"""The field realities revision (0006_field_realities) with data present: decisions made before
+it read available_arms NULL (every arm); a downgrade drops the column and nothing else; upgrading
+again serves the old decisions and restricted new ones. SQLite and PostgreSQL.
+
+The revision it follows is read from the script itself (the chain is set in one line there)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from alembic import command
+from alembic.script import ScriptDirectory
+from fastapi.testclient import TestClient
+
+from app.db.migrate import alembic_config
+from app.main import create_app
+from tests.migrations.db import columns, rows
+from tests.service.conftest import ADMIN, experiment_body, make_settings
+
+REVISION = "0006_field_realities"
+
+_ALL = ("SELECT d.id, d.player_id, d.day, d.date, d.arm_index, d.propensity, d.forced, d.config_version, d.steps, "
+        "d.reason, CAST(d.probabilities AS TEXT) FROM decisions d ORDER BY d.id")
+
+
+def _before(url: str) -> str:
+    script = ScriptDirectory.from_config(alembic_config(url)).get_revision(REVISION)
+    assert script is not None and isinstance(script.down_revision, str)
+    return script.down_revision
+
+
+def _serve(url: str, tmp_path: Path) -> TestClient:
+    return TestClient(create_app(make_settings(url, tmp_path, migrate_on_startup=False, prior_refresh_poll_s=0)))
+
+
+def _key(c: TestClient) -> dict[str, str]:
+    return {"Authorization": f"Bearer {c.post('/experiments/1/keys', headers=ADMIN).json()['key']}"}
+
+
+@pytest.mark.slow
+def test_upgrade_with_data_then_downgrade_drops_only_the_available_sets(empty_url: str, tmp_path: Path) -> None:
+    cfg = alembic_config(empty_url)
+    before = _before(empty_url)
+    command.upgrade(cfg, before)
+    command.upgrade(cfg, "head")
+    assert "available_arms" in columns(empty_url, "decisions") & columns(empty_url, "voided_decisions")
+    with _serve(empty_url, tmp_path) as c:
+        assert c.post("/experiments", json=experiment_body("field"), headers=ADMIN).status_code == 201
+        key = _key(c)
+        for day, available in enumerate([None, ["A", "C"], ["B"], None], start=1):
+            body = {"date": f"2025-01-0{day}"} | ({} if available is None else {"available_arms": available})
+            d = c.post("/players/p/next-arm", json=body, headers=key).json()
+            assert d["available_arms"] == available
+            assert c.post("/players/p/rewards", json={"decision_id": d["decision_id"], "steps": 100 * day},
+                          headers=key).status_code == 201
+    assert rows(empty_url, "SELECT day, CAST(available_arms AS TEXT) FROM decisions ORDER BY day") == [
+        (1, None), (2, "[0, 2]"), (3, "[1]"), (4, None)]
+    kept = rows(empty_url, _ALL)
+
+    command.downgrade(cfg, before)
+    assert "available_arms" not in columns(empty_url, "decisions") | columns(empty_url, "voided_decisions")
+    assert rows(empty_url, _ALL) == kept
+
+    command.upgrade(cfg, "head")
+    assert rows(empty_url, _ALL) == kept
+    with _serve(empty_url, tmp_path) as c:
+        key = _key(c)
+        items = c.get("/players/p/history", headers=key).json()["items"]
+        assert [d["available_arms"] for d in items] == [None] * 4  # the sets went with the column
+        new = c.post("/players/p/next-arm", json={"date": "2025-01-05", "available_arms": ["C"]}, headers=key).json()
+        assert new["day"] == 5 and new["available_arms"] == ["C"] and new["arm"]["name"] == "C"
