@@ -145,6 +145,10 @@ class _DecisionColumns:
     # The arm indices the decision was made among (JSON list, index order); NULL: every arm of its
     # config version.
     available_arms: Mapped[list[int] | None] = mapped_column(JSON(none_as_null=True))
+    # Whether the intervention reached the player (POST .../delivery; NULL: not reported) and when
+    # (the client's "at", else the time the report arrived).
+    delivered: Mapped[bool | None] = mapped_column(Boolean)
+    delivered_at: Mapped[dt.datetime | None] = mapped_column(Timestamp)
 
 
 class Decision(_DecisionColumns, Base):

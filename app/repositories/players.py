@@ -30,7 +30,9 @@ __all__ = [
     "log",
     "player_log",
     "recent_decisions",
+    "replace_delivery",
     "replace_steps",
+    "set_delivery_if_unset",
     "set_steps_if_unset",
 ]
 
@@ -64,6 +66,8 @@ class DecisionRow:
     reason: str | None = None
     prior_snapshot_id: int | None = None  # the prior snapshot it was pooled with (None: none)
     available_arms: tuple[int, ...] | None = None  # the arms it was made among (None: all)
+    delivered: bool | None = None  # None: not reported
+    delivered_at: dt.datetime | None = None
 
 
 @dataclass(frozen=True)
@@ -74,6 +78,7 @@ class LogRow:
     date: dt.date
     arm_index: int
     steps: int | None
+    delivered: bool | None = None  # None: not reported
 
 
 class PlayerLog(Sequence[LogRow]):
@@ -85,7 +90,7 @@ class PlayerLog(Sequence[LogRow]):
     cheaper than an object per row (docs/benchmarks.md).
     """
 
-    __slots__ = ("_dates", "_to_date", "arms", "days", "ids", "steps")
+    __slots__ = ("_dates", "_to_date", "arms", "days", "delivered", "ids", "steps")
 
     def __init__(
         self,
@@ -95,8 +100,11 @@ class PlayerLog(Sequence[LogRow]):
         steps: Sequence[int | None],
         to_date: Any = None,
         ids: Sequence[str] = (),
+        delivered: Sequence[bool | None] = (),
     ) -> None:
         self.days, self._dates, self.arms, self.steps = days, dates, arms, steps
+        # whether each decision was delivered (None: not reported); empty: none reported
+        self.delivered = delivered
         self._to_date = to_date  # the driver value -> dt.date processor, None if already dates
         self.ids = ids  # the decisions' ids (where read): the last one guards the next insert
 
@@ -108,8 +116,13 @@ class PlayerLog(Sequence[LogRow]):
     def of(cls, rows: Iterable[LogRow]) -> PlayerLog:
         rows = list(rows)
         return cls(
-            [r.day for r in rows], [r.date for r in rows], [r.arm_index for r in rows], [r.steps for r in rows]
+            [r.day for r in rows], [r.date for r in rows], [r.arm_index for r in rows], [r.steps for r in rows],
+            delivered=[r.delivered for r in rows],
         )
+
+    def delivery(self, i: int) -> bool | None:
+        """Whether decision ``i`` was delivered (None: not reported)."""
+        return self.delivered[i] if self.delivered else None
 
     def date(self, i: int) -> dt.date:
         value = self._dates[i]
@@ -125,7 +138,7 @@ class PlayerLog(Sequence[LogRow]):
     def __getitem__(self, i: int | slice) -> LogRow | list[LogRow]:
         if isinstance(i, slice):
             return [self[j] for j in range(*i.indices(len(self)))]
-        return LogRow(self.days[i], self.date(i), self.arms[i], self.steps[i])
+        return LogRow(self.days[i], self.date(i), self.arms[i], self.steps[i], self.delivery(i))
 
     def __eq__(self, other: object) -> bool:
         if isinstance(other, PlayerLog | list | tuple):
@@ -157,6 +170,8 @@ _DECISION_COLUMNS = (
     _dec.c.reason,
     _dec.c.prior_snapshot_id,
     _dec.c.available_arms,
+    _dec.c.delivered,
+    _dec.c.delivered_at,
 )
 
 
@@ -177,6 +192,8 @@ def _decision(row: Any) -> DecisionRow:
         row.reason,
         row.prior_snapshot_id,
         None if row.available_arms is None else tuple(row.available_arms),
+        None if row.delivered is None else bool(row.delivered),
+        utc(row.delivered_at),
     )
 
 
@@ -215,7 +232,7 @@ def delete_player(session: Connection, player_id: int) -> None:
 
 
 _PLAYER_LOG = (
-    select(_pl.c.id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id)
+    select(_pl.c.id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id, _dec.c.delivered)
     .select_from(_pl.outerjoin(_dec, _dec.c.player_id == _pl.c.id))
     .where(
         (_pl.c.experiment_id == bindparam("experiment_id")) & (_pl.c.external_id == bindparam("external_id"))
@@ -234,10 +251,18 @@ def player_log(session: Connection, experiment_id: int, external_id: str) -> tup
         return None, _EMPTY_LOG
     if rows[0][1] is None:  # the outer join's one row of a player without decisions
         return rows[0][0], _EMPTY_LOG
-    _, days, dates, arms, steps, ids = zip(*rows, strict=True)
+    _, days, dates, arms, steps, ids, delivered = zip(*rows, strict=True)
     return rows[0][0], PlayerLog(
-        _converted(days, procs[1]), dates, _converted(arms, procs[3]), _converted(steps, procs[4]), procs[2], ids
+        _converted(days, procs[1]), dates, _converted(arms, procs[3]), _converted(steps, procs[4]), procs[2], ids,
+        _delivered(delivered, procs[6]),
     )
+
+
+def _delivered(values: Sequence[Any], proc: Any) -> Sequence[bool | None]:
+    """The delivered column; empty when no decision has a report (the common case)."""
+    if all(v is None for v in values):
+        return ()
+    return [None if v is None else bool(v if proc is None else proc(v)) for v in values]
 
 
 def _converted(values: Sequence[Any], proc: Any) -> Sequence[Any]:
@@ -258,14 +283,14 @@ def insert_player(session: Connection, experiment_id: int, external_id: str, now
 def log(session: Connection, player_id: int) -> PlayerLog:
     """The player's decisions ordered by study day."""
     rows = session.execute(
-        select(_dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id)
+        select(_dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id, _dec.c.delivered)
         .where(_dec.c.player_id == player_id)
         .order_by(_dec.c.day)
     ).all()
     if not rows:
         return _EMPTY_LOG
-    days, dates, arms, steps, ids = zip(*rows, strict=True)
-    return PlayerLog(days, dates, arms, steps, ids=ids)
+    days, dates, arms, steps, ids, delivered = zip(*rows, strict=True)
+    return PlayerLog(days, dates, arms, steps, ids=ids, delivered=_delivered(delivered, None))
 
 
 def lock_player(session: Connection, player_id: int) -> None:
@@ -348,6 +373,8 @@ def insert_decision(session: Connection, row: DecisionRow, previous_id: str | No
                 "reason": row.reason,
                 "prior_snapshot_id": row.prior_snapshot_id,
                 "available_arms": None if row.available_arms is None else list(row.available_arms),
+                "delivered": None,
+                "delivered_at": None,
                 "previous_id": previous_id,
             },
         )
@@ -397,6 +424,28 @@ def set_steps_if_unset(
 
 def replace_steps(session: Connection, decision_id: str, steps: int, now: dt.datetime) -> None:
     session.execute(update(_dec).where(_dec.c.id == decision_id).values(steps=steps, rewarded_at=now))
+
+
+_SET_DELIVERY = (
+    update(_dec)
+    .where((_dec.c.id == bindparam("decision_id")) & _dec.c.delivered.is_(None) & _SCOPE)
+    .values(delivered=bindparam("new_delivered"), delivered_at=bindparam("at"))
+)
+
+
+def set_delivery_if_unset(
+    session: Connection, experiment_id: int, external_id: str, decision_id: str, delivered: bool, at: dt.datetime
+) -> bool:
+    """Record whether a decision of this player was delivered, if not reported yet; True if this call did."""
+    result = session.execute(_SET_DELIVERY, {
+        "decision_id": decision_id, "experiment_id": experiment_id, "external_id": external_id,
+        "new_delivered": delivered, "at": at,
+    })
+    return result.rowcount == 1
+
+
+def replace_delivery(session: Connection, decision_id: str, delivered: bool, at: dt.datetime) -> None:
+    session.execute(update(_dec).where(_dec.c.id == decision_id).values(delivered=delivered, delivered_at=at))
 
 
 def history_page(session: Connection, player_id: int, after_day: int, limit: int) -> list[DecisionRow]:

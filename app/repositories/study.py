@@ -11,7 +11,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, cast
 
-from sqlalchemy import Connection, Float, Table, Text, func, select, tuple_
+from sqlalchemy import Connection, Float, Table, Text, case, func, select, tuple_
 from sqlalchemy import cast as sql_cast
 
 from app.db.models import Decision, Player
@@ -61,12 +61,12 @@ def _probabilities_text() -> Any:
 
 def evaluation_rows(session: Connection, experiment_id: int, batch: int = 20_000) -> Iterator[list[Any]]:
     """Batches of (player, day, arm_index, steps, propensity, probabilities JSON text or None,
-    config_version, available_arms JSON text or None) rows ordered by player and day, streamed (a
-    server-side cursor on PostgreSQL)."""
+    config_version, available_arms JSON text or None, delivered) rows ordered by player and day,
+    streamed (a server-side cursor on PostgreSQL)."""
     stmt = (
         select(
             _dec.c.player_id, _dec.c.day, _dec.c.arm_index, _dec.c.steps, _dec.c.propensity,
-            _probabilities_text(), _dec.c.config_version, sql_cast(_dec.c.available_arms, Text),
+            _probabilities_text(), _dec.c.config_version, sql_cast(_dec.c.available_arms, Text), _dec.c.delivered,
         )
         .where(_scope(experiment_id))
         .order_by(_dec.c.player_id, _dec.c.day)
@@ -94,13 +94,15 @@ class ExportRow:
     created_at: dt.datetime
     rewarded_at: dt.datetime | None
     available_arms: str | None = None  # JSON text of the arm indices (None: every arm)
+    delivered: bool | None = None
+    delivered_at: dt.datetime | None = None
 
 
 _EXPORT = (
     select(
         _dec.c.player_id, _pl.c.external_id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _probabilities_text(),
         _dec.c.propensity, _dec.c.reason, _dec.c.config_version, _dec.c.steps, _dec.c.created_at,
-        _dec.c.rewarded_at, sql_cast(_dec.c.available_arms, Text),
+        _dec.c.rewarded_at, sql_cast(_dec.c.available_arms, Text), _dec.c.delivered, _dec.c.delivered_at,
     )
     .select_from(_dec.join(_pl, _pl.c.id == _dec.c.player_id))
     .order_by(_dec.c.player_id, _dec.c.day)
@@ -118,7 +120,8 @@ def export_page(
     return [
         ExportRow(
             r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], utc(r[10]),
-            utc(r[11]), r[12],  # type: ignore[arg-type]
+            utc(r[11]), r[12], None if r[13] is None else bool(r[13]),  # type: ignore[arg-type]
+            utc(r[14]),
         )
         for r in rows
     ]
@@ -165,15 +168,22 @@ class DayArmCount:
     day: int
     arm_index: int
     decisions: int
+    delivery_reports: int = 0  # decisions with a delivery report
+    delivered: int = 0  # of which delivered
+
+
+def _delivered_count() -> Any:
+    return func.coalesce(func.sum(case((_dec.c.delivered.is_(True), 1), else_=0)), 0)
 
 
 def day_arm_counts(session: Connection, experiment_id: int) -> list[DayArmCount]:
     rows = session.execute(
-        select(_dec.c.config_version, _dec.c.day, _dec.c.arm_index, func.count())
+        select(_dec.c.config_version, _dec.c.day, _dec.c.arm_index, func.count(), func.count(_dec.c.delivered),
+               _delivered_count())
         .where(_scope(experiment_id))
         .group_by(_dec.c.config_version, _dec.c.day, _dec.c.arm_index)
     ).all()
-    return [DayArmCount(int(r[0]), int(r[1]), int(r[2]), int(r[3])) for r in rows]
+    return [DayArmCount(int(r[0]), int(r[1]), int(r[2]), int(r[3]), int(r[4]), int(r[5])) for r in rows]
 
 
 @dataclass(frozen=True)
@@ -183,6 +193,8 @@ class ArmTotals:
     rewards: int
     steps_sum: float
     steps_sq: float
+    delivery_reports: int = 0
+    delivered: int = 0
 
 
 def arm_totals(session: Connection, experiment_id: int) -> tuple[list[ArmTotals], int]:
@@ -191,6 +203,7 @@ def arm_totals(session: Connection, experiment_id: int) -> tuple[list[ArmTotals]
         select(
             _dec.c.arm_index, func.count(), func.count(_dec.c.steps),
             func.coalesce(func.sum(_steps()), 0.0), func.coalesce(func.sum(_steps() * _steps()), 0.0),
+            func.count(_dec.c.delivered), _delivered_count(),
         )
         .where(_scope(experiment_id))
         .group_by(_dec.c.arm_index)
@@ -199,4 +212,5 @@ def arm_totals(session: Connection, experiment_id: int) -> tuple[list[ArmTotals]
     players = session.execute(
         select(func.count(func.distinct(_dec.c.player_id))).where(_scope(experiment_id))
     ).scalar_one()
-    return [ArmTotals(int(r[0]), int(r[1]), int(r[2]), float(r[3]), float(r[4])) for r in rows], int(players)
+    return [ArmTotals(int(r[0]), int(r[1]), int(r[2]), float(r[3]), float(r[4]), int(r[5]), int(r[6]))
+            for r in rows], int(players)

@@ -108,6 +108,18 @@ PriorRefreshField = Annotated[
 ]
 
 
+Undelivered = Literal["learn", "ignore"]
+UndeliveredField = Annotated[
+    Undelivered,
+    Field(
+        description="What learning does with the reward of a decision reported undelivered (POST "
+        "/players/{pid}/decisions/{id}/delivery with delivered=false): learn (default, the intent-to-treat "
+        "reading) folds it like any reward; ignore folds it as unobserved (it stays stored, in the report, "
+        "export and evaluation outcomes)."
+    ),
+]
+
+
 class Arm(RequestModel):
     name: Annotated[StorableStr, Field(min_length=1, max_length=100)]
     value: Annotated[
@@ -140,6 +152,7 @@ class ExperimentConfig(RequestModel):
     min_propensity: MinPropensity = 0.0
     pooling: PoolingField = None
     prior_refresh: PriorRefreshField = None
+    undelivered: UndeliveredField = "learn"
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentConfig:
@@ -186,6 +199,7 @@ class ExperimentUpdate(RequestModel):
     min_propensity: MinPropensity | None = None
     pooling: PoolingField = None
     prior_refresh: PriorRefreshField = None
+    undelivered: UndeliveredField | None = None
 
     @model_validator(mode="after")
     def _check(self) -> ExperimentUpdate:
@@ -220,6 +234,7 @@ class ExperimentOut(ResponseModel):
     min_propensity: float = Field(description="The probability floor every decision gives every arm.")
     pooling: PoolingConfig | None = Field(description="Learning across players (null: off).")
     prior_refresh: PriorRefresh | None = Field(description="The snapshot schedule (null: manual only).")
+    undelivered: Undelivered = Field(description="What learning does with an undelivered decision's reward.")
     created_at: dt.datetime
     updated_at: dt.datetime
 
@@ -242,6 +257,7 @@ class ExperimentVersionOut(ResponseModel):
     min_propensity: float = Field(description="The probability floor every decision gives every arm.")
     pooling: PoolingConfig | None = Field(description="Learning across players (null: off).")
     prior_refresh: PriorRefresh | None = Field(description="The snapshot schedule (null: manual only).")
+    undelivered: Undelivered = Field(description="What learning does with an undelivered decision's reward.")
     created_at: dt.datetime
 
 

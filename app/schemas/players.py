@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Literal
 
-from pydantic import Field, StrictBool, StrictInt
+from pydantic import AwareDatetime, Field, StrictBool, StrictInt
 
 from app.bandit.config import MAX_ARMS
 from app.schemas.common import DECISION_ID_PATTERN, IsoDate, RequestModel, ResponseModel
@@ -14,6 +14,8 @@ __all__ = [
     "ArmRef",
     "ArmStats",
     "DecisionOut",
+    "DeliveryOut",
+    "DeliveryRequest",
     "HistoryPage",
     "NextArmRequest",
     "PlayerSummary",
@@ -49,6 +51,24 @@ class RewardRequest(RequestModel):
     replace: StrictBool = Field(
         False, description="Overwrite a different value already stored for this decision."
     )
+
+
+class DeliveryRequest(RequestModel):
+    delivered: StrictBool = Field(description="Whether the intervention reached the player.")
+    at: AwareDatetime | None = Field(
+        None, description="When it was delivered or found undeliverable (ISO 8601 with a UTC offset); default: "
+        "the time the report arrives.",
+    )
+    replace: StrictBool = Field(
+        False, description="Overwrite a different answer already stored for this decision."
+    )
+
+
+class DeliveryOut(ResponseModel):
+    decision_id: str
+    delivered: bool
+    delivered_at: dt.datetime
+    status: Literal["stored", "unchanged", "replaced"]
 
 
 class ArmRef(ResponseModel):
@@ -89,6 +109,10 @@ class DecisionOut(ResponseModel):
         description="The names of the arms the decision was made among (index order); null: every arm of its "
         "config version.",
     )
+    delivered: bool | None = Field(
+        None, description="Whether the intervention reached the player (POST .../delivery); null: not reported."
+    )
+    delivered_at: dt.datetime | None = Field(None, description="When, as reported (null: not reported).")
     steps: int | None = Field(None, description="The day's reward, once posted.")
     created_at: dt.datetime
     rewarded_at: dt.datetime | None = None

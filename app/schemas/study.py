@@ -100,6 +100,12 @@ class DayReport(ResponseModel):
     arm_shares: list[float]
     min_propensity: float
     mean_propensity: float
+    delivery_reports: int = Field(0, description="Decisions with a delivery report (POST .../delivery).")
+    delivered: int = Field(0, description="Of those, reported delivered.")
+    delivery_rate: float | None = Field(None, description="delivered / delivery_reports; null: none reported.")
+    arm_delivery_rates: list[float | None] = Field(
+        default_factory=list, description="The delivery rate of each arm's decisions that day (arm-index order; "
+        "null: none of its decisions reported).")
 
 
 class VersionReport(ResponseModel):
@@ -117,6 +123,9 @@ class ArmTotal(ResponseModel):
     rewards: int
     mean_steps: float | None
     se: float | None
+    delivery_reports: int = Field(0, description="The arm's decisions with a delivery report.")
+    delivered: int = Field(0, description="Of those, reported delivered.")
+    delivery_rate: float | None = Field(None, description="delivered / delivery_reports; null: none reported.")
 
 
 class StudyReport(ResponseModel):

@@ -93,6 +93,8 @@ def load_log(
     ver = np.empty(total, np.int64)
     probs = np.full((total, k), np.nan)
     avail = np.ones((total, k), dtype=bool)
+    undelivered = np.zeros(total, dtype=bool)  # reported undelivered, under the rule "ignore"
+    ignore = compiled.config.undelivered == "ignore"
     n = 0
     for part in repo.evaluation_rows(session, experiment_id):
         m = len(part)
@@ -104,9 +106,11 @@ def load_log(
         prop[n:n + m], ver[n:n + m] = cols[4], cols[6]
         _fill_probabilities(probs[n:n + m], cols[5])
         _fill_available(avail[n:n + m], cols[7])
+        if ignore:
+            undelivered[n:n + m] = [v is not None and not v for v in cols[8]]
         n += m
     return _arrays(experiment_id, body.version, arm_values, pid[:n], day[:n], arm[:n], steps[:n],
-                   prop[:n], ver[:n], probs[:n], avail[:n])
+                   prop[:n], ver[:n], probs[:n], avail[:n], undelivered[:n])
 
 
 def _fill_available(out: np.ndarray, texts: tuple[str | None, ...]) -> None:
@@ -138,7 +142,7 @@ def _fill_probabilities(out: np.ndarray, texts: tuple[str | None, ...]) -> None:
 def _arrays(
     experiment_id: int, version: int | None, arm_values: tuple[float, ...], pid: np.ndarray, day: np.ndarray,
     arm: np.ndarray, steps: np.ndarray, prop: np.ndarray, ver: np.ndarray, probs: np.ndarray,
-    avail: np.ndarray | None = None,
+    avail: np.ndarray | None = None, undelivered: np.ndarray | None = None,
 ) -> EvaluationInput:
     """Rows (ordered by player and day, days 1..n without gaps) into (players, T) arrays."""
     k = len(arm_values)
@@ -168,7 +172,9 @@ def _arrays(
     if avail is not None and not avail.all():
         available = np.ones((*shape, k), dtype=bool)
         available[row, col] = avail
-    history = ope.LoggedDecisions(arms, rewards, grid(rewarded, False, bool), propensity, full, valid, available)
+    # The histories fold rewards as the experiment's rule does: "ignore" leaves undelivered ones out.
+    learnt = rewarded if undelivered is None else rewarded & ~undelivered
+    history = ope.LoggedDecisions(arms, rewards, grid(learnt, False, bool), propensity, full, valid, available)
     subset = ope.LoggedDecisions(arms, rewards, grid(evaluated, False, bool), propensity, full, valid, available)
     excluded = int((rewarded & ~has_probs & (ver == version if version is not None else True)).sum())
     return EvaluationInput(experiment_id, version, arm_values, history, subset, excluded)

@@ -40,7 +40,8 @@ __all__ = [
 ]
 
 _VERSIONED = (
-    "arms", "strategy", "oracle", "forced_pulls", "seed", "min_propensity", "pooling", "prior_refresh"
+    "arms", "strategy", "oracle", "forced_pulls", "seed", "min_propensity", "pooling", "prior_refresh",
+    "undelivered",
 )
 # Versioned fields that null switches off (pooling: none; prior_refresh: manual snapshots only).
 _NULLABLE = ("pooling", "prior_refresh")
@@ -115,6 +116,7 @@ def _out(row: repo.ExperimentRow) -> ExperimentOut:
         min_propensity=cfg.min_propensity,
         pooling=cfg.pooling,
         prior_refresh=cfg.prior_refresh,
+        undelivered=cfg.undelivered,
         created_at=row.created_at,
         updated_at=row.updated_at,
     )
@@ -182,6 +184,7 @@ def get_version(session: Connection, experiment_id: int, version: int) -> Experi
         min_propensity=cfg.min_propensity,
         pooling=cfg.pooling,
         prior_refresh=cfg.prior_refresh,
+        undelivered=cfg.undelivered,
         created_at=row.created_at,
     )
 

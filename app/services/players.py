@@ -18,7 +18,15 @@ from app.bandit import player_key
 from app.bandit.pooling import PriorBatch
 from app.repositories import players as repo
 from app.repositories.players import DecisionRow, PlayerLog
-from app.schemas.players import ArmRef, ArmStats, DecisionOut, HistoryPage, PlayerSummary, RewardOut
+from app.schemas.players import (
+    ArmRef,
+    ArmStats,
+    DecisionOut,
+    DeliveryOut,
+    HistoryPage,
+    PlayerSummary,
+    RewardOut,
+)
 from app.services import experiments as experiments_service
 from app.services.dates import DateWindow
 from app.services.errors import Conflict, Invalid, NotFound
@@ -26,6 +34,7 @@ from app.services.experiments import CompiledVersion, VersionCache
 from app.services.priors import PriorCache
 
 __all__ = [
+    "Delivery",
     "NextArm",
     "Reward",
     "available_indices",
@@ -33,6 +42,7 @@ __all__ = [
     "delete_player",
     "history",
     "next_arm",
+    "post_delivery",
     "post_reward",
     "summary",
 ]
@@ -79,15 +89,16 @@ def compute_decision(
 
     Uses the core's single-player path (``Policy.fold_one``, ``Policy.draws_one``,
     ``Policy.decide_one``): bit for bit the batch path's decision for this player (pinned by
-    tests/core/test_single_player.py), without numpy's per-call overhead on a batch of one.
+    tests/core/test_single_player.py), without numpy's per-call overhead on a batch of one. With
+    the experiment's ``undelivered: ignore``, a reward of a decision reported undelivered is
+    folded as unobserved.
     """
     policy = compiled.policy
     steps = log.steps
-    state = policy.fold_one(
-        log.arms,
-        [0.0 if s is None else float(s) for s in steps],
-        [s is not None for s in steps],
-    )
+    observed = [s is not None for s in steps]
+    if log.delivered and compiled.config.undelivered == "ignore":  # an undelivered reward: unobserved
+        observed = [o and d is not False for o, d in zip(observed, log.delivered, strict=True)]
+    state = policy.fold_one(log.arms, [0.0 if s is None else float(s) for s in steps], observed)
     day = len(log) + 1
     mask = None if available is None else [a in available for a in range(policy.n_arms)]
     d = policy.decide_one(state, day, *policy.draws_one(player_key(compiled.config.seed, player_id), day),
@@ -134,6 +145,8 @@ def _out(row: DecisionRow, player_id: str, compiled: CompiledVersion) -> Decisio
         config_version=row.config_version,
         prior_snapshot_id=row.prior_snapshot_id,
         available_arms=None if row.available_arms is None else [_arm_name(compiled, i) for i in row.available_arms],
+        delivered=row.delivered,
+        delivered_at=row.delivered_at,
         steps=row.steps,
         created_at=row.created_at,
         rewarded_at=row.rewarded_at,
@@ -276,6 +289,48 @@ def post_reward(
         False,
         experiment_id,
     )
+
+
+@dataclass(frozen=True)
+class Delivery:
+    delivery: DeliveryOut
+    created: bool
+    experiment_id: int
+
+
+def post_delivery(
+    session: Connection,
+    experiment_id: int,
+    player_id: str,
+    decision_id: str,
+    delivered: bool,
+    at: dt.datetime | None,
+    replace: bool,
+    now: dt.datetime,
+) -> Delivery:
+    """First answer wins, as for rewards: stored (new), unchanged (the same ``delivered`` again; the
+    first ``at`` is kept), replaced (replace=True) or Conflict (409 delivery_conflict)."""
+    when = now if at is None else at.astimezone(dt.UTC)
+    if repo.set_delivery_if_unset(session, experiment_id, player_id, decision_id, delivered, when):
+        return Delivery(DeliveryOut(decision_id=decision_id, delivered=delivered, delivered_at=when,
+                                    status="stored"), True, experiment_id)
+    row = repo.decision_for_player(session, experiment_id, player_id, decision_id)
+    if row is None:
+        raise NotFound(f"player {player_id!r} has no decision {decision_id!r}", code="decision_not_found")
+    assert row.delivered is not None and row.delivered_at is not None
+    if row.delivered == delivered:
+        return Delivery(DeliveryOut(decision_id=decision_id, delivered=delivered, delivered_at=row.delivered_at,
+                                    status="unchanged"), False, experiment_id)
+    if not replace:
+        raise Conflict(
+            f'decision {decision_id} is already reported delivered={str(row.delivered).lower()}; send '
+            '"replace": true to overwrite it',
+            code="delivery_conflict",
+            stored_delivered=row.delivered,
+        )
+    repo.replace_delivery(session, decision_id, delivered, when)
+    return Delivery(DeliveryOut(decision_id=decision_id, delivered=delivered, delivered_at=when, status="replaced"),
+                    False, experiment_id)
 
 
 def _player(session: Connection, experiment_id: int, player_id: str) -> repo.PlayerRow:

@@ -26,7 +26,7 @@ __all__ = ["EXPORT_COLUMNS", "arm_names_by_version", "export_chunks", "report"]
 
 EXPORT_COLUMNS = (
     "player_id", "day", "date", "arm_index", "arm_name", "probabilities", "propensity", "reason",
-    "config_version", "steps", "created_at", "rewarded_at", "available_arms",
+    "config_version", "steps", "created_at", "rewarded_at", "available_arms", "delivered", "delivered_at",
 )
 _JSON_TEXT = ("probabilities", "available_arms")  # stored JSON text, spliced into a JSON line as it is
 
@@ -52,7 +52,7 @@ def _record(row: repo.ExportRow, names: dict[int, tuple[str, ...]]) -> dict[str,
         "arm_name": _arm_name(names, row.config_version, row.arm_index), "probabilities": row.probabilities,
         "propensity": row.propensity, "reason": row.reason, "config_version": row.config_version,
         "steps": row.steps, "created_at": _iso(row.created_at), "rewarded_at": _iso(row.rewarded_at),
-        "available_arms": row.available_arms,
+        "available_arms": row.available_arms, "delivered": row.delivered, "delivered_at": _iso(row.delivered_at),
     }
 
 
@@ -119,24 +119,35 @@ def _mean_se(n: int, total: float, squares: float) -> tuple[float | None, float 
     return mean, math.sqrt(var / n)
 
 
+def _rate(delivered: int, reports: int) -> float | None:
+    """The share delivered among the decisions with a delivery report (None: none reported)."""
+    return delivered / reports if reports else None
+
+
 def report(session: Connection, versions: VersionCache, experiment_id: int) -> StudyReport:
     """Per version and study day, and per arm, from SQL aggregates."""
     exp = experiments_service.get_experiment(session, experiment_id)
     names = arm_names_by_version(session, versions, experiment_id)
     days = repo.day_aggregates(session, experiment_id)
     counts: dict[tuple[int, int], dict[int, int]] = {}
+    deliveries: dict[tuple[int, int], dict[int, tuple[int, int]]] = {}
     for c in repo.day_arm_counts(session, experiment_id):
         counts.setdefault((c.version, c.day), {})[c.arm_index] = c.decisions
+        deliveries.setdefault((c.version, c.day), {})[c.arm_index] = (c.delivery_reports, c.delivered)
     arms, players = repo.arm_totals(session, experiment_id)
     by_version: dict[int, list[DayReport]] = {}
     for d in days:
         k = max(len(names.get(d.version, ())), *(i + 1 for i in counts.get((d.version, d.day), {0: 0})))
         mean, se = _mean_se(d.rewards, d.steps_sum, d.steps_sq)
         per_arm = counts.get((d.version, d.day), {})
+        delivery = deliveries.get((d.version, d.day), {})
+        reports, delivered = sum(r for r, _ in delivery.values()), sum(n for _, n in delivery.values())
         by_version.setdefault(d.version, []).append(DayReport(
             day=d.day, decisions=d.decisions, rewards=d.rewards, missing_share=1 - d.rewards / d.decisions,
             mean_steps=mean, se=se, arm_shares=[per_arm.get(i, 0) / d.decisions for i in range(k)],
             min_propensity=d.min_propensity, mean_propensity=d.mean_propensity,
+            delivery_reports=reports, delivered=delivered, delivery_rate=_rate(delivered, reports),
+            arm_delivery_rates=[_rate(*reversed(delivery.get(i, (0, 0)))) for i in range(k)],
         ))
     version_reports = [
         VersionReport(
@@ -152,7 +163,8 @@ def report(session: Connection, versions: VersionCache, experiment_id: int) -> S
         a = totals.get(i, repo.ArmTotals(i, 0, 0, 0.0, 0.0))
         mean, se = _mean_se(a.rewards, a.steps_sum, a.steps_sq)
         arm_reports.append(ArmTotal(index=i, name=_arm_name(names, exp.version, i), decisions=a.decisions,
-                                    rewards=a.rewards, mean_steps=mean, se=se))
+                                    rewards=a.rewards, mean_steps=mean, se=se, delivery_reports=a.delivery_reports,
+                                    delivered=a.delivered, delivery_rate=_rate(a.delivered, a.delivery_reports)))
     decisions, rewards = sum(a.decisions for a in arms), sum(a.rewards for a in arms)
     return StudyReport(
         experiment_id=experiment_id, name=exp.name, current_version=exp.version, players=players,

@@ -138,8 +138,11 @@ function show() {
   drawSteps(v.days);
   drawRewards(v.days);
   drawPropensity(v.days);
-  table($("arms"), ["Arm", "Decisions", "Rewards", "Mean steps", "SE"],
-    report.arms.map((a) => [a.name, a.decisions, a.rewards, fmt(a.mean_steps), fmt(a.se)]));
+  table($("arms"), ["Arm", "Decisions", "Rewards", "Mean steps", "SE", "Delivery reports", "Delivered"],
+    report.arms.map((a) => [a.name, a.decisions, a.rewards, fmt(a.mean_steps), fmt(a.se), a.delivery_reports,
+      fmt(a.delivery_rate, 3)]));
+  table($("delivery"), ["Day", "Reports", "Delivered", ...v.arms.map((a) => "delivered " + a)],
+    v.days.map((d) => [d.day, d.delivery_reports, fmt(d.delivery_rate, 3), ...d.arm_delivery_rates.map((r) => fmt(r, 3))]));
   table($("days"), ["Day", "Decisions", "Rewards", "Missing", "Mean steps", "SE", ...v.arms.map((a) => "share " + a), "Min p", "Mean p"],
     v.days.map((d) => [d.day, d.decisions, d.rewards, fmt(d.missing_share, 3), fmt(d.mean_steps), fmt(d.se),
       ...d.arm_shares.map((s) => fmt(s, 3)), fmt(d.min_propensity, 3), fmt(d.mean_propensity, 3)]));

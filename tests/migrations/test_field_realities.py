@@ -1,6 +1,7 @@
 """The field realities revision (0006_field_realities) with data present: decisions made before
-it read available_arms NULL (every arm); a downgrade drops the column and nothing else; upgrading
-again serves the old decisions and restricted new ones. SQLite and PostgreSQL.
+it read available_arms NULL (every arm) and delivered NULL (not reported); a downgrade drops the
+columns and nothing else; upgrading again serves the old decisions, restricted new ones and
+delivery reports. SQLite and PostgreSQL.
 
 The revision it follows is read from the script itself (the chain is set in one line there)."""
 
@@ -39,12 +40,13 @@ def _key(c: TestClient) -> dict[str, str]:
 
 
 @pytest.mark.slow
-def test_upgrade_with_data_then_downgrade_drops_only_the_available_sets(empty_url: str, tmp_path: Path) -> None:
+def test_upgrade_with_data_then_downgrade_drops_only_the_new_columns(empty_url: str, tmp_path: Path) -> None:
     cfg = alembic_config(empty_url)
     before = _before(empty_url)
     command.upgrade(cfg, before)
     command.upgrade(cfg, "head")
-    assert "available_arms" in columns(empty_url, "decisions") & columns(empty_url, "voided_decisions")
+    new_columns = {"available_arms", "delivered", "delivered_at"}
+    assert new_columns <= columns(empty_url, "decisions") & columns(empty_url, "voided_decisions")
     with _serve(empty_url, tmp_path) as c:
         assert c.post("/experiments", json=experiment_body("field"), headers=ADMIN).status_code == 201
         key = _key(c)
@@ -54,12 +56,17 @@ def test_upgrade_with_data_then_downgrade_drops_only_the_available_sets(empty_ur
             assert d["available_arms"] == available
             assert c.post("/players/p/rewards", json={"decision_id": d["decision_id"], "steps": 100 * day},
                           headers=key).status_code == 201
+            if day % 2:
+                assert c.post(f"/players/p/decisions/{d['decision_id']}/delivery", json={"delivered": day == 1},
+                              headers=key).status_code == 201
     assert rows(empty_url, "SELECT day, CAST(available_arms AS TEXT) FROM decisions ORDER BY day") == [
         (1, None), (2, "[0, 2]"), (3, "[1]"), (4, None)]
+    assert [bool(r[0]) if r[0] is not None else None for r in rows(
+        empty_url, "SELECT delivered FROM decisions ORDER BY day")] == [True, None, False, None]
     kept = rows(empty_url, _ALL)
 
     command.downgrade(cfg, before)
-    assert "available_arms" not in columns(empty_url, "decisions") | columns(empty_url, "voided_decisions")
+    assert not new_columns & (columns(empty_url, "decisions") | columns(empty_url, "voided_decisions"))
     assert rows(empty_url, _ALL) == kept
 
     command.upgrade(cfg, "head")
@@ -68,5 +75,8 @@ def test_upgrade_with_data_then_downgrade_drops_only_the_available_sets(empty_ur
         key = _key(c)
         items = c.get("/players/p/history", headers=key).json()["items"]
         assert [d["available_arms"] for d in items] == [None] * 4  # the sets went with the column
+        assert [d["delivered"] for d in items] == [None] * 4
         new = c.post("/players/p/next-arm", json={"date": "2025-01-05", "available_arms": ["C"]}, headers=key).json()
         assert new["day"] == 5 and new["available_arms"] == ["C"] and new["arm"]["name"] == "C"
+        assert c.post(f"/players/p/decisions/{new['decision_id']}/delivery", json={"delivered": False},
+                      headers=key).status_code == 201

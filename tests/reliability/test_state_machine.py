@@ -40,6 +40,7 @@ class Dec:
     day: int
     arm: int
     steps: int | None = None
+    delivered: bool | None = None
 
 
 @dataclass
@@ -90,11 +91,15 @@ class ServiceModel(RuleBasedStateMachine):
 
     # --- rules --------------------------------------------------------------------------------
 
-    @rule(e=st.sampled_from(EXPS), player=st.sampled_from(PLAYERS), offset=st.integers(0, 12))
-    def next_arm(self, e: int, player: str, offset: int) -> None:
+    @rule(e=st.sampled_from(EXPS), player=st.sampled_from(PLAYERS), offset=st.integers(0, 12),
+          available=st.one_of(st.none(), st.lists(st.sampled_from(["arm0", "arm1", "arm2"]), min_size=1, max_size=3)))
+    def next_arm(self, e: int, player: str, offset: int, available: list[str] | None) -> None:
         ex = self.exps[e]
         date = START_DATE + dt.timedelta(days=offset)
-        r = self.api.post(f"/players/{player}/next-arm", json={"date": date.isoformat()}, headers=bearer(ex.key))
+        body: dict[str, object] = {"date": date.isoformat()}
+        if available is not None:
+            body["available_arms"] = available
+        r = self.api.post(f"/players/{player}/next-arm", json=body, headers=bearer(ex.key))
         decs = ex.players.get(player, [])
         known = next((d for d in decs if d.date == date), None)
         if known is not None:
@@ -109,6 +114,8 @@ class ServiceModel(RuleBasedStateMachine):
             body = r.json()
             assert body["day"] == len(decs) + 1 and body["date"] == date.isoformat() and body["steps"] is None
             assert body["decision_id"] not in {d.id for _, _, d in self._all_decisions()}
+            if available is not None and set(available) != {"arm0", "arm1", "arm2"}:
+                assert body["arm"]["name"] in available and body["available_arms"] == sorted(set(available))
             ex.players.setdefault(player, []).append(Dec(date, body["decision_id"], body["day"], body["arm"]["index"]))
 
     @rule(data=st.data(), e=st.sampled_from(EXPS), player=st.sampled_from(PLAYERS),
@@ -136,6 +143,30 @@ class ServiceModel(RuleBasedStateMachine):
             mine.steps = steps
         else:
             self._expect(r, 409, "reward_conflict")
+
+    @rule(data=st.data(), e=st.sampled_from(EXPS), player=st.sampled_from(PLAYERS), delivered=st.booleans(),
+          replace=st.booleans())
+    def delivery(self, data: st.DataObject, e: int, player: str, delivered: bool, replace: bool) -> None:
+        ex = self.exps[e]
+        candidates = [d.id for _, _, d in self._all_decisions()] + ["dec_" + uuid.uuid4().hex]
+        dec_id = data.draw(st.sampled_from(candidates), label="decision")
+        r = self.api.post(f"/players/{player}/decisions/{dec_id}/delivery",
+                          json={"delivered": delivered, "replace": replace}, headers=bearer(ex.key))
+        mine = next((d for d in ex.players.get(player, []) if d.id == dec_id), None)
+        if mine is None:
+            self._expect(r, 404, "decision_not_found")
+        elif mine.delivered is None:
+            self._expect(r, 201)
+            mine.delivered = delivered
+        elif mine.delivered == delivered:
+            self._expect(r, 200)
+            assert r.json()["status"] == "unchanged"
+        elif replace:
+            self._expect(r, 200)
+            assert r.json()["status"] == "replaced"
+            mine.delivered = delivered
+        else:
+            self._expect(r, 409, "delivery_conflict")
 
     @rule(e=st.sampled_from(EXPS), player=st.sampled_from(PLAYERS),
           bad=st.sampled_from(['{"decision_id": "%s", "steps": NaN}', '{"decision_id": "%s", "steps": Infinity}',
@@ -208,8 +239,9 @@ class ServiceModel(RuleBasedStateMachine):
             if page["next_after_day"] is None:
                 break
             after = page["next_after_day"]
-        got = [(it["date"], it["decision_id"], it["day"], it["arm"]["index"], it["steps"]) for it in items]
-        want = [(d.date.isoformat(), d.id, d.day, d.arm, d.steps) for d in decs]
+        got = [(it["date"], it["decision_id"], it["day"], it["arm"]["index"], it["steps"], it["delivered"])
+               for it in items]
+        want = [(d.date.isoformat(), d.id, d.day, d.arm, d.steps, d.delivered) for d in decs]
         assert got == want, (e, player, got, want)
 
     def check_all_histories(self) -> None:

@@ -10,9 +10,11 @@ from fastapi.exceptions import RequestValidationError
 
 from app.api.deps import TxDep
 from app.api.problems import problem_responses
-from app.schemas.common import PLAYER_ID_PATTERN
+from app.schemas.common import DECISION_ID_PATTERN, PLAYER_ID_PATTERN
 from app.schemas.players import (
     DecisionOut,
+    DeliveryOut,
+    DeliveryRequest,
     HistoryPage,
     NextArmRequest,
     PlayerSummary,
@@ -34,7 +36,7 @@ PlayerIdPath = Annotated[
 ]
 
 
-def _json(model: DecisionOut | RewardOut, created: bool) -> Response:
+def _json(model: DecisionOut | RewardOut | DeliveryOut, created: bool) -> Response:
     """The answer of the two hot routes, serialised once by the model's own pydantic serializer.
 
     Returning a ``Response`` skips FastAPI's re-validation of a model the service has just built
@@ -130,6 +132,35 @@ async def post_reward(
     )
     tx.metrics.rewards.labels(str(result.experiment_id), result.reward.status).inc()
     return _json(result.reward, result.created)
+
+
+@router.post(
+    "/{player_id}/decisions/{decision_id}/delivery",
+    response_model=DeliveryOut,
+    status_code=status.HTTP_201_CREATED,
+    responses={
+        200: {"model": DeliveryOut, "description": "The same answer again (unchanged) or replaced."},
+        **problem_responses(401, 403, 404, 409, 413, 422),
+    },
+    summary="Record whether the decision's intervention reached the player",
+    description="201 stored; 200 the same delivered value again (idempotent; the first `at` is kept) or "
+    "replaced with replace=true; 409 delivery_conflict for a different value without replace; 404 "
+    "decision_not_found. With the experiment's undelivered=ignore, the reward of a decision reported "
+    "undelivered is not learnt from by the player's later decisions.",
+)
+async def post_delivery(
+    player_id: PlayerIdPath,
+    decision_id: Annotated[str, Path(min_length=1, max_length=64, pattern=DECISION_ID_PATTERN)],
+    body: DeliveryRequest,
+    tx: TxDep,
+) -> Response:
+    now = tx.clock()
+    result = await tx.client(
+        lambda s, c: service.post_delivery(
+            s, c.experiment_id, player_id, decision_id, body.delivered, body.at, body.replace, now
+        )
+    )
+    return _json(result.delivery, result.created)
 
 
 @router.get(
