@@ -77,6 +77,7 @@ from app.bandit.estimates import (
 from app.bandit.oracles import MeanOracle, Oracle, PlayerEstimate, PlayerState, RegressionOracle, State
 from app.bandit.pooling import Prior, PriorBatch, as_batch, forced_threshold, posterior, posterior_one
 from app.bandit.rng import (
+    Purpose,
     decision_uniform_pair,
     decision_uniforms,
     posterior_uniform_list,
@@ -169,16 +170,22 @@ class Policy:
         """Whether ``decide`` needs ``u_draw`` (the strategy draws from a posterior)."""
         return bool(self.strategy.samples)
 
-    def draws(self, keys: npt.NDArray[np.uint64], day: int) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+    def draws(
+        self, keys: npt.NDArray[np.uint64], day: int, plan: bool = False
+    ) -> tuple[FloatArray, FloatArray, FloatArray | None]:
         """The decision's uniforms for players with these keys on ``day``: ``(u_coin, u_pick,
-        u_draw)``, ``decide``'s arguments after the day (u_draw None unless the strategy samples)."""
-        u_coin, u_pick = decision_uniforms(keys, day)
-        return u_coin, u_pick, posterior_uniforms(keys, day, self.n_arms) if self.samples else None
+        u_draw)``, ``decide``'s arguments after the day (u_draw None unless the strategy samples);
+        ``plan``: an offline plan's draws instead."""
+        pair, posterior = (Purpose.PLAN, Purpose.PLAN_POSTERIOR) if plan else (Purpose.DECISION, Purpose.POSTERIOR)
+        u_coin, u_pick = decision_uniforms(keys, day, pair)
+        return u_coin, u_pick, posterior_uniforms(keys, day, self.n_arms, posterior) if self.samples else None
 
-    def draws_one(self, key: int, day: int) -> tuple[float, float, list[float] | None]:
-        """``draws`` for one player whose key is the int ``key`` (the same floats)."""
-        u_coin, u_pick = decision_uniform_pair(key, day)
-        return u_coin, u_pick, posterior_uniform_list(key, day, self.n_arms) if self.samples else None
+    def draws_one(self, key: int, day: int, plan: bool = False) -> tuple[float, float, list[float] | None]:
+        """``draws`` for one player whose key is the int ``key`` (the same floats); ``plan``: an
+        offline plan's draws (``Purpose.PLAN``, ``PLAN_POSTERIOR``) instead of the decision's."""
+        pair, posterior = (Purpose.PLAN, Purpose.PLAN_POSTERIOR) if plan else (Purpose.DECISION, Purpose.POSTERIOR)
+        u_coin, u_pick = decision_uniform_pair(key, day, pair)
+        return u_coin, u_pick, posterior_uniform_list(key, day, self.n_arms, posterior) if self.samples else None
 
     def init(self, n: int) -> State:
         return self.oracle.init(n)

@@ -43,6 +43,10 @@ class Purpose(IntEnum):
     # Thompson sampling's posterior draws: purpose POSTERIOR + j gives the draws of arms 2j and
     # 2j + 1 (two 32-bit uniforms per hash), for j < MAX_ARMS / 2.
     POSTERIOR = 2
+    # An offline plan's draws (app.bandit.plans): PLAN the pair, PLAN_POSTERIOR + j the posterior
+    # draws as POSTERIOR + j, so a plan is reproducible and independent of the live decisions'.
+    PLAN = 2 + 32
+    PLAN_POSTERIOR = 2 + 32 + 1
 
 
 _POSTERIOR_HASHES = 32  # purposes 2..33: uniforms for up to 64 arms
@@ -98,7 +102,9 @@ def decision_uniforms(
     return u_coin, u_pick
 
 
-def posterior_uniforms(keys: npt.NDArray[np.uint64], day: int, k: int) -> npt.NDArray[np.float64]:
+def posterior_uniforms(
+    keys: npt.NDArray[np.uint64], day: int, k: int, purpose: Purpose = Purpose.POSTERIOR
+) -> npt.NDArray[np.float64]:
     """K independent uniforms in (0, 1) per player for ``day``, shape (n, k): the uniforms of
     Thompson sampling's posterior draws (one per arm), independent of ``decision_uniforms``.
 
@@ -111,7 +117,7 @@ def posterior_uniforms(keys: npt.NDArray[np.uint64], day: int, k: int) -> npt.ND
         raise ValueError(f"k must be in 1..{2 * _POSTERIOR_HASHES}")
     out = np.empty((keys.shape[0], k))
     for j in range((k + 1) // 2):
-        counter = _mix(np.array([(day << 8) | (int(Purpose.POSTERIOR) + j)], dtype=np.uint64) * _GOLDEN)
+        counter = _mix(np.array([(day << 8) | (int(purpose) + j)], dtype=np.uint64) * _GOLDEN)
         with np.errstate(over="ignore"):
             h = _mix(keys ^ counter)
         out[:, 2 * j] = ((h >> np.uint64(32)).astype(np.float64) + 0.5) * _TWO_POW_M32
@@ -152,7 +158,7 @@ def decision_uniform_pair(key: int, day: int, purpose: Purpose = Purpose.DECISIO
     return (h >> 32) * _TWO_POW_M32, (h & 0xFFFFFFFF) * _TWO_POW_M32
 
 
-def posterior_uniform_list(key: int, day: int, k: int) -> list[float]:
+def posterior_uniform_list(key: int, day: int, k: int, purpose: Purpose = Purpose.POSTERIOR) -> list[float]:
     """``posterior_uniforms`` for one player whose key is the int ``key``: a list of k floats."""
     if day < 0:
         raise ValueError("day must be >= 0")
@@ -160,7 +166,7 @@ def posterior_uniform_list(key: int, day: int, k: int) -> list[float]:
         raise ValueError(f"k must be in 1..{2 * _POSTERIOR_HASHES}")
     out: list[float] = []
     for j in range((k + 1) // 2):
-        h = _mix_int(key ^ _counter(day, int(Purpose.POSTERIOR) + j))
+        h = _mix_int(key ^ _counter(day, int(purpose) + j))
         out.append(((h >> 32) + 0.5) * _TWO_POW_M32)
         out.append(((h & 0xFFFFFFFF) + 0.5) * _TWO_POW_M32)
     return out[:k]

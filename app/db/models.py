@@ -33,6 +33,7 @@ __all__ = [
     "Decision",
     "Experiment",
     "ExperimentVersion",
+    "Plan",
     "Player",
     "PriorSnapshot",
     "VoidedDecision",
@@ -149,6 +150,9 @@ class _DecisionColumns:
     # (the client's "at", else the time the report arrived).
     delivered: Mapped[bool | None] = mapped_column(Boolean)
     delivered_at: Mapped[dt.datetime | None] = mapped_column(Timestamp)
+    # The offline plan the decision was recorded from (plans.id; NULL: decided live). No foreign key
+    # on the decision (as prior_snapshot_id): plans are immutable and go only with their player.
+    plan_id: Mapped[str | None] = mapped_column(String(40))
 
 
 class Decision(_DecisionColumns, Base):
@@ -177,6 +181,28 @@ class VoidedDecision(_DecisionColumns, Base):
     voided_at: Mapped[dt.datetime] = mapped_column(Timestamp)
     voided_by: Mapped[str] = mapped_column(String(64))
     void_reason: Mapped[str | None] = mapped_column(Text)
+
+
+class Plan(Base):
+    """An offline plan: a player's decisions for ``days`` dates from ``start_date`` as the policy
+    would make them if no further reward arrived, computed from ``basis`` (the history it saw:
+    JSON ``{"arms", "rewards", "observed"}``, as folded) at study day ``first_day`` on; immutable.
+    ``entries``: per date ``{"arm", "probabilities", "reason", "forced"}``; ``available_arms`` the
+    arm indices it was made among (NULL: all); ``prior_snapshot_id`` the prior it was pooled with."""
+
+    __tablename__ = "plans"
+
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    player_id: Mapped[int] = mapped_column(BigId, ForeignKey("players.id", ondelete="CASCADE"), index=True)
+    config_version: Mapped[int] = mapped_column(Integer)
+    start_date: Mapped[dt.date] = mapped_column(Date)
+    days: Mapped[int] = mapped_column(Integer)
+    first_day: Mapped[int] = mapped_column(Integer)
+    basis: Mapped[dict[str, Any]] = mapped_column(JSON)
+    entries: Mapped[list[Any]] = mapped_column(JSON)
+    available_arms: Mapped[list[int] | None] = mapped_column(JSON(none_as_null=True))
+    prior_snapshot_id: Mapped[int | None] = mapped_column(BigInteger)
+    created_at: Mapped[dt.datetime] = mapped_column(Timestamp)
 
 
 class PriorSnapshot(Base):

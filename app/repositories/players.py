@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, cast, overload
+from typing import Any, cast
 
 from sqlalchemy import Connection, Table, bindparam, delete, exists, func, literal_column, select, update
 
-from app.db.models import Decision, Player, VoidedDecision
+from app.db.models import Decision, Plan, Player, VoidedDecision
 from app.db.prepared import Prepared
 from app.repositories._util import BACKENDS, insert_ignoring_conflicts, insert_ignoring_conflicts_for, utc
+from app.repositories.log import _EMPTY_LOG, LogRow, PlayerLog
 
 __all__ = [
     "DecisionRow",
@@ -30,15 +31,14 @@ __all__ = [
     "log",
     "player_log",
     "recent_decisions",
-    "replace_delivery",
     "replace_steps",
-    "set_delivery_if_unset",
     "set_steps_if_unset",
 ]
 
 _pl = cast(Table, Player.__table__)
 _dec = cast(Table, Decision.__table__)
 _void = cast(Table, VoidedDecision.__table__)
+_plan = cast(Table, Plan.__table__)
 
 
 @dataclass(frozen=True)
@@ -68,90 +68,7 @@ class DecisionRow:
     available_arms: tuple[int, ...] | None = None  # the arms it was made among (None: all)
     delivered: bool | None = None  # None: not reported
     delivered_at: dt.datetime | None = None
-
-
-@dataclass(frozen=True)
-class LogRow:
-    """What a decision needs of each earlier decision."""
-
-    day: int
-    date: dt.date
-    arm_index: int
-    steps: int | None
-    delivered: bool | None = None  # None: not reported
-
-
-class PlayerLog(Sequence[LogRow]):
-    """A player's decisions in day order, held column by column: the log a decision is made from.
-
-    ``log[i]`` is a ``LogRow``; ``arms`` and ``steps`` are the columns the bandit folds, with no
-    object per row, and a date is converted from the driver's value only when it is read (the
-    service reads the latest one; the rest only for a replayed earlier date), which is far
-    cheaper than an object per row (docs/benchmarks.md).
-    """
-
-    __slots__ = ("_dates", "_to_date", "arms", "days", "delivered", "ids", "steps")
-
-    def __init__(
-        self,
-        days: Sequence[int],
-        dates: Sequence[Any],
-        arms: Sequence[int],
-        steps: Sequence[int | None],
-        to_date: Any = None,
-        ids: Sequence[str] = (),
-        delivered: Sequence[bool | None] = (),
-    ) -> None:
-        self.days, self._dates, self.arms, self.steps = days, dates, arms, steps
-        # whether each decision was delivered (None: not reported); empty: none reported
-        self.delivered = delivered
-        self._to_date = to_date  # the driver value -> dt.date processor, None if already dates
-        self.ids = ids  # the decisions' ids (where read): the last one guards the next insert
-
-    @property
-    def last_id(self) -> str | None:
-        return self.ids[-1] if self.ids else None
-
-    @classmethod
-    def of(cls, rows: Iterable[LogRow]) -> PlayerLog:
-        rows = list(rows)
-        return cls(
-            [r.day for r in rows], [r.date for r in rows], [r.arm_index for r in rows], [r.steps for r in rows],
-            delivered=[r.delivered for r in rows],
-        )
-
-    def delivery(self, i: int) -> bool | None:
-        """Whether decision ``i`` was delivered (None: not reported)."""
-        return self.delivered[i] if self.delivered else None
-
-    def date(self, i: int) -> dt.date:
-        value = self._dates[i]
-        return value if self._to_date is None else self._to_date(value)  # type: ignore[no-any-return]
-
-    def __len__(self) -> int:
-        return len(self.days)
-
-    @overload
-    def __getitem__(self, i: int) -> LogRow: ...
-    @overload
-    def __getitem__(self, i: slice) -> list[LogRow]: ...
-    def __getitem__(self, i: int | slice) -> LogRow | list[LogRow]:
-        if isinstance(i, slice):
-            return [self[j] for j in range(*i.indices(len(self)))]
-        return LogRow(self.days[i], self.date(i), self.arms[i], self.steps[i], self.delivery(i))
-
-    def __eq__(self, other: object) -> bool:
-        if isinstance(other, PlayerLog | list | tuple):
-            return list(self) == list(other)
-        return NotImplemented
-
-    __hash__ = None  # type: ignore[assignment]
-
-    def __repr__(self) -> str:
-        return f"PlayerLog({list(self)!r})"
-
-
-_EMPTY_LOG = PlayerLog((), (), (), ())
+    plan_id: str | None = None  # the offline plan it was recorded from (None: decided live)
 
 
 _DECISION_COLUMNS = (
@@ -172,6 +89,7 @@ _DECISION_COLUMNS = (
     _dec.c.available_arms,
     _dec.c.delivered,
     _dec.c.delivered_at,
+    _dec.c.plan_id,
 )
 
 
@@ -194,6 +112,7 @@ def _decision(row: Any) -> DecisionRow:
         None if row.available_arms is None else tuple(row.available_arms),
         None if row.delivered is None else bool(row.delivered),
         utc(row.delivered_at),
+        row.plan_id,
     )
 
 
@@ -226,6 +145,7 @@ def ensure_player(session: Connection, experiment_id: int, external_id: str, now
 
 
 def delete_player(session: Connection, player_id: int) -> None:
+    session.execute(delete(_plan).where(_plan.c.player_id == player_id))
     session.execute(delete(_void).where(_void.c.player_id == player_id))
     session.execute(delete(_dec).where(_dec.c.player_id == player_id))
     session.execute(delete(_pl).where(_pl.c.id == player_id))
@@ -375,6 +295,7 @@ def insert_decision(session: Connection, row: DecisionRow, previous_id: str | No
                 "available_arms": None if row.available_arms is None else list(row.available_arms),
                 "delivered": None,
                 "delivered_at": None,
+                "plan_id": row.plan_id,
                 "previous_id": previous_id,
             },
         )
@@ -424,28 +345,6 @@ def set_steps_if_unset(
 
 def replace_steps(session: Connection, decision_id: str, steps: int, now: dt.datetime) -> None:
     session.execute(update(_dec).where(_dec.c.id == decision_id).values(steps=steps, rewarded_at=now))
-
-
-_SET_DELIVERY = (
-    update(_dec)
-    .where((_dec.c.id == bindparam("decision_id")) & _dec.c.delivered.is_(None) & _SCOPE)
-    .values(delivered=bindparam("new_delivered"), delivered_at=bindparam("at"))
-)
-
-
-def set_delivery_if_unset(
-    session: Connection, experiment_id: int, external_id: str, decision_id: str, delivered: bool, at: dt.datetime
-) -> bool:
-    """Record whether a decision of this player was delivered, if not reported yet; True if this call did."""
-    result = session.execute(_SET_DELIVERY, {
-        "decision_id": decision_id, "experiment_id": experiment_id, "external_id": external_id,
-        "new_delivered": delivered, "at": at,
-    })
-    return result.rowcount == 1
-
-
-def replace_delivery(session: Connection, decision_id: str, delivered: bool, at: dt.datetime) -> None:
-    session.execute(update(_dec).where(_dec.c.id == decision_id).values(delivered=delivered, delivered_at=at))
 
 
 def history_page(session: Connection, player_id: int, after_day: int, limit: int) -> list[DecisionRow]:

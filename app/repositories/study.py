@@ -61,12 +61,13 @@ def _probabilities_text() -> Any:
 
 def evaluation_rows(session: Connection, experiment_id: int, batch: int = 20_000) -> Iterator[list[Any]]:
     """Batches of (player, day, arm_index, steps, propensity, probabilities JSON text or None,
-    config_version, available_arms JSON text or None, delivered) rows ordered by player and day,
+    config_version, available_arms JSON text or None, delivered, plan_id, date) rows ordered by player and day,
     streamed (a server-side cursor on PostgreSQL)."""
     stmt = (
         select(
             _dec.c.player_id, _dec.c.day, _dec.c.arm_index, _dec.c.steps, _dec.c.propensity,
             _probabilities_text(), _dec.c.config_version, sql_cast(_dec.c.available_arms, Text), _dec.c.delivered,
+            _dec.c.plan_id, _dec.c.date,
         )
         .where(_scope(experiment_id))
         .order_by(_dec.c.player_id, _dec.c.day)
@@ -96,6 +97,7 @@ class ExportRow:
     available_arms: str | None = None  # JSON text of the arm indices (None: every arm)
     delivered: bool | None = None
     delivered_at: dt.datetime | None = None
+    plan_id: str | None = None
 
 
 _EXPORT = (
@@ -103,6 +105,7 @@ _EXPORT = (
         _dec.c.player_id, _pl.c.external_id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _probabilities_text(),
         _dec.c.propensity, _dec.c.reason, _dec.c.config_version, _dec.c.steps, _dec.c.created_at,
         _dec.c.rewarded_at, sql_cast(_dec.c.available_arms, Text), _dec.c.delivered, _dec.c.delivered_at,
+        _dec.c.plan_id,
     )
     .select_from(_dec.join(_pl, _pl.c.id == _dec.c.player_id))
     .order_by(_dec.c.player_id, _dec.c.day)
@@ -121,7 +124,7 @@ def export_page(
         ExportRow(
             r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], utc(r[10]),
             utc(r[11]), r[12], None if r[13] is None else bool(r[13]),  # type: ignore[arg-type]
-            utc(r[14]),
+            utc(r[14]), r[15],
         )
         for r in rows
     ]

@@ -18,6 +18,9 @@ __all__ = [
     "DeliveryRequest",
     "HistoryPage",
     "NextArmRequest",
+    "PlanDay",
+    "PlanOut",
+    "PlanRequest",
     "PlayerSummary",
     "RewardOut",
     "RewardRequest",
@@ -36,6 +39,50 @@ class NextArmRequest(RequestModel):
         "an unknown name is refused with 422 (unknown_arm) and nothing is written. A date already decided is "
         "answered with its decision whatever this field says.",
     )] | None = None
+    plan_id: Annotated[str, Field(min_length=1, max_length=64, pattern=DECISION_ID_PATTERN)] | None = Field(
+        None,
+        description="Record the decision an offline plan (POST /players/{pid}/plan) gave for this date, which the "
+        "backend used while it could not reach Stride: stored with reason plan, the plan's probabilities and a "
+        "reference to the plan. Idempotent; a date already decided otherwise answers 409 date_decided with the "
+        "existing decision; another player's or experiment's plan 404 plan_not_found; a date outside the plan 422 "
+        "date_not_in_plan. Not combined with available_arms (the plan's own set applies).",
+    )
+
+
+MAX_PLAN_DAYS = 14
+
+
+class PlanRequest(RequestModel):
+    start_date: IsoDate = Field(description="The plan's first date (after the player's latest decision).")
+    days: Annotated[StrictInt, Field(ge=1, le=MAX_PLAN_DAYS, description="How many dates, 1..14.")]
+    available_arms: Annotated[list[Annotated[str, Field(min_length=1, max_length=100)]], Field(
+        min_length=1, max_length=MAX_ARMS,
+        description="The arms the plan may choose on every date (default: every arm), as for next-arm.",
+    )] | None = None
+
+
+class PlanDay(ResponseModel):
+    date: dt.date
+    day: int = Field(description="The study day the plan assumed (the next ones after its basis).")
+    arm: ArmRef
+    propensity: float
+    probabilities: list[float]
+    reason: str = Field(description="The branch of the policy that chose the arm (as a decision's reason).")
+    forced: bool
+
+
+class PlanOut(ResponseModel):
+    plan_id: str
+    player_id: str
+    config_version: int
+    start_date: dt.date
+    days: int
+    basis_decisions: int = Field(description="The decisions of the player's log the plan was computed from.")
+    basis_rewards: int = Field(description="Of those, the rewards it learnt from.")
+    available_arms: list[str] | None = None
+    prior_snapshot_id: int | None = None
+    created_at: dt.datetime
+    items: list[PlanDay]
 
 
 class RewardRequest(RequestModel):
@@ -94,7 +141,7 @@ class DecisionOut(ResponseModel):
         "explore (the strategy's uniform exploration), exploit (the highest score, ties shared), sample (a "
         "draw from the strategy's posterior, Thompson sampling), floor (the min_propensity floor's uniform "
         "draw), fallback (the policy could not compute, e.g. a non-finite estimate: uniform over the "
-        "available arms); with the suffix ':avail' when the decision was made among fewer than all arms "
+        "available arms), plan (recorded from an offline plan, plan_id); with the suffix ':avail' when the decision was made among fewer than all arms "
         "(available_arms); null for decisions made before the reason was logged.",
     )
     forced: bool = Field(description="Chosen by forced exploration.")
@@ -109,6 +156,7 @@ class DecisionOut(ResponseModel):
         description="The names of the arms the decision was made among (index order); null: every arm of its "
         "config version.",
     )
+    plan_id: str | None = Field(None, description="The offline plan it was recorded from; null: decided live.")
     delivered: bool | None = Field(
         None, description="Whether the intervention reached the player (POST .../delivery); null: not reported."
     )

@@ -12,6 +12,8 @@ the histories of later ones.
 
 from __future__ import annotations
 
+import dataclasses
+import datetime as dt
 import json
 import math
 from dataclasses import dataclass
@@ -20,7 +22,8 @@ import numpy as np
 from pydantic import ValidationError
 from sqlalchemy import Connection
 
-from app.bandit import BanditConfig, ope
+from app.bandit import BanditConfig, Policy, ope
+from app.repositories import plans as plans_repo
 from app.repositories import study as repo
 from app.schemas.study import (
     Candidate,
@@ -45,6 +48,22 @@ class EvaluationInput:
     history: ope.LoggedDecisions  # every rewarded decision is observed (the targets' histories)
     evaluated: ope.LoggedDecisions  # observed only where evaluated
     excluded: int
+    planned: tuple[Planned, ...] = ()  # the decisions recorded from offline plans
+
+
+@dataclass(frozen=True)
+class Planned:
+    """A decision recorded from an offline plan, at (row, col) of the arrays: its basis is the
+    history the plan saw plus the plan's earlier days without rewards, decided on study day ``day``
+    among ``available`` (None: every arm)."""
+
+    row: int
+    col: int
+    arms: list[int]
+    rewards: list[float]
+    observed: list[bool]
+    day: int
+    available: list[bool] | None
 
 
 def target_configs(arm_values: tuple[float, ...], candidates: list[Candidate]) -> list[BanditConfig]:
@@ -94,6 +113,8 @@ def load_log(
     probs = np.full((total, k), np.nan)
     avail = np.ones((total, k), dtype=bool)
     undelivered = np.zeros(total, dtype=bool)  # reported undelivered, under the rule "ignore"
+    plan_ids: list[str | None] = [None] * total
+    dates: list[dt.date | None] = [None] * total
     ignore = compiled.config.undelivered == "ignore"
     n = 0
     for part in repo.evaluation_rows(session, experiment_id):
@@ -108,9 +129,36 @@ def load_log(
         _fill_available(avail[n:n + m], cols[7])
         if ignore:
             undelivered[n:n + m] = [v is not None and not v for v in cols[8]]
+        plan_ids[n:n + m], dates[n:n + m] = cols[9], cols[10]
         n += m
-    return _arrays(experiment_id, body.version, arm_values, pid[:n], day[:n], arm[:n], steps[:n],
+    data = _arrays(experiment_id, body.version, arm_values, pid[:n], day[:n], arm[:n], steps[:n],
                    prop[:n], ver[:n], probs[:n], avail[:n], undelivered[:n])
+    if any(p is not None for p in plan_ids[:n]):
+        data = dataclasses.replace(data, planned=_planned(session, pid[:n], day[:n], plan_ids[:n], dates[:n], k))
+    return data
+
+
+def _planned(session: Connection, pid: np.ndarray, day: np.ndarray, plan_ids: list[str | None],
+             dates: list[dt.date | None], k: int) -> tuple[Planned, ...]:
+    """Each planned decision's basis (rows ordered by player and day, as ``_arrays`` lays them out)."""
+    plans = plans_repo.many(session, [p for p in plan_ids if p is not None])
+    _, row = np.unique(pid, return_inverse=True)
+    out = []
+    for j, (plan_id, date) in enumerate(zip(plan_ids, dates, strict=True)):
+        plan = plans.get(plan_id) if plan_id is not None else None
+        offset = None if plan is None or date is None else plan.offset(date)
+        if plan is None or offset is None:
+            continue
+        basis = plan.basis
+        mask = None if plan.available_arms is None else [a in plan.available_arms for a in range(k)]
+        out.append(Planned(
+            int(row[j]), int(day[j]) - 1,
+            [int(a) for a in basis["arms"]] + [int(e["arm"]) for e in plan.entries[:offset]],
+            [float(x) for x in basis["rewards"]] + [0.0] * offset,
+            [bool(x) for x in basis["observed"]] + [False] * offset,
+            plan.first_day + offset, mask,
+        ))
+    return tuple(out)
 
 
 def _fill_available(out: np.ndarray, texts: tuple[str | None, ...]) -> None:
@@ -192,6 +240,22 @@ def _estimate(value: ope.Interval | None) -> Estimate:
     return Estimate(estimate=_finite(value.estimate), se=se, ci95=ci)
 
 
+def _on_plan_bases(config: BanditConfig, view: ope.TargetView, planned: tuple[Planned, ...]) -> ope.TargetView:
+    """The target's distribution at each planned decision computed on the decision's own basis
+    (the history its plan saw, ``Planned``), as the logging distribution was; the direct model
+    stays the one from the history before the decision."""
+    if not planned:
+        return view
+    policy = Policy(config)
+    probabilities = view.probabilities.copy()
+    halves = [0.5] * policy.n_arms  # a sampling target's draws: its arm is not used here
+    for p in planned:
+        state = policy.fold_one(p.arms, p.rewards, p.observed)
+        probabilities[p.row, p.col] = policy.decide_one(state, p.day, 0.0, 0.0, halves,
+                                                        available=p.available).probabilities
+    return ope.TargetView(probabilities, view.model)
+
+
 def evaluate_candidates(data: EvaluationInput, candidates: list[Candidate]) -> EvaluateResponse:
     """Each candidate on the loaded log: its distributions and direct model from the full
     histories, the estimates over the evaluated decisions."""
@@ -199,7 +263,7 @@ def evaluate_candidates(data: EvaluationInput, candidates: list[Candidate]) -> E
     results, logged, decisions, players = [], LoggedValue(mean_steps=None, se=None), 0, 0
     for cand, config in zip(candidates, configs, strict=True):
         if data.evaluated.used.any():
-            view = ope.target_view(config, data.history)
+            view = _on_plan_bases(config, ope.target_view(config, data.history), data.planned)
             ev = ope.summarise(ope.player_sums(data.evaluated, view))
         else:
             ev = ope.summarise(ope.PlayerSums(*(np.zeros(0) for _ in range(8))))

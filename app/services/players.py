@@ -16,6 +16,7 @@ from sqlalchemy import Connection
 
 from app.bandit import player_key
 from app.bandit.pooling import PriorBatch
+from app.repositories import deliveries
 from app.repositories import players as repo
 from app.repositories.players import DecisionRow, PlayerLog
 from app.schemas.players import (
@@ -38,6 +39,7 @@ __all__ = [
     "NextArm",
     "Reward",
     "available_indices",
+    "basis_of",
     "compute_decision",
     "delete_player",
     "history",
@@ -94,16 +96,23 @@ def compute_decision(
     folded as unobserved.
     """
     policy = compiled.policy
-    steps = log.steps
-    observed = [s is not None for s in steps]
-    if log.delivered and compiled.config.undelivered == "ignore":  # an undelivered reward: unobserved
-        observed = [o and d is not False for o, d in zip(observed, log.delivered, strict=True)]
-    state = policy.fold_one(log.arms, [0.0 if s is None else float(s) for s in steps], observed)
+    state = policy.fold_one(*basis_of(compiled, log))
     day = len(log) + 1
     mask = None if available is None else [a in available for a in range(policy.n_arms)]
     d = policy.decide_one(state, day, *policy.draws_one(player_key(compiled.config.seed, player_id), day),
                           prior=prior, available=mask)
     return Computed(d.arm, d.propensity, d.forced, d.probabilities, d.reason)
+
+
+def basis_of(compiled: CompiledVersion, log: PlayerLog) -> tuple[list[int], list[float], list[bool]]:
+    """The history the core folds from the log: (arms, rewards, observed); a missing reward, and
+    with the experiment's ``undelivered: ignore`` one of a decision reported undelivered, is
+    unobserved (its reward 0.0)."""
+    steps = log.steps
+    observed = [s is not None for s in steps]
+    if log.delivered and compiled.config.undelivered == "ignore":
+        observed = [o and d is not False for o, d in zip(observed, log.delivered, strict=True)]
+    return list(log.arms), [0.0 if s is None else float(s) for s in steps], observed
 
 
 def available_indices(compiled: CompiledVersion, names: list[str] | None) -> tuple[int, ...] | None:
@@ -145,6 +154,7 @@ def _out(row: DecisionRow, player_id: str, compiled: CompiledVersion) -> Decisio
         config_version=row.config_version,
         prior_snapshot_id=row.prior_snapshot_id,
         available_arms=None if row.available_arms is None else [_arm_name(compiled, i) for i in row.available_arms],
+        plan_id=row.plan_id,
         delivered=row.delivered,
         delivered_at=row.delivered_at,
         steps=row.steps,
@@ -170,6 +180,7 @@ def next_arm(
     window: DateWindow | None = None,
     priors: PriorCache | None = None,
     available_arms: list[str] | None = None,
+    plan_id: str | None = None,
 ) -> NextArm:
     """Get or create the player's decision for ``date`` (idempotent per player and date).
 
@@ -179,8 +190,16 @@ def next_arm(
     With pooling in the version, the decision uses the version's latest prior snapshot (one
     indexed lookup; ``priors`` caches the parsed prior) and records its id. ``available_arms``: the
     names of the arms a new decision is made among (None: all; ``available_indices``), checked
-    before anything is written.
+    before anything is written. ``plan_id``: record that plan's decision for ``date`` instead
+    (``app.services.plans.record``).
     """
+    if plan_id is not None:
+        if available_arms is not None:
+            raise Invalid("plan_id and available_arms are exclusive: a plan's decision uses the plan's own arms",
+                          code="plan_with_available_arms")
+        from app.services import plans  # it builds on this module
+
+        return plans.record(session, versions, experiment_id, player_id, date, plan_id, now)
     available = None
     if available_arms is not None:
         available = available_indices(versions.get(session, experiment_id, current_version), available_arms)
@@ -311,7 +330,7 @@ def post_delivery(
     """First answer wins, as for rewards: stored (new), unchanged (the same ``delivered`` again; the
     first ``at`` is kept), replaced (replace=True) or Conflict (409 delivery_conflict)."""
     when = now if at is None else at.astimezone(dt.UTC)
-    if repo.set_delivery_if_unset(session, experiment_id, player_id, decision_id, delivered, when):
+    if deliveries.set_delivery_if_unset(session, experiment_id, player_id, decision_id, delivered, when):
         return Delivery(DeliveryOut(decision_id=decision_id, delivered=delivered, delivered_at=when,
                                     status="stored"), True, experiment_id)
     row = repo.decision_for_player(session, experiment_id, player_id, decision_id)
@@ -328,7 +347,7 @@ def post_delivery(
             code="delivery_conflict",
             stored_delivered=row.delivered,
         )
-    repo.replace_delivery(session, decision_id, delivered, when)
+    deliveries.replace_delivery(session, decision_id, delivered, when)
     return Delivery(DeliveryOut(decision_id=decision_id, delivered=delivered, delivered_at=when, status="replaced"),
                     False, experiment_id)
 

@@ -27,6 +27,7 @@ __all__ = ["EXPORT_COLUMNS", "arm_names_by_version", "export_chunks", "report"]
 EXPORT_COLUMNS = (
     "player_id", "day", "date", "arm_index", "arm_name", "probabilities", "propensity", "reason",
     "config_version", "steps", "created_at", "rewarded_at", "available_arms", "delivered", "delivered_at",
+    "plan_id",
 )
 _JSON_TEXT = ("probabilities", "available_arms")  # stored JSON text, spliced into a JSON line as it is
 
@@ -53,6 +54,7 @@ def _record(row: repo.ExportRow, names: dict[int, tuple[str, ...]]) -> dict[str,
         "propensity": row.propensity, "reason": row.reason, "config_version": row.config_version,
         "steps": row.steps, "created_at": _iso(row.created_at), "rewarded_at": _iso(row.rewarded_at),
         "available_arms": row.available_arms, "delivered": row.delivered, "delivered_at": _iso(row.delivered_at),
+        "plan_id": row.plan_id,
     }
 
 

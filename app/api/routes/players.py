@@ -17,10 +17,13 @@ from app.schemas.players import (
     DeliveryRequest,
     HistoryPage,
     NextArmRequest,
+    PlanOut,
+    PlanRequest,
     PlayerSummary,
     RewardOut,
     RewardRequest,
 )
+from app.services import plans as plans_service
 from app.services import players as service
 
 router = APIRouter(prefix="/players", tags=["players (client)"])
@@ -49,11 +52,13 @@ def _json(model: DecisionOut | RewardOut | DeliveryOut, created: bool) -> Respon
     )
 
 
-_NEXT_ARM_ERRORS = problem_responses(401, 403, 409, 413, 422, described={
+_NEXT_ARM_ERRORS = problem_responses(401, 403, 404, 409, 413, 422, described={
     422: "Invalid request (validation_error, malformed_json: e.g. a date that is not a "
     "calendar date YYYY-MM-DD), or a new decision's date outside the experiment's accepted dates "
-    "(date_out_of_range; the problem's earliest_date and latest_date give the range), or an available_arms "
-    "name the experiment does not have (unknown_arm). Nothing is written.",
+    "(date_out_of_range; the problem's earliest_date and latest_date give the range), an available_arms "
+    "name the experiment does not have (unknown_arm), a date outside the plan given (date_not_in_plan) or "
+    "plan_id with available_arms (plan_with_available_arms). Nothing is written.",
+    404: "plan_not_found: the plan_id is not one of this player's plans in this experiment.",
 })
 
 
@@ -85,16 +90,50 @@ async def next_arm(
     today = now.astimezone(dt.UTC).date()
     date = body.date if body is not None and body.date is not None else today
     available = body.available_arms if body is not None else None
+    plan_id = body.plan_id if body is not None else None
     ahead, behind = tx.settings.max_days_ahead, tx.settings.max_days_behind
     result = await tx.client(
         lambda s, c: service.next_arm(
             s, tx.versions, c.experiment_id, c.current_version, player_id, date, now,
-            c.dates.window(today, ahead, behind), tx.priors, available,
+            c.dates.window(today, ahead, behind), tx.priors, available, plan_id,
         )
     )
     if result.created:
         tx.metrics.decisions.labels(str(result.experiment_id), result.decision.arm.name).inc()
     return _json(result.decision, result.created)
+
+
+@router.post(
+    "/{player_id}/plan",
+    response_model=PlanOut,
+    status_code=status.HTTP_201_CREATED,
+    responses=problem_responses(401, 403, 409, 413, 422, described={
+        409: "The plan's start date is not after the player's latest decision (date_before_latest).",
+        422: "Invalid request (validation_error, malformed_json), a date outside the experiment's accepted dates "
+        "(date_out_of_range), or an unknown available arm (unknown_arm). Nothing is written.",
+    }),
+    summary="An offline plan: the player's decisions for the next days if no further reward arrived",
+    description="For a backend that may not reach Stride for some days: the decisions for `days` (1-14) dates "
+    "from `start_date`, computed from the player's log as it stands (the plan's basis) as the policy would "
+    "decide if no further reward arrived, with their own counter-based draws (so the plan is reproducible). "
+    "Stored and immutable; record a date's decision once it was used with next-arm {\"date\", \"plan_id\"}. "
+    "Creates the player on first use.",
+)
+async def create_plan(
+    player_id: PlayerIdPath,
+    body: PlanRequest,
+    tx: TxDep,
+) -> Response:
+    now = tx.clock()
+    today = now.astimezone(dt.UTC).date()
+    ahead, behind = tx.settings.max_days_ahead, tx.settings.max_days_behind
+    out = await tx.client(
+        lambda s, c: plans_service.create_plan(
+            s, tx.versions, c.experiment_id, c.current_version, player_id, body.start_date, body.days, now,
+            c.dates.window(today, ahead, behind), tx.priors, body.available_arms,
+        )
+    )
+    return Response(out.__pydantic_serializer__.to_json(out), status.HTTP_201_CREATED, media_type="application/json")
 
 
 @router.post(

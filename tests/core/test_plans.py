@@ -1,0 +1,57 @@
+"""Offline plans in the core (app.bandit.plans): reproducible, the single-player path equal to
+the batch row bit for bit, each day the policy's decision on the history plus the plan's earlier
+days without rewards, drawn from the plan's own purpose, and respecting the available arms."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from app.bandit import BanditConfig, Policy, player_key, player_keys
+from app.bandit.plans import plan, plan_one
+from tests.core.test_single_player import _batch, _bits, cases
+
+
+@pytest.mark.slow
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(cases(max_t=30), st.integers(1, 6), st.booleans())
+def test_plan_one_equals_the_batch_row(case: Any, days: int, restrict: bool) -> None:
+    cfg, player, hist = case
+    policy = Policy(cfg)
+    mask = [a != 0 for a in range(cfg.n_arms)] if restrict else None
+    arms, rewards, observed = _batch(hist)
+    first = arms.shape[1] + 1
+    ids = [f"p{i}" for i in range(len(hist))]
+    batch = plan(policy, policy.fold(arms, rewards, observed), first, days, player_keys(8, ids),
+                 available=None if mask is None else np.array([mask] * len(hist)))
+    one = plan_one(policy, *hist[player], first, days, player_key(8, ids[player]), available=mask)
+    assert len(one) == len(batch) == days
+    for d, b in zip(one, batch, strict=True):
+        assert b.probabilities is not None and b.propensity is not None
+        assert (d.arm, _bits(d.propensity), d.forced) == (int(b.arms[player]), b.propensity[player].tobytes(),
+                                                          bool(b.forced[player]))
+        assert _bits(d.probabilities) == b.probabilities[player].tobytes()
+        if mask is not None:
+            assert d.probabilities[0] == 0.0 and d.arm != 0
+
+
+def test_a_plan_is_the_policy_without_further_rewards_on_its_own_draws() -> None:
+    policy = Policy(BanditConfig(arm_values=(0.0, 1.0, 2.0), strategy={"kind": "edecr", "epsilon": 0.5},
+                                 oracle={"kind": "regression", "lags": 2}, min_propensity=0.05))
+    rng = np.random.default_rng(3)
+    arms = rng.integers(0, 3, 20).tolist()
+    rewards = rng.integers(0, 9000, 20).astype(float).tolist()
+    observed = (rng.random(20) > 0.2).tolist()
+    days = plan_one(policy, arms, rewards, observed, 21, 7, key=12345)
+    assert days == plan_one(policy, arms, rewards, observed, 21, 7, key=12345)  # reproducible
+    live_differs = 0
+    for i, d in enumerate(days):
+        history = (arms + [x.arm for x in days[:i]], rewards + [0.0] * i, observed + [False] * i)
+        state = policy.fold_one(*history)
+        assert d == policy.decide_one(state, 21 + i, *policy.draws_one(12345, 21 + i, plan=True))
+        live_differs += d != policy.decide_one(state, 21 + i, *policy.draws_one(12345, 21 + i))
+    assert live_differs > 0  # the plan's draws are its own, not the live decisions'
