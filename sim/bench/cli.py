@@ -48,10 +48,23 @@ def _database(backend: str, postgres_url: str) -> Iterator[str | None]:
 
 
 def _repeat(args: argparse.Namespace, backend: str, rep: int, base_port: int, port: int, key: str,
-            load: CycleLoad) -> dict[str, Any]:
+            load: CycleLoad, field: tuple[str, CycleLoad] | None = None) -> dict[str, Any]:
     """One baseline window and one service window; prints and returns their figures."""
     baseline = asyncio.run(closed_loop(base_port, None, args.connections, args.seconds, args.warmup, baseline_work))
+    with_field: dict[str, Any] | None = None
+    if field is not None and rep % 2:  # odd repeats measure the field cycle first (no order bias)
+        with_field = asyncio.run(closed_loop(port, field[0], args.connections, args.seconds, args.warmup,
+                                             field[1].work))
     service = asyncio.run(closed_loop(port, key, args.connections, args.seconds, args.warmup, load.work))
+    extra: dict[str, Any] = {}
+    if field is not None:  # the same cycle with the field realities' request fields, in the same run
+        if with_field is None:
+            with_field = asyncio.run(closed_loop(port, field[0], args.connections, args.seconds, args.warmup,
+                                                 field[1].work))
+        extra = {"field": with_field, "field_vs_plain_cycles": with_field["cycles_per_s"] / service["cycles_per_s"]}
+        print(f"[{backend} #{rep}] with available_arms (undelivered=ignore): {with_field['cycles_per_s']:.0f} cycles/s,"
+              f" p99 {with_field['p99_ms']:.1f} ms, errors {with_field['errors']}"
+              f" = {extra['field_vs_plain_cycles']:.1%} of the plain cycle", flush=True)
     run_ = {
         "backend": backend,
         "repeat": rep,
@@ -60,6 +73,7 @@ def _repeat(args: argparse.Namespace, backend: str, rep: int, base_port: int, po
         "ratio_rps": service["rps"] / baseline["rps"],
         "ratio_cycles": service["cycles_per_s"] / baseline["rps"],
         "day_reached": load.max_day(),
+        **extra,
     }
     print(
         f"[{backend} #{rep}] baseline {baseline['rps']:.0f} req/s (p99 {baseline['p99_ms']:.1f} ms)"
@@ -97,9 +111,19 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             ):
                 client_key = asyncio.run(setup_experiment(server.port, admin_key))
                 load = CycleLoad(args.players, args.connections)
+                field = None
+                if args.field:
+                    field_key = asyncio.run(setup_experiment(server.port, admin_key, "bench-field", "ignore"))
+                    field = (field_key, CycleLoad(args.players, args.connections, field=True))
                 for rep in range(args.repeat):
-                    results["runs"].append(_repeat(args, backend, rep, baseline.port, server.port, client_key, load))
+                    results["runs"].append(_repeat(args, backend, rep, baseline.port, server.port, client_key, load,
+                                                   field))
     results["summary"] = {b: _medians([r for r in results["runs"] if r["backend"] == b]) for b in backends}
+    if args.field:
+        for b in backends:
+            runs = [r for r in results["runs"] if r["backend"] == b]
+            results["summary"][b]["field_cycles_per_s"] = statistics.median(r["field"]["cycles_per_s"] for r in runs)
+            results["summary"][b]["field_vs_plain_cycles"] = statistics.median(r["field_vs_plain_cycles"] for r in runs)
     results["bandit_cpu_at_1000_days"] = bandit_cpu()
     return results
 
@@ -115,6 +139,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--workers", type=int, default=1, help="uvicorn worker processes of the service (baseline: 1)")
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
+    p.add_argument("--field", action="store_true",
+                   help="also measure, in each repeat, the cycle with next-arm's available_arms on an experiment "
+                   "with undelivered=ignore (a second experiment on the same server)")
     p.add_argument(
         "--setting",
         action="append",
@@ -135,6 +162,9 @@ def main(argv: list[str] | None = None) -> int:
             f"({s['service_cycles_per_s']:.0f} cycles/s), p99 {s['service_p99_ms']:.1f} ms; "
             f"ratio {s['ratio_rps']:.1%} of baseline requests/s ({s['ratio_cycles']:.1%} in cycles)"
         )
+        if "field_vs_plain_cycles" in s:
+            print(f"  {backend}: with available_arms {s['field_cycles_per_s']:.0f} cycles/s = "
+                  f"{s['field_vs_plain_cycles']:.1%} of the plain cycle (median of the per-repeat ratios)")
     print("bandit CPU per decision at 1,000 days of history (fold + decide):")
     for combo, t in results["bandit_cpu_at_1000_days"].items():
         print(f"  {combo}: median {t['median_ms']:.2f} ms, max {t['max_ms']:.2f} ms")

@@ -83,10 +83,15 @@ async def baseline_work(_: int, conn: Connection, stats: Stats, done: Callable[[
 class CycleLoad:
     """Connection i serves players i, i + C, i + 2C, ...; every player gets day d before day d + 1."""
 
-    def __init__(self, players: int, connections: int) -> None:
+    # With ``field``: next-arm names the available arms (two of the three, rotating by player and
+    # day, every third day all three), on an experiment with undelivered=ignore (see setup_experiment).
+    _AVAILABLE = ('"A","B"', '"B","C"', '"A","C"')
+
+    def __init__(self, players: int, connections: int, field: bool = False) -> None:
         self.players = [[f"bench-{p}" for p in range(i, players, connections)] for i in range(connections)]
         self.next = [(1, 0) for _ in range(connections)]  # (day, index into the connection's players)
         self.start = dt.date(2025, 1, 1)
+        self.field = field
 
     def max_day(self) -> int:
         return max(d for d, _ in self.next)
@@ -97,10 +102,13 @@ class CycleLoad:
         while not done():
             pid = players[k]
             date = (self.start + dt.timedelta(days=day - 1)).isoformat()
+            if self.field and day % 3:
+                names = self._AVAILABLE[(k + day) % 3]
+                request = f'{{"date":"{date}","available_arms":[{names}]}}'.encode()
+            else:
+                request = f'{{"date":"{date}"}}'.encode()
             t0 = time.perf_counter()
-            status, body = await conn.request(
-                "POST", f"/players/{pid}/next-arm", f'{{"date":"{date}"}}'.encode()
-            )
+            status, body = await conn.request("POST", f"/players/{pid}/next-arm", request)
             t1 = time.perf_counter()
             stats.add(status, t1 - t0)
             if status in (200, 201):
@@ -116,12 +124,13 @@ class CycleLoad:
         self.next[i] = (day, k)
 
 
-async def setup_experiment(port: int, admin_key: str) -> str:
+async def setup_experiment(port: int, admin_key: str, name: str = "bench", undelivered: str = "learn") -> str:
     """The benchmark's experiment (the paper's arms, epsilon-greedy + regression) and a client key."""
     conn = await Connection.open(port, admin_key)
     try:
         body = {
-            "name": "bench",
+            "name": name,
+            "undelivered": undelivered,
             "arms": [{"name": "A", "value": -0.2}, {"name": "B", "value": -0.1}, {"name": "C", "value": 0.0}],
             "strategy": {"kind": "egreedy", "epsilon": 0.11},
             "oracle": {"kind": "regression", "lags": 7},
