@@ -118,12 +118,14 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
 
 
 def cmd_beyond(a: argparse.Namespace) -> int:
-    from sim.beyond import beyond_cells, bound, results_json, write_report
+    from sim.beyond import beyond_cells, bound, offline_cells, results_json, write_report
 
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     sims = {name: simulator(name, a.simulator_reading, not a.continuous) for name in SIMULATORS}
     cells = beyond_cells(sims)
+    if a.offline_share:
+        cells += offline_cells(cells, a.offline_share, a.spell_days)
     t0 = time.perf_counter()
     results = _run(cells, a)
     bounds = {name: bound(sim, a.seed, a.runs, a.chunk) for name, sim in sims.items()}
@@ -281,6 +283,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = sub.add_parser("beyond", help="UCB over the regression oracle, Thompson sampling, floors, the bound")
     _engine_args(p, 100_000)
     p.add_argument("--out", required=True)
+    p.add_argument("--offline-share", type=float, default=0.0,
+                   help="also run every cell with offline spells on this share of the days (sim.field)")
+    p.add_argument("--spell-days", type=int, default=3, help="the length of an offline spell (1..14 days)")
     p.set_defaults(func=cmd_beyond)
 
     p = sub.add_parser("pooled", help="learning across players: pooled vs unpooled at several heterogeneities")

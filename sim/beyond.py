@@ -4,10 +4,15 @@ Both simulators x both forced settings x ``BEYOND`` (UCB1 / UCBT over the regres
 Thompson sampling over either oracle) x ``FLOORS``, plus the paper's best printed cell of each
 simulator (run here on the same runs) and the always-best-arm bound (every day the arm with the
 highest expected reward, on the same step streams).
+
+With ``--offline-share F`` every cell is also run with offline spells (``sim.field``: the backend
+cannot reach Stride on F of the days, in spells of ``--spell-days`` days, and uses the plan it
+fetched before the spell), on the same runs; the report gives what the spells cost.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -17,10 +22,14 @@ import numpy as np
 
 from sim.engine import DEFAULT_CHUNK, LAST_DAYS, Cell, CellResult
 from sim.experiments import BEYOND, FORCED_PULLS, SIMULATORS, cell
+from sim.field import Field
 from sim.paper import TABLE3_4
 from sim.simulators import ARM_HIGH, ARM_LOW, Simulator
 
-__all__ = ["FLOORS", "Bound", "beyond_cells", "bound", "paper_best", "results_json", "write_report"]
+__all__ = ["FLOORS", "OFFLINE_SUFFIX", "Bound", "beyond_cells", "bound", "offline_cells", "paper_best", "results_json",
+           "write_report"]
+
+OFFLINE_SUFFIX = "+offline"
 
 FLOORS = (0.0, 0.05)
 
@@ -41,6 +50,12 @@ def beyond_cells(sims: dict[str, Simulator]) -> list[Cell]:
                 for f in FLOORS:
                     cells.append(cell(s, sims[name], forced, min_propensity=f, name=s))
     return cells
+
+
+def offline_cells(cells: Sequence[Cell], share: float, spell_days: int) -> list[Cell]:
+    """Each cell again with offline spells of ``share`` of the days (``sim.field.Field``)."""
+    field = Field(offline_share=share, spell_days=spell_days)
+    return [dataclasses.replace(c, field=field, name=c.name + OFFLINE_SUFFIX) for c in cells]
 
 
 class Bound:
@@ -73,8 +88,12 @@ def bound(sim: Simulator, seed: int, runs: int, chunk: int = DEFAULT_CHUNK) -> B
 
 
 def _entry(r: CellResult) -> dict[str, Any]:
+    field = r.cell.field
     return {"simulator": r.cell.simulator.name, "forced": r.cell.config.forced_pulls == FORCED_PULLS[True],
-            "strategy": r.cell.name.removeprefix("paper_best:"), "min_propensity": r.cell.config.min_propensity,
+            "strategy": r.cell.name.removeprefix("paper_best:").removesuffix(OFFLINE_SUFFIX),
+            "min_propensity": r.cell.config.min_propensity,
+            "offline_share": field.offline_share if field is not None else 0.0,
+            "spell_days": field.spell_days if field is not None else 0,
             "paper_best": r.cell.name.startswith("paper_best:"),
             "overall": r.overall, "overall_se": r.overall_se, "last7": r.last7, "last7_se": r.last7_se}
 
@@ -95,8 +114,32 @@ def _z(a: float, a_se: float, b: float, b_se: float) -> float:
     return (a - b) / se if se > 0 else math.inf
 
 
+def _offline_section(cells: list[dict[str, Any]], offline: list[dict[str, Any]]) -> list[str]:
+    """What offline spells cost each cell: overall without minus with (same runs)."""
+    f = offline[0]
+    lines = ["## Offline spells", "",
+             f"Every cell again with the backend offline on {f['offline_share']:.0%} of the days, in spells of "
+             f"{f['spell_days']} days, using the plan it fetched before each spell (the same runs). Cost = overall "
+             "without spells minus with them, in steps per day; the combined SE treats the two as independent, "
+             "so it overstates the paired difference's.", "",
+             "| simulator | forced | strategy | f | overall | with spells | cost (SE) |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    key = ("simulator", "forced", "strategy", "min_propensity", "paper_best")
+    plain = {tuple(c[k] for k in key): c for c in cells}
+    for c in offline:
+        p = plain.get(tuple(c[k] for k in key))
+        if p is None:
+            continue
+        se = math.hypot(p["overall_se"], c["overall_se"])
+        lines.append(f"| {c['simulator']} | {'yes' if c['forced'] else 'no'} | {c['strategy']}"
+                     f"{' (paper best)' if c['paper_best'] else ''} | {c['min_propensity']:g} | {p['overall']:.1f} "
+                     f"| {c['overall']:.1f} | {p['overall'] - c['overall']:+.1f} ({se:.1f}) |")
+    return [*lines, ""]
+
+
 def write_report(path: Path, data: dict[str, Any], settings: dict[str, str]) -> None:
-    cells, lines = data["cells"], [f"# Beyond the paper: {data['runs']:,} runs, seed {data['seed']}", ""]
+    offline = [c for c in data["cells"] if c.get("offline_share")]
+    cells = [c for c in data["cells"] if not c.get("offline_share")]
+    lines = [f"# Beyond the paper: {data['runs']:,} runs, seed {data['seed']}", ""]
     lines += [f"- {k}: {v}" for k, v in settings.items()] + [""]
     for sim in SIMULATORS:
         b = data["bound_detail"][sim]
@@ -132,4 +175,6 @@ def write_report(path: Path, data: dict[str, Any], settings: dict[str, str]) -> 
                   f"f = {top['min_propensity']:g}) {top['overall']:.1f}: {z:+.1f} combined SE against the paper's "
                   f"best cell run here (aim: > +2), {100 * (1 - top['overall'] / b['overall']):.2f} % below the bound "
                   f"(aim: within 2 %).", ""]
+    if offline:
+        lines += _offline_section(cells, offline)
     path.write_text("\n".join(lines) + "\n")

@@ -50,6 +50,8 @@ from app.bandit import (
     posterior_uniforms,
 )
 from app.bandit.thompson import warm_quantiles
+from sim.field import Field
+from sim.field import play as field_play
 from sim.simulators import BLOCK, Simulator
 
 __all__ = ["DEFAULT_CHUNK", "LAST_DAYS", "Cell", "CellResult", "Shared", "Trajectories", "play", "run", "shared_streams",
@@ -72,6 +74,7 @@ class Cell:
     name: str
     simulator: Simulator
     config: BanditConfig
+    field: Field | None = None  # unavailable arms, undelivered decisions, offline spells (sim.field)
 
 
 @dataclass(frozen=True)
@@ -106,6 +109,8 @@ class Trajectories:
     forced: npt.NDArray[np.bool_]
     probabilities: FloatArray
     reason: npt.NDArray[np.int8]
+    planned: npt.NDArray[np.bool_] | None = None  # a cell with a Field: the decisions taken from a plan
+    available: npt.NDArray[np.bool_] | None = None  # and (n_runs, h, K) the arms available to each
 
 
 @dataclass(frozen=True)
@@ -122,6 +127,7 @@ class _Shared:
     shifts: dict[Simulator, FloatArray | None] | None = None
     cohort: int | None = None
     refresh_days: int = 1
+    keys: npt.NDArray[np.uint64] | None = None  # the runs' decision keys (the field model's draws)
 
 
 def _shared(cells: Sequence[Cell], seed: int, run_ids: IntArray, cohort: int | None = None,
@@ -138,7 +144,7 @@ def _shared(cells: Sequence[Cell], seed: int, run_ids: IntArray, cohort: int | N
     sims = dict.fromkeys(c.simulator for c in cells)
     streams = {sim: sim.streams(seed, run_ids) for sim in sims}
     shifts = {sim: sim.shifts(seed, run_ids) for sim in sims}
-    return _Shared(u_coin, u_pick, u_draw, streams, shifts, cohort, refresh_days)
+    return _Shared(u_coin, u_pick, u_draw, streams, shifts, cohort, refresh_days, keys)
 
 
 def _horizon(cells: Sequence[Cell]) -> int:
@@ -150,7 +156,11 @@ def _horizon(cells: Sequence[Cell]) -> int:
 
 def _play(cell: Cell, shared: _Shared, with_probabilities: bool = False) -> Iterator[tuple[Decision, FloatArray]]:
     """Yield (decision, rewards) for days 1..h of ``cell`` over the shared chunk; the only loop.
-    The decisions carry their probabilities only if ``with_probabilities`` (the arms are the same)."""
+    The decisions carry their probabilities only if ``with_probabilities`` (the arms are the same).
+    A cell with a ``Field`` is played by ``sim.field.play``."""
+    if cell.field is not None:
+        yield from field_play(cell, shared, with_probabilities)
+        return
     policy = Policy(cell.config)
     steps, adjust = shared.streams[cell.simulator]
     shifts = None if shared.shifts is None else shared.shifts[cell.simulator]
@@ -353,6 +363,11 @@ def trajectories(cell: Cell, seed: int, run_ids: Sequence[int] | IntArray, cohor
         raise ValueError("the run ids must form whole cohorts")
     shared = _shared([cell], seed, ids, cohort, refresh_days)
     days = list(_play(cell, shared, with_probabilities=True))
+    planned = available = None
+    if cell.field is not None:
+        assert shared.keys is not None
+        fd = cell.field.draws(shared.keys, len(days), cell.config.n_arms)
+        planned, available = fd.offline.T.copy(), fd.available.transpose(1, 0, 2).copy()
     return Trajectories(
         arms=np.stack([d.arms for d, _ in days], axis=1),
         rewards=np.stack([r for _, r in days], axis=1),
@@ -360,4 +375,6 @@ def trajectories(cell: Cell, seed: int, run_ids: Sequence[int] | IntArray, cohor
         forced=np.stack([d.forced for d, _ in days], axis=1),
         probabilities=np.stack([d.probabilities for d, _ in days], axis=1),
         reason=np.stack([d.reason for d, _ in days], axis=1),
+        planned=planned,
+        available=available,
     )

@@ -24,10 +24,28 @@ player's row in a batch of several) over random histories and configs.
 
 from __future__ import annotations
 
-from app.bandit.estimates import Estimate, PlayerEstimate, PlayerState, State
+import numpy as np
+
+from app.bandit.estimates import BoolArray, Estimate, PlayerEstimate, PlayerState, State
 from app.bandit.mean import MeanOracle
 from app.bandit.regression import RegressionOracle
 
-__all__ = ["Estimate", "MeanOracle", "Oracle", "PlayerEstimate", "PlayerState", "RegressionOracle", "State"]
+__all__ = ["Estimate", "MeanOracle", "Oracle", "PlayerEstimate", "PlayerState", "RegressionOracle", "State",
+           "where_rows"]
 
 Oracle = MeanOracle | RegressionOracle
+
+
+# The state keys stored feature-major, with the batch axis last (the regression oracle's X'X and X'y).
+_BATCH_LAST = frozenset({"xtx", "xty"})
+
+
+def where_rows(rows: BoolArray, a: State, b: State) -> State:
+    """A state whose row i is ``a``'s where ``rows[i]``, else ``b``'s (same oracle, same batch)."""
+    out: State = {}
+    for key, x in a.items():
+        if key in _BATCH_LAST:
+            out[key] = np.where(rows, x, b[key])
+        else:
+            out[key] = np.where(rows.reshape((-1,) + (1,) * (x.ndim - 1)), x, b[key])
+    return out

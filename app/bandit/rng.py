@@ -47,6 +47,10 @@ class Purpose(IntEnum):
     # draws as POSTERIOR + j, so a plan is reproducible and independent of the live decisions'.
     PLAN = 2 + 32
     PLAN_POSTERIOR = 2 + 32 + 1
+    # The simulators' field realities (sim.field): FIELD the pair (delivery, offline spell start),
+    # FIELD_ARMS + j the per-arm availability uniforms of arms 2j and 2j + 1.
+    FIELD = 2 + 32 + 1 + 32
+    FIELD_ARMS = 2 + 32 + 1 + 32 + 1
 
 
 _POSTERIOR_HASHES = 32  # purposes 2..33: uniforms for up to 64 arms

@@ -2,6 +2,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from sim.__main__ import main
 from sim.beyond import bound, paper_best
@@ -48,3 +49,18 @@ def test_bound_plays_the_best_arm_on_the_engine_streams() -> None:
     tr = trajectories(cell("thompson_reg", sim, False, min_propensity=0.05), 5, np.arange(300))
     assert tr.rewards.mean() < b.overall
     assert (tr.probabilities >= 0.05).all()
+
+
+@pytest.mark.slow
+def test_beyond_reports_what_offline_spells_cost(tmp_path: Path) -> None:
+    assert main(["beyond", "--runs", "64", "--seed", "3", "--out", str(tmp_path), "--workers", "1",
+                 "--no-progress", "--offline-share", "0.1", "--spell-days", "3"]) == 0
+    doc = json.loads((tmp_path / "results.json").read_text())
+    plain = [c for c in doc["cells"] if not c["offline_share"]]
+    offline = [c for c in doc["cells"] if c["offline_share"] == 0.1]
+    assert len(plain) == len(offline) == 34 and all(c["spell_days"] == 3 for c in offline)
+    key = ("simulator", "forced", "strategy", "min_propensity", "paper_best")
+    assert {tuple(c[k] for k in key) for c in plain} == {tuple(c[k] for k in key) for c in offline}
+    assert any(a["overall"] != b["overall"] for a, b in zip(plain, offline, strict=True))
+    report = (tmp_path / "report.md").read_text()
+    assert "## Offline spells" in report and report.count("| stationary |") >= 17
