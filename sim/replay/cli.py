@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from sim.experiments import STRATEGIES, TABLE5, cell, paper_cells, simulator
+from sim.field import Field
 from sim.harness.postgres import DEFAULT_URL
 
 __all__ = ["add_replay_commands", "main", "write_json"]
@@ -43,6 +44,10 @@ def _multiples(text: str) -> tuple[float, ...]:
     if any(v < 0 for v in values):
         raise argparse.ArgumentTypeError("multiples are >= 0")
     return tuple(v for v in values if v > 0)
+
+
+def _per_arm(text: str) -> tuple[float, ...]:
+    return tuple(_rate(x) for x in text.split(","))
 
 
 def _finite(value: Any) -> Any:
@@ -111,6 +116,15 @@ def _add_replay(subparsers: Any) -> None:
                        ("duplicate", "a reward is posted twice")]:
         rp.add_argument(f"--{name}-rate", type=_rate, default=0.0, metavar="P", help=f"probability that {what}")
     rp.add_argument("--no-equivalence", action="store_true", help="skip the engine comparison")
+    rp.add_argument("--unavailable", type=_per_arm, default=(), metavar="P1,P2,..",
+                    help="field mode (sim.field): each arm's probability of being unavailable on a day")
+    rp.add_argument("--undelivered-rate", type=_rate, default=0.0, metavar="P",
+                    help="field mode: probability that a decision is not delivered (reported so)")
+    rp.add_argument("--ignore-undelivered", action="store_true",
+                    help="field mode: the experiment's undelivered=ignore (else learn)")
+    rp.add_argument("--offline-share", type=_rate, default=0.0, metavar="P",
+                    help="field mode: share of days the backend is offline and uses a plan")
+    rp.add_argument("--spell-days", type=_positive, default=3, help="field mode: days per offline spell (1..14)")
     rp.add_argument("--workers", type=_positive, default=1, help="uvicorn workers of a self-started server")
     rp.add_argument("--database-url", help="database of a self-started server (default: temporary SQLite)")
     rp.add_argument("--no-progress", action="store_true")
@@ -179,6 +193,13 @@ def _cells(args: argparse.Namespace) -> list[Any]:
     if args.heterogeneity:
         cells = [dataclasses.replace(c, simulator=dataclasses.replace(c.simulator, heterogeneity=args.heterogeneity))
                  for c in cells]
+    if args.unavailable or args.undelivered_rate or args.offline_share:
+        field = Field(unavailable=args.unavailable, undelivered=args.undelivered_rate,
+                      ignore_undelivered=args.ignore_undelivered, offline_share=args.offline_share,
+                      spell_days=args.spell_days)
+        if field.unavailable and any(len(field.unavailable) != c.config.n_arms for c in cells):
+            raise ValueError("--unavailable needs one probability per arm")
+        cells = [dataclasses.replace(c, field=field) for c in cells]
     return cells
 
 

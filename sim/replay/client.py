@@ -243,12 +243,31 @@ class StrideClient:
         )
         return str(out["key"])
 
-    async def next_arm(self, player_id: str, date: dt.date, *, key: str | None = None) -> dict[str, Any]:
+    async def next_arm(self, player_id: str, date: dt.date, *, key: str | None = None,
+                       **fields: Any) -> dict[str, Any]:
+        """``fields``: next-arm's optional ones (``available_arms``, ``plan_id``)."""
         _, out = await self.request(
-            "POST", f"/players/{player_id}/next-arm", op="next_arm", json={"date": date.isoformat()},
+            "POST", f"/players/{player_id}/next-arm", op="next_arm", json={"date": date.isoformat(), **fields},
             key=key, expect=(200, 201),
         )
         return out  # type: ignore[no-any-return]
+
+    async def plan(self, player_id: str, start: dt.date, days: int, *, key: str | None = None,
+                   available_arms: list[str] | None = None) -> dict[str, Any]:
+        body: dict[str, Any] = {"start_date": start.isoformat(), "days": days}
+        if available_arms is not None:
+            body["available_arms"] = available_arms
+        _, out = await self.request("POST", f"/players/{player_id}/plan", op="plan", json=body, key=key,
+                                    expect=(201,), idempotent=False)
+        return out  # type: ignore[no-any-return]
+
+    async def post_delivery(self, player_id: str, decision_id: str, delivered: bool, *,
+                            key: str | None = None) -> tuple[int, dict[str, Any]]:
+        """(status, body): 201 stored, 200 the same answer again (idempotent)."""
+        return await self.request(
+            "POST", f"/players/{player_id}/decisions/{decision_id}/delivery", op="delivery",
+            json={"delivered": delivered}, key=key, expect=(200, 201),
+        )
 
     async def post_reward(
         self, player_id: str, decision_id: str, steps: int, *, key: str | None = None,

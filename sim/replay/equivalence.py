@@ -73,6 +73,10 @@ def compare_with_engine(result: CellReplay) -> Equivalence:
     ).reshape(n, h, k)
     reasons = np.array([[d.reason for d in log] for log in result.logs], dtype=object).reshape(n, h)
     engine_reasons = np.array(REASONS, dtype=object)[engine.reason]
+    if result.cell.field is not None:  # "plan" for planned decisions, the restricted names
+        from sim.replay.field import engine_reasons as field_reasons
+
+        engine_reasons = field_reasons(result, engine.reason, engine.planned, engine.available)
     eq = Equivalence(decisions=h * n)
     arm_diff = arms != engine.arms
     # The service stores the propensity as a float64 and the distribution as JSON text, and sends

@@ -60,7 +60,12 @@ class _Tally:
         row.update(summarize(result.rewards_by_calendar_day()))
         row["experiment_id"] = result.experiment_id
         row["decisions"] = result.decisions
-        total, bad = core_check(result)
+        if result.cell.field is not None:  # the field mode: each decision on its own basis
+            from sim.replay.field import field_core_check
+
+            total, bad = field_core_check(result)
+        else:
+            total, bad = core_check(result)
         self.core_total += total
         self.core_bad += len(bad)
         self.failures += [f"core recomputation differs: {b}" for b in bad[:10]]

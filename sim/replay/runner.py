@@ -93,6 +93,13 @@ class SentDecision:
     sent: bool = False  # whether it was posted (so the server must have it)
     known_before: tuple[bool, ...] = ()  # which earlier decisions' rewards were posted before it
     prior_snapshot_id: int | None = None  # the prior snapshot the service pooled it with
+    # The field mode (sim.replay.field): the arms available (None: all), the delivery report, and
+    # for a decision taken from a plan its id, study day and the number of decisions of its basis.
+    available: tuple[bool, ...] | None = None
+    delivered: bool | None = None
+    plan_id: str | None = None
+    plan_day: int = 0
+    plan_basis: int = 0
 
 
 @dataclass
@@ -291,11 +298,19 @@ async def replay_cell(
     plan = faults.plan(seed, n, horizon)
     name = name or f"replay {cell_label(cell)} seed={seed} {secrets.token_hex(4)}"
 
-    experiment = await client.create_experiment(experiment_body(name, cell.config, seed))
+    body = experiment_body(name, cell.config, seed)
+    if cell.field is not None and cell.field.ignore_undelivered:
+        body["undelivered"] = "ignore"
+    experiment = await client.create_experiment(body)
     exp_id = int(experiment["id"])
     key = await client.create_key(exp_id, label="replay")
 
-    run = _CellRun(client, key, ids, plan, start)
+    if cell.field is not None:  # the field mode (sim.replay.field)
+        from sim.replay.field import field_run
+
+        run = field_run(client, key, ids, plan, start, cell, seed, faults)
+    else:
+        run = _CellRun(client, key, ids, plan, start)
     priors: dict[int, dict[str, Any]] = {}
     pooled = cell.config.pooling is not None
     for d in range(1, horizon + 1):
@@ -307,11 +322,15 @@ async def replay_cell(
             progress(n)
     # The last day's late rewards arrive after it.
     await asyncio.gather(*(run.reward(j, horizon + 1, None) for j in range(n) if run.pending[j] is not None))
+    if cell.field is not None:
+        await run.finish()  # type: ignore[attr-defined]  # the decisions used offline at the end, recorded
 
     result = CellReplay(cell, ids, seed, horizon, exp_id, run.logs, plan.counts(), run.checks, priors)
     problems = run.problems
     if check_history:
         problems += await read_back(client, result, key)
+        if cell.field is not None:
+            problems += await run.read_back(result)  # type: ignore[attr-defined]
     if problems:
         raise ReplayCheckError(cell_label(cell), problems)
     return result
