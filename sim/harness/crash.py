@@ -23,8 +23,10 @@ __all__ = ["STRATEGIES", "run_pg_outage", "run_sqlite_crash", "seeded_sequences"
 
 def run_sqlite_crash(
     workdir: Path, *, players: int, days: int, kills: int, seed: int = 1, workers: int = 8,
-    synchronous: str = "NORMAL",
+    synchronous: str = "NORMAL", plan_share: float = 0.0,
 ) -> dict[str, Any]:
+    """``plan_share`` > 0: players go offline and record plans (``Replay``), and every kill hits
+    a plan request or a plan recording in flight."""
     backend = sqlite_backend(workdir, "crash.db")
     assert backend.sqlite_path is not None
     server = LiveServer(backend.url, workdir / "server.log", env={"STRIDE_SQLITE_SYNCHRONOUS": synchronous})
@@ -34,7 +36,8 @@ def run_sqlite_crash(
     try:
         with httpx.Client(base_url=server.base_url, timeout=30) as c:
             _, key, _ = create_experiment(c, egreedy_experiment(f"crash-{seed}", seed=seed))
-        replay = Replay(server.base_url, key, players=players, days=days, seed=seed, workers=workers)
+        replay = Replay(server.base_url, key, players=players, days=days, seed=seed, workers=workers,
+                        plan_share=plan_share, faults_during_plans=plan_share > 0)
 
         async def kill_and_restart(rp: Replay, at: int) -> dict[str, Any]:
             t0 = time.perf_counter()
@@ -76,6 +79,7 @@ def run_sqlite_crash(
         **counts,
         "violations": stats.violations[:20],
         "sequence": replay.sequence(),
+        "kills_during_plan_calls": replay.faults_in_plan_calls,
     }
 
 

@@ -7,6 +7,13 @@ Some calls are repeated on purpose (an earlier date's next-arm, the same reward 
 answers must equal what was acknowledged before. A fault task fires at random request counts
 (kill -9 + restart of the server, or a stop/start of PostgreSQL); afterwards ``verify`` reads
 every history back and counts lost, changed and duplicate writes.
+
+With ``plan_share`` > 0 players also go offline (spells of ``spell_days`` days on about that share
+of the days, seeded): at the end of the online day before a spell the player's backend asks for a
+plan (POST /players/{pid}/plan), skips the spell's days, and when back records each of them with
+next-arm ``{"date", "plan_id"}`` before the day's own call; those acknowledged decisions and their
+rewards are verified like the others, and their stored ``plan_id`` too. With ``faults_during_plans``
+a fault fires only while a plan is being requested or recorded.
 """
 
 from __future__ import annotations
@@ -72,6 +79,9 @@ class Replay:
         repeat_rate: float = 0.05,
         timeout: float = 15.0,
         give_up_s: float = 120.0,
+        plan_share: float = 0.0,
+        spell_days: int = 3,
+        faults_during_plans: bool = False,
     ) -> None:
         self.base_url, self.key = base_url, key
         self.players = [f"{prefix}{i:05d}" for i in range(players)]
@@ -84,6 +94,34 @@ class Replay:
         self.rewards: dict[str, int] = {}
         self.fault_active = False
         self.done = False
+        self.spell_days, self.faults_during_plans = spell_days, faults_during_plans
+        self.offline = {p: self._spells(p, plan_share) for p in self.players}
+        self.planned: dict[str, str] = {}  # decision id -> the plan it was recorded from (acknowledged)
+        self.plan_calls_in_flight = 0
+        self.faults_in_plan_calls = 0
+
+    def _spells(self, player: str, share: float) -> set[int]:
+        """The player's offline days: spells of ``spell_days`` after an online day (never day 1)."""
+        if not share:
+            return set()
+        rng = random.Random(f"{self.seed}:{player}:offline")
+        start = share / (self.spell_days * (1.0 - share))
+        days: set[int] = set()
+        day = 2
+        while day <= self.days:
+            if day - 1 not in days and rng.random() < start:
+                days.update(range(day, min(day + self.spell_days, self.days + 1)))
+                day += self.spell_days
+            else:
+                day += 1
+        return days
+
+    async def _plan_call(self, client: httpx.AsyncClient, method: str, path: str, body: Any) -> httpx.Response:
+        self.plan_calls_in_flight += 1
+        try:
+            return await self._call(client, method, path, body)
+        finally:
+            self.plan_calls_in_flight -= 1
 
     @property
     def planned_requests(self) -> int:
@@ -125,13 +163,21 @@ class Replay:
 
     # --- the players --------------------------------------------------------------------------
 
-    async def _day(self, client: httpx.AsyncClient, player: str, day: int) -> None:
+    async def _day(self, client: httpx.AsyncClient, player: str, day: int, plan_id: str | None = None) -> None:
         date = START_DATE + dt.timedelta(days=day - 1)
-        r = await self._call(client, "POST", f"/players/{player}/next-arm", {"date": date.isoformat()})
+        if plan_id is None:
+            r = await self._call(client, "POST", f"/players/{player}/next-arm", {"date": date.isoformat()})
+        else:  # recording the plan's decision for a day the backend was offline
+            r = await self._plan_call(client, "POST", f"/players/{player}/next-arm",
+                                      {"date": date.isoformat(), "plan_id": plan_id})
         if r.status_code not in (200, 201):
             self.stats.violation(f"next-arm {player} {date} -> {r.status_code}: {r.text[:200]}")
             return
         d = r.json()
+        if plan_id is not None:
+            if d.get("plan_id") != plan_id or d.get("reason") != "plan":
+                self.stats.violation(f"{player} {date}: recording plan {plan_id} answered {d}")
+            self.planned[d["decision_id"]] = plan_id
         rec = (d["decision_id"], int(d["day"]), int(d["arm"]["index"]), float(d["propensity"]))
         self._check_decision(player, date, rec)
         steps = steps_for(self.seed, player, day)
@@ -172,16 +218,41 @@ class Replay:
     async def _worker(self, players: list[str]) -> None:
         limits = httpx.Limits(max_connections=2, max_keepalive_connections=2)
         async with httpx.AsyncClient(base_url=self.base_url, timeout=self.timeout, limits=limits) as client:
+            plans: dict[str, tuple[str, list[int]]] = {}  # player -> (plan id, offline days used)
             for day in range(1, self.days + 1):
                 for player in players:
+                    offline = self.offline[player]
+                    if day in offline:  # the backend cannot reach Stride: the plan's decision is used
+                        plans[player][1].append(day)
+                        continue
+                    await self._record(client, player, plans.pop(player, None))
                     await self._day(client, player, day)
+                    if day + 1 in offline:
+                        plans[player] = (await self._fetch_plan(client, player, day + 1), [])
+            for player, plan in plans.items():  # spells that ran to the end
+                await self._record(client, player, plan)
+
+    async def _fetch_plan(self, client: httpx.AsyncClient, player: str, first: int) -> str:
+        date = START_DATE + dt.timedelta(days=first - 1)
+        days = min(self.spell_days, self.days - first + 1)
+        r = await self._plan_call(client, "POST", f"/players/{player}/plan", {"start_date": date.isoformat(),
+                                                                                "days": days})
+        if r.status_code != 201:
+            raise RuntimeError(f"plan {player} {date} -> {r.status_code}: {r.text[:200]}")
+        return str(r.json()["plan_id"])
+
+    async def _record(self, client: httpx.AsyncClient, player: str, plan: tuple[str, list[int]] | None) -> None:
+        if plan is not None:
+            for day in plan[1]:
+                await self._day(client, player, day, plan[0])
 
     async def _faults(self, at: list[int], fault: FaultFn) -> None:
         pending = sorted(at)
         while pending and not self.done:
-            if self.stats.attempts >= pending[0]:
+            if self.stats.attempts >= pending[0] and (not self.faults_during_plans or self.plan_calls_in_flight):
                 pending.pop(0)
                 self.stats.faults += 1
+                self.faults_in_plan_calls += self.plan_calls_in_flight > 0
                 info = await fault(self, self.stats.attempts)
                 self.stats.fault_log.append(info)
             await asyncio.sleep(0.002)
@@ -209,7 +280,7 @@ class Replay:
 
     def verify(self, base_url: str | None = None) -> dict[str, int]:
         """Counts of lost/changed/duplicate decisions and lost/changed rewards (all must be 0)."""
-        lost = changed = dup = lost_rewards = changed_rewards = extra = gaps = 0
+        lost = changed = dup = lost_rewards = changed_rewards = extra = gaps = lost_plan_refs = 0
         with httpx.Client(base_url=base_url or self.base_url, timeout=30) as client:
             for player in self.players:
                 items = history(client, player, self.key, page_size=100)
@@ -234,6 +305,10 @@ class Replay:
                         changed += 1
                         self.stats.violation(f"changed decision {player} {date}: acked {dec_id}/{arm}, "
                                              f"stored {it['decision_id']}/{it['arm']['index']}")
+                    if dec_id in self.planned and it.get("plan_id") != self.planned[dec_id]:
+                        lost_plan_refs += 1
+                        self.stats.violation(f"decision {dec_id}: stored plan_id {it.get('plan_id')}, "
+                                             f"recorded from {self.planned[dec_id]}")
                     if dec_id in self.rewards:
                         if it["steps"] is None:
                             lost_rewards += 1
@@ -248,6 +323,8 @@ class Replay:
             "day_sequence_gaps": gaps,
             "lost_rewards": lost_rewards,
             "changed_rewards": changed_rewards,
+            "lost_plan_references": lost_plan_refs,
+            "planned_decisions": len(self.planned),
         }
 
     def sequence(self) -> list[tuple[str, str, int, int, float]]:

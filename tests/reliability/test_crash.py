@@ -34,6 +34,17 @@ def test_sigkill_mid_replay_loses_no_acknowledged_write(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+def test_sigkill_during_plan_recording_loses_nothing_acknowledged(tmp_path: Path) -> None:
+    """Players go offline for spells and record the plans they used; every kill lands while a
+    plan is being requested or recorded."""
+    r = run_sqlite_crash(tmp_path, players=12, days=20, kills=3, seed=13, plan_share=0.3)
+    print({k: v for k, v in r.items() if k != "sequence"})
+    _assert_clean(r)
+    assert r["lost_plan_references"] == 0 and r["planned_decisions"] > 20
+    assert r["kills"] == 3 and r["kills_during_plan_calls"] == 3 and r["final_integrity"] == "ok"
+
+
+@pytest.mark.slow
 @pytest.mark.postgres
 def test_postgres_outage_answers_503_quickly_and_recovers(tmp_path: Path) -> None:
     reason = PrivateCluster.available()
