@@ -15,6 +15,11 @@ over players, computed as the mean over all R x N players (its Monte Carlo error
 
 Repeat r is the players with run ids [r N, (r + 1) N) of one engine seed, so repeats are
 independent draws and the run is the same whatever the chunk size.
+
+With ``--unavailable P1,P2,..`` each arm is unavailable on a day with its probability
+(``sim.field``, reproducible from the seed): the logging policy decides among the available arms,
+the log carries each decision's available set, and every target's distribution (estimators and
+truth alike) is computed on that set, as the service's evaluation does.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from app.bandit import BanditConfig
 from app.bandit.ope import LoggedDecisions, PlayerSums, player_sums, summarise, target_view
 from sim.engine import Cell, trajectories
 from sim.experiments import SIMULATORS, STRATEGIES, cell, simulator
+from sim.field import Field
 from sim.simulators import ARM_HIGH, ARM_LOW, ARM_VALUES, Simulator
 
 __all__ = ["ESTIMATORS", "OpeRun", "add_ope_command", "concat_sums", "expected_rewards", "parse_config", "run_ope",
@@ -110,11 +116,15 @@ class OpeRun:
     truth: list[FloatArray]
 
 
-def simulated_log(sim: Simulator, logging: BanditConfig, seed: int, ids: npt.NDArray[np.int64]) -> tuple[LoggedDecisions, FloatArray]:
+def simulated_log(sim: Simulator, logging: BanditConfig, seed: int, ids: npt.NDArray[np.int64],
+                  unavailable: tuple[float, ...] = ()) -> tuple[LoggedDecisions, FloatArray]:
     """The logging policy's decisions for runs ``ids`` in the engine, and each run's expected
-    reward per arm and day (the simulator's truth), for the estimators and their scoring."""
-    tr = trajectories(Cell("logging", sim, logging), seed, ids)
-    log = LoggedDecisions(tr.arms, tr.rewards, np.ones(tr.arms.shape, dtype=bool), tr.propensity, tr.probabilities)
+    reward per arm and day (the simulator's truth), for the estimators and their scoring;
+    ``unavailable``: each arm's daily probability of being unavailable (none: every arm)."""
+    field = Field(unavailable=unavailable) if unavailable else None
+    tr = trajectories(Cell("logging", sim, logging, field), seed, ids)
+    log = LoggedDecisions(tr.arms, tr.rewards, np.ones(tr.arms.shape, dtype=bool), tr.propensity, tr.probabilities,
+                          available=tr.available)
     steps, _ = sim.streams(seed, ids)
     return log, expected_rewards(sim, steps.T)
 
@@ -125,7 +135,8 @@ def concat_sums(parts: list[PlayerSums]) -> PlayerSums:
 
 
 def run_ope(sim: Simulator, logging: BanditConfig, targets: Sequence[BanditConfig], players: int, repeats: int,
-            seed: int, chunk: int = DEFAULT_CHUNK, progress: bool = False) -> OpeRun:
+            seed: int, chunk: int = DEFAULT_CHUNK, progress: bool = False,
+            unavailable: tuple[float, ...] = ()) -> OpeRun:
     """Log ``repeats`` x ``players`` players and evaluate every target on them, chunk by chunk.
 
     The direct model's value for a player without history is the mean logged reward of the
@@ -138,7 +149,7 @@ def run_ope(sim: Simulator, logging: BanditConfig, targets: Sequence[BanditConfi
     with tqdm(total=total, unit="player", unit_scale=True, file=sys.stderr, disable=not progress) as bar:
         for first in range(0, total, per_chunk):
             ids = np.arange(first, min(first + per_chunk, total), dtype=np.int64)
-            log, mu = simulated_log(sim, logging, seed, ids)
+            log, mu = simulated_log(sim, logging, seed, ids, unavailable)
             per_player = log.rewards.mean(axis=1).reshape(-1, players)
             fallback = np.repeat(per_player.mean(axis=1), players)
             for k, target in enumerate(targets):
@@ -202,14 +213,17 @@ def cmd_ope(a: argparse.Namespace) -> int:
     except (ValueError, OSError, ValidationError) as exc:
         print(f"python -m sim ope: invalid config: {exc}", file=sys.stderr)
         return 2
+    if a.unavailable and len(a.unavailable) != logging.n_arms:
+        print(f"python -m sim ope: --unavailable needs one probability per arm ({logging.n_arms})", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
     result = run_ope(sim, logging, [c for _, c in targets], a.players, a.repeats, a.seed, a.chunk,
-                     progress=not a.no_progress and sys.stderr.isatty())
+                     progress=not a.no_progress and sys.stderr.isatty(), unavailable=a.unavailable)
     elapsed = time.perf_counter() - t0
     doc: dict[str, Any] = {
         "simulator": a.simulator, "players": a.players, "repeats": a.repeats, "seed": a.seed,
         "horizon": sim.horizon, "logging": {"name": log_name, **logging.model_dump(mode="json")},
-        "seconds": round(elapsed, 1), "targets": [],
+        "seconds": round(elapsed, 1), "unavailable": list(a.unavailable), "targets": [],
     }
     print(f"{a.simulator} simulator, logging {log_name}: {a.repeats} repeats x {a.players:,} players x "
           f"{sim.horizon} days in {elapsed:.1f} s; bias / RMSE / coverage of the 95 % interval")
@@ -258,6 +272,8 @@ def add_ope_command(sub: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--chunk", type=_positive, default=DEFAULT_CHUNK, help="players per batch (memory)")
     p.add_argument("--continuous", action="store_true", help="real-valued rewards instead of integer steps")
+    p.add_argument("--unavailable", type=lambda s: tuple(float(x) for x in s.split(",")), default=(),
+                   metavar="P1,P2,..", help="each arm's probability of being unavailable on a day (sim.field)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json")
     p.set_defaults(func=cmd_ope)

@@ -75,6 +75,34 @@ def test_intervals_cover_the_truth() -> None:
         assert scored["estimators"]["dr"]["rmse"] <= scored["estimators"]["ips"]["rmse"]
 
 
+@pytest.mark.slow
+def test_intervals_cover_the_truth_with_unavailable_arms() -> None:
+    # As above with each arm unavailable on 20 %, 10 %, 30 % of the days: the logging policy and
+    # every target decide among the day's available arms (the truth on the same sets).
+    sim = simulator("stationary")
+    logging = BanditConfig(arm_values=ARM_VALUES, strategy=UCBTConfig(), min_propensity=0.05)
+    targets = [cell("ucb1", sim, False).config, cell("egreedy", sim, False).config]
+    result = run_ope(sim, logging, targets, players=400, repeats=100, seed=11, unavailable=(0.2, 0.1, 0.3))
+    for sums, truth in zip(result.sums, result.truth, strict=True):
+        scored = score(sums, truth, 400)
+        assert scored["unsupported_share"] == 0
+        for name in ("ips", "snips", "dr"):
+            s = scored["estimators"][name]
+            assert 0.88 <= s["coverage"] <= 0.99, (name, s)
+            assert abs(s["bias"]) < 4 * s["bias_se"], (name, s)
+
+
+def test_unavailable_arms_are_in_the_log_and_the_targets() -> None:
+    from sim.ope import simulated_log
+
+    log, _ = simulated_log(simulator("pattern"), EGREEDY_REG, 5, np.arange(50), unavailable=(0.3, 0.0, 0.3))
+    assert log.available is not None and not log.available.all()
+    assert (np.take_along_axis(log.available, log.arms[:, :, None], axis=2)).all()
+    view = target_view(EGREEDY_REG, log)
+    np.testing.assert_array_equal(view.probabilities, log.probabilities)  # the logging policy on its sets
+    assert (view.probabilities[~log.available] == 0).all()
+
+
 def test_parse_config_names_and_json(tmp_path: Path) -> None:
     sim = simulator("pattern")
     name, config = parse_config("ucb1", sim)
