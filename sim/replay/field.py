@@ -150,6 +150,8 @@ def field_run(client: StrideClient, key: str, ids: list[int], plan: FaultPlan, s
     assert cell.field is not None
     if faults.any:
         raise ValueError("the field mode does not combine with the client fault plan")
+    if cell.config.pooling is not None:
+        raise ValueError("the field mode does not run pooled cells (nor does the engine's field model)")
     draws = cell.field.draws(player_keys(seed, [str(i) for i in ids]), cell.simulator.horizon, cell.config.n_arms)
     return FieldRun(client, key, ids, plan, start, draws, cell.field.ignore_undelivered, cell.field.spell_days)
 
