@@ -149,7 +149,7 @@ def report(session: Connection, versions: VersionCache, experiment_id: int) -> S
             mean_steps=mean, se=se, arm_shares=[per_arm.get(i, 0) / d.decisions for i in range(k)],
             min_propensity=d.min_propensity, mean_propensity=d.mean_propensity,
             delivery_reports=reports, delivered=delivered, delivery_rate=_rate(delivered, reports),
-            arm_delivery_rates=[_rate(*reversed(delivery.get(i, (0, 0)))) for i in range(k)],
+            arm_delivery_rates=[_rate(delivery.get(i, (0, 0))[1], delivery.get(i, (0, 0))[0]) for i in range(k)],
         ))
     version_reports = [
         VersionReport(
