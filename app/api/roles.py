@@ -53,7 +53,9 @@ ENDPOINT_ROLES: Mapping[str, tuple[Role, ...]] = MappingProxyType({
     "report": _ALL,
     # the players' own calls
     "next_arm": _CLIENT,
+    "create_plan": _CLIENT,
     "post_reward": _CLIENT,
+    "post_delivery": _CLIENT,
     "get_player": _CLIENT,
     "get_history": _CLIENT,
     "delete_player": _CLIENT,
@@ -62,7 +64,7 @@ ENDPOINT_ROLES: Mapping[str, tuple[Role, ...]] = MappingProxyType({
 # The operations that write (an analyst key never gets a 2xx from one of them).
 WRITES = frozenset({
     "create_experiment", "update_experiment", "create_key", "revoke_key", "void_decision",
-    "refresh_prior", "next_arm", "post_reward", "delete_player",
+    "refresh_prior", "next_arm", "create_plan", "post_reward", "post_delivery", "delete_player",
 })
 
 

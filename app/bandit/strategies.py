@@ -177,6 +177,8 @@ class KnowledgeGradient:
         value, se = est.value, est.stderr
         left = float(max(self.config.horizon - day, 0))
         k = value.shape[1]
+        if k == 1:  # one arm (the others unavailable): nothing to learn that would change the choice
+            return np.where(np.isfinite(se) & np.isfinite(value), value, np.inf)
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             var = se * se
             noise2 = var * np.maximum(est.count, 1)

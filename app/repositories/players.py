@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, cast, overload
+from typing import Any, cast
 
 from sqlalchemy import Connection, Table, bindparam, delete, exists, func, literal_column, select, update
 
-from app.db.models import Decision, Player, VoidedDecision
+from app.db.models import Decision, Plan, Player, VoidedDecision
 from app.db.prepared import Prepared
 from app.repositories._util import BACKENDS, insert_ignoring_conflicts, insert_ignoring_conflicts_for, utc
+from app.repositories.log import _EMPTY_LOG, LogRow, PlayerLog
 
 __all__ = [
     "DecisionRow",
@@ -37,6 +38,7 @@ __all__ = [
 _pl = cast(Table, Player.__table__)
 _dec = cast(Table, Decision.__table__)
 _void = cast(Table, VoidedDecision.__table__)
+_plan = cast(Table, Plan.__table__)
 
 
 @dataclass(frozen=True)
@@ -63,81 +65,10 @@ class DecisionRow:
     probabilities: tuple[float, ...] | None = None  # None: made before the distribution was logged
     reason: str | None = None
     prior_snapshot_id: int | None = None  # the prior snapshot it was pooled with (None: none)
-
-
-@dataclass(frozen=True)
-class LogRow:
-    """What a decision needs of each earlier decision."""
-
-    day: int
-    date: dt.date
-    arm_index: int
-    steps: int | None
-
-
-class PlayerLog(Sequence[LogRow]):
-    """A player's decisions in day order, held column by column: the log a decision is made from.
-
-    ``log[i]`` is a ``LogRow``; ``arms`` and ``steps`` are the columns the bandit folds, with no
-    object per row, and a date is converted from the driver's value only when it is read (the
-    service reads the latest one; the rest only for a replayed earlier date), which is far
-    cheaper than an object per row (docs/benchmarks.md).
-    """
-
-    __slots__ = ("_dates", "_to_date", "arms", "days", "ids", "steps")
-
-    def __init__(
-        self,
-        days: Sequence[int],
-        dates: Sequence[Any],
-        arms: Sequence[int],
-        steps: Sequence[int | None],
-        to_date: Any = None,
-        ids: Sequence[str] = (),
-    ) -> None:
-        self.days, self._dates, self.arms, self.steps = days, dates, arms, steps
-        self._to_date = to_date  # the driver value -> dt.date processor, None if already dates
-        self.ids = ids  # the decisions' ids (where read): the last one guards the next insert
-
-    @property
-    def last_id(self) -> str | None:
-        return self.ids[-1] if self.ids else None
-
-    @classmethod
-    def of(cls, rows: Iterable[LogRow]) -> PlayerLog:
-        rows = list(rows)
-        return cls(
-            [r.day for r in rows], [r.date for r in rows], [r.arm_index for r in rows], [r.steps for r in rows]
-        )
-
-    def date(self, i: int) -> dt.date:
-        value = self._dates[i]
-        return value if self._to_date is None else self._to_date(value)  # type: ignore[no-any-return]
-
-    def __len__(self) -> int:
-        return len(self.days)
-
-    @overload
-    def __getitem__(self, i: int) -> LogRow: ...
-    @overload
-    def __getitem__(self, i: slice) -> list[LogRow]: ...
-    def __getitem__(self, i: int | slice) -> LogRow | list[LogRow]:
-        if isinstance(i, slice):
-            return [self[j] for j in range(*i.indices(len(self)))]
-        return LogRow(self.days[i], self.date(i), self.arms[i], self.steps[i])
-
-    def __eq__(self, other: object) -> bool:
-        if isinstance(other, PlayerLog | list | tuple):
-            return list(self) == list(other)
-        return NotImplemented
-
-    __hash__ = None  # type: ignore[assignment]
-
-    def __repr__(self) -> str:
-        return f"PlayerLog({list(self)!r})"
-
-
-_EMPTY_LOG = PlayerLog((), (), (), ())
+    available_arms: tuple[int, ...] | None = None  # the arms it was made among (None: all)
+    delivered: bool | None = None  # None: not reported
+    delivered_at: dt.datetime | None = None
+    plan_id: str | None = None  # the offline plan it was recorded from (None: decided live)
 
 
 _DECISION_COLUMNS = (
@@ -155,6 +86,10 @@ _DECISION_COLUMNS = (
     _dec.c.probabilities,
     _dec.c.reason,
     _dec.c.prior_snapshot_id,
+    _dec.c.available_arms,
+    _dec.c.delivered,
+    _dec.c.delivered_at,
+    _dec.c.plan_id,
 )
 
 
@@ -174,6 +109,10 @@ def _decision(row: Any) -> DecisionRow:
         None if row.probabilities is None else tuple(row.probabilities),
         row.reason,
         row.prior_snapshot_id,
+        None if row.available_arms is None else tuple(row.available_arms),
+        None if row.delivered is None else bool(row.delivered),
+        utc(row.delivered_at),
+        row.plan_id,
     )
 
 
@@ -206,13 +145,14 @@ def ensure_player(session: Connection, experiment_id: int, external_id: str, now
 
 
 def delete_player(session: Connection, player_id: int) -> None:
+    session.execute(delete(_plan).where(_plan.c.player_id == player_id))
     session.execute(delete(_void).where(_void.c.player_id == player_id))
     session.execute(delete(_dec).where(_dec.c.player_id == player_id))
     session.execute(delete(_pl).where(_pl.c.id == player_id))
 
 
 _PLAYER_LOG = (
-    select(_pl.c.id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id)
+    select(_pl.c.id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id, _dec.c.delivered)
     .select_from(_pl.outerjoin(_dec, _dec.c.player_id == _pl.c.id))
     .where(
         (_pl.c.experiment_id == bindparam("experiment_id")) & (_pl.c.external_id == bindparam("external_id"))
@@ -231,10 +171,18 @@ def player_log(session: Connection, experiment_id: int, external_id: str) -> tup
         return None, _EMPTY_LOG
     if rows[0][1] is None:  # the outer join's one row of a player without decisions
         return rows[0][0], _EMPTY_LOG
-    _, days, dates, arms, steps, ids = zip(*rows, strict=True)
+    _, days, dates, arms, steps, ids, delivered = zip(*rows, strict=True)
     return rows[0][0], PlayerLog(
-        _converted(days, procs[1]), dates, _converted(arms, procs[3]), _converted(steps, procs[4]), procs[2], ids
+        _converted(days, procs[1]), dates, _converted(arms, procs[3]), _converted(steps, procs[4]), procs[2], ids,
+        _delivered(delivered, procs[6]),
     )
+
+
+def _delivered(values: Sequence[Any], proc: Any) -> Sequence[bool | None]:
+    """The delivered column; empty when no decision has a report (the common case)."""
+    if all(v is None for v in values):
+        return ()
+    return [None if v is None else bool(v if proc is None else proc(v)) for v in values]
 
 
 def _converted(values: Sequence[Any], proc: Any) -> Sequence[Any]:
@@ -255,14 +203,14 @@ def insert_player(session: Connection, experiment_id: int, external_id: str, now
 def log(session: Connection, player_id: int) -> PlayerLog:
     """The player's decisions ordered by study day."""
     rows = session.execute(
-        select(_dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id)
+        select(_dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id, _dec.c.delivered)
         .where(_dec.c.player_id == player_id)
         .order_by(_dec.c.day)
     ).all()
     if not rows:
         return _EMPTY_LOG
-    days, dates, arms, steps, ids = zip(*rows, strict=True)
-    return PlayerLog(days, dates, arms, steps, ids=ids)
+    days, dates, arms, steps, ids, delivered = zip(*rows, strict=True)
+    return PlayerLog(days, dates, arms, steps, ids=ids, delivered=_delivered(delivered, None))
 
 
 def lock_player(session: Connection, player_id: int) -> None:
@@ -344,6 +292,10 @@ def insert_decision(session: Connection, row: DecisionRow, previous_id: str | No
                 "probabilities": None if row.probabilities is None else list(row.probabilities),
                 "reason": row.reason,
                 "prior_snapshot_id": row.prior_snapshot_id,
+                "available_arms": None if row.available_arms is None else list(row.available_arms),
+                "delivered": None,
+                "delivered_at": None,
+                "plan_id": row.plan_id,
                 "previous_id": previous_id,
             },
         )

@@ -10,15 +10,20 @@ from fastapi.exceptions import RequestValidationError
 
 from app.api.deps import TxDep
 from app.api.problems import problem_responses
-from app.schemas.common import PLAYER_ID_PATTERN
+from app.schemas.common import DECISION_ID_PATTERN, PLAYER_ID_PATTERN
 from app.schemas.players import (
     DecisionOut,
+    DeliveryOut,
+    DeliveryRequest,
     HistoryPage,
     NextArmRequest,
+    PlanOut,
+    PlanRequest,
     PlayerSummary,
     RewardOut,
     RewardRequest,
 )
+from app.services import plans as plans_service
 from app.services import players as service
 
 router = APIRouter(prefix="/players", tags=["players (client)"])
@@ -34,7 +39,7 @@ PlayerIdPath = Annotated[
 ]
 
 
-def _json(model: DecisionOut | RewardOut, created: bool) -> Response:
+def _json(model: DecisionOut | RewardOut | DeliveryOut, created: bool) -> Response:
     """The answer of the two hot routes, serialised once by the model's own pydantic serializer.
 
     Returning a ``Response`` skips FastAPI's re-validation of a model the service has just built
@@ -47,10 +52,13 @@ def _json(model: DecisionOut | RewardOut, created: bool) -> Response:
     )
 
 
-_NEXT_ARM_ERRORS = problem_responses(401, 403, 409, 413, 422, described={
+_NEXT_ARM_ERRORS = problem_responses(401, 403, 404, 409, 413, 422, described={
     422: "Invalid request (validation_error, malformed_json: e.g. a date that is not a "
     "calendar date YYYY-MM-DD), or a new decision's date outside the experiment's accepted dates "
-    "(date_out_of_range; the problem's earliest_date and latest_date give the range). Nothing is written.",
+    "(date_out_of_range; the problem's earliest_date and latest_date give the range), an available_arms "
+    "name the experiment does not have (unknown_arm), a date outside the plan given (date_not_in_plan) or "
+    "plan_id with available_arms (plan_with_available_arms). Nothing is written.",
+    404: "plan_not_found: the plan_id is not one of this player's plans in this experiment.",
 })
 
 
@@ -81,16 +89,51 @@ async def next_arm(
     now = tx.clock()
     today = now.astimezone(dt.UTC).date()
     date = body.date if body is not None and body.date is not None else today
+    available = body.available_arms if body is not None else None
+    plan_id = body.plan_id if body is not None else None
     ahead, behind = tx.settings.max_days_ahead, tx.settings.max_days_behind
     result = await tx.client(
         lambda s, c: service.next_arm(
             s, tx.versions, c.experiment_id, c.current_version, player_id, date, now,
-            c.dates.window(today, ahead, behind), tx.priors,
+            c.dates.window(today, ahead, behind), tx.priors, available, plan_id,
         )
     )
     if result.created:
         tx.metrics.decisions.labels(str(result.experiment_id), result.decision.arm.name).inc()
     return _json(result.decision, result.created)
+
+
+@router.post(
+    "/{player_id}/plan",
+    response_model=PlanOut,
+    status_code=status.HTTP_201_CREATED,
+    responses=problem_responses(401, 403, 409, 413, 422, described={
+        409: "The plan's start date is not after the player's latest decision (date_before_latest).",
+        422: "Invalid request (validation_error, malformed_json), a date outside the experiment's accepted dates "
+        "(date_out_of_range), or an unknown available arm (unknown_arm). Nothing is written.",
+    }),
+    summary="An offline plan: the player's decisions for the next days if no further reward arrived",
+    description="For a backend that may not reach Stride for some days: the decisions for `days` (1-14) dates "
+    "from `start_date`, computed from the player's log as it stands (the plan's basis) as the policy would "
+    "decide if no further reward arrived, with their own counter-based draws (so the plan is reproducible). "
+    "Stored and immutable; record a date's decision once it was used with next-arm {\"date\", \"plan_id\"}. "
+    "Creates the player on first use.",
+)
+async def create_plan(
+    player_id: PlayerIdPath,
+    body: PlanRequest,
+    tx: TxDep,
+) -> Response:
+    now = tx.clock()
+    today = now.astimezone(dt.UTC).date()
+    ahead, behind = tx.settings.max_days_ahead, tx.settings.max_days_behind
+    out = await tx.client(
+        lambda s, c: plans_service.create_plan(
+            s, tx.versions, c.experiment_id, c.current_version, player_id, body.start_date, body.days, now,
+            c.dates.window(today, ahead, behind), tx.priors, body.available_arms,
+        )
+    )
+    return Response(out.__pydantic_serializer__.to_json(out), status.HTTP_201_CREATED, media_type="application/json")
 
 
 @router.post(
@@ -128,6 +171,35 @@ async def post_reward(
     )
     tx.metrics.rewards.labels(str(result.experiment_id), result.reward.status).inc()
     return _json(result.reward, result.created)
+
+
+@router.post(
+    "/{player_id}/decisions/{decision_id}/delivery",
+    response_model=DeliveryOut,
+    status_code=status.HTTP_201_CREATED,
+    responses={
+        200: {"model": DeliveryOut, "description": "The same answer again (unchanged) or replaced."},
+        **problem_responses(401, 403, 404, 409, 413, 422),
+    },
+    summary="Record whether the decision's intervention reached the player",
+    description="201 stored; 200 the same delivered value again (idempotent; the first `at` is kept) or "
+    "replaced with replace=true; 409 delivery_conflict for a different value without replace; 404 "
+    "decision_not_found. With the experiment's undelivered=ignore, the reward of a decision reported "
+    "undelivered is not learnt from by the player's later decisions.",
+)
+async def post_delivery(
+    player_id: PlayerIdPath,
+    decision_id: Annotated[str, Path(min_length=1, max_length=64, pattern=DECISION_ID_PATTERN)],
+    body: DeliveryRequest,
+    tx: TxDep,
+) -> Response:
+    now = tx.clock()
+    result = await tx.client(
+        lambda s, c: service.post_delivery(
+            s, c.experiment_id, player_id, decision_id, body.delivered, body.at, body.replace, now
+        )
+    )
+    return _json(result.delivery, result.created)
 
 
 @router.get(
