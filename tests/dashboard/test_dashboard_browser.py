@@ -225,7 +225,8 @@ def test_dashboard_with_an_analyst_key_hides_what_it_cannot_do(
 
             page.fill("#key", made["client"]["key"])
             page.click("#signin button")
-            page.wait_for_function("document.getElementById('message').textContent.includes('client key')")
+            # a selector, not wait_for_function: the page's CSP (script-src 'self') forbids the eval it needs
+            page.wait_for_selector("#message:has-text('client key')")
             assert page.is_visible("#signin") and not page.is_visible("#main")
             assert page.evaluate("sessionStorage.getItem('stride.key')") is None
             assert console == [], console
