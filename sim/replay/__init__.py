@@ -9,18 +9,12 @@ The server they run against is started by ``sim.harness.server``; the open-loop 
 is ``sim.load`` (``python -m sim load``).
 """
 
+from sim.replay.checks import core_check, summarize
 from sim.replay.client import ApiError, Recorder, StrideClient, percentiles
 from sim.replay.equivalence import Equivalence, compare_with_engine
 from sim.replay.faults import FaultPlan, Faults
 from sim.replay.run import run_replay
-from sim.replay.runner import (
-    CellReplay,
-    ReplayCheckError,
-    core_check,
-    experiment_body,
-    replay_cell,
-    summarize,
-)
+from sim.replay.runner import CellReplay, ReplayCheckError, experiment_body, replay_cell
 
 __all__ = [
     "ApiError",

@@ -20,6 +20,7 @@ from typing import Any
 from tqdm import tqdm
 
 from sim.engine import Cell
+from sim.replay.checks import core_check, summarize
 from sim.replay.client import StrideClient
 from sim.replay.equivalence import Equivalence, compare_with_engine
 from sim.replay.faults import Faults
@@ -28,10 +29,8 @@ from sim.replay.runner import (
     CellReplay,
     ReplayCheckError,
     cell_label,
-    core_check,
     is_forced,
     replay_cell,
-    summarize,
 )
 
 __all__ = ["run_replay"]

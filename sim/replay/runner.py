@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.bandit import REASONS, BanditConfig, Policy, player_keys
+from app.bandit import BanditConfig
 from app.bandit.pooling import Prior
 from sim.engine import Cell, enrollment_starts
 from sim.experiments import FORCED_PULLS
@@ -39,12 +39,10 @@ __all__ = [
     "ReplayCheckError",
     "SentDecision",
     "cell_label",
-    "core_check",
     "experiment_body",
     "is_forced",
     "read_back",
     "replay_cell",
-    "summarize",
 ]
 
 IntArray = npt.NDArray[np.int64]
@@ -403,70 +401,3 @@ async def read_back(client: StrideClient, result: CellReplay, key: str) -> list[
 
     await asyncio.gather(*(one(j) for j in range(len(result.run_ids))))
     return problems
-
-
-def core_check(result: CellReplay) -> tuple[int, list[str]]:
-    """Recompute every decision with the core from what the service knew when it was asked.
-
-    The state for study day t is the core's ``fold`` of the player's earlier decisions with the
-    rewards the client had posted before asking (``known_before``); the draws are
-    ``Policy.draws(player_keys(seed, [player]), t)``; a pooled decision uses the prior of the
-    snapshot the service says it used (the snapshot's own content is checked against the engine
-    by ``compare_with_engine``). A decision matches when the arm, the
-    propensity, every arm's probability (bit for bit) and the reason agree. Returns (decisions,
-    mismatches).
-    """
-    policy = Policy(result.cell.config)
-    mismatches: list[str] = []
-    total = 0
-    for j, log in enumerate(result.logs):
-        pid = str(result.run_ids[j])
-        keys = player_keys(result.seed, [pid])
-        arms_all = np.array([d.arm for d in log], dtype=np.int64)
-        steps_all = np.array([0.0 if d.steps is None else float(d.steps) for d in log])
-        for t, dec in enumerate(log):
-            observed = np.array(dec.known_before, dtype=bool).reshape(1, t)
-            rewards = np.where(observed[0], steps_all[:t], 0.0).reshape(1, t)
-            state = policy.fold(arms_all[:t].reshape(1, t), rewards, observed)
-            prior = result.prior_of(dec.prior_snapshot_id) if result.pooled else None
-            want = policy.decide(state, t + 1, *policy.draws(keys, t + 1), prior=prior)
-            assert want.probabilities is not None and want.propensity is not None
-            total += 1
-            probabilities = tuple(want.probabilities[0].tolist())
-            reason = REASONS[int(want.reason[0])]
-            if (
-                int(want.arms[0]) != dec.arm
-                or not np.isclose(float(want.propensity[0]), dec.propensity, rtol=1e-12, atol=0)
-                or dec.probabilities != probabilities  # every entry bit for bit
-                or dec.reason != reason
-            ):
-                mismatches.append(
-                    f"player {pid} day {t + 1}: service arm {dec.arm} p={dec.propensity} "
-                    f"probabilities={dec.probabilities} reason={dec.reason}, core arm {int(want.arms[0])} "
-                    f"p={float(want.propensity[0])} probabilities={probabilities} reason={reason}"
-                )
-    return total, mismatches
-
-
-def summarize(rewards: FloatArray, last: int = 7) -> dict[str, float]:
-    """Overall and last-``last``-days average reward with standard errors over players.
-
-    ``rewards``: (horizon, n_players), NaN where no reward. A player's average is over their
-    rewarded days; the figure is the mean over players and its SE is the players' standard
-    deviation over sqrt(n) (players are independent, days within a player are not).
-    """
-    def mean_se(x: FloatArray) -> tuple[float, float]:
-        per_player = np.nanmean(x, axis=0) if x.size else np.array([])
-        per_player = per_player[~np.isnan(per_player)]
-        if per_player.size == 0:
-            return float("nan"), float("nan")
-        se = float(per_player.std(ddof=1) / np.sqrt(per_player.size)) if per_player.size > 1 else float("nan")
-        return float(per_player.mean()), se
-
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # players without any reward in a window
-        overall, overall_se = mean_se(rewards)
-        last7, last7_se = mean_se(rewards[-last:])
-    return {"overall": overall, "overall_se": overall_se, "last7": last7, "last7_se": last7_se}

@@ -10,10 +10,11 @@ import pytest
 from app.bandit import BanditConfig
 from sim.engine import Cell
 from sim.experiments import cell, simulator
+from sim.replay.checks import core_check
 from sim.replay.client import StrideClient
 from sim.replay.faults import Faults
 from sim.replay.run import run_replay
-from sim.replay.runner import ReplayCheckError, core_check, read_back, replay_cell
+from sim.replay.runner import ReplayCheckError, read_back, replay_cell
 
 REG = cell("egreedy_reg", simulator("pattern"), False)
 UCBT = cell("ucbt", simulator("stationary"), True)
