@@ -18,6 +18,7 @@ __all__ = [
     "MAX_FORCED_PULLS",
     "MIN_ARMS",
     "BanditConfig",
+    "ContextFeature",
     "EDecrConfig",
     "EGreedyConfig",
     "KnowledgeGradientConfig",
@@ -142,6 +143,49 @@ class MeanOracleConfig(_StrictConfig):
     kind: Literal["mean"] = "mean"
 
 
+class ContextFeature(_StrictConfig):
+    """A feature of the day's context, declared by the experiment (docs/context.md).
+
+    ``kind``: ``"numeric"`` (a number within ``[low, high]``, entering the model as itself),
+    ``"binary"`` (true / false, as 1 / 0) or ``"categorical"`` (one of ``levels``, as one 0/1
+    column per level but the first). ``missing``: what a value not given means: ``"indicator"``
+    (the feature's columns are 0 and an extra 0/1 column says "missing"), or a default value of
+    the feature's kind (a number in range, a bool, a level).
+    """
+
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")
+    kind: Literal["numeric", "binary", "categorical"]
+    low: float | None = Field(None, ge=-1e9, le=1e9)
+    high: float | None = Field(None, ge=-1e9, le=1e9)
+    levels: tuple[Annotated[str, Field(min_length=1, max_length=64)], ...] | None = Field(
+        None, max_length=32, strict=False)
+    missing: float | bool | str = "indicator"
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ContextFeature:
+        numeric, categorical = self.kind == "numeric", self.kind == "categorical"
+        if numeric != (self.low is not None and self.high is not None) or (
+                not numeric and (self.low is not None or self.high is not None)):
+            raise ValueError(f"feature {self.name!r}: low and high are required for a numeric feature, and only for it")
+        if numeric and not self.low < self.high:  # type: ignore[operator]
+            raise ValueError(f"feature {self.name!r}: low must be below high")
+        if categorical != (self.levels is not None):
+            raise ValueError(f"feature {self.name!r}: levels are required for a categorical feature, and only for it")
+        if self.levels is not None and (len(self.levels) < 2 or len(set(self.levels)) != len(self.levels)):
+            raise ValueError(f"feature {self.name!r}: at least two distinct levels")
+        m = self.missing
+        if m == "indicator" and isinstance(m, str):
+            return self
+        ok = (
+            (numeric and isinstance(m, float | int) and not isinstance(m, bool) and self.low <= m <= self.high)  # type: ignore[operator]
+            or (self.kind == "binary" and isinstance(m, bool))
+            or (categorical and isinstance(m, str) and m in (self.levels or ()))
+        )
+        if not ok:
+            raise ValueError(f"feature {self.name!r}: missing must be \"indicator\" or a valid value of the feature")
+        return self
+
+
 class RegressionOracleConfig(_StrictConfig):
     """The paper's regression oracle (Section IV-A).
 
@@ -163,6 +207,12 @@ class RegressionOracleConfig(_StrictConfig):
       With a positive penalty the fit is used as soon as its matrix is positive definite.
     - ``scale``: rewards and lags are divided by this before the fit, for conditioning only
       (OLS predictions do not depend on it; ridge and min-norm solutions do).
+
+    Context (docs/context.md): ``context`` declares the day's features, which enter the model
+    as main effects after the lags; ``arm_effects`` is ``"value"`` (the single O_a column) or
+    ``"indicator"`` (one 0/1 column per arm but the first, so that any arm can be best);
+    ``interactions`` names context features whose columns multiply the arm column(s) (effect
+    moderation). With none of the three the oracle is the paper's, bit for bit.
     """
 
     kind: Literal["regression"] = "regression"
@@ -172,6 +222,24 @@ class RegressionOracleConfig(_StrictConfig):
     underdetermined: Literal["mean", "min_norm"] = "mean"
     ridge: float = Field(0.0, ge=0.0, le=1e9)
     scale: float = Field(10_000.0, gt=0.0, le=1e12)
+    context: tuple[ContextFeature, ...] = Field((), max_length=16, strict=False)
+    arm_effects: Literal["value", "indicator"] = "value"
+    interactions: tuple[Annotated[str, Field(strict=True)], ...] = Field((), max_length=16, strict=False)
+
+    @model_validator(mode="after")
+    def _context_names(self) -> RegressionOracleConfig:
+        names = [f.name for f in self.context]
+        if len(set(names)) != len(names):
+            raise ValueError("context feature names must be distinct")
+        unknown = [n for n in self.interactions if n not in names]
+        if unknown or len(set(self.interactions)) != len(self.interactions):
+            raise ValueError(f"interactions must name distinct context features (unknown: {unknown})")
+        return self
+
+    @property
+    def contextual(self) -> bool:
+        """Whether the model differs from the paper's (context, indicator arm effects or interactions)."""
+        return bool(self.context) or self.arm_effects != "value" or bool(self.interactions)
 
 
 OracleConfig = Annotated[MeanOracleConfig | RegressionOracleConfig, Field(discriminator="kind")]
@@ -242,6 +310,17 @@ class BanditConfig(_Config):
         if self.pooling is not None and self.pooling.model != "levels" and self.oracle.kind != "mean":
             raise ValueError(f"pooling model {self.pooling.model!r} needs the mean oracle (the regression "
                              "oracle pools its coefficients with the \"levels\" model)")
+        return self
+
+    @model_validator(mode="after")
+    def _contextual_support(self) -> BanditConfig:
+        oracle = self.oracle
+        if isinstance(oracle, RegressionOracleConfig) and oracle.contextual:
+            if self.pooling is not None:
+                raise ValueError("pooling with a contextual regression oracle (context, indicator arm effects or "
+                                 "interactions) is not supported yet")
+            if self.strategy.kind == "thompson" and (oracle.arm_effects != "value" or oracle.interactions):
+                raise ValueError("thompson with arm_effects=indicator or interactions is not supported yet")
         return self
 
     @model_validator(mode="after")

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -65,6 +64,21 @@ from app.bandit.config import (
     ThompsonConfig,
     UCB1Config,
     UCBTConfig,
+)
+from app.bandit.context import encode
+from app.bandit.contextual import ContextualRegressionOracle
+from app.bandit.decision import (
+    EXPLOIT,
+    EXPLORE,
+    FALLBACK,
+    FLOOR,
+    FORCED,
+    REASONS,
+    RESTRICTED_SUFFIX,
+    SAMPLE,
+    Decision,
+    PlayerDecision,
+    reason_name,
 )
 from app.bandit.estimates import (
     Estimate,
@@ -108,59 +122,16 @@ FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]
 
 
-# Which branch of the decision rule chose the arm; ``Decision.reason`` holds indices into it.
-REASONS: tuple[str, ...] = (
-    "forced",  # the forced-exploration phase's quota draw
-    "explore",  # the strategy's uniform exploration (epsilon-greedy / -decreasing)
-    "exploit",  # the highest score, ties shared uniformly
-    "sample",  # a draw from the strategy's own distribution (Thompson sampling)
-    "floor",  # the min_propensity floor's uniform draw
-    "fallback",  # the rule could not compute (a non-finite value): uniform over the available arms
-)
-FORCED, EXPLORE, EXPLOIT, SAMPLE, FLOOR, FALLBACK = range(len(REASONS))
-
-# Appended to the reason's name when the decision was made among fewer than all arms.
-RESTRICTED_SUFFIX = ":avail"
-
-
-def reason_name(reason: int, restricted: bool = False) -> str:
-    """The logged name of a ``Decision.reason`` index; ``restricted``: the row's available arms
-    were fewer than all (``"exploit:avail"``)."""
-    return REASONS[reason] + RESTRICTED_SUFFIX if restricted else REASONS[reason]
-
-
-@dataclass(frozen=True)
-class Decision:
-    """A batch of decisions. Shapes (n,): the chosen arm, its propensity (== its entry of
-    ``probabilities``, the same float), whether the forced-exploration phase was on, and the
-    ``reason`` (int8 index into ``REASONS``); ``probabilities`` (n, K): every arm's probability
-    under the policy at that decision, the floor applied. ``propensity`` and ``probabilities``
-    are None when ``decide`` was asked not to compute them."""
-
-    arms: IntArray
-    propensity: FloatArray | None
-    forced: BoolArray
-    probabilities: FloatArray | None
-    reason: npt.NDArray[np.int8]
-
-
-@dataclass(frozen=True)
-class PlayerDecision:
-    """One player's ``Decision``: the chosen arm, its propensity, whether the forced phase was
-    on, every arm's probability and the reason's name (an entry of ``REASONS``)."""
-
-    arm: int
-    propensity: float
-    forced: bool
-    probabilities: tuple[float, ...]
-    reason: str
-
-
 class Policy:
     def __init__(self, config: BanditConfig) -> None:
         self.config = config
         self.strategy: Strategy = STRATEGIES[config.strategy.kind](config.strategy)  # type: ignore[arg-type]
         self.oracle: Oracle = ORACLES[config.oracle.kind](config.oracle, config.arm_values)  # type: ignore[arg-type]
+        # context, indicator arm effects or interactions: the contextual oracle (app.bandit.contextual);
+        # else the paper's, and any context passed is ignored (the mean oracle ignores context).
+        self.contextual = isinstance(config.oracle, RegressionOracleConfig) and config.oracle.contextual
+        if self.contextual:
+            self.oracle = ContextualRegressionOracle(config.oracle, config.arm_values)  # type: ignore[arg-type]
         self.forced_pulls = max(config.forced_pulls, self.strategy.min_pulls)
 
     @property
@@ -189,17 +160,40 @@ class Policy:
         u_coin, u_pick = decision_uniform_pair(key, day, pair)
         return u_coin, u_pick, posterior_uniform_list(key, day, self.n_arms, posterior) if self.samples else None
 
+    @property
+    def context_columns(self) -> int:
+        """The number of encoded context columns a decision's context has (0: none)."""
+        return self.oracle.n_context if isinstance(self.oracle, ContextualRegressionOracle) else 0
+
+    def encode_context(self, values: dict[str, Any] | None) -> list[float]:
+        """A decision's context (feature name -> value, None or absent: missing) as the oracle's
+        columns (``app.bandit.context.encode``; raises ``ContextError``). [] without features."""
+        oracle = self.config.oracle
+        if not isinstance(oracle, RegressionOracleConfig) or not oracle.context:
+            if values:
+                encode((), values)  # every key is unknown: the ContextError
+            return []
+        return encode(oracle.context, values or {})
+
     def init(self, n: int) -> State:
         return self.oracle.init(n)
 
     def update(
-        self, state: State, arms: IntArray, rewards: FloatArray, observed: BoolArray | None = None
+        self, state: State, arms: IntArray, rewards: FloatArray, observed: BoolArray | None = None,
+        context: FloatArray | None = None,
     ) -> State:
+        """One day's observations; ``context`` (n, c): the encoded context of each row's decision
+        (``encode_context``), used by a contextual oracle only."""
         if observed is None:
             observed = np.ones(arms.shape, dtype=bool)
+        if self.contextual:
+            return self.oracle.update(state, arms, rewards, observed, context)  # type: ignore[call-arg]
         return self.oracle.update(state, arms, rewards, observed)
 
-    def fold(self, arms: IntArray, rewards: FloatArray, observed: BoolArray) -> State:
+    def fold(self, arms: IntArray, rewards: FloatArray, observed: BoolArray, context: FloatArray | None = None) -> State:
+        """The state after whole histories; ``context`` (n, T, c), each decision's context."""
+        if self.contextual:
+            return self.oracle.fold(arms, rewards, observed, context)  # type: ignore[call-arg]
         return self.oracle.fold(arms, rewards, observed)
 
     def rows(self, state: State, idx: IntArray) -> State:
@@ -209,7 +203,7 @@ class Policy:
     def decide(
         self, state: State, day: int, u_coin: FloatArray, u_pick: FloatArray, u_draw: FloatArray | None = None,
         prior: Prior | PriorBatch | None = None, *, with_probabilities: bool = True,
-        available: BoolArray | None = None,
+        available: BoolArray | None = None, context: FloatArray | None = None,
     ) -> Decision:
         """The decisions of day ``day``; ``prior`` (one ``Prior`` for every row, or a
         ``PriorBatch`` of one per row) replaces the oracle's estimates by the pooled posterior's
@@ -219,13 +213,17 @@ class Policy:
         one). A row with fewer arms is decided by the rule on the sub-problem of its available
         arms (see ``restricted``); the others are decided exactly as without ``available``.
         With probabilities, a row whose distribution is not finite is replaced by the fallback
-        (``fallback``)."""
+        (``fallback``). ``context`` (n, c): today's encoded context per row (a contextual oracle
+        needs it when it has context features; any other oracle ignores it)."""
         if day < 1:
             raise ValueError("day is 1-based")
         if self.strategy.samples and u_draw is None:
             raise ValueError("a sampling strategy needs u_draw, the posterior uniforms (rng.posterior_uniforms)")
         with np.errstate(invalid="ignore", over="ignore"):  # a non-finite fit: the fallback below
-            est = self.oracle.estimate(state, with_stderr=self.strategy.needs_stderr)
+            if self.contextual:
+                est = self.oracle.estimate(state, self.strategy.needs_stderr, context)  # type: ignore[call-arg]
+            else:
+                est = self.oracle.estimate(state, with_stderr=self.strategy.needs_stderr)
             pulls: Any = self.forced_pulls
             if prior is not None:
                 batch = as_batch(self.config, prior)
@@ -322,13 +320,18 @@ class Policy:
         probabilities = best / n_best[:, None] if e == 0.0 else e / k + (1.0 - e) * best / n_best[:, None]
         return arms, probabilities, np.where(explore, np.int8(EXPLORE), np.int8(EXPLOIT))
 
-    def fold_one(self, arms: Sequence[int], rewards: Sequence[float], observed: Sequence[bool]) -> PlayerState:
-        """``fold`` for one player's history (sequences of length T); see the module docstring."""
+    def fold_one(self, arms: Sequence[int], rewards: Sequence[float], observed: Sequence[bool],
+                 context: Sequence[Sequence[float]] | None = None) -> PlayerState:
+        """``fold`` for one player's history (sequences of length T; ``context``: T lists of the
+        encoded context columns); see the module docstring."""
+        if self.contextual:
+            return self.oracle.fold_one(arms, rewards, observed, context)  # type: ignore[call-arg]
         return self.oracle.fold_one(arms, rewards, observed)
 
     def decide_one(
         self, state: PlayerState, day: int, u_coin: float, u_pick: float, u_draw: Sequence[float] | None = None,
         prior: Prior | PriorBatch | None = None, available: Sequence[bool] | None = None,
+        context: Sequence[float] | None = None,
     ) -> PlayerDecision:
         """``decide`` for one player (a ``PlayerState`` and float uniforms), step by step.
 
@@ -338,7 +341,8 @@ class Policy:
         batch of one (``pooling.posterior_one``). ``available`` (K bools, None: all) restricts the
         choice as ``decide``'s; the reason's name then ends with ``RESTRICTED_SUFFIX``. A rule
         that cannot compute (a non-finite distribution, or an arithmetic error the batch path
-        meets as NaN) gives the fallback (``fallback_one``).
+        meets as NaN) gives the fallback (``fallback_one``). ``context``: today's encoded
+        context (a list of floats), as ``decide``'s row.
         """
         if day < 1:
             raise ValueError("day is 1-based")
@@ -355,12 +359,12 @@ class Policy:
         try:
             if cols is None:
                 d = self._rule_one(state, state["count"], pulls, batch, day, u_coin, u_pick, u_draw,
-                                   self.config.arm_values, self.config.min_propensity, None)
+                                   self.config.arm_values, self.config.min_propensity, None, context)
             else:
                 sub = self._rule_one(state, [state["count"][c] for c in cols], pulls, batch, day, u_coin, u_pick,
                                      None if u_draw is None else [u_draw[c] for c in cols],
                                      tuple(self.config.arm_values[c] for c in cols),
-                                     min(self.config.min_propensity, 1.0 / len(cols)), cols)
+                                     min(self.config.min_propensity, 1.0 / len(cols)), cols, context)
                 full = [0.0] * k
                 for c, p in zip(cols, sub.probabilities, strict=True):
                     full[c] = p
@@ -388,7 +392,7 @@ class Policy:
     def _rule_one(
         self, state: PlayerState, count: Sequence[int], pulls: int, batch: PriorBatch | None, day: int,
         u_coin: float, u_pick: float, u_draw: Sequence[float] | None, arm_values: tuple[float, ...],
-        floor: float, cols: list[int] | None,
+        floor: float, cols: list[int] | None, context: Sequence[float] | None = None,
     ) -> PlayerDecision:
         """``_rule`` for one player over the arms of ``arm_values`` (``cols``: their indices among
         the K arms, None: all); the arm and probabilities are over those arms."""
@@ -397,7 +401,7 @@ class Policy:
         uniform = min(int(u_pick * k), k - 1)
 
         def estimate(with_stderr: bool) -> PlayerEstimate:
-            est = self._estimate_one(state, with_stderr, batch)
+            est = self._estimate_one(state, with_stderr, batch, context)
             if unusable_one(est):
                 raise ArithmeticError("the oracle's estimate is not usable")
             return est if cols is None else columns_one(est, cols)
@@ -435,7 +439,10 @@ class Policy:
             probabilities = [floor + (1.0 - kf) * p for p in probabilities]
         return PlayerDecision(arm, probabilities[arm], forced, tuple(probabilities), reason)
 
-    def _estimate_one(self, state: PlayerState, with_stderr: bool, prior: PriorBatch | None) -> PlayerEstimate:
+    def _estimate_one(self, state: PlayerState, with_stderr: bool, prior: PriorBatch | None,
+                      context: Sequence[float] | None = None) -> PlayerEstimate:
+        if self.contextual:
+            return self.oracle.estimate_one(state, with_stderr, context)  # type: ignore[call-arg]
         if prior is None:
             return self.oracle.estimate_one(state, with_stderr=with_stderr)
         return posterior_one(self.oracle, state, prior, with_stderr)

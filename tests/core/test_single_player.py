@@ -247,3 +247,84 @@ def test_uniform_pair_and_key_equal_batch(seed: int, ids: list[str], day: int) -
         assert key == int(keys[i])
         c, p = decision_uniform_pair(key, day)
         assert (_bits(c), _bits(p)) == (u_coin[i].tobytes(), u_pick[i].tobytes())
+
+
+# --- the contextual regression oracle (app.bandit.contextual) ----------------------------------
+
+FEATURES = (
+    {"name": "temp", "kind": "numeric", "low": -10.0, "high": 40.0, "missing": 15.0},
+    {"name": "rain", "kind": "numeric", "low": 0.0, "high": 1.0},  # missing: indicator
+    {"name": "weekend", "kind": "binary", "missing": False},
+    {"name": "weather", "kind": "categorical", "levels": ["sun", "rain", "snow"]},
+)
+CONTEXT_VALUE = {
+    "temp": st.one_of(st.none(), st.sampled_from([-10.0, 0.0, 12.5, 40.0]), st.integers(-10, 40)),
+    "rain": st.one_of(st.none(), st.sampled_from([0.0, 0.3, 1.0])),
+    "weekend": st.one_of(st.none(), st.booleans()),
+    "weather": st.one_of(st.none(), st.sampled_from(["sun", "rain", "snow"])),
+}
+
+
+@st.composite
+def context_cases(draw: st.DrawFn, max_t: int = 80) -> tuple[BanditConfig, int, list[Any], list[Any]]:
+    """A contextual config, the player's row, histories and per-row per-day context dicts (the
+    last day's: today's)."""
+    base = _config(draw)
+    features = draw(st.lists(st.sampled_from(FEATURES), max_size=4, unique_by=lambda f: f["name"]))
+    names = [f["name"] for f in features]
+    strategy = base.strategy.model_dump()
+    effects = draw(st.sampled_from(["value", "indicator"]))
+    inter = draw(st.lists(st.sampled_from(names), unique=True)) if names else []
+    if strategy["kind"] == "thompson":
+        effects, inter = "value", []
+    oracle = draw(ORACLES.filter(lambda o: o["kind"] == "regression"))
+    cfg = BanditConfig(arm_values=base.arm_values, strategy=strategy, forced_pulls=base.forced_pulls,
+                       min_propensity=base.min_propensity,
+                       oracle={**oracle, "context": features, "arm_effects": effects, "interactions": inter})
+    t = draw(st.integers(0, max_t))
+    others = draw(st.integers(1, 3))
+    player = draw(st.integers(0, others))
+    hist = [_history(draw, cfg.n_arms, t) for _ in range(others + 1)]
+    ctx = [[{n: draw(CONTEXT_VALUE[n]) for n in names} for _ in range(t + 1)] for _ in range(others + 1)]
+    return cfg, player, hist, ctx
+
+
+def _check_context(cfg: BanditConfig, player: int, hist: list[Any], ctx: list[Any], day: int) -> None:
+    policy = Policy(cfg)
+    assert policy.contextual == cfg.oracle.contextual  # type: ignore[union-attr]
+    arms, rewards, observed = _batch(hist)
+    t = arms.shape[1]
+    enc = [[policy.encode_context(c) for c in row] for row in ctx]
+    c = policy.context_columns
+    past = np.array([row[:t] for row in enc], dtype=np.float64).reshape(len(hist), t, c)
+    today = np.array([row[t] for row in enc], dtype=np.float64).reshape(len(hist), c)
+    batch = policy.fold(arms, rewards, observed, past)
+    one = policy.fold_one(*hist[player], enc[player][:t])
+    _assert_state_row(one, batch, player)
+    one_args: tuple[Any, ...] = (enc[player][t],) if policy.contextual else ()
+    batch_args: tuple[Any, ...] = (today,) if policy.contextual else ()
+    for with_stderr in (False, True):
+        _assert_estimate_row(policy.oracle.estimate_one(one, with_stderr, *one_args),
+                             policy.oracle.estimate(batch, with_stderr, *batch_args), player)
+    ids = [f"p{i}" for i in range(len(hist))]
+    d = policy.decide(batch, day, *policy.draws(player_keys(99, ids), day), context=today)
+    got = policy.decide_one(one, day, *policy.draws_one(player_key(99, ids[player]), day), context=enc[player][t])
+    assert (got.arm, _bits(got.propensity), got.forced) == (
+        int(d.arms[player]), d.propensity[player].tobytes(), bool(d.forced[player]))
+    assert _bits(got.probabilities) == d.probabilities[player].tobytes()
+    assert got.reason == REASONS[d.reason[player]]
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(context_cases(max_t=30), st.integers(1, 3))
+def test_single_player_path_equals_batch_row_with_context(case: Any, extra_days: int) -> None:
+    cfg, player, hist, ctx = case
+    _check_context(cfg, player, hist, ctx, len(hist[0][0]) + extra_days)
+
+
+@pytest.mark.slow
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(context_cases(), st.integers(1, 4))
+def test_single_player_path_equals_batch_row_with_context_long(case: Any, extra_days: int) -> None:
+    cfg, player, hist, ctx = case
+    _check_context(cfg, player, hist, ctx, len(hist[0][0]) + extra_days)

@@ -1,0 +1,276 @@
+"""The regression oracle with the day's context (``RegressionOracleConfig.contextual``).
+
+Features of an observation of arm a in context c (the encoded columns of ``app.bandit.context``):
+
+    [1] + (lag_1..lag_m) + c + arm(a) + [c_j * arm(a)_k for j in the interactions' columns, k]
+
+``arm(a)`` is ``[O_a]`` (``arm_effects="value"``) or the 0/1 indicators of arms 2..K
+(``"indicator"``). The fit is least squares (plus ``ridge`` off the intercept) over every past
+observation, each with the context of its own decision; the estimate of arm a is the fit at
+today's lags and today's context. The state is the paper oracle's with p grown to the number of
+features; ``update`` and ``fold`` take the observations' contexts, ``estimate`` today's.
+
+A config with no context, value arm effects and no interactions never reaches this class: the
+policy uses ``RegressionOracle`` itself, so those decisions are the paper oracle's bit for bit.
+
+``fold`` is ``update`` day by day, ``fold_one`` and ``estimate_one`` the same operations in the
+same order on Python floats (so a player's row of the batch, bit for bit).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from app.bandit.config import RegressionOracleConfig
+from app.bandit.context import column_names, value_columns
+from app.bandit.estimates import (
+    BoolArray,
+    Estimate,
+    FloatArray,
+    IntArray,
+    PlayerEstimate,
+    PlayerState,
+    State,
+    _maximum,
+)
+from app.bandit.linalg import _backward, _cholesky, _cholesky_floats, _dot, _forward
+from app.bandit.regression import RegressionOracle
+
+__all__ = ["ContextualRegressionOracle"]
+
+
+class ContextualRegressionOracle(RegressionOracle):
+    """The regression oracle over lags, context and the arm; see the module docstring."""
+
+    def __init__(self, config: RegressionOracleConfig, arm_values: tuple[float, ...]) -> None:
+        super().__init__(config, arm_values)
+        k = len(arm_values)
+        self.n_context = len(column_names(config.context))
+        self._inter = [j for name in config.interactions for j in value_columns(config.context, name)]
+        arm_cols: list[list[float]] = (
+            [[float(v)] for v in arm_values] if config.arm_effects == "value"
+            else [[1.0 if a == b else 0.0 for b in range(1, k)] for a in range(k)]
+        )
+        self._arm_cols = arm_cols
+        self._n_arm = len(arm_cols[0])
+        p = self.n_coef = self._icpt + config.lags + self.n_context + self._n_arm * (1 + len(self._inter))
+        self._tri = [(i, j) for i in range(p) for j in range(i + 1)]
+        # the effect fields (Thompson's sign of beta_O) exist where the arms differ in O alone
+        self._effect = config.arm_effects == "value" and not self._inter
+
+    # --- features -------------------------------------------------------------------------------
+
+    def _check(self, context: Any, n: int) -> FloatArray:
+        if context is None:
+            if self.n_context:
+                raise ValueError("this oracle has context features: pass each decision's context")
+            return np.zeros((n, 0))
+        ctx = np.asarray(context, dtype=np.float64)
+        if ctx.shape[-1] != self.n_context:
+            raise ValueError(f"context has {ctx.shape[-1]} columns, the oracle {self.n_context}")
+        return ctx
+
+    def _x(self, lag: FloatArray, ctx: FloatArray, arm: list[FloatArray]) -> list[FloatArray]:
+        """The p feature vectors for lags (n, m), context (n, c) and the arm columns (each (n,))."""
+        ones = [np.ones(lag.shape[0])] if self._icpt else []
+        c = [ctx[:, j] for j in range(self.n_context)]
+        inter = [c[j] * col for j in self._inter for col in arm]
+        return [*ones, *(lag[:, i] for i in range(self.config.lags)), *c, *arm, *inter]
+
+    def _x_one(self, lag: list[float], ctx: Sequence[float], arm: list[float]) -> list[float]:
+        """``_x`` for one player on floats."""
+        c = [float(v) for v in ctx]
+        inter = [c[j] * col for j in self._inter for col in arm]
+        return [*([1.0] * self._icpt), *lag, *c, *arm, *inter]
+
+    def _arm_batch(self, arms: IntArray) -> list[FloatArray]:
+        table = np.asarray(self._arm_cols, dtype=np.float64)  # (K, n_arm)
+        return [table[arms, k] for k in range(self._n_arm)]
+
+    # --- state ----------------------------------------------------------------------------------
+
+    def update(self, state: State, arms: IntArray, rewards: FloatArray, observed: BoolArray,  # type: ignore[override]
+               context: Any = None) -> State:
+        m = self.config.lags
+        ctx = self._check(context, arms.shape[0])
+        new = self._mean.update(state, arms, rewards, observed)
+        y = rewards / self.config.scale
+        x = self._x(state["lag"], ctx, self._arm_batch(arms))
+        use = observed if self.config.padding == "zero" else observed & (state["filled"] >= m)
+        xtx = np.empty_like(state["xtx"])
+        xty = np.empty_like(state["xty"])
+        for k, (i, j) in enumerate(self._tri):
+            xtx[k] = np.where(use, state["xtx"][k] + x[i] * x[j], state["xtx"][k])
+        for i in range(self.n_coef):
+            xty[i] = np.where(use, state["xty"][i] + x[i] * y, state["xty"][i])
+        new.update(xtx=xtx, xty=xty, yty=np.where(use, state["yty"] + y * y, state["yty"]), rows=state["rows"] + use)
+        if m:
+            shifted = np.concatenate([y[:, None], state["lag"][:, : m - 1]], axis=1)
+            new["lag"] = np.where(observed[:, None], shifted, state["lag"])
+        else:
+            new["lag"] = state["lag"]
+        new["filled"] = np.minimum(state["filled"] + observed, m)
+        return new
+
+    def fold(self, arms: IntArray, rewards: FloatArray, observed: BoolArray,  # type: ignore[override]
+             context: Any = None) -> State:
+        """``update`` day by day; ``context`` (n, T, c)."""
+        n, t = arms.shape
+        ctx = self._check(context, n) if context is not None or self.n_context else np.zeros((n, t, 0))
+        state = self.init(n)
+        for d in range(t):
+            state = self.update(state, arms[:, d], rewards[:, d], observed[:, d], ctx[:, d])
+        state.update(self._mean.fold(arms, rewards, observed))  # the mean statistics as fold_one's
+        return state
+
+    def fold_one(self, arms: Sequence[int], rewards: Sequence[float], observed: Sequence[bool],  # type: ignore[override]
+                 context: Sequence[Sequence[float]] | None = None) -> PlayerState:
+        """``fold`` for one player (``context``: T rows of c floats), on Python floats."""
+        if context is None:
+            if self.n_context:
+                raise ValueError("this oracle has context features: pass each decision's context")
+            context = [[] for _ in arms]
+        state = self._mean.fold_one(arms, rewards, observed)
+        m, scale, p = self.config.lags, self.config.scale, self.n_coef
+        xtx, xty = [0.0] * len(self._tri), [0.0] * p
+        yty, rows, filled = 0.0, 0, 0
+        lag = [0.0] * m
+        for a, r, o, c in zip(arms, rewards, observed, context, strict=True):
+            if len(c) != self.n_context:
+                raise ValueError(f"context has {len(c)} columns, the oracle {self.n_context}")
+            if not o:
+                continue
+            y = r / scale
+            if self.config.padding == "zero" or filled >= m:
+                x = self._x_one(lag, c, self._arm_cols[a])
+                for k, (i, j) in enumerate(self._tri):
+                    xtx[k] = xtx[k] + x[i] * x[j]
+                for i in range(p):
+                    xty[i] = xty[i] + x[i] * y
+                yty = yty + y * y
+                rows += 1
+            if m:
+                lag = [y, *lag[: m - 1]]
+            filled = min(filled + 1, m)
+        state.update(xtx=xtx, xty=xty, yty=yty, rows=rows, lag=lag, filled=filled)
+        return state
+
+    # --- estimates ------------------------------------------------------------------------------
+
+    def estimate(self, state: State, with_stderr: bool = False, context: Any = None) -> Estimate:  # type: ignore[override]
+        p, scale = self.n_coef, self.config.scale
+        n = state["rows"].shape[0]
+        ctx = self._check(context, n)
+        mean = self._mean.estimate(state, with_stderr)
+        xty: list[FloatArray] = list(state["xty"])
+        low, ok = _cholesky(self._matrix(state), self.REL_TOL)
+        beta = _backward(low, _forward(low, xty))
+        if self.config.ridge == 0.0:
+            ok &= state["rows"] > p
+        xs = [self._x(state["lag"], ctx, [np.full(n, v) for v in cols]) for cols in self._arm_cols]
+        value = np.stack([_dot(x, beta) * scale for x in xs], axis=1)
+        stderr: FloatArray | None = None
+        dof: IntArray | None = None
+        effect: tuple[Any, Any, Any] = (None, None, None)
+        if with_stderr:
+            resid_dof = state["rows"] - p
+            rss = state["yty"] - _dot(xty, beta)
+            sigma2 = np.maximum(rss, 0.0) / np.where(resid_dof > 0, resid_dof, 1)
+            cols = []
+            for x in xs:
+                z = _forward(low, x)
+                cols.append(np.sqrt(sigma2 * _dot(z, z)) * scale)
+            stderr = np.where((resid_dof > 0)[:, None], np.stack(cols, axis=1), np.inf)
+            dof = np.repeat(resid_dof[:, None], self.n_arms, axis=1)
+            if self._effect:  # O_a is the last feature: as the paper oracle's effect fields
+                used = ok & (resid_dof > 0)
+                effect = (
+                    np.where(used, beta[p - 1] * scale, 0.0),
+                    np.where(used, np.sqrt(sigma2) / low[p - 1][p - 1] * scale, np.inf),
+                    np.where(used, resid_dof, 0),
+                )
+        bad = ~ok
+        if bad.any():
+            if self.config.underdetermined == "min_norm":
+                value = value.copy()
+                value[bad] = self._min_norm(state, bad, ctx)
+            else:
+                value = np.where(bad[:, None], mean.value, value)
+            if stderr is not None and dof is not None:
+                assert mean.stderr is not None and mean.dof is not None
+                stderr = np.where(bad[:, None], mean.stderr, stderr)
+                dof = np.where(bad[:, None], mean.dof, dof)
+        return Estimate(value, stderr, dof, mean.count, *effect)
+
+    def estimate_one(self, state: PlayerState, with_stderr: bool = False,  # type: ignore[override]
+                     context: Sequence[float] | None = None) -> PlayerEstimate:
+        """``estimate`` for one player: its operations in its order on floats (min-norm: the
+        batch code on the player's arrays)."""
+        p, scale, ridge = self.n_coef, self.config.scale, self.config.ridge
+        if context is None:
+            if self.n_context:
+                raise ValueError("this oracle has context features: pass the decision's context")
+            context = []
+        if len(context) != self.n_context:
+            raise ValueError(f"context has {len(context)} columns, the oracle {self.n_context}")
+        rows: int = state["rows"]
+        xty: list[float] = state["xty"]
+        a = [[0.0] * p for _ in range(p)]
+        for k, (i, j) in enumerate(self._tri):
+            a[i][j] = state["xtx"][k]
+        if ridge:
+            for i in range(self._icpt, p):
+                a[i][i] = a[i][i] + ridge
+        low, ok = _cholesky_floats(a, self.REL_TOL)
+        ok = ok and (ridge != 0.0 or rows > p)
+        if not ok:
+            mean = self._mean.estimate_one(state, with_stderr)
+            value = mean.value
+            if self.config.underdetermined == "min_norm":
+                batch = {key: np.array(v, dtype=np.float64)[:, None] if key in self.BATCH_LAST else np.array([v])
+                         for key, v in state.items()}
+                ctx = np.array([list(context)], dtype=np.float64).reshape(1, self.n_context)
+                value = self._min_norm(batch, np.ones(1, dtype=bool), ctx)[0].tolist()
+            if not with_stderr:
+                return PlayerEstimate(value, None, None, mean.count)
+            tail: tuple[Any, Any, Any] = (0.0, math.inf, 0) if self._effect else (None, None, None)
+            return PlayerEstimate(value, mean.stderr, mean.dof, mean.count, *tail)
+        beta = _backward(low, _forward(low, xty))
+        xs = [self._x_one(state["lag"], context, cols) for cols in self._arm_cols]
+        value = [_dot(x, beta) * scale for x in xs]
+        count: list[int] = state["count"]
+        if not with_stderr:
+            return PlayerEstimate(value, None, None, count)
+        resid_dof = rows - p
+        rss = state["yty"] - _dot(xty, beta)
+        sigma2 = _maximum(rss, 0.0) / (resid_dof if resid_dof > 0 else 1)
+        stderr = []
+        for x in xs:
+            z = _forward(low, x)
+            stderr.append(math.sqrt(sigma2 * _dot(z, z)) * scale if resid_dof > 0 else math.inf)
+        effect: tuple[Any, Any, Any] = (None, None, None)
+        if self._effect:
+            used = resid_dof > 0
+            effect = (beta[p - 1] * scale if used else 0.0,
+                      math.sqrt(sigma2) / low[p - 1][p - 1] * scale if used else math.inf,
+                      resid_dof if used else 0)
+        return PlayerEstimate(value, stderr, [resid_dof] * self.n_arms, count, *effect)
+
+    def _min_norm(self, state: State, rows: BoolArray, ctx: FloatArray) -> FloatArray:
+        """Minimum-norm least-squares predictions for the selected players, shape (r, K)."""
+        p = self.n_coef
+        a = np.zeros((int(rows.sum()), p, p))
+        for k, (i, j) in enumerate(self._tri):
+            a[:, i, j] = a[:, j, i] = state["xtx"][k][rows]
+        a += np.diag([0.0] * self._icpt + [self.config.ridge] * (p - self._icpt))
+        pinv = np.asarray(np.linalg.pinv(a, hermitian=True), dtype=np.float64)
+        b = [state["xty"][i][rows] for i in range(p)]
+        beta = [_dot([pinv[:, i, j] for j in range(p)], b) for i in range(p)]
+        lag, sub = state["lag"][rows], ctx[rows]
+        r = lag.shape[0]
+        return np.stack([_dot(self._x(lag, sub, [np.full(r, v) for v in cols]), beta) * self.config.scale
+                         for cols in self._arm_cols], axis=1)

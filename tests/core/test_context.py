@@ -1,0 +1,185 @@
+"""Context features in the regression oracle (app.bandit.context, app.bandit.contextual)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from app.bandit import BanditConfig, Policy, RegressionOracle, RegressionOracleConfig, player_keys
+from app.bandit.context import ContextError, column_names, encode, validate, value_columns
+from app.bandit.contextual import ContextualRegressionOracle
+
+FEATURES: list[dict[str, Any]] = [
+    {"name": "temp", "kind": "numeric", "low": -10.0, "high": 40.0, "missing": 15.0},
+    {"name": "weekend", "kind": "binary"},
+    {"name": "weather", "kind": "categorical", "levels": ["sun", "rain", "snow"], "missing": "sun"},
+]
+
+
+def _cfg(strategy: dict[str, Any], **oracle: Any) -> BanditConfig:
+    return BanditConfig(arm_values=(-0.2, -0.1, 0.0), strategy=strategy, oracle={"kind": "regression", **oracle})
+
+
+def test_columns_and_encoding() -> None:
+    feats = RegressionOracleConfig(context=FEATURES).context
+    assert column_names(feats) == ["temp", "weekend", "weekend:missing", "weather=rain", "weather=snow"]
+    assert value_columns(feats, "weather") == [3, 4] and value_columns(feats, "weekend") == [1]
+    assert encode(feats, {"temp": 20, "weekend": True, "weather": "snow"}) == [20.0, 1.0, 0.0, 0.0, 1.0]
+    assert encode(feats, {}) == [15.0, 0.0, 1.0, 0.0, 0.0]  # defaults; weekend's missing indicator
+    assert encode(feats, {"temp": None, "weekend": False}) == [15.0, 0.0, 0.0, 0.0, 0.0]
+
+
+@pytest.mark.parametrize(
+    ("values", "feature", "reason"),
+    [
+        ({"tmp": 3}, "tmp", "unknown"),
+        ({"temp": "warm"}, "temp", "type"),
+        ({"temp": True}, "temp", "type"),
+        ({"temp": 41}, "temp", "range"),
+        ({"temp": float("nan")}, "temp", "type"),
+        ({"weekend": 1}, "weekend", "type"),
+        ({"weather": "fog"}, "weather", "range"),
+        ({"weather": 2}, "weather", "type"),
+    ],
+)
+def test_invalid_context(values: dict[str, Any], feature: str, reason: str) -> None:
+    feats = RegressionOracleConfig(context=FEATURES).context
+    with pytest.raises(ContextError) as err:
+        validate(feats, values)
+    assert (err.value.feature, err.value.reason) == (feature, reason)
+
+
+@pytest.mark.parametrize(
+    "oracle",
+    [
+        {"context": [{"name": "x", "kind": "numeric"}]},  # no range
+        {"context": [{"name": "x", "kind": "numeric", "low": 1.0, "high": 1.0}]},
+        {"context": [{"name": "x", "kind": "binary", "levels": ["a", "b"]}]},
+        {"context": [{"name": "x", "kind": "categorical", "levels": ["a", "a"]}]},
+        {"context": [{"name": "x", "kind": "categorical", "levels": ["a", "b"], "missing": "c"}]},
+        {"context": [{"name": "x", "kind": "binary", "missing": 0.0}]},
+        {"context": [{"name": "x", "kind": "binary"}, {"name": "x", "kind": "binary"}]},
+        {"context": [{"name": "x", "kind": "binary"}], "interactions": ["y"]},
+        {"arm_effects": "both"},
+    ],
+)
+def test_invalid_config(oracle: dict[str, Any]) -> None:
+    with pytest.raises(ValidationError):
+        RegressionOracleConfig(**oracle)
+
+
+def test_refusals() -> None:
+    with pytest.raises(ValidationError, match="thompson with arm_effects=indicator or interactions"):
+        _cfg({"kind": "thompson"}, arm_effects="indicator")
+    with pytest.raises(ValidationError, match="thompson with arm_effects=indicator or interactions"):
+        _cfg({"kind": "thompson"}, context=FEATURES, interactions=["weekend"])
+    with pytest.raises(ValidationError, match="pooling with a contextual"):
+        BanditConfig(arm_values=(0.0, 1.0), strategy={"kind": "ucbt"}, pooling={},
+                     oracle={"kind": "regression", "context": FEATURES})
+    _cfg({"kind": "thompson"}, context=FEATURES)  # context as main effects only: supported
+    policy = Policy(_cfg({"kind": "ucbt"}, context=FEATURES))
+    with pytest.raises(ValueError, match="has context features: pass"):
+        policy.decide(policy.init(1), 1, np.zeros(1), np.zeros(1))
+
+
+def _history(rng: np.random.Generator, n: int, t: int) -> tuple[Any, Any, Any]:
+    return rng.integers(0, 3, (n, t)), rng.integers(0, 20_000, (n, t)).astype(float), rng.random((n, t)) > 0.1
+
+
+@pytest.mark.parametrize("strategy", [{"kind": "egreedy", "epsilon": 0.1}, {"kind": "ucbt"}, {"kind": "thompson"}])
+@pytest.mark.parametrize("oracle", [{}, {"context": ()}, {"lags": 2, "ridge": 0.5, "padding": "skip"}])
+def test_no_context_is_the_paper_oracle_bit_for_bit(strategy: dict[str, Any], oracle: dict[str, Any]) -> None:
+    """A config without context features is the paper's oracle: the same class, and any context
+    passed to it is ignored, so every decision's bits are those of today's code path."""
+    cfg = _cfg(strategy, **oracle)
+    assert cfg == _cfg(strategy, **{k: v for k, v in oracle.items() if k != "context"})
+    policy = Policy(cfg)
+    assert type(policy.oracle) is RegressionOracle and not policy.contextual and policy.context_columns == 0
+    arms, rewards, observed = _history(np.random.default_rng(1), 5, 30)
+    state = policy.fold(arms, rewards, observed)
+    with_ctx = policy.fold(arms, rewards, observed, np.ones((5, 30, 2)))
+    for key in state:
+        assert state[key].tobytes() == with_ctx[key].tobytes()
+    draws = policy.draws(player_keys(3, [str(i) for i in range(5)]), 31)
+    a = policy.decide(state, 31, *draws)
+    b = policy.decide(state, 31, *draws, context=np.ones((5, 2)))
+    assert a.arms.tobytes() == b.arms.tobytes() and a.probabilities.tobytes() == b.probabilities.tobytes()  # type: ignore[union-attr]
+    one = policy.fold_one(arms[2].tolist(), rewards[2].tolist(), observed[2].tolist(), [[1.0]] * 30)
+    got = policy.decide_one(one, 31, *policy.draws_one(int(player_keys(3, ["2"])[0]), 31), context=[1.0])
+    assert (got.arm, got.probabilities) == (int(a.arms[2]), tuple(a.probabilities[2].tolist()))  # type: ignore[index]
+
+
+def test_mean_oracle_ignores_context() -> None:
+    policy = Policy(BanditConfig(arm_values=(0.0, 1.0), strategy={"kind": "ucbt"}))
+    arms, rewards, observed = _history(np.random.default_rng(2), 3, 20)
+    arms = arms % 2
+    state = policy.fold(arms, rewards, observed, np.ones((3, 20, 4)))
+    draws = policy.draws(player_keys(1, ["a", "b", "c"]), 21)
+    a, b = policy.decide(state, 21, *draws), policy.decide(state, 21, *draws, context=np.ones((3, 4)))
+    assert a.probabilities.tobytes() == b.probabilities.tobytes()  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize("oracle", [{"lags": 0}, {"lags": 3}, {"lags": 2, "padding": "skip", "ridge": 0.1}])
+def test_generic_fit_without_context_agrees_with_the_paper_oracle(oracle: dict[str, Any]) -> None:
+    """The contextual class on the paper's features computes the paper's fit (to rounding)."""
+    cfg = RegressionOracleConfig(**oracle)
+    values = (-0.2, -0.1, 0.0)
+    paper, generic = RegressionOracle(cfg, values), ContextualRegressionOracle(cfg, values)
+    arms, rewards, observed = _history(np.random.default_rng(3), 6, 40)
+    s1, s2 = paper.fold(arms, rewards, observed), generic.fold(arms, rewards, observed)
+    e1, e2 = paper.estimate(s1, True), generic.estimate(s2, True)
+    for x, y in ((e1.value, e2.value), (e1.stderr, e2.stderr), (e1.effect, e2.effect),
+                 (e1.effect_stderr, e2.effect_stderr)):
+        np.testing.assert_allclose(y, x, rtol=1e-9)  # type: ignore[arg-type]
+    assert np.array_equal(e1.dof, e2.dof)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(("missing", "ridge"), [(False, 0.0), ("indicator", 1e-6)])
+def test_a_middle_arm_best_in_one_context(missing: Any, ridge: float) -> None:
+    """Indicator arm effects with an interaction: the fit finds the best arm of each context,
+    the middle one on weekends, and a greedy policy follows it. (A missing indicator that is
+    never set is a zero column: only a ridge penalty makes that fit determined.)"""
+    cfg = _cfg({"kind": "egreedy", "epsilon": 0.0}, lags=0, ridge=ridge, arm_effects="indicator",
+               context=[{"name": "weekend", "kind": "binary", "missing": missing}], interactions=["weekend"])
+    policy = Policy(cfg)
+    c = policy.context_columns
+    assert policy.oracle.n_coef == 1 + c + 2 + 2  # type: ignore[union-attr]  # 1, context, arms, interactions
+    rng = np.random.default_rng(4)
+    n, t = 4, 200
+    arms = rng.integers(0, 3, (n, t))
+    weekend = rng.random((n, t)) < 2 / 7
+    truth = np.array([[5000.0, 5200.0, 6000.0], [5000.0, 7000.0, 4000.0]])  # weekday, weekend
+    rewards = truth[weekend.astype(int), arms] + rng.normal(0, 300, (n, t))
+    ctx = np.stack([weekend.astype(float), np.zeros((n, t))][:c], axis=2)
+    state = policy.fold(arms, rewards, np.ones((n, t), dtype=bool), ctx)
+    for w in (0, 1):
+        today = np.tile([float(w), 0.0][:c], (n, 1))
+        est = policy.oracle.estimate(state, True, today)  # type: ignore[call-arg]
+        np.testing.assert_allclose(est.value, np.tile(truth[w], (n, 1)), atol=200)
+        assert est.effect is None  # the arms share coefficients: no single O coefficient
+        d = policy.decide(state, t + 1, *policy.draws(player_keys(0, list("abcd")), t + 1), context=today)
+        assert d.arms.tolist() == [int(np.argmax(truth[w]))] * n
+
+
+def test_thompson_with_context_main_effects() -> None:
+    """Value arm effects, context as main effects: the arms differ in beta_O O_a alone, so the
+    sign rule applies; P(best) on the extreme arms follows the O coefficient's posterior."""
+    policy = Policy(_cfg({"kind": "thompson"}, lags=1, context=FEATURES))
+    rng = np.random.default_rng(5)
+    n, t = 3, 120
+    arms = rng.integers(0, 3, (n, t))
+    temp = rng.uniform(-10, 40, (n, t))
+    rewards = 4000 + 50 * temp + 8000 * np.array([-0.2, -0.1, 0.0])[arms] + rng.normal(0, 200, (n, t))
+    levels = ["sun", "rain", "snow"]
+    ctx = np.array([[policy.encode_context({"temp": float(temp[i, d]), "weekend": bool(rng.random() < 0.3),
+                                            "weather": levels[rng.integers(3)]} if d % 9 else {})
+                     for d in range(t)] for i in range(n)])
+    row = policy.encode_context({"temp": 20.0, "weekend": True, "weather": "rain"})
+    state = policy.fold(arms, rewards, np.ones((n, t), dtype=bool), ctx)
+    d = policy.decide(state, t + 1, *policy.draws(player_keys(0, list("abc")), t + 1), context=np.tile(row, (n, 1)))
+    assert d.probabilities is not None
+    np.testing.assert_allclose(d.probabilities.sum(axis=1), 1.0)
+    assert (d.probabilities[:, 1] == 0.0).all() and (d.probabilities[:, 2] > 0.99).all()
