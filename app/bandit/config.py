@@ -315,12 +315,9 @@ class BanditConfig(_Config):
     @model_validator(mode="after")
     def _contextual_support(self) -> BanditConfig:
         oracle = self.oracle
-        if isinstance(oracle, RegressionOracleConfig) and oracle.contextual:
-            if self.pooling is not None:
-                raise ValueError("pooling with a contextual regression oracle (context, indicator arm effects or "
-                                 "interactions) is not supported yet")
-            if self.strategy.kind == "thompson" and (oracle.arm_effects != "value" or oracle.interactions):
-                raise ValueError("thompson with arm_effects=indicator or interactions is not supported yet")
+        if (isinstance(oracle, RegressionOracleConfig) and self.strategy.kind == "thompson"
+                and (oracle.arm_effects != "value" or oracle.interactions)):
+            raise ValueError("thompson with arm_effects=indicator or interactions is not supported yet")
         return self
 
     @model_validator(mode="after")

@@ -40,7 +40,12 @@ from app.bandit.estimates import (
 from app.bandit.linalg import _backward, _cholesky, _cholesky_floats, _dot, _forward
 from app.bandit.regression import RegressionOracle
 
-__all__ = ["ContextualRegressionOracle"]
+__all__ = ["ContextualRegressionOracle", "regression_oracle"]
+
+
+def regression_oracle(config: RegressionOracleConfig, arm_values: tuple[float, ...]) -> RegressionOracle:
+    """The oracle of a regression config: the contextual one where ``config.contextual``, else the paper's."""
+    return ContextualRegressionOracle(config, arm_values) if config.contextual else RegressionOracle(config, arm_values)
 
 
 class ContextualRegressionOracle(RegressionOracle):
@@ -86,6 +91,34 @@ class ContextualRegressionOracle(RegressionOracle):
         c = [float(v) for v in ctx]
         inter = [c[j] * col for j in self._inter for col in arm]
         return [*([1.0] * self._icpt), *lag, *c, *arm, *inter]
+
+    def arm_x(self, lag: FloatArray, ctx: FloatArray) -> list[list[FloatArray]]:
+        """Every arm's feature vectors at today's lags and context, [arm][feature] of (n,)."""
+        n = lag.shape[0]
+        return [self._x(lag, ctx, [np.full(n, v) for v in cols]) for cols in self._arm_cols]
+
+    def arm_x_one(self, lag: list[float], ctx: Sequence[float]) -> list[list[float]]:
+        """``arm_x`` for one player on floats."""
+        return [self._x_one(lag, ctx, cols) for cols in self._arm_cols]
+
+    @property
+    def has_effect(self) -> bool:
+        """Whether the estimates carry the O coefficient's posterior (value arm effects, no interactions)."""
+        return self._effect
+
+    def context_of(self, context: Any, n: int) -> FloatArray:
+        """``context`` checked against the oracle's columns, (n, c) (None: only without features)."""
+        return self._check(context, n)
+
+    def context_one(self, context: Sequence[float] | None) -> list[float]:
+        """One decision's context checked (None: only without features), as floats."""
+        if context is None:
+            if self.n_context:
+                raise ValueError("this oracle has context features: pass the decision's context")
+            return []
+        if len(context) != self.n_context:
+            raise ValueError(f"context has {len(context)} columns, the oracle {self.n_context}")
+        return [float(v) for v in context]
 
     def _arm_batch(self, arms: IntArray) -> list[FloatArray]:
         table = np.asarray(self._arm_cols, dtype=np.float64)  # (K, n_arm)
@@ -171,7 +204,7 @@ class ContextualRegressionOracle(RegressionOracle):
         beta = _backward(low, _forward(low, xty))
         if self.config.ridge == 0.0:
             ok &= state["rows"] > p
-        xs = [self._x(state["lag"], ctx, [np.full(n, v) for v in cols]) for cols in self._arm_cols]
+        xs = self.arm_x(state["lag"], ctx)
         value = np.stack([_dot(x, beta) * scale for x in xs], axis=1)
         stderr: FloatArray | None = None
         dof: IntArray | None = None
@@ -211,12 +244,7 @@ class ContextualRegressionOracle(RegressionOracle):
         """``estimate`` for one player: its operations in its order on floats (min-norm: the
         batch code on the player's arrays)."""
         p, scale, ridge = self.n_coef, self.config.scale, self.config.ridge
-        if context is None:
-            if self.n_context:
-                raise ValueError("this oracle has context features: pass the decision's context")
-            context = []
-        if len(context) != self.n_context:
-            raise ValueError(f"context has {len(context)} columns, the oracle {self.n_context}")
+        context = self.context_one(context)
         rows: int = state["rows"]
         xty: list[float] = state["xty"]
         a = [[0.0] * p for _ in range(p)]
@@ -240,7 +268,7 @@ class ContextualRegressionOracle(RegressionOracle):
             tail: tuple[Any, Any, Any] = (0.0, math.inf, 0) if self._effect else (None, None, None)
             return PlayerEstimate(value, mean.stderr, mean.dof, mean.count, *tail)
         beta = _backward(low, _forward(low, xty))
-        xs = [self._x_one(state["lag"], context, cols) for cols in self._arm_cols]
+        xs = self.arm_x_one(state["lag"], context)
         value = [_dot(x, beta) * scale for x in xs]
         count: list[int] = state["count"]
         if not with_stderr:
@@ -271,6 +299,4 @@ class ContextualRegressionOracle(RegressionOracle):
         b = [state["xty"][i][rows] for i in range(p)]
         beta = [_dot([pinv[:, i, j] for j in range(p)], b) for i in range(p)]
         lag, sub = state["lag"][rows], ctx[rows]
-        r = lag.shape[0]
-        return np.stack([_dot(self._x(lag, sub, [np.full(r, v) for v in cols]), beta) * self.config.scale
-                         for cols in self._arm_cols], axis=1)
+        return np.stack([_dot(x, beta) * self.config.scale for x in self.arm_x(lag, sub)], axis=1)

@@ -66,7 +66,7 @@ from app.bandit.config import (
     UCBTConfig,
 )
 from app.bandit.context import encode
-from app.bandit.contextual import ContextualRegressionOracle
+from app.bandit.contextual import ContextualRegressionOracle, regression_oracle
 from app.bandit.decision import (
     EXPLOIT,
     EXPLORE,
@@ -126,12 +126,11 @@ class Policy:
     def __init__(self, config: BanditConfig) -> None:
         self.config = config
         self.strategy: Strategy = STRATEGIES[config.strategy.kind](config.strategy)  # type: ignore[arg-type]
-        self.oracle: Oracle = ORACLES[config.oracle.kind](config.oracle, config.arm_values)  # type: ignore[arg-type]
         # context, indicator arm effects or interactions: the contextual oracle (app.bandit.contextual);
         # else the paper's, and any context passed is ignored (the mean oracle ignores context).
         self.contextual = isinstance(config.oracle, RegressionOracleConfig) and config.oracle.contextual
-        if self.contextual:
-            self.oracle = ContextualRegressionOracle(config.oracle, config.arm_values)  # type: ignore[arg-type]
+        self.oracle: Oracle = (regression_oracle(config.oracle, config.arm_values)  # type: ignore[arg-type]
+                               if self.contextual else ORACLES[config.oracle.kind](config.oracle, config.arm_values))  # type: ignore[arg-type]
         self.forced_pulls = max(config.forced_pulls, self.strategy.min_pulls)
 
     @property
@@ -227,7 +226,7 @@ class Policy:
             pulls: Any = self.forced_pulls
             if prior is not None:
                 batch = as_batch(self.config, prior)
-                est = posterior(self.oracle, state, est, batch, self.strategy.needs_stderr)
+                est = posterior(self.oracle, state, est, batch, self.strategy.needs_stderr, context)
                 pulls = forced_threshold(self.forced_pulls, self.config, batch)
         if available is not None and available.all():
             available = None
@@ -441,8 +440,8 @@ class Policy:
 
     def _estimate_one(self, state: PlayerState, with_stderr: bool, prior: PriorBatch | None,
                       context: Sequence[float] | None = None) -> PlayerEstimate:
-        if self.contextual:
-            return self.oracle.estimate_one(state, with_stderr, context)  # type: ignore[call-arg]
         if prior is None:
+            if self.contextual:
+                return self.oracle.estimate_one(state, with_stderr, context)  # type: ignore[call-arg]
             return self.oracle.estimate_one(state, with_stderr=with_stderr)
-        return posterior_one(self.oracle, state, prior, with_stderr)
+        return posterior_one(self.oracle, state, prior, with_stderr, context)

@@ -8,7 +8,16 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from app.bandit import BanditConfig, Policy, RegressionOracle, RegressionOracleConfig, player_keys
+from app.bandit import (
+    BanditConfig,
+    Policy,
+    PriorBatch,
+    RegressionOracle,
+    RegressionOracleConfig,
+    fit_prior,
+    player_key,
+    player_keys,
+)
 from app.bandit.context import ContextError, column_names, encode, validate, value_columns
 from app.bandit.contextual import ContextualRegressionOracle
 
@@ -76,9 +85,6 @@ def test_refusals() -> None:
         _cfg({"kind": "thompson"}, arm_effects="indicator")
     with pytest.raises(ValidationError, match="thompson with arm_effects=indicator or interactions"):
         _cfg({"kind": "thompson"}, context=FEATURES, interactions=["weekend"])
-    with pytest.raises(ValidationError, match="pooling with a contextual"):
-        BanditConfig(arm_values=(0.0, 1.0), strategy={"kind": "ucbt"}, pooling={},
-                     oracle={"kind": "regression", "context": FEATURES})
     _cfg({"kind": "thompson"}, context=FEATURES)  # context as main effects only: supported
     policy = Policy(_cfg({"kind": "ucbt"}, context=FEATURES))
     with pytest.raises(ValueError, match="has context features: pass"):
@@ -183,3 +189,48 @@ def test_thompson_with_context_main_effects() -> None:
     assert d.probabilities is not None
     np.testing.assert_allclose(d.probabilities.sum(axis=1), 1.0)
     assert (d.probabilities[:, 1] == 0.0).all() and (d.probabilities[:, 2] > 0.99).all()
+
+
+def _moderated(rng: np.random.Generator, n: int, t: int) -> tuple[Any, Any, Any, Any]:
+    """Players whose best arm depends on a weekend flag (indicator arms, weekend x arm), each
+    with its own level; the context columns [weekend] (missing: the default false)."""
+    arms = rng.integers(0, 3, (n, t))
+    weekend = rng.random((n, t)) < 2 / 7
+    truth = np.array([[5000.0, 5200.0, 6000.0], [5000.0, 7000.0, 4000.0]])
+    level = rng.normal(0, 500, (n, 1))
+    rewards = truth[weekend.astype(int), arms] + level + rng.normal(0, 300, (n, t))
+    return arms, rewards, np.ones((n, t), dtype=bool), weekend.astype(float)[:, :, None]
+
+
+@pytest.mark.parametrize("strategy", [{"kind": "ucbt"}, {"kind": "egreedy", "epsilon": 0.2}])
+def test_pooled_prior_covers_the_context_coefficients(strategy: dict[str, Any]) -> None:
+    """DerSimonian-Laird per coefficient covers the context and interaction coefficients; a
+    player with two days of data decides from the pooled posterior in today's context (the
+    middle arm on a weekend), and its single-player path is its batch row bit for bit."""
+    cfg = BanditConfig(arm_values=(-0.2, -0.1, 0.0), strategy=strategy, pooling={},
+                       oracle={"kind": "regression", "lags": 0, "arm_effects": "indicator", "interactions": ["weekend"],
+                               "context": [{"name": "weekend", "kind": "binary", "missing": False}]})
+    policy = Policy(cfg)
+    rng = np.random.default_rng(6)
+    prior = fit_prior(cfg, policy.fold(*_moderated(rng, 40, 120)))
+    assert prior is not None
+    p = policy.oracle.n_coef
+    assert p == 1 + 1 + 2 + 2
+    for key in ("coef", "tau2", "coef_var"):
+        assert len(prior.params[key]) == p
+    coef = np.array(prior.params["coef"]) * 10_000  # scaled units
+    np.testing.assert_allclose(coef[1:], [0.0, 200.0, 1000.0, 1800.0, -2000.0], atol=150)
+    arms, rewards, observed, ctx = _moderated(rng, 3, 6)
+    arms = np.tile([0, 1, 2, 0, 1, 2], (3, 1))  # six days, every arm twice: the forced phase is over
+    state = policy.fold(arms, rewards, observed, ctx)
+    batch = PriorBatch.of(cfg, [prior])
+    ids = ["x", "y", "z"]
+    for w in (0.0, 1.0):
+        today = np.full((3, 1), w)
+        d = policy.decide(state, 30, *policy.draws(player_keys(5, ids), 30), prior=prior, context=today)
+        assert d.probabilities is not None
+        assert np.argmax(d.probabilities, axis=1).tolist() == [2 if w == 0.0 else 1] * 3
+        for i, pid in enumerate(ids):
+            one = policy.fold_one(arms[i].tolist(), rewards[i].tolist(), observed[i].tolist(), ctx[i].tolist())
+            got = policy.decide_one(one, 30, *policy.draws_one(player_key(5, pid), 30), prior=batch, context=[w])
+            assert (got.arm, got.probabilities) == (int(d.arms[i]), tuple(d.probabilities[i].tolist()))

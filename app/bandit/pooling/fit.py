@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from app.bandit.config import BanditConfig, PoolingConfig
+from app.bandit.contextual import regression_oracle
 from app.bandit.estimates import BoolArray, FloatArray, State
 from app.bandit.linalg import _backward, _cholesky, _dot, _forward
 from app.bandit.pooling.prior import Prior
@@ -97,7 +98,7 @@ def fit_priors(config: BanditConfig, state: State, group: int) -> list[Prior | N
         if pooling.model != "levels":
             return _fit_mean_effects(state, group, pooling.min_players, pooling.model == "effects")
         return _fit_mean(state, group, pooling.min_players)
-    oracle = RegressionOracle(config.oracle, config.arm_values)  # type: ignore[arg-type]
+    oracle = regression_oracle(config.oracle, config.arm_values)  # type: ignore[arg-type]
     return _fit_regression(oracle, state, group, pooling.min_players)
 
 

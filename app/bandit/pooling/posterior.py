@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from app.bandit.config import BanditConfig
+from app.bandit.contextual import ContextualRegressionOracle
 from app.bandit.estimates import Estimate, PlayerEstimate, PlayerState, State, _row_sum
 from app.bandit.linalg import _backward, _cholesky, _cholesky_floats, _dot, _forward
 from app.bandit.mean import MeanOracle
@@ -24,12 +25,14 @@ __all__ = ["forced_threshold", "posterior", "posterior_one"]
 
 
 def posterior(
-    oracle: MeanOracle | RegressionOracle, state: State, est: Estimate, prior: PriorBatch, with_stderr: bool
+    oracle: MeanOracle | RegressionOracle, state: State, est: Estimate, prior: PriorBatch, with_stderr: bool,
+    context: Any = None,
 ) -> Estimate:
     """The posterior estimate of every row: the pooled numbers where the prior is usable, the
-    oracle's own ``est`` (bit for bit) elsewhere."""
+    oracle's own ``est`` (bit for bit) elsewhere; ``context`` (n, c): today's, for a contextual
+    regression oracle (any other ignores it)."""
     if isinstance(oracle, RegressionOracle):
-        return _regression_posterior(oracle, state, est, prior, with_stderr)
+        return _regression_posterior(oracle, state, est, prior, with_stderr, context)
     if prior.model != "levels":
         return _effects_posterior(state, est, prior, with_stderr)
     a = prior.arrays
@@ -90,7 +93,7 @@ def _effects_posterior(state: State, est: Estimate, prior: PriorBatch, with_stde
 
 
 def _regression_posterior(
-    oracle: RegressionOracle, state: State, est: Estimate, prior: PriorBatch, with_stderr: bool
+    oracle: RegressionOracle, state: State, est: Estimate, prior: PriorBatch, with_stderr: bool, context: Any
 ) -> Estimate:
     p, scale = oracle.n_coef, oracle.config.scale
     a = prior.arrays
@@ -104,19 +107,27 @@ def _regression_posterior(
     low, good = _cholesky(mat, oracle.REL_TOL)
     beta = _backward(low, _forward(low, rhs))
     use = prior.usable & good
-    value = np.where(use[:, None], oracle._predict(beta, state["lag"]), est.value)
+    lag = state["lag"]
+    if isinstance(oracle, ContextualRegressionOracle):  # every arm's features in today's context
+        xs = oracle.arm_x(lag, oracle.context_of(context, lag.shape[0]))
+        pred = np.stack([_dot(x, beta) * scale for x in xs], axis=1)
+    else:
+        xs = [oracle._features(lag, np.full(lag.shape[0], v)) for v in oracle.arm_values]
+        pred = oracle._predict(beta, lag)
+    value = np.where(use[:, None], pred, est.value)
     if not with_stderr:
         return Estimate(value, None, None, est.count)
     assert est.stderr is not None and est.dof is not None
     sigma = np.sqrt(a["sigma2"])
-    lag = state["lag"]
     cols = []
-    for v in oracle.arm_values:
-        z = _forward(low, oracle._features(lag, np.full(lag.shape[0], v)))
+    for x in xs:
+        z = _forward(low, x)
         cols.append(sigma * np.sqrt(_dot(z, z)) * scale)
     dof = a["players"] - 1
     stderr = np.where(use[:, None], np.stack(cols, axis=1), est.stderr)
     dofs = np.where(use[:, None], dof[:, None], est.dof)
+    if isinstance(oracle, ContextualRegressionOracle) and not oracle.has_effect:
+        return Estimate(value, stderr, dofs, est.count)
     effect = np.where(use, beta[p - 1] * scale, 0.0 if est.effect is None else est.effect)
     effect_se = np.where(use, sigma / low[p - 1][p - 1] * scale, np.inf if est.effect_stderr is None else est.effect_stderr)
     effect_dof = np.where(use, dof, 0 if est.effect_dof is None else est.effect_dof)
@@ -124,16 +135,17 @@ def _regression_posterior(
 
 
 def posterior_one(
-    oracle: MeanOracle | RegressionOracle, state: PlayerState, prior: PriorBatch, with_stderr: bool
+    oracle: MeanOracle | RegressionOracle, state: PlayerState, prior: PriorBatch, with_stderr: bool,
+    context: Any = None,
 ) -> PlayerEstimate:
     """``posterior`` for one player's ``PlayerState`` and a one-row ``PriorBatch``: the batch
     code's operations in its order on Python floats, so the bits of the player's row in any
     batch (tests/core/test_pooling.py pins it)."""
     if not bool(prior.usable[0]):
-        return oracle.estimate_one(state, with_stderr)
+        return _own_one(oracle, state, with_stderr, context)
     row = prior.row
     if isinstance(oracle, RegressionOracle):
-        return _regression_posterior_one(oracle, state, row, with_stderr)
+        return _regression_posterior_one(oracle, state, row, with_stderr, context)
     if prior.model != "levels":
         return _effects_posterior_one(state, row, with_stderr)
     count: list[int] = state["count"]
@@ -190,8 +202,16 @@ def _effects_posterior_one(state: PlayerState, row: dict[str, Any], with_stderr:
     return PlayerEstimate(value, stderr, [int(x) - 1 for x in row["players"]], count, noise=noise)
 
 
+def _own_one(oracle: MeanOracle | RegressionOracle, state: PlayerState, with_stderr: bool,
+             context: Any) -> PlayerEstimate:
+    """The oracle's own estimate (a contextual one in today's ``context``)."""
+    if isinstance(oracle, ContextualRegressionOracle):
+        return oracle.estimate_one(state, with_stderr, context)
+    return oracle.estimate_one(state, with_stderr)
+
+
 def _regression_posterior_one(
-    oracle: RegressionOracle, state: PlayerState, row: dict[str, Any], with_stderr: bool
+    oracle: RegressionOracle, state: PlayerState, row: dict[str, Any], with_stderr: bool, context: Any
 ) -> PlayerEstimate:
     p, scale = oracle.n_coef, oracle.config.scale
     lam, coef = row["lam"], row["coef"]
@@ -205,20 +225,28 @@ def _regression_posterior_one(
     rhs = [xty[i] + lam[i] * coef[i] for i in range(p)]
     low, good = _cholesky_floats(mat, oracle.REL_TOL)
     if not good:
-        return oracle.estimate_one(state, with_stderr)
+        return _own_one(oracle, state, with_stderr, context)
     beta = _backward(low, _forward(low, rhs))
     lag: list[float] = state["lag"]
-    value = oracle._predict_cols(beta, lag)
+    contextual = isinstance(oracle, ContextualRegressionOracle)
+    if isinstance(oracle, ContextualRegressionOracle):
+        xs = oracle.arm_x_one(lag, oracle.context_one(context))
+        value = [_dot(x, beta) * scale for x in xs]
+    else:
+        head = [1.0] * oracle._icpt + list(lag)
+        xs = [[*head, v] for v in oracle.arm_values]
+        value = oracle._predict_cols(beta, lag)
     count: list[int] = state["count"]
     if not with_stderr:
         return PlayerEstimate(value, None, None, count)
     sigma = math.sqrt(row["sigma2"])
-    head = [1.0] * oracle._icpt + list(lag)
     stderr = []
-    for v in oracle.arm_values:
-        z = _forward(low, [*head, v])
+    for x in xs:
+        z = _forward(low, x)
         stderr.append(sigma * math.sqrt(_dot(z, z)) * scale)
     dof = int(row["players"]) - 1
+    if contextual and not oracle.has_effect:  # type: ignore[attr-defined]
+        return PlayerEstimate(value, stderr, [dof] * len(value), count)
     return PlayerEstimate(value, stderr, [dof] * len(value), count, beta[p - 1] * scale,
                           sigma / low[p - 1][p - 1] * scale, dof)
 

@@ -12,8 +12,8 @@ from typing import Any
 import numpy as np
 
 from app.bandit.config import BanditConfig
+from app.bandit.contextual import regression_oracle
 from app.bandit.estimates import BoolArray
-from app.bandit.regression import RegressionOracle
 
 __all__ = ["Prior", "PriorBatch", "as_batch"]
 
@@ -84,7 +84,7 @@ class PriorBatch:
             if model != "levels":
                 scalars = ("level_var",)
         else:
-            width = RegressionOracle(config.oracle, config.arm_values).n_coef  # type: ignore[arg-type]
+            width = regression_oracle(config.oracle, config.arm_values).n_coef  # type: ignore[arg-type]
             vectors, scalars = ("coef", "tau2", "coef_var"), ("sigma2", "players")
         rows: dict[str, list[Any]] = {key: [] for key in (*vectors, *scalars)}
         for prior in priors:
