@@ -9,6 +9,7 @@ columns then 0.0); otherwise a value not given is the declared default. docs/con
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -88,9 +89,21 @@ def validate(features: Sequence[ContextFeature], values: Mapping[str, Any]) -> d
     return out
 
 
-def encode(features: Sequence[ContextFeature], values: Mapping[str, Any]) -> list[float]:
-    """The context columns of one decision (``values`` validated first; see the module)."""
-    values = validate(features, values)
+def lenient(features: Sequence[ContextFeature], values: Mapping[str, Any]) -> dict[str, Any]:
+    """``values`` with what the features do not accept left out (an unknown key, a value of the
+    wrong type or out of range: missing), for a context stored under another version's features."""
+    out: dict[str, Any] = {}
+    for f in features:
+        if values.get(f.name) is not None:
+            with contextlib.suppress(ContextError):
+                out.update(validate([f], {f.name: values[f.name]}))
+    return out
+
+
+def encode(features: Sequence[ContextFeature], values: Mapping[str, Any], strict: bool = True) -> list[float]:
+    """The context columns of one decision (``values`` validated first, raising ``ContextError``;
+    ``strict=False``: ``lenient``'s values instead; see the module)."""
+    values = validate(features, values) if strict else lenient(features, values)
     out: list[float] = []
     for f in features:
         v = values.get(f.name)

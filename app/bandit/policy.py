@@ -164,15 +164,13 @@ class Policy:
         """The number of encoded context columns a decision's context has (0: none)."""
         return self.oracle.n_context if isinstance(self.oracle, ContextualRegressionOracle) else 0
 
-    def encode_context(self, values: dict[str, Any] | None) -> list[float]:
+    def encode_context(self, values: dict[str, Any] | None, strict: bool = True) -> list[float]:
         """A decision's context (feature name -> value, None or absent: missing) as the oracle's
-        columns (``app.bandit.context.encode``; raises ``ContextError``). [] without features."""
+        columns (``app.bandit.context.encode``; raises ``ContextError``, or with ``strict=False``
+        reads what it does not accept as missing). [] without features."""
         oracle = self.config.oracle
-        if not isinstance(oracle, RegressionOracleConfig) or not oracle.context:
-            if values:
-                encode((), values)  # every key is unknown: the ContextError
-            return []
-        return encode(oracle.context, values or {})
+        features = oracle.context if isinstance(oracle, RegressionOracleConfig) else ()
+        return encode(features, values or {}, strict)
 
     def init(self, n: int) -> State:
         return self.oracle.init(n)

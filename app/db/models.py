@@ -181,6 +181,9 @@ class _DecisionColumns:
     # The offline plan the decision was recorded from (plans.id; NULL: decided live). No foreign key
     # on the decision (as prior_snapshot_id): plans are immutable and go only with their player.
     plan_id: Mapped[str | None] = mapped_column(String(40))
+    # The day's context the decision was made in (JSON text of the validated feature -> value
+    # object, docs/context.md; NULL: none sent). Later fits encode it for this decision's observation.
+    context: Mapped[str | None] = mapped_column(Text)
 
 
 class Decision(_DecisionColumns, Base):

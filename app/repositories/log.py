@@ -30,7 +30,7 @@ class PlayerLog(Sequence[LogRow]):
     cheaper than an object per row (docs/benchmarks.md).
     """
 
-    __slots__ = ("_dates", "_to_date", "arms", "days", "delivered", "ids", "steps")
+    __slots__ = ("_dates", "_to_date", "arms", "contexts", "days", "delivered", "ids", "steps")
 
     def __init__(
         self,
@@ -41,12 +41,15 @@ class PlayerLog(Sequence[LogRow]):
         to_date: Any = None,
         ids: Sequence[str] = (),
         delivered: Sequence[bool | None] = (),
+        contexts: Sequence[str | None] = (),
     ) -> None:
         self.days, self._dates, self.arms, self.steps = days, dates, arms, steps
         # whether each decision was delivered (None: not reported); empty: none reported
         self.delivered = delivered
         self._to_date = to_date  # the driver value -> dt.date processor, None if already dates
         self.ids = ids  # the decisions' ids (where read): the last one guards the next insert
+        # each decision's context (JSON text, None: none sent); empty: none has one
+        self.contexts = contexts
 
     @property
     def last_id(self) -> str | None:

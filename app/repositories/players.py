@@ -69,6 +69,7 @@ class DecisionRow:
     delivered: bool | None = None  # None: not reported
     delivered_at: dt.datetime | None = None
     plan_id: str | None = None  # the offline plan it was recorded from (None: decided live)
+    context: str | None = None  # JSON text of the day's context values (None: none sent)
 
 
 _DECISION_COLUMNS = (
@@ -90,6 +91,7 @@ _DECISION_COLUMNS = (
     _dec.c.delivered,
     _dec.c.delivered_at,
     _dec.c.plan_id,
+    _dec.c.context,
 )
 
 
@@ -113,6 +115,7 @@ def _decision(row: Any) -> DecisionRow:
         None if row.delivered is None else bool(row.delivered),
         utc(row.delivered_at),
         row.plan_id,
+        row.context,
     )
 
 
@@ -152,7 +155,8 @@ def delete_player(session: Connection, player_id: int) -> None:
 
 
 _PLAYER_LOG = (
-    select(_pl.c.id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id, _dec.c.delivered)
+    select(_pl.c.id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id, _dec.c.delivered,
+           _dec.c.context)
     .select_from(_pl.outerjoin(_dec, _dec.c.player_id == _pl.c.id))
     .where(
         (_pl.c.experiment_id == bindparam("experiment_id")) & (_pl.c.external_id == bindparam("external_id"))
@@ -171,11 +175,16 @@ def player_log(session: Connection, experiment_id: int, external_id: str) -> tup
         return None, _EMPTY_LOG
     if rows[0][1] is None:  # the outer join's one row of a player without decisions
         return rows[0][0], _EMPTY_LOG
-    _, days, dates, arms, steps, ids, delivered = zip(*rows, strict=True)
+    _, days, dates, arms, steps, ids, delivered, contexts = zip(*rows, strict=True)
     return rows[0][0], PlayerLog(
         _converted(days, procs[1]), dates, _converted(arms, procs[3]), _converted(steps, procs[4]), procs[2], ids,
-        _delivered(delivered, procs[6]),
+        _delivered(delivered, procs[6]), _contexts(contexts),
     )
+
+
+def _contexts(values: Sequence[str | None]) -> Sequence[str | None]:
+    """The context column; empty when no decision has one (every experiment without context)."""
+    return () if all(v is None for v in values) else values
 
 
 def _delivered(values: Sequence[Any], proc: Any) -> Sequence[bool | None]:
@@ -203,14 +212,15 @@ def insert_player(session: Connection, experiment_id: int, external_id: str, now
 def log(session: Connection, player_id: int) -> PlayerLog:
     """The player's decisions ordered by study day."""
     rows = session.execute(
-        select(_dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id, _dec.c.delivered)
+        select(_dec.c.day, _dec.c.date, _dec.c.arm_index, _dec.c.steps, _dec.c.id, _dec.c.delivered, _dec.c.context)
         .where(_dec.c.player_id == player_id)
         .order_by(_dec.c.day)
     ).all()
     if not rows:
         return _EMPTY_LOG
-    days, dates, arms, steps, ids, delivered = zip(*rows, strict=True)
-    return PlayerLog(days, dates, arms, steps, ids=ids, delivered=_delivered(delivered, None))
+    days, dates, arms, steps, ids, delivered, contexts = zip(*rows, strict=True)
+    return PlayerLog(days, dates, arms, steps, ids=ids, delivered=_delivered(delivered, None),
+                     contexts=_contexts(contexts))
 
 
 def lock_player(session: Connection, player_id: int) -> None:
@@ -296,6 +306,7 @@ def insert_decision(session: Connection, row: DecisionRow, previous_id: str | No
                 "delivered": None,
                 "delivered_at": None,
                 "plan_id": row.plan_id,
+                "context": row.context,
                 "previous_id": previous_id,
             },
         )

@@ -98,6 +98,7 @@ class ExportRow:
     delivered: bool | None = None
     delivered_at: dt.datetime | None = None
     plan_id: str | None = None
+    context: str | None = None  # JSON text of the day's context values (None: none sent)
 
 
 _EXPORT = (
@@ -105,7 +106,7 @@ _EXPORT = (
         _dec.c.player_id, _pl.c.external_id, _dec.c.day, _dec.c.date, _dec.c.arm_index, _probabilities_text(),
         _dec.c.propensity, _dec.c.reason, _dec.c.config_version, _dec.c.steps, _dec.c.created_at,
         _dec.c.rewarded_at, sql_cast(_dec.c.available_arms, Text), _dec.c.delivered, _dec.c.delivered_at,
-        _dec.c.plan_id,
+        _dec.c.plan_id, _dec.c.context,
     )
     .select_from(_dec.join(_pl, _pl.c.id == _dec.c.player_id))
     .order_by(_dec.c.player_id, _dec.c.day)
@@ -124,7 +125,7 @@ def export_page(
         ExportRow(
             r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9], utc(r[10]),
             utc(r[11]), r[12], None if r[13] is None else bool(r[13]),  # type: ignore[arg-type]
-            utc(r[14]), r[15],
+            utc(r[14]), r[15], r[16],
         )
         for r in rows
     ]

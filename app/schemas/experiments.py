@@ -8,7 +8,14 @@ from typing import Annotated, Literal
 from pydantic import AwareDatetime, BeforeValidator, Field, StrictBool, StrictInt, model_validator
 
 from app.bandit import BanditConfig, OracleConfig, StrategyConfig
-from app.bandit.config import MAX_ABS_ARM_VALUE, MAX_ARMS, MAX_FORCED_PULLS, MIN_ARMS, PoolingConfig
+from app.bandit.config import (
+    MAX_ABS_ARM_VALUE,
+    MAX_ARMS,
+    MAX_FORCED_PULLS,
+    MIN_ARMS,
+    PoolingConfig,
+    RegressionOracleConfig,
+)
 from app.schemas.common import RequestModel, ResponseModel, StorableStr, timestamp_text
 
 __all__ = [
@@ -160,6 +167,9 @@ class ExperimentConfig(RequestModel):
     def _check(self) -> ExperimentConfig:
         _unique_arm_names(self.arms)
         self.bandit_config()  # the core's own checks
+        if self.pooling is not None and isinstance(self.oracle, RegressionOracleConfig) and self.oracle.context:
+            raise ValueError("pooling with context features is not supported by the service yet (the prior "
+                             "computation does not read the decisions' contexts)")
         return self
 
     def bandit_config(self) -> BanditConfig:

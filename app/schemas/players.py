@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import AwareDatetime, Field, StrictBool, StrictInt
 
@@ -46,6 +46,13 @@ class NextArmRequest(RequestModel):
         "reference to the plan. Idempotent; a date already decided otherwise answers 409 date_decided with the "
         "existing decision; another player's or experiment's plan 404 plan_not_found; a date outside the plan 422 "
         "date_not_in_plan. Not combined with available_arms (the plan's own set applies).",
+    )
+    context: Annotated[dict[Annotated[str, Field(max_length=64)], Any], Field(max_length=32)] | None = Field(
+        None,
+        description="The day's context (docs/context.md): the experiment's context features by name, a number, "
+        "true/false or a level; null or absent: missing. Checked before anything is written: an unknown feature, "
+        "a wrong type or a value out of range answers 422 invalid_context (feature, reason: unknown, type or range). "
+        "Stored with a new decision; a date already decided is answered with its decision whatever this says.",
     )
 
 
@@ -164,6 +171,8 @@ class DecisionOut(ResponseModel):
     steps: int | None = Field(None, description="The day's reward, once posted.")
     created_at: dt.datetime
     rewarded_at: dt.datetime | None = None
+    context: dict[str, Any] | None = Field(
+        None, description="The day's context the decision was made in (the features sent with a value); null: none sent.")
 
 
 class RewardOut(ResponseModel):

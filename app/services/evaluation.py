@@ -72,10 +72,10 @@ def target_configs(arm_values: tuple[float, ...], candidates: list[Candidate]) -
     out = []
     for i, c in enumerate(candidates):
         try:
-            out.append(BanditConfig(
+            config = BanditConfig(
                 arm_values=arm_values, strategy=c.strategy, oracle=c.oracle,
                 forced_pulls=c.forced_pulls, min_propensity=c.min_propensity,
-            ))
+            )
         except ValidationError as exc:
             errors = [
                 {"loc": ["body", "candidates", i, *(str(p) for p in e["loc"])], "msg": e["msg"], "type": e["type"]}
@@ -84,6 +84,10 @@ def target_configs(arm_values: tuple[float, ...], candidates: list[Candidate]) -
             where = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in errors)
             raise Invalid(f"candidate {c.name!r} does not validate: {where}", code="validation_error",
                           title="Validation error", errors=errors) from None
+        if getattr(config.oracle, "contextual", False):
+            raise Invalid(f"candidate {c.name!r}: a contextual regression oracle (context, indicator arm effects or "
+                          "interactions) is not supported by the evaluation yet", code="candidate_with_context")
+        out.append(config)
     return out
 
 

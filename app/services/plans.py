@@ -59,6 +59,9 @@ def create_plan(
     player on first use). Every date must be accepted for a new decision (422
     date_out_of_range) and after the player's latest decision (409 date_before_latest)."""
     compiled = versions.get(session, experiment_id, current_version)
+    if compiled.policy.context_columns:
+        raise Invalid("offline plans are not supported for an experiment with context features yet (a plan "
+                      "would decide dates whose context is not known)", code="plan_with_context")
     available = None if available_arms is None else available_indices(compiled, available_arms)
     end = start_date + dt.timedelta(days=days - 1)
     if window is not None:

@@ -8,9 +8,11 @@ simulation engine does. Nothing else is kept, so late rewards are used from the 
 from __future__ import annotations
 
 import datetime as dt
+import json
 import logging
 import uuid
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy import Connection
 
@@ -29,6 +31,7 @@ from app.schemas.players import (
     RewardOut,
 )
 from app.services import experiments as experiments_service
+from app.services.context import context_text, contexts_of
 from app.services.dates import DateWindow
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.experiments import CompiledVersion, VersionCache
@@ -41,6 +44,7 @@ __all__ = [
     "available_indices",
     "basis_of",
     "compute_decision",
+
     "delete_player",
     "history",
     "next_arm",
@@ -83,7 +87,7 @@ class Computed:
 
 def compute_decision(
     compiled: CompiledVersion, player_id: str, log: PlayerLog, prior: PriorBatch | None = None,
-    available: tuple[int, ...] | None = None,
+    available: tuple[int, ...] | None = None, context: dict[str, Any] | None = None,
 ) -> Computed:
     """The core's decision for day ``len(log) + 1`` given the player's log (ordered by day) and,
     with pooling, the prior of the snapshot in use (None: unpooled), among the arm indices
@@ -93,14 +97,21 @@ def compute_decision(
     ``Policy.decide_one``): bit for bit the batch path's decision for this player (pinned by
     tests/core/test_single_player.py), without numpy's per-call overhead on a batch of one. With
     the experiment's ``undelivered: ignore``, a reward of a decision reported undelivered is
-    folded as unobserved.
+    folded as unobserved. ``context``: today's validated context values (``context_text``), for
+    an experiment whose oracle is contextual (docs/context.md); each earlier decision's stored
+    context is its observation's.
     """
     policy = compiled.policy
-    state = policy.fold_one(*basis_of(compiled, log))
+    today: list[float] | None = None
+    if policy.contextual:
+        state = policy.fold_one(*basis_of(compiled, log), contexts_of(compiled, log))
+        today = policy.encode_context(context)
+    else:
+        state = policy.fold_one(*basis_of(compiled, log))
     day = len(log) + 1
     mask = None if available is None else [a in available for a in range(policy.n_arms)]
     d = policy.decide_one(state, day, *policy.draws_one(player_key(compiled.config.seed, player_id), day),
-                          prior=prior, available=mask)
+                          prior=prior, available=mask, context=today)
     return Computed(d.arm, d.propensity, d.forced, d.probabilities, d.reason)
 
 
@@ -160,6 +171,7 @@ def _out(row: DecisionRow, player_id: str, compiled: CompiledVersion) -> Decisio
         steps=row.steps,
         created_at=row.created_at,
         rewarded_at=row.rewarded_at,
+        context=None if row.context is None else json.loads(row.context),
     )
 
 
@@ -181,6 +193,7 @@ def next_arm(
     priors: PriorCache | None = None,
     available_arms: list[str] | None = None,
     plan_id: str | None = None,
+    context: dict[str, Any] | None = None,
 ) -> NextArm:
     """Get or create the player's decision for ``date`` (idempotent per player and date).
 
@@ -191,18 +204,23 @@ def next_arm(
     indexed lookup; ``priors`` caches the parsed prior) and records its id. ``available_arms``: the
     names of the arms a new decision is made among (None: all; ``available_indices``), checked
     before anything is written. ``plan_id``: record that plan's decision for ``date`` instead
-    (``app.services.plans.record``).
+    (``app.services.plans.record``). ``context``: the day's context values, checked against the
+    version's features before anything is written (``context_text``) and stored with a new decision.
     """
     if plan_id is not None:
         if available_arms is not None:
             raise Invalid("plan_id and available_arms are exclusive: a plan's decision uses the plan's own arms",
                           code="plan_with_available_arms")
+        if context is not None:
+            raise Invalid("plan_id and context are exclusive: a plan's decision was made without the day's context",
+                          code="plan_with_context")
         from app.services import plans  # it builds on this module
 
         return plans.record(session, versions, experiment_id, player_id, date, plan_id, now)
     available = None
     if available_arms is not None:
         available = available_indices(versions.get(session, experiment_id, current_version), available_arms)
+    values, text = context_text(versions.get(session, experiment_id, current_version), context)
     pid, log = repo.player_log(session, experiment_id, player_id)
     if window is not None and date not in window and not _decided(log, date):
         raise window.refusal(date)  # before anything is written
@@ -231,7 +249,7 @@ def next_arm(
         snapshot_id, prior = None, None
         if compiled.config.pooling is not None:
             snapshot_id, prior = (priors or _PRIORS).latest(session, compiled)
-        computed = compute_decision(compiled, player_id, log, prior, available)
+        computed = compute_decision(compiled, player_id, log, prior, available, values)
         row = DecisionRow(
             id="dec_" + uuid.uuid4().hex,
             player_id=pid,
@@ -248,6 +266,7 @@ def next_arm(
             reason=computed.reason,
             prior_snapshot_id=snapshot_id,
             available_arms=available,
+            context=text,
         )
         if repo.insert_decision(session, row, log.last_id):
             return NextArm(_out(row, player_id, compiled), True, experiment_id)

@@ -27,9 +27,9 @@ __all__ = ["EXPORT_COLUMNS", "arm_names_by_version", "export_chunks", "report"]
 EXPORT_COLUMNS = (
     "player_id", "day", "date", "arm_index", "arm_name", "probabilities", "propensity", "reason",
     "config_version", "steps", "created_at", "rewarded_at", "available_arms", "delivered", "delivered_at",
-    "plan_id",
+    "plan_id", "context",
 )
-_JSON_TEXT = ("probabilities", "available_arms")  # stored JSON text, spliced into a JSON line as it is
+_JSON_TEXT = ("probabilities", "available_arms", "context")  # stored JSON text, spliced into a JSON line as it is
 
 
 def arm_names_by_version(session: Connection, versions: VersionCache, experiment_id: int) -> dict[int, tuple[str, ...]]:
@@ -54,7 +54,7 @@ def _record(row: repo.ExportRow, names: dict[int, tuple[str, ...]]) -> dict[str,
         "propensity": row.propensity, "reason": row.reason, "config_version": row.config_version,
         "steps": row.steps, "created_at": _iso(row.created_at), "rewarded_at": _iso(row.rewarded_at),
         "available_arms": row.available_arms, "delivered": row.delivered, "delivered_at": _iso(row.delivered_at),
-        "plan_id": row.plan_id,
+        "plan_id": row.plan_id, "context": row.context,
     }
 
 
@@ -68,7 +68,7 @@ def _csv_chunk(records: list[dict[str, object]], header: bool) -> str:
 
 
 def _jsonl_line(r: dict[str, object]) -> str:
-    # probabilities and available_arms are stored JSON text: spliced in as they are instead of
+    # probabilities, available_arms and context are stored JSON text: spliced in as they are instead of
     # parsed and re-encoded
     def value(c: str) -> str:
         v = r[c]

@@ -113,7 +113,8 @@ def _expected_rows(history: dict[str, list[dict[str, Any]]]) -> list[dict[str, A
          "probabilities": d["probabilities"], "propensity": d["propensity"], "reason": d["reason"],
          "config_version": d["config_version"], "steps": d["steps"], "created_at": d["created_at"],
          "rewarded_at": d["rewarded_at"], "available_arms": d["available_arms"],  # None: every arm
-         "delivered": d["delivered"], "delivered_at": d["delivered_at"], "plan_id": d["plan_id"]}
+         "delivered": d["delivered"], "delivered_at": d["delivered_at"], "plan_id": d["plan_id"],
+         "context": d["context"]}
         for p, items in history.items() for d in items
     ]
 

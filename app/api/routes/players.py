@@ -56,8 +56,9 @@ _NEXT_ARM_ERRORS = problem_responses(401, 403, 404, 409, 413, 422, described={
     422: "Invalid request (validation_error, malformed_json: e.g. a date that is not a "
     "calendar date YYYY-MM-DD), or a new decision's date outside the experiment's accepted dates "
     "(date_out_of_range; the problem's earliest_date and latest_date give the range), an available_arms "
-    "name the experiment does not have (unknown_arm), a date outside the plan given (date_not_in_plan) or "
-    "plan_id with available_arms (plan_with_available_arms). Nothing is written.",
+    "name the experiment does not have (unknown_arm), a date outside the plan given (date_not_in_plan), "
+    "plan_id with available_arms (plan_with_available_arms) or with context (plan_with_context), or a context "
+    "the experiment's features do not accept (invalid_context). Nothing is written.",
     404: "plan_not_found: the plan_id is not one of this player's plans in this experiment.",
 })
 
@@ -91,11 +92,12 @@ async def next_arm(
     date = body.date if body is not None and body.date is not None else today
     available = body.available_arms if body is not None else None
     plan_id = body.plan_id if body is not None else None
+    context = body.context if body is not None else None
     ahead, behind = tx.settings.max_days_ahead, tx.settings.max_days_behind
     result = await tx.client(
         lambda s, c: service.next_arm(
             s, tx.versions, c.experiment_id, c.current_version, player_id, date, now,
-            c.dates.window(today, ahead, behind), tx.priors, available, plan_id,
+            c.dates.window(today, ahead, behind), tx.priors, available, plan_id, context,
         )
     )
     if result.created:
