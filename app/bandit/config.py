@@ -101,7 +101,8 @@ class ThompsonConfig(_StrictConfig):
     ``scale * s_a / sqrt(n_a)``, n_a - 1 degrees of freedom); over the regression oracle the
     coefficients have the flat-prior multivariate-t posterior (``scale`` times its standard
     errors), and as the arms differ only in the O_a term the best arm is decided by the sign of
-    its coefficient (see ``app.bandit.thompson``). ``scale`` widens (> 1) or narrows (< 1) the
+    its coefficient (see ``app.bandit.thompson``; with context, of today's gamma = beta_O +
+    sum_j c_j beta_Oj, docs/context.md; indicator arm effects are refused). ``scale`` widens (> 1) or narrows (< 1) the
     posterior. Each arm is pulled ``min_pulls`` times before the policy engages (2 makes every
     arm's t posterior proper).
     """
@@ -315,9 +316,9 @@ class BanditConfig(_Config):
     @model_validator(mode="after")
     def _contextual_support(self) -> BanditConfig:
         oracle = self.oracle
-        if (isinstance(oracle, RegressionOracleConfig) and self.strategy.kind == "thompson"
-                and (oracle.arm_effects != "value" or oracle.interactions)):
-            raise ValueError("thompson with arm_effects=indicator or interactions is not supported yet")
+        if isinstance(oracle, RegressionOracleConfig) and self.strategy.kind == "thompson" and (
+                oracle.arm_effects != "value"):
+            raise ValueError("thompson with arm_effects=indicator is not supported yet")
         return self
 
     @model_validator(mode="after")

@@ -64,8 +64,11 @@ class ContextualRegressionOracle(RegressionOracle):
         self._n_arm = len(arm_cols[0])
         p = self.n_coef = self._icpt + config.lags + self.n_context + self._n_arm * (1 + len(self._inter))
         self._tri = [(i, j) for i in range(p) for j in range(i + 1)]
-        # the effect fields (Thompson's sign of beta_O) exist where the arms differ in O alone
-        self._effect = config.arm_effects == "value" and not self._inter
+        # The effect fields (Thompson's sign rule) exist with value arm effects: arm a's features
+        # differ from the others' only in O_a and c_j O_a, so its prediction is shared + gamma O_a with
+        # gamma = beta_O + sum_j c_j beta_Oj, one linear combination w'beta of the coefficients.
+        self._effect = config.arm_effects == "value"
+        self._o = p - 1 - len(self._inter)  # beta_O's index (value arm effects)
 
     # --- features -------------------------------------------------------------------------------
 
@@ -103,8 +106,22 @@ class ContextualRegressionOracle(RegressionOracle):
 
     @property
     def has_effect(self) -> bool:
-        """Whether the estimates carry the O coefficient's posterior (value arm effects, no interactions)."""
+        """Whether the estimates carry the effect fields (value arm effects)."""
         return self._effect
+
+    def slope(self, beta: list[Any], low: list[list[Any]], c: list[Any], zero: Any, one: Any) -> tuple[Any, Any]:
+        """With interactions: today's gamma = w'beta (w = e_O + sum_j c_j e_Oj, ``c`` today's context
+        columns) and |L^-1 w|^2, the (X'X)^-1 quadratic form of w; batch (``zero``, ``one``: (n,)
+        arrays) or one player (floats), the same operations."""
+        o = self._o
+        gamma = beta[o]
+        w = [zero] * self.n_coef
+        w[o] = one
+        for k, j in enumerate(self._inter):
+            gamma = gamma + c[j] * beta[o + 1 + k]
+            w[o + 1 + k] = c[j]
+        z = _forward(low, w)
+        return gamma, _dot(z, z)
 
     def context_of(self, context: Any, n: int) -> FloatArray:
         """``context`` checked against the oracle's columns, (n, c) (None: only without features)."""
@@ -219,13 +236,15 @@ class ContextualRegressionOracle(RegressionOracle):
                 cols.append(np.sqrt(sigma2 * _dot(z, z)) * scale)
             stderr = np.where((resid_dof > 0)[:, None], np.stack(cols, axis=1), np.inf)
             dof = np.repeat(resid_dof[:, None], self.n_arms, axis=1)
-            if self._effect:  # O_a is the last feature: as the paper oracle's effect fields
+            if self._effect:
                 used = ok & (resid_dof > 0)
-                effect = (
-                    np.where(used, beta[p - 1] * scale, 0.0),
-                    np.where(used, np.sqrt(sigma2) / low[p - 1][p - 1] * scale, np.inf),
-                    np.where(used, resid_dof, 0),
-                )
+                if self._inter:
+                    cols_c = [ctx[:, j] for j in range(self.n_context)]
+                    gamma, q = self.slope(beta, low, cols_c, np.zeros(n), np.ones(n))
+                    g, g_se = gamma * scale, np.sqrt(sigma2 * q) * scale
+                else:  # O_a is the last feature: as the paper oracle's effect fields
+                    g, g_se = beta[p - 1] * scale, np.sqrt(sigma2) / low[p - 1][p - 1] * scale
+                effect = (np.where(used, g, 0.0), np.where(used, g_se, np.inf), np.where(used, resid_dof, 0))
         bad = ~ok
         if bad.any():
             if self.config.underdetermined == "min_norm":
@@ -282,10 +301,13 @@ class ContextualRegressionOracle(RegressionOracle):
             stderr.append(math.sqrt(sigma2 * _dot(z, z)) * scale if resid_dof > 0 else math.inf)
         effect: tuple[Any, Any, Any] = (None, None, None)
         if self._effect:
-            used = resid_dof > 0
-            effect = (beta[p - 1] * scale if used else 0.0,
-                      math.sqrt(sigma2) / low[p - 1][p - 1] * scale if used else math.inf,
-                      resid_dof if used else 0)
+            if resid_dof <= 0:
+                effect = (0.0, math.inf, 0)
+            elif self._inter:
+                gamma, q = self.slope(beta, low, list(context), 0.0, 1.0)
+                effect = (gamma * scale, math.sqrt(sigma2 * q) * scale, resid_dof)
+            else:
+                effect = (beta[p - 1] * scale, math.sqrt(sigma2) / low[p - 1][p - 1] * scale, resid_dof)
         return PlayerEstimate(value, stderr, [resid_dof] * self.n_arms, count, *effect)
 
     def _min_norm(self, state: State, rows: BoolArray, ctx: FloatArray) -> FloatArray:

@@ -81,10 +81,9 @@ def test_invalid_config(oracle: dict[str, Any]) -> None:
 
 
 def test_refusals() -> None:
-    with pytest.raises(ValidationError, match="thompson with arm_effects=indicator or interactions"):
+    with pytest.raises(ValidationError, match="thompson with arm_effects=indicator is not supported yet"):
         _cfg({"kind": "thompson"}, arm_effects="indicator")
-    with pytest.raises(ValidationError, match="thompson with arm_effects=indicator or interactions"):
-        _cfg({"kind": "thompson"}, context=FEATURES, interactions=["weekend"])
+    _cfg({"kind": "thompson"}, context=FEATURES, interactions=["weekend"])  # value arm effects: supported
     _cfg({"kind": "thompson"}, context=FEATURES)  # context as main effects only: supported
     policy = Policy(_cfg({"kind": "ucbt"}, context=FEATURES))
     with pytest.raises(ValueError, match="has context features: pass"):
@@ -233,4 +232,50 @@ def test_pooled_prior_covers_the_context_coefficients(strategy: dict[str, Any]) 
         for i, pid in enumerate(ids):
             one = policy.fold_one(arms[i].tolist(), rewards[i].tolist(), observed[i].tolist(), ctx[i].tolist())
             got = policy.decide_one(one, 30, *policy.draws_one(player_key(5, pid), 30), prior=batch, context=[w])
+            assert (got.arm, got.probabilities) == (int(d.arms[i]), tuple(d.probabilities[i].tolist()))
+
+
+@pytest.mark.parametrize("pooled", [False, True])
+def test_thompson_with_value_arms_and_an_interaction(pooled: bool) -> None:
+    """Value arm effects moderated by a feature: arm a's draw is shared + gamma O_a with
+    gamma = beta_O + c beta_Oc, so P(best) on the extreme arms is P(gamma > 0) under its t
+    posterior, computed here from the fit directly; the sign flips with the context."""
+    from scipy import special
+
+    oracle = {"kind": "regression", "lags": 0, "interactions": ["weekend"],
+              "context": [{"name": "weekend", "kind": "binary", "missing": False}]}
+    cfg = BanditConfig(arm_values=(-0.2, -0.1, 0.0), strategy={"kind": "thompson"}, oracle=oracle,
+                       pooling={} if pooled else None)
+    policy = Policy(cfg)
+    rng = np.random.default_rng(7)
+    n, t = 30 if pooled else 3, 80
+    arms = rng.integers(0, 3, (n, t))
+    weekend = (rng.random((n, t)) < 0.3).astype(float)
+    o = np.array([-0.2, -0.1, 0.0])[arms]
+    rewards = 5000 + o * (3000 - 8000 * weekend) + rng.normal(0, 150, (n, t))
+    state = policy.fold(arms, rewards, np.ones((n, t), dtype=bool), weekend[:, :, None])
+    prior = fit_prior(cfg, state) if pooled else None
+    assert (prior is not None) == pooled
+    ids = [str(i) for i in range(n)]
+    for w in (0.0, 1.0):
+        today = np.full((n, 1), w)
+        d = policy.decide(state, t + 1, *policy.draws(player_keys(2, ids), t + 1), prior=prior, context=today)
+        assert d.probabilities is not None
+        assert (d.probabilities[:, 1] == 0.0).all()
+        best = 2 if w == 0.0 else 0
+        assert (d.probabilities[:, best] > 0.99).all()
+        if not pooled:  # P(gamma > 0) from the fit itself
+            for i in range(n):
+                x = np.stack([np.ones(t), weekend[i], o[i], weekend[i] * o[i]], axis=1)
+                y = rewards[i] / 10_000
+                beta, *_ = np.linalg.lstsq(x, y, rcond=None)
+                cov = np.linalg.inv(x.T @ x) * ((y - x @ beta) ** 2).sum() / (t - 4)
+                wv = np.array([0.0, 0.0, 1.0, w])
+                z = wv @ beta / np.sqrt(wv @ cov @ wv)
+                np.testing.assert_allclose(d.probabilities[i, 2], special.stdtr(t - 4, z), rtol=1e-9, atol=1e-12)
+        batch = PriorBatch.of(cfg, [prior]) if pooled else None
+        for i in range(3):
+            one = policy.fold_one(arms[i].tolist(), rewards[i].tolist(), [True] * t, weekend[i, :, None].tolist())
+            got = policy.decide_one(one, t + 1, *policy.draws_one(player_key(2, ids[i]), t + 1), prior=batch,
+                                    context=[w])
             assert (got.arm, got.probabilities) == (int(d.arms[i]), tuple(d.probabilities[i].tolist()))

@@ -276,7 +276,7 @@ def context_cases(draw: st.DrawFn, max_t: int = 80) -> tuple[BanditConfig, int, 
     effects = draw(st.sampled_from(["value", "indicator"]))
     inter = draw(st.lists(st.sampled_from(names), unique=True)) if names else []
     if strategy["kind"] == "thompson":
-        effects, inter = "value", []
+        effects = "value"
     oracle = draw(ORACLES.filter(lambda o: o["kind"] == "regression"))
     cfg = BanditConfig(arm_values=base.arm_values, strategy=strategy, forced_pulls=base.forced_pulls,
                        min_propensity=base.min_propensity,

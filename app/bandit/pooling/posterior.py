@@ -126,10 +126,17 @@ def _regression_posterior(
     dof = a["players"] - 1
     stderr = np.where(use[:, None], np.stack(cols, axis=1), est.stderr)
     dofs = np.where(use[:, None], dof[:, None], est.dof)
-    if isinstance(oracle, ContextualRegressionOracle) and not oracle.has_effect:
-        return Estimate(value, stderr, dofs, est.count)
-    effect = np.where(use, beta[p - 1] * scale, 0.0 if est.effect is None else est.effect)
-    effect_se = np.where(use, sigma / low[p - 1][p - 1] * scale, np.inf if est.effect_stderr is None else est.effect_stderr)
+    g, g_se = beta[p - 1] * scale, sigma / low[p - 1][p - 1] * scale
+    if isinstance(oracle, ContextualRegressionOracle):
+        if not oracle.has_effect:
+            return Estimate(value, stderr, dofs, est.count)
+        if oracle.n_coef - 1 != oracle._o:  # interactions: gamma = w'beta in today's context
+            n = lag.shape[0]
+            ctx = oracle.context_of(context, n)
+            gamma, q = oracle.slope(beta, low, [ctx[:, j] for j in range(oracle.n_context)], np.zeros(n), np.ones(n))
+            g, g_se = gamma * scale, sigma * np.sqrt(q) * scale
+    effect = np.where(use, g, 0.0 if est.effect is None else est.effect)
+    effect_se = np.where(use, g_se, np.inf if est.effect_stderr is None else est.effect_stderr)
     effect_dof = np.where(use, dof, 0 if est.effect_dof is None else est.effect_dof)
     return Estimate(value, stderr, dofs, est.count, effect, effect_se, effect_dof)
 
@@ -228,9 +235,10 @@ def _regression_posterior_one(
         return _own_one(oracle, state, with_stderr, context)
     beta = _backward(low, _forward(low, rhs))
     lag: list[float] = state["lag"]
-    contextual = isinstance(oracle, ContextualRegressionOracle)
+    today: list[float] = []
     if isinstance(oracle, ContextualRegressionOracle):
-        xs = oracle.arm_x_one(lag, oracle.context_one(context))
+        today = oracle.context_one(context)
+        xs = oracle.arm_x_one(lag, today)
         value = [_dot(x, beta) * scale for x in xs]
     else:
         head = [1.0] * oracle._icpt + list(lag)
@@ -245,10 +253,14 @@ def _regression_posterior_one(
         z = _forward(low, x)
         stderr.append(sigma * math.sqrt(_dot(z, z)) * scale)
     dof = int(row["players"]) - 1
-    if contextual and not oracle.has_effect:  # type: ignore[attr-defined]
-        return PlayerEstimate(value, stderr, [dof] * len(value), count)
-    return PlayerEstimate(value, stderr, [dof] * len(value), count, beta[p - 1] * scale,
-                          sigma / low[p - 1][p - 1] * scale, dof)
+    g, g_se = beta[p - 1] * scale, sigma / low[p - 1][p - 1] * scale
+    if isinstance(oracle, ContextualRegressionOracle):
+        if not oracle.has_effect:
+            return PlayerEstimate(value, stderr, [dof] * len(value), count)
+        if oracle.n_coef - 1 != oracle._o:  # interactions, as the batch
+            gamma, q = oracle.slope(beta, low, today, 0.0, 1.0)
+            g, g_se = gamma * scale, sigma * math.sqrt(q) * scale
+    return PlayerEstimate(value, stderr, [dof] * len(value), count, g, g_se, dof)
 
 
 def forced_threshold(default: int, config: BanditConfig, prior: PriorBatch) -> Any:
