@@ -20,8 +20,10 @@ from app.bandit import (
     REASONS,
     BanditConfig,
     Policy,
+    PriorBatch,
     decision_uniform_pair,
     decision_uniforms,
+    fit_prior,
     player_key,
     player_keys,
 )
@@ -279,7 +281,7 @@ def context_cases(draw: st.DrawFn, max_t: int = 80) -> tuple[BanditConfig, int, 
         effects = "value"
     oracle = draw(ORACLES.filter(lambda o: o["kind"] == "regression"))
     cfg = BanditConfig(arm_values=base.arm_values, strategy=strategy, forced_pulls=base.forced_pulls,
-                       min_propensity=base.min_propensity,
+                       min_propensity=base.min_propensity, pooling=draw(st.sampled_from([None, {}])),
                        oracle={**oracle, "context": features, "arm_effects": effects, "interactions": inter})
     t = draw(st.integers(0, max_t))
     others = draw(st.integers(1, 3))
@@ -307,8 +309,11 @@ def _check_context(cfg: BanditConfig, player: int, hist: list[Any], ctx: list[An
         _assert_estimate_row(policy.oracle.estimate_one(one, with_stderr, *one_args),
                              policy.oracle.estimate(batch, with_stderr, *batch_args), player)
     ids = [f"p{i}" for i in range(len(hist))]
-    d = policy.decide(batch, day, *policy.draws(player_keys(99, ids), day), context=today)
-    got = policy.decide_one(one, day, *policy.draws_one(player_key(99, ids[player]), day), context=enc[player][t])
+    prior = fit_prior(cfg, batch) if cfg.pooling is not None else None  # the players' own prior
+    pooled = None if prior is None else PriorBatch.of(cfg, [prior])
+    d = policy.decide(batch, day, *policy.draws(player_keys(99, ids), day), prior=prior, context=today)
+    got = policy.decide_one(one, day, *policy.draws_one(player_key(99, ids[player]), day), prior=pooled,
+                            context=enc[player][t])
     assert (got.arm, _bits(got.propensity), got.forced) == (
         int(d.arms[player]), d.propensity[player].tobytes(), bool(d.forced[player]))
     assert _bits(got.probabilities) == d.probabilities[player].tobytes()
