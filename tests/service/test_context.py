@@ -109,7 +109,10 @@ def test_a_context_the_features_do_not_accept_writes_nothing(api: Api, db_url: s
 
 
 def test_what_context_is_not_supported_with_yet(api: Api) -> None:
-    _, key = api.experiment_with_key(**CONFIG)
+    exp_id, key = api.experiment_with_key(**CONFIG)
+    r = api.c.post(f"/experiments/{exp_id}/evaluate", json={"candidates": [{"name": "ctx", **CONFIG}]},
+                   headers=ADMIN)
+    assert_problem(r, 422, "candidate_with_context")
     r = api.c.post("/players/p/plan", json={"start_date": _date(1), "days": 2}, headers=key)
     assert_problem(r, 422, "plan_with_context")
     r = api.c.post("/experiments", json={"name": "pooled", "arms": [{"name": "A", "value": 0.0},
