@@ -20,6 +20,7 @@ __all__ = [
     "Chunk",
     "SnapshotRow",
     "by_period",
+    "contexts",
     "get",
     "history_chunks",
     "insert",
@@ -184,6 +185,18 @@ def _history_query(backend: str) -> Any:
 
 
 _HISTORY = {name: Prepared(_history_query(name)) for name in BACKENDS}
+
+
+def contexts(session: Connection, lo: int, hi: int, cutoff: dt.datetime) -> list[tuple[int, int, str]]:
+    """(player_id, day, context JSON text) of the decisions ``history_chunks`` reads for the player
+    id range [lo, hi] that have a stored context (an experiment with context features)."""
+    rows = session.execute(
+        select(_dec.c.player_id, _dec.c.day, _dec.c.context).where(
+            (_dec.c.player_id >= lo) & (_dec.c.player_id <= hi) & _dec.c.steps.is_not(None)
+            & (_dec.c.rewarded_at <= cutoff) & (_dec.c.created_at <= cutoff) & _dec.c.context.is_not(None)
+        )
+    ).all()
+    return [(int(r[0]), int(r[1]), str(r[2])) for r in rows]
 
 # Columns of a chunk's rewarded decisions: player_id, day (1-based), arm_index, steps.
 Chunk = tuple[npt.NDArray[np.int64], ...]

@@ -14,7 +14,6 @@ from app.bandit.config import (
     MAX_FORCED_PULLS,
     MIN_ARMS,
     PoolingConfig,
-    RegressionOracleConfig,
 )
 from app.schemas.common import RequestModel, ResponseModel, StorableStr, timestamp_text
 
@@ -167,9 +166,6 @@ class ExperimentConfig(RequestModel):
     def _check(self) -> ExperimentConfig:
         _unique_arm_names(self.arms)
         self.bandit_config()  # the core's own checks
-        if self.pooling is not None and isinstance(self.oracle, RegressionOracleConfig) and self.oracle.context:
-            raise ValueError("pooling with context features is not supported by the service yet (the prior "
-                             "computation does not read the decisions' contexts)")
         return self
 
     def bandit_config(self) -> BanditConfig:

@@ -8,9 +8,11 @@ import datetime as dt
 import json
 from typing import Any
 
+import numpy as np
 from sqlalchemy import create_engine, text
 
-from app.bandit import BanditConfig, Policy, player_key
+from app.bandit import BanditConfig, Policy, PriorBatch, fit_prior, player_key
+from app.bandit.pooling import Prior
 from tests.service.conftest import ADMIN, Api, assert_problem
 
 START = dt.date(2024, 6, 1)
@@ -115,8 +117,50 @@ def test_what_context_is_not_supported_with_yet(api: Api) -> None:
     assert_problem(r, 422, "candidate_with_context")
     r = api.c.post("/players/p/plan", json={"start_date": _date(1), "days": 2}, headers=key)
     assert_problem(r, 422, "plan_with_context")
-    r = api.c.post("/experiments", json={"name": "pooled", "arms": [{"name": "A", "value": 0.0},
-                                                                    {"name": "B", "value": 1.0}],
-                                         "strategy": {"kind": "ucbt"}, "oracle": ORACLE, "pooling": {}},
-                   headers=ADMIN)
-    assert r.status_code == 422 and "pooling with context features" in r.text
+
+
+def _weekend(day: int) -> dict[str, Any] | None:
+    return None if day % 7 == 0 else {"weekend": day % 3 == 0}  # none sent: missing, the default false
+
+
+def test_a_prior_snapshot_folds_each_decision_in_its_context(api: Api) -> None:
+    """Pooling with context features: the snapshot's prior is the core's fit_prior over every
+    player's history folded with its decisions' stored contexts, and the next decisions are the
+    core's pooled decisions in their day's context."""
+    small = {**ORACLE, "lags": 0, "context": FEATURES[:1]}  # 6 coefficients: fitted from 10 days
+    config = {**CONFIG, "strategy": {"kind": "ucbt"}, "oracle": small, "pooling": {"kind": "empirical_bayes"}}
+    exp_id, key = api.experiment_with_key(seed=5, **config)
+    players = [f"p{i}" for i in range(6)]
+    for day in range(1, 11):
+        for i, p in enumerate(players):
+            d = _next(api, key, p, day, _weekend(day + i))
+            assert d.status_code == 201, d.text
+            weekend = (day + i) % 3 == 0
+            steps = 3000 + 300 * i + (2500 if weekend == (d.json()["arm"]["index"] == 1) else 0) + 31 * day
+            assert api.reward(key, p, d.json()["decision_id"], steps).status_code == 201
+    r = api.c.post(f"/experiments/{exp_id}/priors", headers=ADMIN)
+    assert r.status_code == 201, r.text
+    snap = r.json()
+    assert snap["pooled"] is True and snap["players"] == 6
+    policy = Policy(BanditConfig(arm_values=(-0.2, -0.1, 0.0), **{k: v for k, v in config.items()}))
+    histories = {p: api.c.get(f"/players/{p}/history", headers=key).json()["items"] for p in players}
+
+    def basis(items: list[dict[str, Any]]) -> tuple[list[int], list[float], list[bool], list[list[float]]]:
+        return ([h["arm"]["index"] for h in items], [float(h["steps"] or 0) for h in items],
+                [h["steps"] is not None for h in items], [policy.encode_context(h["context"]) for h in items])
+
+    cols = [basis(histories[p]) for p in players]
+    state = policy.fold(np.array([c[0] for c in cols]), np.array([c[1] for c in cols]),
+                        np.array([c[2] for c in cols]), np.array([c[3] for c in cols]))
+    want = fit_prior(policy.config, state)
+    assert want is not None and Prior.from_json(json.dumps(snap["params"])).params == want.params
+    batch = PriorBatch.of(policy.config, [want])
+    for i, p in enumerate(players):
+        sent = _weekend(11 + i)
+        d = _next(api, key, p, 11, sent).json()
+        assert d["prior_snapshot_id"] == snap["id"]
+        kept = None if sent is None else {k: v for k, v in sent.items() if v is not None}
+        one = policy.fold_one(*basis(histories[p]))
+        got = policy.decide_one(one, 11, *policy.draws_one(player_key(5, p), 11), prior=batch,
+                                context=policy.encode_context(kept))
+        assert (d["arm"]["index"], tuple(d["probabilities"]), d["reason"]) == (got.arm, got.probabilities, got.reason)

@@ -54,13 +54,17 @@ def _concat(compiled: CompiledVersion, states: Sequence[State]) -> State:
     return {key: np.concatenate([s[key] for s in states], axis=-1 if key in last else 0) for key in states[0]}
 
 
-def _fold_chunk(compiled: CompiledVersion, cols: repo.Chunk) -> tuple[State, int, int]:
+def _fold_chunk(compiled: CompiledVersion, cols: repo.Chunk,
+                contexts: Sequence[tuple[int, int, str]] = ()) -> tuple[State, int, int]:
     """The states of a chunk's players (those with a reward, ascending id) from the columns of
     their rewarded decisions (player_id, day, arm_index, steps), each placed at its player's
     row and day; the days between are unobserved, which the fold passes over unchanged, so the
-    state is the player's next-arm state at the cut-off. With the chunk's players and rewards."""
+    state is the player's next-arm state at the cut-off. With the chunk's players and rewards.
+    ``contexts``: the stored contexts of the chunk's decisions (player_id, day, JSON text), for a
+    version with context features: each observation's columns as next-arm encodes them (none
+    stored: every feature missing; what the version's features do not accept: missing)."""
     player_ids, days, arm_index, steps = cols
-    _, player = np.unique(player_ids, return_inverse=True)
+    uniq, player = np.unique(player_ids, return_inverse=True)
     n = int(player.max()) + 1
     horizon = int(days.max())
     day = days - 1
@@ -70,7 +74,15 @@ def _fold_chunk(compiled: CompiledVersion, cols: repo.Chunk) -> tuple[State, int
     arms[player, day] = arm_index
     observed[player, day] = True
     rewards[player, day] = steps.astype(np.float64)
-    return compiled.policy.fold(arms, rewards, observed), n, int(steps.size)
+    policy = compiled.policy
+    if not policy.context_columns:
+        return policy.fold(arms, rewards, observed), n, int(steps.size)
+    ctx = np.tile(np.array(policy.encode_context(None), dtype=np.float64), (n, horizon, 1))
+    for pid, d, text in contexts:
+        row = int(np.searchsorted(uniq, pid))
+        if row < n and uniq[row] == pid and d <= horizon:  # the chunk's players (the id range may hold others)
+            ctx[row, d - 1] = policy.encode_context(json.loads(text), strict=False)
+    return policy.fold(arms, rewards, observed, ctx), n, int(steps.size)
 
 
 def _check_finite(text: str) -> None:
@@ -110,11 +122,12 @@ def compute_prior(
             conn = conn.execution_options(isolation_level="REPEATABLE READ")
         with conn.begin():
             ids = repo.player_ids(conn, experiment_id)
-            for _, cols in repo.history_chunks(conn, ids, cutoff, players_per_chunk):
+            for chunk, cols in repo.history_chunks(conn, ids, cutoff, players_per_chunk):
                 if cols is None:
                     continue
+                stored = repo.contexts(conn, chunk[0], chunk[-1], cutoff) if compiled.policy.context_columns else []
                 try:
-                    state, n, seen = _fold_chunk(compiled, cols)
+                    state, n, seen = _fold_chunk(compiled, cols, stored)
                 except Exception as exc:  # the numbers (or a row the core cannot fold), not the database
                     raise ComputationFailed(
                         f"folding the histories failed: {type(exc).__name__}: {exc}", code="prior_computation_failed"
