@@ -8,7 +8,13 @@ from typing import Annotated, Literal
 from pydantic import AwareDatetime, BeforeValidator, Field, StrictBool, StrictInt, model_validator
 
 from app.bandit import BanditConfig, OracleConfig, StrategyConfig
-from app.bandit.config import MAX_ABS_ARM_VALUE, MAX_ARMS, MAX_FORCED_PULLS, MIN_ARMS, PoolingConfig
+from app.bandit.config import (
+    MAX_ABS_ARM_VALUE,
+    MAX_ARMS,
+    MAX_FORCED_PULLS,
+    MIN_ARMS,
+    PoolingConfig,
+)
 from app.schemas.common import RequestModel, ResponseModel, StorableStr, timestamp_text
 
 __all__ = [
