@@ -154,19 +154,60 @@ def _arm_means(total: FloatArray, count: FloatArray, n_a: FloatArray, n_i: Float
     return mean + shift[:, None]
 
 
+class _Moments:
+    """The mean oracle's per-player, per-arm moments of a batch in canonical order (N, G, K):
+    counts, sums, the players' means and sums of squared deviations, and their sums over players."""
+
+    def __init__(self, count: FloatArray, total: FloatArray, sumsq: FloatArray) -> None:
+        self.count, self.total = count, total
+        self.seen = count > 0
+        self.safe_n = np.where(self.seen, count, 1)
+        self.ybar = total / self.safe_n
+        ss = np.where(count > 1, np.maximum(sumsq - total * self.ybar, 0.0), 0.0)
+        self.n_a = count.sum(axis=0)  # (G, K) whole numbers: exact
+        self.n_i = _arm_sum(count)  # (N, G)
+        self.dof_a = (count - 1).clip(0).sum(axis=0)
+        self.ss_a = _ssum(ss)
+
+    @classmethod
+    def of(cls, state: State, group: int) -> _Moments:
+        return cls(*_canonical(state, group))
+
+
+def _mean_priors(m: _Moments, min_players: int, mean: FloatArray, tau2: FloatArray, var_m: FloatArray,
+                 sigma2: FloatArray, extra: Callable[[int], dict[str, Any]]) -> list[Prior | None]:
+    """The mean oracle's prior of each group (``extra(g)``: the model's own parameters), or None
+    where an arm has fewer than ``min_players`` players or a non-finite or non-positive estimate."""
+    k = m.seen.sum(axis=0)
+    good = (k >= min_players) & (sigma2 > 0.0) & np.isfinite(sigma2) & np.isfinite(mean) & np.isfinite(tau2)
+    good &= np.isfinite(var_m) & (var_m > 0.0)
+    usable = good.all(axis=-1)
+    players = (m.n_i > 0).sum(axis=0)
+    observations = m.n_a.sum(axis=-1)
+    out: list[Prior | None] = []
+    for g in range(usable.shape[0]):
+        if not usable[g]:
+            out.append(None)
+            continue
+        params = {
+            "oracle": "mean",
+            "mean": mean[g].tolist(),
+            "tau2": tau2[g].tolist(),
+            "mean_var": var_m[g].tolist(),
+            "sigma2": sigma2[g].tolist(),
+            "players": [int(x) for x in k[g].tolist()],
+            **extra(g),
+        }
+        out.append(Prior(params, int(players[g]), int(observations[g])))
+    return out
+
+
 def _fit_mean(state: State, group: int, min_players: int) -> list[Prior | None]:
-    count, total, sumsq = _canonical(state, group)  # (N, G, K)
-    seen = count > 0
-    safe_n = np.where(seen, count, 1)
-    ybar = total / safe_n
-    ss = np.where(count > 1, np.maximum(sumsq - total * ybar, 0.0), 0.0)
-    n_a = count.sum(axis=0)  # (G, K) whole numbers: exact
-    n_i = _arm_sum(count)  # (N, G)
+    m = _Moments.of(state, group)
+    count, total, seen, safe_n, n_a, n_i = m.count, m.total, m.seen, m.safe_n, m.n_a, m.n_i
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        dof_a = (count - 1).clip(0).sum(axis=0)
-        ss_a = _ssum(ss)
-        sigma2 = ss_a / dof_a  # (G, K)
-        sigma2_all = _arm_sum(ss_a) / dof_a.sum(axis=-1)  # (G,)
+        sigma2 = m.ss_a / m.dof_a  # (G, K)
+        sigma2_all = _arm_sum(m.ss_a) / m.dof_a.sum(axis=-1)  # (G,)
         mean = _arm_means(total, count, n_a, n_i)
         # Each arm's contrast with the player's other observations, and its sampling variance.
         resid = total - count * mean
@@ -180,27 +221,7 @@ def _fit_mean(state: State, group: int, min_players: int) -> list[Prior | None]:
         tau2 = np.repeat(tau[:, None], count.shape[-1], axis=1)  # (G, K)
         w = np.where(seen, 1.0 / (sigma2 / safe_n + tau2), 0.0)
         var_m = 1.0 / _ssum(w)
-    k = seen.sum(axis=0)
-    good = (k >= min_players) & (sigma2 > 0.0) & np.isfinite(sigma2) & np.isfinite(mean) & np.isfinite(tau2)
-    good &= np.isfinite(var_m) & (var_m > 0.0)
-    usable = good.all(axis=-1)
-    players = (n_i > 0).sum(axis=0)
-    observations = n_a.sum(axis=-1)
-    out: list[Prior | None] = []
-    for g in range(usable.shape[0]):
-        if not usable[g]:
-            out.append(None)
-            continue
-        params = {
-            "oracle": "mean",
-            "mean": mean[g].tolist(),
-            "tau2": tau2[g].tolist(),
-            "mean_var": var_m[g].tolist(),
-            "sigma2": sigma2[g].tolist(),
-            "players": [int(x) for x in k[g].tolist()],
-        }
-        out.append(Prior(params, int(players[g]), int(observations[g])))
-    return out
+    return _mean_priors(m, min_players, mean, tau2, var_m, sigma2, lambda g: {})
 
 
 def _fit_mean_effects(state: State, group: int, min_players: int, with_levels: bool) -> list[Prior | None]:
@@ -219,17 +240,11 @@ def _fit_mean_effects(state: State, group: int, min_players: int, with_levels: b
     - tau^2 = T - s^2; a spread without enough terms to estimate it is 0 (the first days' prior
       pools the arm means alone).
     """
-    count, total, sumsq = _canonical(state, group)  # (N, G, K)
-    seen = count > 0
-    safe_n = np.where(seen, count, 1)
-    ybar = total / safe_n
-    ss = np.where(count > 1, np.maximum(sumsq - total * ybar, 0.0), 0.0)
-    n_a = count.sum(axis=0)
-    n_i = _arm_sum(count)
+    m = _Moments.of(state, group)
+    count, total, seen, safe_n, ybar, n_a, n_i = m.count, m.total, m.seen, m.safe_n, m.ybar, m.n_a, m.n_i
+    dof_a, ss_a = m.dof_a, m.ss_a
     n_arms = count.shape[-1]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        dof_a = (count - 1).clip(0).sum(axis=0)
-        ss_a = _ssum(ss)
         sigma2_all = _arm_sum(ss_a) / dof_a.sum(axis=-1)  # (G,)
         # Before any player has two pulls of an arm: the spread of single observations about
         # their arm's pooled mean, an upper reading of sigma^2 (it holds the players' spread too).
@@ -264,29 +279,10 @@ def _fit_mean_effects(state: State, group: int, min_players: int, with_levels: b
             level_var = np.zeros_like(total_var)
         tau2 = total_var - level_var
         var_m = 1.0 / _ssum(w)
-    k = seen.sum(axis=0)
-    good = (k >= min_players) & (sigma2 > 0.0) & np.isfinite(sigma2) & np.isfinite(mean)
-    good &= np.isfinite(var_m) & (var_m > 0.0)
-    usable = good.all(axis=-1)
-    players = (n_i > 0).sum(axis=0)
-    observations = n_a.sum(axis=-1)
-    out: list[Prior | None] = []
-    for g in range(usable.shape[0]):
-        if not usable[g]:
-            out.append(None)
-            continue
-        params = {
-            "oracle": "mean",
-            "model": "effects" if with_levels else "arms",
-            "mean": mean[g].tolist(),
-            "tau2": [float(tau2[g])] * n_arms,
-            "level_var": float(level_var[g]),
-            "mean_var": var_m[g].tolist(),
-            "sigma2": sigma2[g].tolist(),
-            "players": [int(x) for x in k[g].tolist()],
-        }
-        out.append(Prior(params, int(players[g]), int(observations[g])))
-    return out
+    model = "effects" if with_levels else "arms"
+    tau2_a = np.repeat(tau2[:, None], n_arms, axis=1)  # one spread for all arms, (G, K)
+    return _mean_priors(m, min_players, mean, tau2_a, var_m, sigma2,
+                        lambda g: {"model": model, "level_var": float(level_var[g])})
 
 
 def _fit_regression(oracle: RegressionOracle, state: State, group: int, min_players: int) -> list[Prior | None]:
