@@ -135,9 +135,15 @@ class TargetView:
 
 def target_view(
     config: BanditConfig, log: LoggedDecisions, fallback: FloatArray | None = None, *,
-    clip: bool = True, rows_per_coef: float = ROWS_PER_COEF,
+    clip: bool = True, rows_per_coef: float = ROWS_PER_COEF, context: FloatArray | None = None,
 ) -> TargetView:
     """The target's distribution and direct model at every position of ``log``, by the core.
+
+    ``context`` (n, T, c): each position's context encoded under the *target's* features
+    (``Policy.encode_context``; padding positions any value), for a target whose oracle has
+    context features: its distribution and model at a decision are computed in that decision's
+    context, and each earlier observation is folded with its own, as the live policy does. A
+    target without features ignores it (None is then fine).
 
     One pass over the positions for all players at once: the target's oracle state is updated
     with each day's logged arm, reward and observed flag, as the engine and the service fold a
@@ -161,6 +167,10 @@ def target_view(
     k = policy.n_arms
     if log.probabilities.shape[2] != k:
         raise ValueError(f"the log has {log.probabilities.shape[2]} arms, the target {k}")
+    if policy.context_columns and context is None:
+        raise ValueError("this target has context features: pass each logged decision's context")
+    if context is not None and context.shape != (n, horizon, policy.context_columns):
+        raise ValueError(f"context must be (n_players, T, {policy.context_columns}), not {context.shape}")
     used = log.used
     if fallback is None:
         fallback = np.full(n, float(log.rewards[used].mean()) if used.any() else 0.0)
@@ -181,10 +191,12 @@ def target_view(
         mask = None if log.available is None else log.available[:, t]
         if mask is not None:  # padding positions have no available set: every arm
             mask = mask | ~mask.any(axis=1, keepdims=True)
-        target = policy.decide(state, t + 1, zeros, zeros, halves, available=mask).probabilities
+        today = None if context is None or not policy.contextual else context[:, t]
+        target = policy.decide(state, t + 1, zeros, zeros, halves, available=mask, context=today).probabilities
         assert target is not None
         probabilities[:, t] = target
-        value = oracle.estimate(state).value
+        value = (oracle.estimate(state, False, today) if policy.contextual  # type: ignore[call-arg]
+                 else oracle.estimate(state)).value
         if means is not None:
             thin = state["rows"] < min_rows
             if thin.any():
@@ -194,7 +206,7 @@ def target_view(
         if clip:
             q = np.where((seen_n > 0)[:, None], np.clip(q, low[:, None], high[:, None]), q)
         model[:, t] = q
-        state = policy.update(state, arms[:, t], rewards[:, t], observed[:, t])
+        state = policy.update(state, arms[:, t], rewards[:, t], observed[:, t], today)
         seen_sum += rewards[:, t]
         seen_n += observed[:, t]
         low = np.where(observed[:, t], np.minimum(low, rewards[:, t]), low)
@@ -384,6 +396,7 @@ def summarise(sums: PlayerSums, *, dr: str = "model+weight") -> Evaluation:
     )
 
 
-def evaluate(log: LoggedDecisions, target: BanditConfig) -> Evaluation:
-    """Evaluate ``target`` on ``log``: ``summarise(player_sums(log, target_view(target, log)))``."""
-    return summarise(player_sums(log, target_view(target, log)))
+def evaluate(log: LoggedDecisions, target: BanditConfig, context: FloatArray | None = None) -> Evaluation:
+    """Evaluate ``target`` on ``log`` (``context``: as ``target_view``'s):
+    ``summarise(player_sums(log, target_view(target, log, context=context)))``."""
+    return summarise(player_sums(log, target_view(target, log, context=context)))

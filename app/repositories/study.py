@@ -19,10 +19,12 @@ from app.repositories._util import utc
 
 __all__ = [
     "ArmTotals",
+    "ContextGroup",
     "DayAggregate",
     "DayArmCount",
     "ExportRow",
     "arm_totals",
+    "context_groups",
     "count_decisions",
     "day_aggregates",
     "day_arm_counts",
@@ -61,13 +63,13 @@ def _probabilities_text() -> Any:
 
 def evaluation_rows(session: Connection, experiment_id: int, batch: int = 20_000) -> Iterator[list[Any]]:
     """Batches of (player, day, arm_index, steps, propensity, probabilities JSON text or None,
-    config_version, available_arms JSON text or None, delivered, plan_id, date) rows ordered by player and day,
-    streamed (a server-side cursor on PostgreSQL)."""
+    config_version, available_arms JSON text or None, delivered, plan_id, date, context JSON text or None)
+    rows ordered by player and day, streamed (a server-side cursor on PostgreSQL)."""
     stmt = (
         select(
             _dec.c.player_id, _dec.c.day, _dec.c.arm_index, _dec.c.steps, _dec.c.propensity,
             _probabilities_text(), _dec.c.config_version, sql_cast(_dec.c.available_arms, Text), _dec.c.delivered,
-            _dec.c.plan_id, _dec.c.date,
+            _dec.c.plan_id, _dec.c.date, _dec.c.context,
         )
         .where(_scope(experiment_id))
         .order_by(_dec.c.player_id, _dec.c.day)
@@ -218,3 +220,29 @@ def arm_totals(session: Connection, experiment_id: int) -> tuple[list[ArmTotals]
     ).scalar_one()
     return [ArmTotals(int(r[0]), int(r[1]), int(r[2]), float(r[3]), float(r[4]), int(r[5]), int(r[6]))
             for r in rows], int(players)
+
+
+@dataclass(frozen=True)
+class ContextGroup:
+    """The decisions of one (stored context text, arm index): the JSON text is parsed by the caller,
+    once per distinct text."""
+
+    context: str | None
+    arm_index: int
+    decisions: int
+    rewards: int
+    steps_sum: float
+    steps_sq: float
+
+
+def context_groups(session: Connection, experiment_id: int) -> list[ContextGroup]:
+    """The experiment's decisions grouped by stored context and arm (the report by context level)."""
+    rows = session.execute(
+        select(
+            _dec.c.context, _dec.c.arm_index, func.count(), func.count(_dec.c.steps),
+            func.coalesce(func.sum(_steps()), 0.0), func.coalesce(func.sum(_steps() * _steps()), 0.0),
+        )
+        .where(_scope(experiment_id))
+        .group_by(_dec.c.context, _dec.c.arm_index)
+    ).all()
+    return [ContextGroup(r[0], int(r[1]), int(r[2]), int(r[3]), float(r[4]), float(r[5])) for r in rows]

@@ -45,7 +45,8 @@ class NextArmRequest(RequestModel):
         "backend used while it could not reach Stride: stored with reason plan, the plan's probabilities and a "
         "reference to the plan. Idempotent; a date already decided otherwise answers 409 date_decided with the "
         "existing decision; another player's or experiment's plan 404 plan_not_found; a date outside the plan 422 "
-        "date_not_in_plan. Not combined with available_arms (the plan's own set applies).",
+        "date_not_in_plan. Not combined with available_arms (the plan's own set applies). With a context, it must "
+        "equal the context the plan decided that date in (422 plan_with_context otherwise): the plan fixed it.",
     )
     context: Annotated[dict[Annotated[str, Field(max_length=64)], Any], Field(max_length=32)] | None = Field(
         None,
@@ -59,6 +60,9 @@ class NextArmRequest(RequestModel):
 MAX_PLAN_DAYS = 14
 
 
+ContextValues = Annotated[dict[Annotated[str, Field(max_length=64)], Any], Field(max_length=32)]
+
+
 class PlanRequest(RequestModel):
     start_date: IsoDate = Field(description="The plan's first date (after the player's latest decision).")
     days: Annotated[StrictInt, Field(ge=1, le=MAX_PLAN_DAYS, description="How many dates, 1..14.")]
@@ -66,6 +70,14 @@ class PlanRequest(RequestModel):
         min_length=1, max_length=MAX_ARMS,
         description="The arms the plan may choose on every date (default: every arm), as for next-arm.",
     )] | None = None
+    contexts: Annotated[dict[IsoDate, ContextValues], Field(max_length=MAX_PLAN_DAYS)] | None = Field(
+        None,
+        description="The context known in advance per planned date (docs/context.md), e.g. "
+        "{\"2026-03-02\": {\"weekend\": true}}: each date's values checked as next-arm's context (422 "
+        "invalid_context with the date); a feature not given for a date, or a date not given, is missing. A "
+        "date outside the plan answers 422 context_date_not_in_plan. The plan decides each date in its context "
+        "and records it with the date's decision.",
+    )
 
 
 class PlanDay(ResponseModel):
@@ -76,6 +88,8 @@ class PlanDay(ResponseModel):
     probabilities: list[float]
     reason: str = Field(description="The branch of the policy that chose the arm (as a decision's reason).")
     forced: bool
+    context: dict[str, Any] | None = Field(
+        None, description="The context the date was decided in (the features given a value); null: none given.")
 
 
 class PlanOut(ResponseModel):

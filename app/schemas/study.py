@@ -128,6 +128,25 @@ class ArmTotal(ResponseModel):
     delivery_rate: float | None = Field(None, description="delivered / delivery_reports; null: none reported.")
 
 
+class ContextLevel(ResponseModel):
+    level: str = Field(description="The level: true / false (binary), a level (categorical), a bin [a, b) of the "
+                       "declared range (numeric; the last bin includes high), or missing (no value, or one the "
+                       "current features do not accept).")
+    decisions: int
+    rewards: int
+    mean_steps: float | None = Field(description="The mean reward of the level's rewarded decisions.")
+    se: float | None
+    arm_shares: list[float] = Field(description="Each arm's share of the level's decisions (arm-index order).")
+    arm_mean_steps: list[float | None] = Field(
+        description="Each arm's mean reward at this level (arm-index order; null: no reward).")
+
+
+class ContextFeatureReport(ResponseModel):
+    name: str
+    kind: str = Field(description="numeric, binary or categorical.")
+    levels: list[ContextLevel]
+
+
 class StudyReport(ResponseModel):
     experiment_id: int
     name: str
@@ -138,3 +157,7 @@ class StudyReport(ResponseModel):
     missing_share: float | None
     versions: list[VersionReport]
     arms: list[ArmTotal]
+    context: list[ContextFeatureReport] = Field(
+        default_factory=list,
+        description="Per context feature of the current version (docs/context.md; empty without features), every "
+        "decision of the experiment by the level of its stored context: decisions, mean reward and arm mix.")

@@ -8,6 +8,11 @@ A decision is evaluated when it has steps and a logged distribution (and, with `
 made with that version). Every rewarded decision, evaluated or not, is in the history the
 targets fold, so leaving out a decision made before distributions were logged does not change
 the histories of later ones.
+
+A candidate with context features (docs/context.md) is computed at each decision in that
+decision's stored context, each earlier observation folded with its own, all read under the
+candidate's features as next-arm reads stored contexts (``app.services.context``): a value the
+candidate's features do not accept, or a feature the decision had no value for, is missing.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from app.schemas.study import (
     LoggedValue,
 )
 from app.services import experiments as experiments_service
+from app.services.context import context_grid, stored_columns
 from app.services.errors import Invalid, TooLarge
 from app.services.experiments import VersionCache
 
@@ -49,13 +55,19 @@ class EvaluationInput:
     evaluated: ope.LoggedDecisions  # observed only where evaluated
     excluded: int
     planned: tuple[Planned, ...] = ()  # the decisions recorded from offline plans
+    # the decisions' stored contexts (JSON text, None: none sent; empty: none has one) at their
+    # (row, col) of the arrays, read under each contextual candidate's features
+    contexts: tuple[str | None, ...] = ()
+    row: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
+    col: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 @dataclass(frozen=True)
 class Planned:
     """A decision recorded from an offline plan, at (row, col) of the arrays: its basis is the
     history the plan saw plus the plan's earlier days without rewards, decided on study day ``day``
-    among ``available`` (None: every arm)."""
+    among ``available`` (None: every arm); ``contexts``: the context values of each of those
+    decisions (None: none), ``context`` the planned date's own."""
 
     row: int
     col: int
@@ -64,6 +76,8 @@ class Planned:
     observed: list[bool]
     day: int
     available: list[bool] | None
+    contexts: list[dict[str, object] | None] = dataclasses.field(default_factory=list)
+    context: dict[str, object] | None = None
 
 
 def target_configs(arm_values: tuple[float, ...], candidates: list[Candidate]) -> list[BanditConfig]:
@@ -84,9 +98,6 @@ def target_configs(arm_values: tuple[float, ...], candidates: list[Candidate]) -
             where = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in errors)
             raise Invalid(f"candidate {c.name!r} does not validate: {where}", code="validation_error",
                           title="Validation error", errors=errors) from None
-        if getattr(config.oracle, "contextual", False):
-            raise Invalid(f"candidate {c.name!r}: a contextual regression oracle (context, indicator arm effects or "
-                          "interactions) is not supported by the evaluation yet", code="candidate_with_context")
         out.append(config)
     return out
 
@@ -119,6 +130,7 @@ def load_log(
     undelivered = np.zeros(total, dtype=bool)  # reported undelivered, under the rule "ignore"
     plan_ids: list[str | None] = [None] * total
     dates: list[dt.date | None] = [None] * total
+    contexts: list[str | None] = [None] * total
     ignore = compiled.config.undelivered == "ignore"
     n = 0
     for part in repo.evaluation_rows(session, experiment_id):
@@ -133,10 +145,12 @@ def load_log(
         _fill_available(avail[n:n + m], cols[7])
         if ignore:
             undelivered[n:n + m] = [v is not None and not v for v in cols[8]]
-        plan_ids[n:n + m], dates[n:n + m] = cols[9], cols[10]
+        plan_ids[n:n + m], dates[n:n + m], contexts[n:n + m] = cols[9], cols[10], cols[11]
         n += m
     data = _arrays(experiment_id, body.version, arm_values, pid[:n], day[:n], arm[:n], steps[:n],
                    prop[:n], ver[:n], probs[:n], avail[:n], undelivered[:n])
+    if any(c is not None for c in contexts[:n]):
+        data = dataclasses.replace(data, contexts=tuple(contexts[:n]))
     if any(p is not None for p in plan_ids[:n]):
         data = dataclasses.replace(data, planned=_planned(session, pid[:n], day[:n], plan_ids[:n], dates[:n], k))
     return data
@@ -155,12 +169,14 @@ def _planned(session: Connection, pid: np.ndarray, day: np.ndarray, plan_ids: li
             continue
         basis = plan.basis
         mask = None if plan.available_arms is None else [a in plan.available_arms for a in range(k)]
+        before = list(basis.get("contexts") or [None] * len(basis["arms"]))
         out.append(Planned(
             int(row[j]), int(day[j]) - 1,
             [int(a) for a in basis["arms"]] + [int(e["arm"]) for e in plan.entries[:offset]],
             [float(x) for x in basis["rewards"]] + [0.0] * offset,
             [bool(x) for x in basis["observed"]] + [False] * offset,
             plan.first_day + offset, mask,
+            before + [e.get("context") for e in plan.entries[:offset]], plan.entries[offset].get("context"),
         ))
     return tuple(out)
 
@@ -229,7 +245,8 @@ def _arrays(
     history = ope.LoggedDecisions(arms, rewards, grid(learnt, False, bool), propensity, full, valid, available)
     subset = ope.LoggedDecisions(arms, rewards, grid(evaluated, False, bool), propensity, full, valid, available)
     excluded = int((rewarded & ~has_probs & (ver == version if version is not None else True)).sum())
-    return EvaluationInput(experiment_id, version, arm_values, history, subset, excluded)
+    return EvaluationInput(experiment_id, version, arm_values, history, subset, excluded,
+                           row=row.astype(np.int64), col=col.astype(np.int64))
 
 
 def _finite(x: float | None) -> float | None:
@@ -254,10 +271,22 @@ def _on_plan_bases(config: BanditConfig, view: ope.TargetView, planned: tuple[Pl
     probabilities = view.probabilities.copy()
     halves = [0.5] * policy.n_arms  # a sampling target's draws: its arm is not used here
     for p in planned:
-        state = policy.fold_one(p.arms, p.rewards, p.observed)
-        probabilities[p.row, p.col] = policy.decide_one(state, p.day, 0.0, 0.0, halves,
-                                                        available=p.available).probabilities
+        if policy.contextual:
+            state = policy.fold_one(p.arms, p.rewards, p.observed, [stored_columns(policy, c) for c in p.contexts])
+            today = stored_columns(policy, p.context)
+        else:
+            state, today = policy.fold_one(p.arms, p.rewards, p.observed), None
+        probabilities[p.row, p.col] = policy.decide_one(state, p.day, 0.0, 0.0, halves, available=p.available,
+                                                        context=today).probabilities
     return ope.TargetView(probabilities, view.model)
+
+
+def _context(config: BanditConfig, data: EvaluationInput) -> np.ndarray | None:
+    """Every position's stored context under the candidate's features (None: it has none)."""
+    policy = Policy(config)
+    if not policy.context_columns:
+        return None
+    return context_grid(policy, data.contexts, data.row, data.col, data.history.arms.shape)
 
 
 def evaluate_candidates(data: EvaluationInput, candidates: list[Candidate]) -> EvaluateResponse:
@@ -267,7 +296,8 @@ def evaluate_candidates(data: EvaluationInput, candidates: list[Candidate]) -> E
     results, logged, decisions, players = [], LoggedValue(mean_steps=None, se=None), 0, 0
     for cand, config in zip(candidates, configs, strict=True):
         if data.evaluated.used.any():
-            view = _on_plan_bases(config, ope.target_view(config, data.history), data.planned)
+            view = ope.target_view(config, data.history, context=_context(config, data))
+            view = _on_plan_bases(config, view, data.planned)
             ev = ope.summarise(ope.player_sums(data.evaluated, view))
         else:
             ev = ope.summarise(ope.PlayerSums(*(np.zeros(0) for _ in range(8))))

@@ -204,19 +204,16 @@ def next_arm(
     indexed lookup; ``priors`` caches the parsed prior) and records its id. ``available_arms``: the
     names of the arms a new decision is made among (None: all; ``available_indices``), checked
     before anything is written. ``plan_id``: record that plan's decision for ``date`` instead
-    (``app.services.plans.record``). ``context``: the day's context values, checked against the
+    (``app.services.plans.record``; a ``context`` then must equal the plan's for the date). ``context``: the day's context values, checked against the
     version's features before anything is written (``context_text``) and stored with a new decision.
     """
     if plan_id is not None:
         if available_arms is not None:
             raise Invalid("plan_id and available_arms are exclusive: a plan's decision uses the plan's own arms",
                           code="plan_with_available_arms")
-        if context is not None:
-            raise Invalid("plan_id and context are exclusive: a plan's decision was made without the day's context",
-                          code="plan_with_context")
         from app.services import plans  # it builds on this module
 
-        return plans.record(session, versions, experiment_id, player_id, date, plan_id, now)
+        return plans.record(session, versions, experiment_id, player_id, date, plan_id, now, context)
     available = None
     if available_arms is not None:
         available = available_indices(versions.get(session, experiment_id, current_version), available_arms)

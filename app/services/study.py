@@ -20,6 +20,7 @@ from sqlalchemy import Connection
 from app.repositories import study as repo
 from app.schemas.study import ArmTotal, DayReport, StudyReport, VersionReport
 from app.services import experiments as experiments_service
+from app.services.context_report import context_report
 from app.services.experiments import VersionCache
 
 __all__ = ["EXPORT_COLUMNS", "arm_names_by_version", "export_chunks", "report"]
@@ -127,7 +128,8 @@ def _rate(delivered: int, reports: int) -> float | None:
 
 
 def report(session: Connection, versions: VersionCache, experiment_id: int) -> StudyReport:
-    """Per version and study day, and per arm, from SQL aggregates."""
+    """Per version and study day, per arm and per context level (``context_report``), from SQL
+    aggregates."""
     exp = experiments_service.get_experiment(session, experiment_id)
     names = arm_names_by_version(session, versions, experiment_id)
     days = repo.day_aggregates(session, experiment_id)
@@ -172,4 +174,6 @@ def report(session: Connection, versions: VersionCache, experiment_id: int) -> S
         experiment_id=experiment_id, name=exp.name, current_version=exp.version, players=players,
         decisions=decisions, rewards=rewards, missing_share=1 - rewards / decisions if decisions else None,
         versions=version_reports, arms=arm_reports,
+        context=context_report(session, experiment_id, versions.get(session, experiment_id, exp.version),
+                               len(arm_reports), _mean_se),
     )

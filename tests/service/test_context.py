@@ -110,15 +110,6 @@ def test_a_context_the_features_do_not_accept_writes_nothing(api: Api, db_url: s
     assert_problem(_next(api, plain, "q", 2, {"weekend": True}), 422, "invalid_context")
 
 
-def test_what_context_is_not_supported_with_yet(api: Api) -> None:
-    exp_id, key = api.experiment_with_key(**CONFIG)
-    r = api.c.post(f"/experiments/{exp_id}/evaluate", json={"candidates": [{"name": "ctx", **CONFIG}]},
-                   headers=ADMIN)
-    assert_problem(r, 422, "candidate_with_context")
-    r = api.c.post("/players/p/plan", json={"start_date": _date(1), "days": 2}, headers=key)
-    assert_problem(r, 422, "plan_with_context")
-
-
 def _weekend(day: int) -> dict[str, Any] | None:
     return None if day % 7 == 0 else {"weekend": day % 3 == 0}  # none sent: missing, the default false
 

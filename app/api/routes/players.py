@@ -57,7 +57,8 @@ _NEXT_ARM_ERRORS = problem_responses(401, 403, 404, 409, 413, 422, described={
     "calendar date YYYY-MM-DD), or a new decision's date outside the experiment's accepted dates "
     "(date_out_of_range; the problem's earliest_date and latest_date give the range), an available_arms "
     "name the experiment does not have (unknown_arm), a date outside the plan given (date_not_in_plan), "
-    "plan_id with available_arms (plan_with_available_arms) or with context (plan_with_context), or a context "
+    "plan_id with available_arms (plan_with_available_arms) or with a context other than the plan's for the date "
+    "(plan_with_context), or a context "
     "the experiment's features do not accept (invalid_context). Nothing is written.",
     404: "plan_not_found: the plan_id is not one of this player's plans in this experiment.",
 })
@@ -112,7 +113,9 @@ async def next_arm(
     responses=problem_responses(401, 403, 409, 413, 422, described={
         409: "The plan's start date is not after the player's latest decision (date_before_latest).",
         422: "Invalid request (validation_error, malformed_json), a date outside the experiment's accepted dates "
-        "(date_out_of_range), or an unknown available arm (unknown_arm). Nothing is written.",
+        "(date_out_of_range), an unknown available arm (unknown_arm), a context the experiment's features do not "
+        "accept (invalid_context, with the date) or given for a date outside the plan (context_date_not_in_plan). "
+        "Nothing is written.",
     }),
     summary="An offline plan: the player's decisions for the next days if no further reward arrived",
     description="For a backend that may not reach Stride for some days: the decisions for `days` (1-14) dates "
@@ -132,7 +135,7 @@ async def create_plan(
     out = await tx.client(
         lambda s, c: plans_service.create_plan(
             s, tx.versions, c.experiment_id, c.current_version, player_id, body.start_date, body.days, now,
-            c.dates.window(today, ahead, behind), tx.priors, body.available_arms,
+            c.dates.window(today, ahead, behind), tx.priors, body.available_arms, body.contexts,
         )
     )
     return Response(out.__pydantic_serializer__.to_json(out), status.HTTP_201_CREATED, media_type="application/json")

@@ -17,6 +17,7 @@ from app.bandit import State
 from app.bandit.pooling import fit_prior
 from app.db import Database
 from app.repositories import priors as repo
+from app.services.context import stored_columns
 from app.services.errors import ComputationFailed
 from app.services.experiments import CompiledVersion
 
@@ -81,7 +82,7 @@ def _fold_chunk(compiled: CompiledVersion, cols: repo.Chunk,
     for pid, d, text in contexts:
         row = int(np.searchsorted(uniq, pid))
         if row < n and uniq[row] == pid and d <= horizon:  # the chunk's players (the id range may hold others)
-            ctx[row, d - 1] = policy.encode_context(json.loads(text), strict=False)
+            ctx[row, d - 1] = stored_columns(policy, text)
     return policy.fold(arms, rewards, observed, ctx), n, int(steps.size)
 
 
