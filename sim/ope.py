@@ -20,6 +20,13 @@ With ``--unavailable P1,P2,..`` each arm is unavailable on a day with its probab
 (``sim.field``, reproducible from the seed): the logging policy decides among the available arms,
 the log carries each decision's available set, and every target's distribution (estimators and
 truth alike) is computed on that set, as the service's evaluation does.
+
+With ``contexts`` (``run_ope``; a ``ContextStream``: each run's context values per day, feature
+name -> value as next-arm takes them) every target with context features is computed at each
+logged decision in that day's context, encoded under the target's own features
+(``encode_contexts``), as the service's evaluation reads stored contexts; the truth uses the same
+distributions. The logging policy is the engine's, which does not take contexts here: a logging
+policy with context features is refused by the core.
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,17 +46,20 @@ import numpy.typing as npt
 from pydantic import ValidationError
 from tqdm import tqdm
 
-from app.bandit import BanditConfig
+from app.bandit import BanditConfig, Policy
 from app.bandit.ope import LoggedDecisions, PlayerSums, player_sums, summarise, target_view
 from sim.engine import Cell, trajectories
 from sim.experiments import SIMULATORS, STRATEGIES, cell, simulator
 from sim.field import Field
 from sim.simulators import ARM_HIGH, ARM_LOW, ARM_VALUES, Simulator
 
-__all__ = ["ESTIMATORS", "OpeRun", "add_ope_command", "concat_sums", "expected_rewards", "parse_config", "run_ope",
-           "simulated_log"]
+__all__ = ["ESTIMATORS", "ContextStream", "OpeRun", "add_ope_command", "concat_sums", "encode_contexts",
+           "expected_rewards", "parse_config", "run_ope", "simulated_log"]
 
 FloatArray = npt.NDArray[np.float64]
+ContextValues = dict[str, Any] | None
+ContextStream = Callable[[int, npt.NDArray[np.int64]], Sequence[Sequence[ContextValues]]]
+"""(seed, run ids) -> for each run, its context values on each day (None: none given)."""
 ESTIMATORS = ("ips", "snips", "dr", "dm")
 DEFAULT_CHUNK = 8192
 
@@ -129,6 +139,25 @@ def simulated_log(sim: Simulator, logging: BanditConfig, seed: int, ids: npt.NDA
     return log, expected_rewards(sim, steps.T)
 
 
+def encode_contexts(config: BanditConfig, values: Sequence[Sequence[ContextValues]]) -> FloatArray | None:
+    """The runs' daily context values as ``config``'s columns, (n, T, c) (``Policy.encode_context``,
+    each distinct set of values once); None for a config without context features."""
+    policy = Policy(config)
+    if not policy.context_columns:
+        return None
+    n, horizon = len(values), len(values[0]) if values else 0
+    out = np.empty((n, horizon, policy.context_columns))
+    seen: dict[tuple[tuple[str, Any], ...], list[float]] = {}
+    for i, run in enumerate(values):
+        for t, v in enumerate(run):
+            key = () if v is None else tuple(sorted(v.items()))
+            columns = seen.get(key)
+            if columns is None:
+                columns = seen[key] = policy.encode_context(v)
+            out[i, t] = columns
+    return out
+
+
 def concat_sums(parts: list[PlayerSums]) -> PlayerSums:
     """Per-player sums of several batches of players, as one."""
     return PlayerSums(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in PlayerSums.__dataclass_fields__})
@@ -136,8 +165,9 @@ def concat_sums(parts: list[PlayerSums]) -> PlayerSums:
 
 def run_ope(sim: Simulator, logging: BanditConfig, targets: Sequence[BanditConfig], players: int, repeats: int,
             seed: int, chunk: int = DEFAULT_CHUNK, progress: bool = False,
-            unavailable: tuple[float, ...] = ()) -> OpeRun:
-    """Log ``repeats`` x ``players`` players and evaluate every target on them, chunk by chunk.
+            unavailable: tuple[float, ...] = (), contexts: ContextStream | None = None) -> OpeRun:
+    """Log ``repeats`` x ``players`` players and evaluate every target on them, chunk by chunk;
+    ``contexts``: the runs' daily contexts, for targets with context features (module docstring).
 
     The direct model's value for a player without history is the mean logged reward of the
     player's repeat (what an analyst with that repeat's data has).
@@ -152,8 +182,10 @@ def run_ope(sim: Simulator, logging: BanditConfig, targets: Sequence[BanditConfi
             log, mu = simulated_log(sim, logging, seed, ids, unavailable)
             per_player = log.rewards.mean(axis=1).reshape(-1, players)
             fallback = np.repeat(per_player.mean(axis=1), players)
+            values = contexts(seed, ids) if contexts is not None else None
             for k, target in enumerate(targets):
-                view = target_view(target, log, fallback)
+                encoded = None if values is None else encode_contexts(target, values)
+                view = target_view(target, log, fallback, context=encoded)
                 sums[k].append(player_sums(log, view))
                 truth[k].append(((view.probabilities * mu).sum(axis=2) * log.used).sum(axis=1))
             bar.update(ids.size)

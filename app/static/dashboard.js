@@ -133,6 +133,26 @@ function summary(r, v) {
   $("summary").replaceChildren(dl);
 }
 
+// The report's context section: one table per feature, one row per level.
+function showContext(r) {
+  const features = r.context || [];
+  $("context-section").hidden = features.length === 0;
+  const arms = r.arms.map((a) => a.name);
+  $("context").replaceChildren(...features.map((f) => {
+    const fig = document.createElement("figure");
+    const caption = document.createElement("figcaption");
+    caption.textContent = `${f.name} (${f.kind})`;
+    const t = document.createElement("table");
+    t.dataset.feature = f.name;
+    table(t, ["Level", "Decisions", "Rewards", "Mean steps", "SE", ...arms.map((a) => "share " + a),
+      ...arms.map((a) => "mean " + a)],
+    f.levels.map((l) => [l.level, l.decisions, l.rewards, fmt(l.mean_steps), fmt(l.se),
+      ...l.arm_shares.map((s) => fmt(s, 3)), ...l.arm_mean_steps.map((m) => fmt(m))]));
+    fig.append(caption, t);
+    return fig;
+  }));
+}
+
 function show() {
   const v = report.versions.find((x) => String(x.version) === $("version").value) || report.versions[0];
   if (!v) { $("main").hidden = true; say("This experiment has no decisions yet."); return; }
@@ -145,6 +165,7 @@ function show() {
   table($("arms"), ["Arm", "Decisions", "Rewards", "Mean steps", "SE", "Delivery reports", "Delivered"],
     report.arms.map((a) => [a.name, a.decisions, a.rewards, fmt(a.mean_steps), fmt(a.se), a.delivery_reports,
       fmt(a.delivery_rate, 3)]));
+  showContext(report);
   table($("delivery"), ["Day", "Reports", "Delivered", ...v.arms.map((a) => "delivered " + a)],
     v.days.map((d) => [d.day, d.delivery_reports, fmt(d.delivery_rate, 3), ...d.arm_delivery_rates.map((r) => fmt(r, 3))]));
   table($("days"), ["Day", "Decisions", "Rewards", "Missing", "Mean steps", "SE", ...v.arms.map((a) => "share " + a), "Min p", "Mean p"],

@@ -55,3 +55,44 @@ def test_a_plan_is_the_policy_without_further_rewards_on_its_own_draws() -> None
         assert d == policy.decide_one(state, 21 + i, *policy.draws_one(12345, 21 + i, plan=True))
         live_differs += d != policy.decide_one(state, 21 + i, *policy.draws_one(12345, 21 + i))
     assert live_differs > 0  # the plan's draws are its own, not the live decisions'
+
+
+def test_a_plan_in_context_equals_the_batch_row_and_decides_each_day_in_its_context() -> None:
+    features = [{"name": "weekend", "kind": "binary", "missing": False},
+                {"name": "temp", "kind": "numeric", "low": -10, "high": 30}]
+    policy = Policy(BanditConfig(arm_values=(-0.2, -0.1, 0.0), strategy={"kind": "egreedy", "epsilon": 0.1},
+                                 oracle={"kind": "regression", "lags": 1, "ridge": 0.01, "context": features,
+                                         "arm_effects": "indicator", "interactions": ["weekend"]},
+                                 min_propensity=0.02))
+    rng = np.random.default_rng(5)
+    n, t, days = 6, 25, 5
+    arms = rng.integers(0, 3, (n, t))
+    weekend = rng.random((n, t + days)) < 0.35
+    temps = np.round(rng.uniform(-10, 30, (n, t + days)))
+    values = [[{"weekend": bool(weekend[i, s]), **({"temp": float(temps[i, s])} if s % 4 else {})}
+               for s in range(t + days)] for i in range(n)]
+    ctx = np.array([[policy.encode_context(v) for v in row] for row in values])
+    rewards = (3000 + 1500 * ((arms == 1) == weekend[:, :t]) + 20 * temps[:, :t]).astype(float)
+    observed = rng.random((n, t)) > 0.15
+    ids = [f"p{i}" for i in range(n)]
+    state = policy.fold(arms, rewards, observed, ctx[:, :t])
+    batch = plan(policy, state, t + 1, days, player_keys(2, ids), plan_context=ctx[:, t:])
+    for i in range(n):
+        one = plan_one(policy, arms[i].tolist(), rewards[i].tolist(), observed[i].tolist(), t + 1, days,
+                       player_key(2, ids[i]), context=ctx[i, :t].tolist(), plan_context=ctx[i, t:].tolist())
+        for j, (d, b) in enumerate(zip(one, batch, strict=True)):
+            assert b.probabilities is not None
+            assert (d.arm, _bits(d.probabilities)) == (int(b.arms[i]), b.probabilities[i].tobytes())
+            # the day's decision is the policy's in that day's context on the history so far
+            history = (arms[i].tolist() + [x.arm for x in one[:j]], rewards[i].tolist() + [0.0] * j,
+                       observed[i].tolist() + [False] * j, ctx[i, :t + j].tolist())
+            want = policy.decide_one(policy.fold_one(*history), t + 1 + j,
+                                     *policy.draws_one(player_key(2, ids[i]), t + 1 + j, plan=True),
+                                     context=ctx[i, t + j].tolist())
+            assert d == want
+    with pytest.raises(ValueError, match="context"):
+        plan_one(policy, arms[0].tolist(), rewards[0].tolist(), observed[0].tolist(), t + 1, days, 1)
+    # the contexts change the plan
+    blind = plan(policy, state, t + 1, days, player_keys(2, ids),
+                 plan_context=np.tile(np.array(policy.encode_context(None)), (n, days, 1)))
+    assert any(not np.array_equal(a.probabilities, b.probabilities) for a, b in zip(batch, blind, strict=True))

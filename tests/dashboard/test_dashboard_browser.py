@@ -232,3 +232,86 @@ def test_dashboard_with_an_analyst_key_hides_what_it_cannot_do(
             assert console == [], console
         finally:
             context.close()
+
+
+CONTEXT_FEATURES = [
+    {"name": "weekend", "kind": "binary", "missing": False},
+    {"name": "temp", "kind": "numeric", "low": -20, "high": 44},
+    {"name": "weather", "kind": "categorical", "levels": ["sun", "rain"]},
+]
+
+
+@pytest.fixture(scope="module")
+def context_experiment(server: ServerProcess) -> int:
+    """A small experiment with context features, played over HTTP: each day's context sent with
+    next-arm (some features or the whole context missing), most decisions rewarded."""
+    admin = {"Authorization": f"Bearer {server.admin_key}"}
+    body = {"name": "context study", "arms": [{"name": "A", "value": -0.2}, {"name": "B", "value": -0.1},
+                                              {"name": "C", "value": 0.0}],
+            "strategy": {"kind": "egreedy", "epsilon": 0.2}, "forced_pulls": 1, "min_propensity": 0.05,
+            "oracle": {"kind": "regression", "lags": 0, "ridge": 0.01, "context": CONTEXT_FEATURES,
+                       "arm_effects": "indicator", "interactions": ["weekend"]},
+            "calendar": "virtual", "seed": 3}
+    with httpx.Client(base_url=server.url, timeout=30) as c:
+        exp = c.post("/experiments", json=body, headers=admin).json()
+        key = {"Authorization": "Bearer " + c.post(f"/experiments/{exp['id']}/keys", json={}, headers=admin).json()["key"]}
+        for day in range(1, 9):
+            for p in range(3):
+                ctx = None if (p + day) % 5 == 0 else {
+                    "weekend": (p + day) % 3 == 0, "temp": [-20, 0, 15, 40, None][(p + day) % 5],
+                    **({"weather": ["sun", "rain"][day % 2]} if day % 3 else {})}
+                r = c.post(f"/players/q{p}/next-arm", json={"date": f"2026-03-{day:02d}", "context": ctx}, headers=key)
+                assert r.status_code == 201, r.text
+                if (p + day) % 4:
+                    d = r.json()
+                    steps = 2000 + 700 * d["arm"]["index"] + 40 * day
+                    assert c.post(f"/players/q{p}/rewards", json={"decision_id": d["decision_id"], "steps": steps},
+                                  headers=key).status_code == 201
+    return int(exp["id"])
+
+
+@pytest.mark.slow
+def test_dashboard_shows_the_report_by_context_level(
+    chromium: str, server: ServerProcess, context_experiment: int, tmp_path: Path
+) -> None:
+    from playwright.sync_api import sync_playwright
+
+    admin = {"Authorization": f"Bearer {server.admin_key}"}
+    report = httpx.get(f"{server.url}/experiments/{context_experiment}/report", headers=admin).json()
+    assert [f["name"] for f in report["context"]] == ["weekend", "temp", "weather"]
+    console: list[str] = []
+    with sync_playwright() as pw:
+        context = pw.chromium.launch_persistent_context(
+            str(tmp_path / "profile"), executable_path=chromium, headless=True, args=CHROMIUM_FLAGS,
+        )
+        try:
+            page = context.new_page()
+            page.on("pageerror", lambda e: console.append(f"pageerror: {e}"))
+            page.goto(f"{server.url}/dashboard")
+            page.fill("#key", server.admin_key)
+            page.click("#signin button")
+            page.wait_for_selector("#chart-arms rect.bar")
+            page.select_option("#experiment", str(context_experiment))
+            page.wait_for_selector("#context table[data-feature=weather] tbody tr")
+            assert page.is_visible("#context-section")
+            arms = [a["name"] for a in report["arms"]]
+            for feature in report["context"]:
+                selector = f"#context table[data-feature={feature['name']}]"
+                head = page.eval_on_selector_all(f"{selector} thead th", "els => els.map(e => e.textContent)")
+                assert head == ["Level", "Decisions", "Rewards", "Mean steps", "SE", *(f"share {a}" for a in arms),
+                                *(f"mean {a}" for a in arms)]
+                rows = _table(page, selector)
+                assert [r[:3] for r in rows] == [[lv["level"], str(lv["decisions"]), str(lv["rewards"])]
+                                                 for lv in feature["levels"]]
+                for row, lv in zip(rows, feature["levels"], strict=True):
+                    values = [lv["mean_steps"], lv["se"], *lv["arm_shares"], *lv["arm_mean_steps"]]
+                    digits = [1, 1, *(3 for _ in lv["arm_shares"]), *(1 for _ in lv["arm_mean_steps"])]
+                    for text, value, n in zip(row[3:], values, digits, strict=True):
+                        _shows(text, value, n)
+            # an experiment without features hides the section
+            page.select_option("#experiment", str(next(e for e in httpx.get(
+                f"{server.url}/experiments", headers=admin).json()["items"] if e["id"] != context_experiment)["id"]))
+            page.wait_for_selector("#context-section", state="hidden")
+            assert console == [], console
+        finally:
+            context.close()

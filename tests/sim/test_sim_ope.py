@@ -145,3 +145,69 @@ def test_cli_refuses_an_invalid_config(capsys: pytest.CaptureFixture[str]) -> No
     assert main(["ope", "--simulator", "stationary", "--logging", '{"strategy": {"kind": "ucbt"}, '
                  '"min_propensity": 0.5}', "--target", "ucb1", "--players", "5", "--repeats", "1"]) == 2
     assert "min_propensity" in capsys.readouterr().err
+
+
+CONTEXT_ORACLE = RegressionOracleConfig.model_validate({
+    "lags": 7, "ridge": 0.01, "arm_effects": "indicator", "interactions": ["weekend"],
+    "context": [{"name": "weekend", "kind": "binary", "missing": False},
+                {"name": "temp", "kind": "numeric", "low": -3, "high": 3}]})
+
+
+def _context_stream(seed: int, ids: np.ndarray) -> list[list[dict[str, object] | None]]:
+    """A simple stream reproducible from (seed, run): a weekly weekend, a temperature rounded to
+    0.5 that is missing on 10 % of the days, and no context at all on 5 %."""
+    out: list[list[dict[str, object] | None]] = []
+    for i in ids:
+        rng = np.random.default_rng([seed, int(i), 25])
+        start, temp, gone, none = int(rng.integers(7)), rng.uniform(-3, 3, 70), rng.random(70), rng.random(70)
+        out.append([None if none[t] < 0.05 else {"weekend": (start + t) % 7 in (5, 6),
+                                                 "temp": None if gone[t] < 0.1 else float(np.round(temp[t] * 2) / 2)}
+                    for t in range(70)])
+    return out
+
+
+def test_a_contextual_target_is_computed_in_each_days_context() -> None:
+    from sim.ope import encode_contexts
+
+    sim = simulator("pattern")
+    logging = BanditConfig(arm_values=ARM_VALUES, strategy=UCBTConfig(), min_propensity=0.05)
+    target = BanditConfig(arm_values=ARM_VALUES, strategy=EGreedyConfig(epsilon=0.11), oracle=CONTEXT_ORACLE)
+    log = _engine_log(logging, 20, 3)
+    values = _context_stream(3, np.arange(20))
+    ctx = encode_contexts(target, values)
+    assert ctx is not None and ctx.shape == (20, 70, 3)
+    with pytest.raises(ValueError, match="context"):
+        target_view(target, log)  # a target with features needs the contexts
+    view = target_view(target, log, context=ctx)
+    blind = target_view(target, log, context=encode_contexts(target, [[None] * 70] * 20))
+    assert not np.array_equal(view.probabilities, blind.probabilities)
+    # each position equals the core's single-player path on that player's history and contexts
+    from app.bandit import Policy
+
+    policy = Policy(target)
+    for i in (0, 7, 19):
+        for t in (3, 30, 69):
+            state = policy.fold_one(log.arms[i, :t].tolist(), log.rewards[i, :t].tolist(), [True] * t,
+                                    [policy.encode_context(v) for v in values[i][:t]])
+            want = policy.decide_one(state, t + 1, 0.0, 0.0, [0.5] * 3, context=policy.encode_context(values[i][t]))
+            np.testing.assert_allclose(view.probabilities[i, t], want.probabilities, rtol=0, atol=1e-12)
+    assert sim.horizon == 70
+
+
+@pytest.mark.slow
+def test_intervals_cover_the_truth_for_contextual_targets() -> None:
+    # The coverage band for targets deciding in each day's context (the stream above: the
+    # simulator's rewards do not depend on it, the targets' decisions do), 100 repeats of 200.
+    sim = simulator("stationary")
+    logging = BanditConfig(arm_values=ARM_VALUES, strategy=UCBTConfig(), min_propensity=0.05)
+    targets = [BanditConfig(arm_values=ARM_VALUES, strategy=EGreedyConfig(epsilon=0.11), oracle=CONTEXT_ORACLE),
+               BanditConfig(arm_values=ARM_VALUES, strategy=UCBTConfig(),
+                            oracle=CONTEXT_ORACLE.model_copy(update={"arm_effects": "value"}))]
+    result = run_ope(sim, logging, targets, players=200, repeats=100, seed=12, contexts=_context_stream)
+    for sums, truth in zip(result.sums, result.truth, strict=True):
+        scored = score(sums, truth, 200)
+        assert scored["unsupported_share"] == 0
+        for name in ("ips", "snips", "dr"):
+            s = scored["estimators"][name]
+            assert 0.88 <= s["coverage"] <= 0.99, (name, s)
+            assert abs(s["bias"]) < 4 * s["bias_se"], (name, s)
