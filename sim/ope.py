@@ -26,7 +26,9 @@ name -> value as next-arm takes them) every target with context features is comp
 logged decision in that day's context, encoded under the target's own features
 (``encode_contexts``), as the service's evaluation reads stored contexts; the truth uses the same
 distributions. The logging policy is the engine's, which does not take contexts here: a logging
-policy with context features is refused by the core.
+policy with context features is refused by the core. ``--contexts calendar`` is
+``calendar_contexts``, a simple stream whose values do not change the simulator's rewards (a
+check of the estimators with targets that decide in context).
 """
 
 from __future__ import annotations
@@ -53,8 +55,8 @@ from sim.experiments import SIMULATORS, STRATEGIES, cell, simulator
 from sim.field import Field
 from sim.simulators import ARM_HIGH, ARM_LOW, ARM_VALUES, Simulator
 
-__all__ = ["ESTIMATORS", "ContextStream", "OpeRun", "add_ope_command", "concat_sums", "encode_contexts",
-           "expected_rewards", "parse_config", "run_ope", "simulated_log"]
+__all__ = ["CONTEXT_STREAMS", "ESTIMATORS", "ContextStream", "OpeRun", "add_ope_command", "calendar_contexts",
+           "concat_sums", "encode_contexts", "expected_rewards", "parse_config", "run_ope", "simulated_log"]
 
 FloatArray = npt.NDArray[np.float64]
 ContextValues = dict[str, Any] | None
@@ -137,6 +139,25 @@ def simulated_log(sim: Simulator, logging: BanditConfig, seed: int, ids: npt.NDA
                           available=tr.available)
     steps, _ = sim.streams(seed, ids)
     return log, expected_rewards(sim, steps.T)
+
+
+def calendar_contexts(seed: int, ids: npt.NDArray[np.int64], horizon: int = 70) -> list[list[ContextValues]]:
+    """A simple context stream reproducible from (seed, run): ``weekend`` (each run starts on a
+    uniform weekday; days 6 and 7 of each week), ``temp`` uniform on [-3, 3] rounded to 0.5,
+    missing on 10 % of the days, and no context at all on 5 %. Independent of the simulator's
+    streams (its own generator per run), so the rewards do not depend on it."""
+    out: list[list[ContextValues]] = []
+    for i in ids:
+        rng = np.random.default_rng([seed, int(i), 25])
+        start, temp = int(rng.integers(7)), rng.uniform(-3, 3, horizon)
+        gone, none = rng.random(horizon), rng.random(horizon)
+        out.append([None if none[t] < 0.05 else {"weekend": (start + t) % 7 in (5, 6),
+                                                 "temp": None if gone[t] < 0.1 else float(np.round(temp[t] * 2) / 2)}
+                    for t in range(horizon)])
+    return out
+
+
+CONTEXT_STREAMS: dict[str, ContextStream] = {"calendar": calendar_contexts}
 
 
 def encode_contexts(config: BanditConfig, values: Sequence[Sequence[ContextValues]]) -> FloatArray | None:
@@ -250,12 +271,13 @@ def cmd_ope(a: argparse.Namespace) -> int:
         return 2
     t0 = time.perf_counter()
     result = run_ope(sim, logging, [c for _, c in targets], a.players, a.repeats, a.seed, a.chunk,
-                     progress=not a.no_progress and sys.stderr.isatty(), unavailable=a.unavailable)
+                     progress=not a.no_progress and sys.stderr.isatty(), unavailable=a.unavailable,
+                     contexts=CONTEXT_STREAMS[a.contexts] if a.contexts else None)
     elapsed = time.perf_counter() - t0
     doc: dict[str, Any] = {
         "simulator": a.simulator, "players": a.players, "repeats": a.repeats, "seed": a.seed,
         "horizon": sim.horizon, "logging": {"name": log_name, **logging.model_dump(mode="json")},
-        "seconds": round(elapsed, 1), "unavailable": list(a.unavailable), "targets": [],
+        "seconds": round(elapsed, 1), "unavailable": list(a.unavailable), "contexts": a.contexts, "targets": [],
     }
     print(f"{a.simulator} simulator, logging {log_name}: {a.repeats} repeats x {a.players:,} players x "
           f"{sim.horizon} days in {elapsed:.1f} s; bias / RMSE / coverage of the 95 % interval")
@@ -306,6 +328,8 @@ def add_ope_command(sub: Any) -> None:
     p.add_argument("--continuous", action="store_true", help="real-valued rewards instead of integer steps")
     p.add_argument("--unavailable", type=lambda s: tuple(float(x) for x in s.split(",")), default=(),
                    metavar="P1,P2,..", help="each arm's probability of being unavailable on a day (sim.field)")
+    p.add_argument("--contexts", choices=sorted(CONTEXT_STREAMS),
+                   help="a daily context stream passed to targets with context features (see sim.ope)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json")
     p.set_defaults(func=cmd_ope)

@@ -57,8 +57,11 @@ def synthetic(n_players: int, seed: int = 0) -> dict[str, np.ndarray]:
     return {"probs": probs, "arms": arms, "steps": steps}
 
 
-def fill(server: ServerProcess, experiment_id: int, data: dict[str, np.ndarray]) -> None:
-    """Players and decisions straight into the database (the decision tables' own columns)."""
+def fill(server: ServerProcess, experiment_id: int, data: dict[str, np.ndarray],
+         contexts: list[list[str | None]] | None = None, prefix: str = "dec") -> None:
+    """Players and decisions straight into the database (the decision tables' own columns);
+    ``contexts``: each decision's stored context JSON text (player, day), None: none; ``prefix``
+    of the decision ids (distinct per experiment filled on one database)."""
     engine = create_engine(server.database_url)
     now = dt.datetime(2026, 1, 1, tzinfo=dt.UTC)
     n = data["arms"].shape[0]
@@ -76,10 +79,11 @@ def fill(server: ServerProcess, experiment_id: int, data: dict[str, np.ndarray])
                 s = data["steps"][i, t]
                 p = data["probs"][i, t].tolist()
                 batch.append({
-                    "id": f"dec_{i:08d}_{t:03d}", "player_id": pid, "day": t + 1,
+                    "id": f"{prefix}_{i:08d}_{t:03d}", "player_id": pid, "day": t + 1,
                     "date": start + dt.timedelta(days=t), "arm_index": arm, "propensity": p[arm], "forced": False,
                     "config_version": 1, "steps": None if np.isnan(s) else int(s), "created_at": now,
                     "rewarded_at": None if np.isnan(s) else now, "probabilities": p, "reason": "explore",
+                    "context": None if contexts is None else contexts[i][t],
                 })
             if len(batch) >= 50_000:
                 conn.execute(Decision.__table__.insert(), batch)

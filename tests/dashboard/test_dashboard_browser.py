@@ -272,7 +272,7 @@ def context_experiment(server: ServerProcess) -> int:
 
 @pytest.mark.slow
 def test_dashboard_shows_the_report_by_context_level(
-    chromium: str, server: ServerProcess, context_experiment: int, tmp_path: Path
+    chromium: str, server: ServerProcess, experiment: int, context_experiment: int, tmp_path: Path
 ) -> None:
     from playwright.sync_api import sync_playwright
 
@@ -290,7 +290,7 @@ def test_dashboard_shows_the_report_by_context_level(
             page.goto(f"{server.url}/dashboard")
             page.fill("#key", server.admin_key)
             page.click("#signin button")
-            page.wait_for_selector("#chart-arms rect.bar")
+            page.wait_for_selector("#summary dd[data-key=decisions]")
             page.select_option("#experiment", str(context_experiment))
             page.wait_for_selector("#context table[data-feature=weather] tbody tr")
             assert page.is_visible("#context-section")
@@ -309,8 +309,7 @@ def test_dashboard_shows_the_report_by_context_level(
                     for text, value, n in zip(row[3:], values, digits, strict=True):
                         _shows(text, value, n)
             # an experiment without features hides the section
-            page.select_option("#experiment", str(next(e for e in httpx.get(
-                f"{server.url}/experiments", headers=admin).json()["items"] if e["id"] != context_experiment)["id"]))
+            page.select_option("#experiment", str(experiment))
             page.wait_for_selector("#context-section", state="hidden")
             assert console == [], console
         finally:

@@ -11,7 +11,7 @@ from app.bandit.ope import LoggedDecisions, evaluate, target_view
 from sim.__main__ import main
 from sim.engine import Cell, trajectories
 from sim.experiments import cell, simulator
-from sim.ope import expected_rewards, parse_config, run_ope, score
+from sim.ope import calendar_contexts, expected_rewards, parse_config, run_ope, score
 from sim.simulators import ARM_HIGH, ARM_LOW, ARM_VALUES
 
 EGREEDY_REG = BanditConfig(arm_values=ARM_VALUES, strategy=EGreedyConfig(epsilon=0.11),
@@ -153,19 +153,6 @@ CONTEXT_ORACLE = RegressionOracleConfig.model_validate({
                 {"name": "temp", "kind": "numeric", "low": -3, "high": 3}]})
 
 
-def _context_stream(seed: int, ids: np.ndarray) -> list[list[dict[str, object] | None]]:
-    """A simple stream reproducible from (seed, run): a weekly weekend, a temperature rounded to
-    0.5 that is missing on 10 % of the days, and no context at all on 5 %."""
-    out: list[list[dict[str, object] | None]] = []
-    for i in ids:
-        rng = np.random.default_rng([seed, int(i), 25])
-        start, temp, gone, none = int(rng.integers(7)), rng.uniform(-3, 3, 70), rng.random(70), rng.random(70)
-        out.append([None if none[t] < 0.05 else {"weekend": (start + t) % 7 in (5, 6),
-                                                 "temp": None if gone[t] < 0.1 else float(np.round(temp[t] * 2) / 2)}
-                    for t in range(70)])
-    return out
-
-
 def test_a_contextual_target_is_computed_in_each_days_context() -> None:
     from sim.ope import encode_contexts
 
@@ -173,7 +160,7 @@ def test_a_contextual_target_is_computed_in_each_days_context() -> None:
     logging = BanditConfig(arm_values=ARM_VALUES, strategy=UCBTConfig(), min_propensity=0.05)
     target = BanditConfig(arm_values=ARM_VALUES, strategy=EGreedyConfig(epsilon=0.11), oracle=CONTEXT_ORACLE)
     log = _engine_log(logging, 20, 3)
-    values = _context_stream(3, np.arange(20))
+    values = calendar_contexts(3, np.arange(20))
     ctx = encode_contexts(target, values)
     assert ctx is not None and ctx.shape == (20, 70, 3)
     with pytest.raises(ValueError, match="context"):
@@ -203,7 +190,7 @@ def test_intervals_cover_the_truth_for_contextual_targets() -> None:
     targets = [BanditConfig(arm_values=ARM_VALUES, strategy=EGreedyConfig(epsilon=0.11), oracle=CONTEXT_ORACLE),
                BanditConfig(arm_values=ARM_VALUES, strategy=UCBTConfig(),
                             oracle=CONTEXT_ORACLE.model_copy(update={"arm_effects": "value"}))]
-    result = run_ope(sim, logging, targets, players=200, repeats=100, seed=12, contexts=_context_stream)
+    result = run_ope(sim, logging, targets, players=200, repeats=100, seed=12, contexts=calendar_contexts)
     for sums, truth in zip(result.sums, result.truth, strict=True):
         scored = score(sums, truth, 200)
         assert scored["unsupported_share"] == 0
