@@ -11,6 +11,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, cast
 
+import numpy as np
+import numpy.typing as npt
 from sqlalchemy import Connection, Float, Table, Text, case, func, select, tuple_
 from sqlalchemy import cast as sql_cast
 
@@ -19,7 +21,7 @@ from app.repositories._util import utc
 
 __all__ = [
     "ArmTotals",
-    "ContextGroup",
+    "ContextGroups",
     "DayAggregate",
     "DayArmCount",
     "ExportRow",
@@ -223,26 +225,26 @@ def arm_totals(session: Connection, experiment_id: int) -> tuple[list[ArmTotals]
 
 
 @dataclass(frozen=True)
-class ContextGroup:
-    """The decisions of one (stored context text, arm index): the JSON text is parsed by the caller,
-    once per distinct text."""
+class ContextGroups:
+    """The decisions by stored context text: ``contexts[j]`` (None: none sent) and, per arm a < k,
+    ``totals[j, 4 a: 4 a + 4]`` = (decisions, rewards, sum of steps, sum of squared steps)."""
 
-    context: str | None
-    arm_index: int
-    decisions: int
-    rewards: int
-    steps_sum: float
-    steps_sq: float
+    contexts: list[str | None]
+    totals: npt.NDArray[np.float64]  # (groups, 4 k)
 
 
-def context_groups(session: Connection, experiment_id: int) -> list[ContextGroup]:
-    """The experiment's decisions grouped by stored context and arm (the report by context level)."""
-    rows = session.execute(
-        select(
-            _dec.c.context, _dec.c.arm_index, func.count(), func.count(_dec.c.steps),
-            func.coalesce(func.sum(_steps()), 0.0), func.coalesce(func.sum(_steps() * _steps()), 0.0),
-        )
-        .where(_scope(experiment_id))
-        .group_by(_dec.c.context, _dec.c.arm_index)
-    ).all()
-    return [ContextGroup(r[0], int(r[1]), int(r[2]), int(r[3]), float(r[4]), float(r[5])) for r in rows]
+def context_groups(session: Connection, experiment_id: int, k: int) -> ContextGroups:
+    """The experiment's decisions grouped by stored context, with per-arm totals for arm indices
+    below ``k`` (the report by context level; the caller parses each distinct text once)."""
+    cols: list[Any] = []
+    for a in range(k):
+        arm = _dec.c.arm_index == a
+        cols += [
+            func.coalesce(func.sum(case((arm, 1), else_=0)), 0),
+            func.coalesce(func.sum(case((arm & _dec.c.steps.is_not(None), 1), else_=0)), 0),
+            func.coalesce(func.sum(case((arm, _steps()), else_=0.0)), 0.0),
+            func.coalesce(func.sum(case((arm, _steps() * _steps()), else_=0.0)), 0.0),
+        ]
+    rows = session.execute(select(_dec.c.context, *cols).where(_scope(experiment_id)).group_by(_dec.c.context)).all()
+    totals = np.array([r[1:] for r in rows], dtype=np.float64).reshape(len(rows), 4 * k)
+    return ContextGroups([r[0] for r in rows], totals)

@@ -1,32 +1,37 @@
-"""The study report by context level (docs/context.md, "The report"): per context feature of the
-experiment's current version, the decisions of each level, their mean reward and arm mix.
+"""The study report by context level (docs/context.md, "The report by context level"): per context
+feature of the experiment's current version, the decisions of each level, their mean reward and
+arm mix.
 
-One SQL aggregate (``repo.context_groups``: decisions, rewards, sum and sum of squares of steps
-per stored context text and arm), then one pass over its groups: each distinct text is parsed
-once and read under the current features as next-arm reads a stored context (a value they do
-not accept, or none, is ``missing``). Levels: binary ``true`` / ``false``; categorical its levels;
-numeric ``NUMERIC_BINS`` equal bins of the declared ``[low, high]`` (the last one closed); then
-``missing``. The level is the value *sent*, before a feature's ``missing`` default is applied.
+One SQL aggregate (``repo.context_groups``: per distinct stored context text, each arm's
+decisions, rewards, sum and sum of squares of steps), then one pass over the distinct texts: each
+is parsed once and each distinct value of a feature is read once under the current features as
+next-arm reads a stored context (``app.bandit.context.lenient``: a value they do not accept, or
+none, is ``missing``); the groups' totals are summed per level with numpy. Levels: binary
+``true`` / ``false``; categorical its levels; numeric ``NUMERIC_BINS`` equal bins of the declared
+``[low, high]`` (the last one closed); then ``missing``. The level is the value *sent*, before a
+feature's ``missing`` default applies.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import json
+from collections.abc import Callable, Iterator
 from typing import Any
 
+import numpy as np
 from sqlalchemy import Connection
 
 from app.bandit.config import ContextFeature, RegressionOracleConfig
 from app.bandit.context import lenient
 from app.repositories import study as repo
 from app.schemas.study import ContextFeatureReport, ContextLevel
-from app.services.context import parsed
 from app.services.experiments import CompiledVersion
 
-__all__ = ["MISSING", "NUMERIC_BINS", "context_report", "level_names", "level_of"]
+__all__ = ["MISSING", "NUMERIC_BINS", "context_report", "features_of", "level_names", "level_of"]
 
 MISSING = "missing"
 NUMERIC_BINS = 4  # quartiles of the declared range
+MeanSe = Callable[[int, float, float], tuple[float | None, float | None]]
 
 
 def features_of(compiled: CompiledVersion) -> tuple[ContextFeature, ...]:
@@ -52,9 +57,10 @@ def level_names(f: ContextFeature) -> list[str]:
     return [*names, MISSING]
 
 
-def level_of(f: ContextFeature, values: dict[str, Any]) -> int:
-    """The index in ``level_names(f)`` of a stored context's (already ``lenient``) value."""
-    v = values.get(f.name)
+def level_of(f: ContextFeature, value: Any) -> int:
+    """The index in ``level_names(f)`` of a stored value (None: not given), read under ``f`` as a
+    stored context is (a value ``f`` does not accept is missing)."""
+    v = lenient([f], {f.name: value}).get(f.name)
     if v is None:
         return len(level_names(f)) - 1
     if f.kind == "binary":
@@ -65,45 +71,53 @@ def level_of(f: ContextFeature, values: dict[str, Any]) -> int:
     return min(int((float(v) - f.low) / ((f.high - f.low) / NUMERIC_BINS)), NUMERIC_BINS - 1)
 
 
-class _Cell:
-    __slots__ = ("decisions", "rewards", "sq", "total")
-
-    def __init__(self) -> None:
-        self.decisions, self.rewards, self.total, self.sq = 0, 0, 0.0, 0.0
-
-
 def context_report(session: Connection, experiment_id: int, compiled: CompiledVersion, k: int,
-                   mean_se: Any) -> list[ContextFeatureReport]:
-    """The report's ``context`` section for the current version ``compiled`` over ``k`` arms
-    (``mean_se``: the report's mean and standard error from count, sum and sum of squares)."""
+                   mean_se: MeanSe) -> list[ContextFeatureReport]:
+    """The report's ``context`` section for the current version ``compiled`` over arm indices
+    below ``k`` (``mean_se``: the report's mean and standard error from count, sum and sum of
+    squares)."""
     features = features_of(compiled)
     if not features:
         return []
-    groups = repo.context_groups(session, experiment_id)
-    k = max(k, *(g.arm_index + 1 for g in groups), 0) if groups else k
-    cells = [[[_Cell() for _ in range(k)] for _ in level_names(f)] for f in features]
-    levels: dict[str | None, list[int]] = {}
-    for g in groups:
-        at = levels.get(g.context)
-        if at is None:
-            values = lenient(features, parsed(g.context) or {})
-            at = levels[g.context] = [level_of(f, values) for f in features]
-        for i, j in enumerate(at):
-            c = cells[i][j][g.arm_index]
-            c.decisions += g.decisions
-            c.rewards += g.rewards
-            c.total += g.steps_sum
-            c.sq += g.steps_sq
-    return [ContextFeatureReport(name=f.name, kind=f.kind, levels=[
-        _level(name, per_arm, mean_se) for name, per_arm in zip(level_names(f), cells[i], strict=True)])
-        for i, f in enumerate(features)]
+    groups = repo.context_groups(session, experiment_id, k)
+    n = len(groups.contexts)
+    level = np.empty((len(features), n), dtype=np.int64)
+    seen: list[dict[tuple[type, Any], int]] = [{} for _ in features]
+    for j, values in enumerate(_parse_all(groups.contexts)):
+        for i, f in enumerate(features):
+            v = values.get(f.name)
+            key = (type(v), v if isinstance(v, bool | int | float | str) or v is None else repr(v))
+            at = seen[i].get(key)
+            if at is None:
+                at = seen[i][key] = level_of(f, v)
+            level[i, j] = at
+    out = []
+    for i, f in enumerate(features):
+        names = level_names(f)
+        sums = np.zeros((len(names), groups.totals.shape[1]))
+        np.add.at(sums, level[i], groups.totals)
+        out.append(ContextFeatureReport(name=f.name, kind=f.kind, levels=[
+            _level(name, sums[j].reshape(k, 4), mean_se) for j, name in enumerate(names)]))
+    return out
 
 
-def _level(name: str, per_arm: Sequence[_Cell], mean_se: Any) -> ContextLevel:
-    decisions = sum(c.decisions for c in per_arm)
-    mean, se = mean_se(sum(c.rewards for c in per_arm), sum(c.total for c in per_arm), sum(c.sq for c in per_arm))
+def _parse_all(texts: list[str | None]) -> list[dict[str, Any]]:
+    """The stored texts' values ({} for none), parsed in one call (as ``parsed`` would, one by one)."""
+    stored = [t for t in texts if t is not None]
+    values: Iterator[dict[str, Any] | None] = iter(json.loads("[" + ",".join(stored) + "]") if stored else [])
+    out: list[dict[str, Any]] = []
+    for t in texts:
+        v = None if t is None else next(values)
+        out.append(v or {})
+    return out
+
+
+def _level(name: str, per_arm: np.ndarray, mean_se: MeanSe) -> ContextLevel:
+    """A level from its per-arm (decisions, rewards, sum, sum of squares) rows."""
+    decisions, rewards = int(per_arm[:, 0].sum()), int(per_arm[:, 1].sum())
+    mean, se = mean_se(rewards, float(per_arm[:, 2].sum()), float(per_arm[:, 3].sum()))
     return ContextLevel(
-        level=name, decisions=decisions, rewards=sum(c.rewards for c in per_arm), mean_steps=mean, se=se,
-        arm_shares=[c.decisions / decisions if decisions else 0.0 for c in per_arm],
-        arm_mean_steps=[mean_se(c.rewards, c.total, c.sq)[0] for c in per_arm],
+        level=name, decisions=decisions, rewards=rewards, mean_steps=mean, se=se,
+        arm_shares=[float(c) / decisions if decisions else 0.0 for c in per_arm[:, 0]],
+        arm_mean_steps=[mean_se(int(r), float(t), float(q))[0] for _, r, t, q in per_arm],
     )
