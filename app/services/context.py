@@ -10,19 +10,21 @@ missing (``Policy.encode_context(..., strict=False)``)."""
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
 from app.bandit import Policy
-from app.bandit.context import ContextError
+from app.bandit.config import RegressionOracleConfig
+from app.bandit.context import ContextError, encode
 from app.repositories.log import PlayerLog
 from app.services.errors import Invalid
 from app.services.experiments import CompiledVersion
 
-__all__ = ["checked", "context_grid", "context_json", "context_text", "contexts_of", "parsed", "stored_columns"]
+__all__ = ["checked", "context_grid", "context_json", "context_text", "contexts_of", "parsed", "parsed_all",
+           "stored_columns", "value_key"]
 
 
 def parsed(text: str | None) -> dict[str, Any] | None:
@@ -46,23 +48,46 @@ def contexts_of(compiled: CompiledVersion, log: PlayerLog) -> list[list[float]]:
     return [stored_columns(policy, text) for text in log.contexts]
 
 
+def parsed_all(texts: Iterable[str]) -> list[dict[str, Any]]:
+    """Stored contexts' JSON texts (none None) as their values, parsed in one call."""
+    texts = list(texts)
+    return [v or {} for v in json.loads("[" + ",".join(texts) + "]")] if texts else []
+
+
+def value_key(value: Any) -> tuple[type, Any]:
+    """A hashable key of a stored value that tells ``True`` from ``1`` and ``1.0``."""
+    return type(value), value if value is None or isinstance(value, bool | int | float | str) else repr(value)
+
+
 def context_grid(policy: Policy, texts: Sequence[str | None], row: npt.NDArray[np.int64],
                  col: npt.NDArray[np.int64], shape: tuple[int, int]) -> npt.NDArray[np.float64]:
     """The stored contexts ``texts`` of the decisions at (``row``, ``col``) as ``policy``'s columns
-    in an array ``shape + (c,)`` (positions without a decision: every feature missing); each
-    distinct text is read once."""
+    in an array ``shape + (c,)`` (positions without a decision: every feature missing).
+
+    ``stored_columns`` of each text, computed feature by feature: ``encode``'s columns are the
+    concatenation of each feature's own (``app.bandit.context``), so each distinct value of each
+    feature is encoded once (``encode([feature], ..., strict=False)``) and each distinct text
+    parsed once (tests/service/test_context_study.py pins the equality)."""
     missing = policy.encode_context(None)
     out = np.tile(np.array(missing, dtype=np.float64), (*shape, 1))
     if not texts:
         return out
-    seen: dict[str | None, list[float]] = {None: missing}
-    values = np.empty((len(texts), len(missing)))
-    for j, text in enumerate(texts):
-        columns = seen.get(text)
-        if columns is None:
-            columns = seen[text] = stored_columns(policy, text)
-        values[j] = columns
-    out[row, col] = values
+    oracle = policy.config.oracle
+    features = oracle.context if isinstance(oracle, RegressionOracleConfig) else ()
+    distinct = list(dict.fromkeys(t for t in texts if t is not None))
+    caches: list[dict[tuple[type, Any], list[float]]] = [{} for _ in features]
+    columns: dict[str | None, list[float]] = {None: missing}
+    for text, values in zip(distinct, parsed_all(distinct), strict=True):
+        cols: list[float] = []
+        for f, cache in zip(features, caches, strict=True):
+            v = values.get(f.name)
+            key = value_key(v)
+            own = cache.get(key)
+            if own is None:
+                own = cache[key] = encode([f], {} if v is None else {f.name: v}, strict=False)
+            cols.extend(own)
+        columns[text] = cols
+    out[row, col] = np.array([columns[t] for t in texts], dtype=np.float64).reshape(len(texts), len(missing))
     return out
 
 

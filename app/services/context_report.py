@@ -14,8 +14,7 @@ feature's ``missing`` default applies.
 
 from __future__ import annotations
 
-import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -25,6 +24,7 @@ from app.bandit.config import ContextFeature, RegressionOracleConfig
 from app.bandit.context import lenient
 from app.repositories import study as repo
 from app.schemas.study import ContextFeatureReport, ContextLevel
+from app.services.context import parsed_all, value_key
 from app.services.experiments import CompiledVersion
 
 __all__ = ["MISSING", "NUMERIC_BINS", "context_report", "features_of", "level_names", "level_of"]
@@ -83,10 +83,10 @@ def context_report(session: Connection, experiment_id: int, compiled: CompiledVe
     n = len(groups.contexts)
     level = np.empty((len(features), n), dtype=np.int64)
     seen: list[dict[tuple[type, Any], int]] = [{} for _ in features]
-    for j, values in enumerate(_parse_all(groups.contexts)):
+    for j, values in enumerate(_values(groups.contexts)):
         for i, f in enumerate(features):
             v = values.get(f.name)
-            key = (type(v), v if isinstance(v, bool | int | float | str) or v is None else repr(v))
+            key = value_key(v)
             at = seen[i].get(key)
             if at is None:
                 at = seen[i][key] = level_of(f, v)
@@ -101,15 +101,10 @@ def context_report(session: Connection, experiment_id: int, compiled: CompiledVe
     return out
 
 
-def _parse_all(texts: list[str | None]) -> list[dict[str, Any]]:
-    """The stored texts' values ({} for none), parsed in one call (as ``parsed`` would, one by one)."""
-    stored = [t for t in texts if t is not None]
-    values: Iterator[dict[str, Any] | None] = iter(json.loads("[" + ",".join(stored) + "]") if stored else [])
-    out: list[dict[str, Any]] = []
-    for t in texts:
-        v = None if t is None else next(values)
-        out.append(v or {})
-    return out
+def _values(texts: list[str | None]) -> list[dict[str, Any]]:
+    """The stored texts' values ({} for none), parsed in one call."""
+    values = iter(parsed_all(t for t in texts if t is not None))
+    return [{} if t is None else next(values) for t in texts]
 
 
 def _level(name: str, per_arm: np.ndarray, mean_se: MeanSe) -> ContextLevel:

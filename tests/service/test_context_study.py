@@ -187,3 +187,27 @@ def test_the_report_without_features_has_no_context_section(api: Api, client: Te
     exp_id, key = api.experiment_with_key(arms=ARMS, strategy={"kind": "ucbt"})
     assert api.next_arm(key, "p", START.isoformat()).status_code == 201
     assert client.get(f"/experiments/{exp_id}/report", headers=ADMIN).json()["context"] == []
+
+
+def test_the_evaluations_context_grid_is_next_arms_reading_of_each_stored_context() -> None:
+    """``context_grid`` (feature by feature, each distinct value once) equals ``stored_columns``
+    (next-arm's reader) on every stored text, the ones the features do not accept included."""
+    import json
+
+    import numpy as np
+
+    from app.services.context import context_grid, stored_columns
+
+    indicator_temp = {**FEATURES[1], "missing": "indicator"}
+    for features in (FEATURES, [FEATURES[0], indicator_temp, {**FEATURES[2], "levels": ["sun", "rain"]}]):
+        policy = Policy(BanditConfig(arm_values=ARM_VALUES, **{**LOGGING, "oracle": {**ORACLE, "context": features}}))
+        stored = [{"weekend": True, "temp": 3.5, "weather": "snow"}, {"weekend": 1, "temp": True}, {"temp": 1},
+                  {"temp": 1.0, "weather": ["sun"]}, {"temp": 99.0, "wind": 3}, {"weekend": False, "temp": "warm"},
+                  {}, {"weather": "rain", "weekend": None}, {"temp": -20, "weather": "sun"}]
+        texts: list[str | None] = [json.dumps(v, sort_keys=True) for v in stored] + [None]
+        texts = texts + texts[::-1]
+        row, col = np.zeros(len(texts), np.int64), np.arange(len(texts), dtype=np.int64)
+        grid = context_grid(policy, texts, row, col, (1, len(texts) + 2))
+        for j, text in enumerate(texts):
+            assert grid[0, j].tolist() == stored_columns(policy, text), text
+        assert grid[0, -1].tolist() == policy.encode_context(None)  # a position without a decision
