@@ -266,6 +266,10 @@ def cmd_ope(a: argparse.Namespace) -> int:
     except (ValueError, OSError, ValidationError) as exc:
         print(f"python -m sim ope: invalid config: {exc}", file=sys.stderr)
         return 2
+    if not a.contexts and any(Policy(c).context_columns for _, c in targets):
+        print("python -m sim ope: a target has context features: give a daily context stream (--contexts)",
+              file=sys.stderr)
+        return 2
     if a.unavailable and len(a.unavailable) != logging.n_arms:
         print(f"python -m sim ope: --unavailable needs one probability per arm ({logging.n_arms})", file=sys.stderr)
         return 2

@@ -183,10 +183,22 @@ def test_the_report_shows_each_context_level(client: TestClient, study: Any) -> 
     assert all(lv["decisions"] > 0 for f in report["context"] for lv in f["levels"])
 
 
-def test_the_report_without_features_has_no_context_section(api: Api, client: TestClient) -> None:
-    exp_id, key = api.experiment_with_key(arms=ARMS, strategy={"kind": "ucbt"})
-    assert api.next_arm(key, "p", START.isoformat()).status_code == 201
+def test_an_experiment_without_features_reports_no_context_and_evaluates_contextual_candidates(
+        api: Api, client: TestClient) -> None:
+    exp_id, key = api.experiment_with_key(arms=ARMS, strategy={"kind": "ucbt"}, min_propensity=0.05)
+    for day in range(6):
+        for p in ("p", "q"):
+            d = api.next_arm(key, p, (START + dt.timedelta(days=day)).isoformat()).json()
+            assert api.reward(key, p, d["decision_id"], 3000 + 500 * d["arm"]["index"] + day).status_code == 201
     assert client.get(f"/experiments/{exp_id}/report", headers=ADMIN).json()["context"] == []
+    # no decision has a stored context: a contextual candidate reads every feature as missing
+    history = {p: client.get(f"/players/{p}/history", headers=key).json()["items"] for p in ("p", "q")}
+    r = client.post(f"/experiments/{exp_id}/evaluate", json={"candidates": [{"name": "ctx", **LOGGING}]},
+                    headers=ADMIN)
+    assert r.status_code == 200, r.text
+    config = BanditConfig(arm_values=ARM_VALUES, **LOGGING)
+    assert r.json()["candidates"][0]["ips"]["estimate"] == pytest.approx(_independent_ips(history, config)[0],
+                                                                         rel=1e-9)
 
 
 def test_the_evaluations_context_grid_is_next_arms_reading_of_each_stored_context() -> None:

@@ -198,3 +198,16 @@ def test_intervals_cover_the_truth_for_contextual_targets() -> None:
             s = scored["estimators"][name]
             assert 0.88 <= s["coverage"] <= 0.99, (name, s)
             assert abs(s["bias"]) < 4 * s["bias_se"], (name, s)
+
+
+def test_cli_contexts_reach_a_contextual_target(tmp_path: Path) -> None:
+    out = tmp_path / "ope.json"
+    target = json.dumps({"name": "ctx", "strategy": {"kind": "egreedy", "epsilon": 0.11},
+                         "oracle": CONTEXT_ORACLE.model_dump(mode="json")})
+    logging = '{"strategy": {"kind": "ucbt"}, "min_propensity": 0.05}'
+    args = ["ope", "--simulator", "stationary", "--logging", logging, "--target", target, "--players", "30",
+            "--repeats", "2", "--seed", "4", "--no-progress"]
+    assert main(args) == 2  # a target with features and no stream
+    assert main([*args, "--contexts", "calendar", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["contexts"] == "calendar" and doc["targets"][0]["estimators"]["ips"]["identifiable"]
