@@ -16,6 +16,7 @@ from typing import Any
 from app.bandit import PoolingConfig, RegressionOracleConfig
 from sim.analysis import backward_elimination, burn_in_profile
 from sim.cluster import ClusterError, add_scheduler_option
+from sim.context_cells import add_context_command
 from sim.engine import DEFAULT_CHUNK, CellResult, run
 from sim.experiments import (
     SIMULATORS,
@@ -375,6 +376,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     add_replay_commands(sub)  # replay, load: sim/replay/cli.py
     add_ope_command(sub)  # ope: sim/ope.py
+    add_context_command(sub, _engine_args)  # context: sim/context_cells.py
 
     a = parser.parse_args(argv)
     try:

@@ -65,16 +65,27 @@ class Bound:
         self.overall, self.overall_se, self.last7, self.last7_se = overall, overall_se, last7, last7_se
 
 
-def bound(sim: Simulator, seed: int, runs: int, chunk: int = DEFAULT_CHUNK) -> Bound:
-    """The always-best-arm bound over runs 0..runs-1 (the engine's step streams for those runs)."""
+def bound(sim: Simulator, seed: int, runs: int, chunk: int = DEFAULT_CHUNK, fixed: bool = False) -> Bound:
+    """The always-best-arm bound over runs 0..runs-1 (the engine's step streams for those runs);
+    with a context model (``Simulator.context``) the per-context bound: every day the arm best in
+    that day's context for that run (``Simulator.best_arms_by_day``); ``fixed``: the population's
+    best arm (C) every day instead, on the same rewards."""
     best = int(np.argmax((ARM_LOW + ARM_HIGH) / 2))
     sums = [0.0, 0.0, 0.0, 0.0]
     parts: list[list[float]] = [[], [], [], []]
     for first in range(0, runs, chunk):
         n = min(chunk, runs - first)
         steps, adjust = sim.range_streams(seed, first, n)
-        rewards = np.stack([sim.rewards(steps[t], adjust[t], np.full(n, best, dtype=np.int64))
-                            for t in range(steps.shape[0])])
+        ids = np.arange(first, first + n)
+        mod = sim.moderation(sim.contexts(seed, ids))
+        if mod is None:
+            rewards = np.stack([sim.rewards(steps[t], adjust[t], np.full(n, best, dtype=np.int64))
+                                for t in range(steps.shape[0])])
+        else:
+            shifts = sim.shifts(seed, ids)
+            arms = np.full((steps.shape[0], n), best, dtype=np.int64) if fixed else sim.best_arms_by_day(shifts, mod, n)
+            rewards = np.stack([sim.rewards(steps[t], adjust[t], arms[t], shifts, mod[t])
+                                for t in range(steps.shape[0])])
         overall, last = rewards.mean(axis=0), rewards[-LAST_DAYS:].mean(axis=0)
         for j, v in enumerate((overall, overall**2, last, last**2)):
             parts[j].append(math.fsum(v))

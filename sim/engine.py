@@ -11,7 +11,8 @@ adjustment streams - and then plays every cell on them, looping over days only:
     rewards = simulator.rewards(steps[t - 1], adjust[t - 1], d.arms)
     state = policy.update(state, d.arms, rewards)
 
-``run`` asks the core for the arms only; ``trajectories`` also for every decision's
+The shared streams and the day loop are in ``sim.days`` (with the day's context for a simulator
+that has a context model and a contextual config, sim/context.py). ``run`` asks the core for the arms only; ``trajectories`` also for every decision's
 probabilities (the same arms). Statistics are reduced per block of ``BLOCK`` run ids and the block partials are combined with
 ``math.fsum``, so results are bit-identical whatever the chunk size or the number of workers.
 
@@ -39,19 +40,14 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
-from app.bandit import (
-    BanditConfig,
-    Decision,
-    Policy,
-    PriorBatch,
-    decision_uniforms,
-    fit_priors,
-    player_keys,
-    posterior_uniforms,
-)
+from app.bandit import BanditConfig, Policy
 from app.bandit.thompson import warm_quantiles
+from sim.days import Shared as _Shared
+from sim.days import enrollment_starts
+from sim.days import horizon_of as _horizon
+from sim.days import play as _play
+from sim.days import shared as _shared
 from sim.field import Field
-from sim.field import play as field_play
 from sim.simulators import BLOCK, Simulator
 
 __all__ = ["DEFAULT_CHUNK", "LAST_DAYS", "Cell", "CellResult", "Shared", "Trajectories", "enrollment_starts", "play", "run",
@@ -111,134 +107,6 @@ class Trajectories:
     reason: npt.NDArray[np.int8]
     planned: npt.NDArray[np.bool_] | None = None  # a cell with a Field: the decisions taken from a plan
     available: npt.NDArray[np.bool_] | None = None  # and (n_runs, h, K) the arms available to each
-
-
-@dataclass(frozen=True)
-class _Shared:
-    """What every cell of a chunk shares: decision uniforms (h, n), the posterior draws' uniforms
-    by number of arms (h, n, K) for the cells whose strategy samples, each simulator's streams and
-    its per-player arm shifts (None without heterogeneity); ``cohort``: the cohort size in cohort
-    mode (the chunk's runs are whole cohorts), else None; ``refresh_days``: the prior's period."""
-
-    u_coin: FloatArray
-    u_pick: FloatArray
-    u_draw: dict[int, FloatArray]
-    streams: dict[Simulator, tuple[FloatArray, FloatArray]]
-    shifts: dict[Simulator, FloatArray | None] | None = None
-    cohort: int | None = None
-    refresh_days: int = 1
-    enroll_days: int = 1
-    keys: npt.NDArray[np.uint64] | None = None  # the runs' decision keys (the field model's draws)
-
-
-def enrollment_starts(n: int, cohort: int, enroll_days: int) -> IntArray:
-    """Each run's first calendar day, 0-based, for runs forming whole cohorts: the player at
-    position p of its cohort starts on day floor(p * enroll_days / cohort), so a cohort enrolls
-    evenly over ``enroll_days`` days (1: everyone on day 0)."""
-    return (np.arange(n, dtype=np.int64) % cohort) * enroll_days // cohort
-
-
-def _shared(cells: Sequence[Cell], seed: int, run_ids: IntArray, cohort: int | None = None,
-            refresh_days: int = 1, enroll_days: int = 1) -> _Shared:
-    horizon = _horizon(cells)
-    keys = player_keys(seed, [str(i) for i in run_ids.tolist()])
-    u_coin = np.empty((horizon, run_ids.size))
-    u_pick = np.empty((horizon, run_ids.size))
-    for t in range(1, horizon + 1):
-        u_coin[t - 1], u_pick[t - 1] = decision_uniforms(keys, t)
-    u_draw = {}
-    for k in sorted({c.config.n_arms for c in cells if Policy(c.config).samples}):
-        u_draw[k] = np.stack([posterior_uniforms(keys, t, k) for t in range(1, horizon + 1)])
-    sims = dict.fromkeys(c.simulator for c in cells)
-    streams = {sim: sim.streams(seed, run_ids) for sim in sims}
-    shifts = {sim: sim.shifts(seed, run_ids) for sim in sims}
-    return _Shared(u_coin, u_pick, u_draw, streams, shifts, cohort, refresh_days, enroll_days, keys)
-
-
-def _horizon(cells: Sequence[Cell]) -> int:
-    horizons = {c.simulator.horizon for c in cells}
-    if len(horizons) != 1:
-        raise ValueError("all cells must share one horizon")
-    return horizons.pop()
-
-
-def _play(cell: Cell, shared: _Shared, with_probabilities: bool = False) -> Iterator[tuple[Decision, FloatArray]]:
-    """Yield (decision, rewards) for days 1..h of ``cell`` over the shared chunk; the only loop.
-    The decisions carry their probabilities only if ``with_probabilities`` (the arms are the same).
-    A cell with a ``Field`` is played by ``sim.field.play``."""
-    if cell.field is not None:
-        yield from field_play(cell, shared, with_probabilities)
-        return
-    policy = Policy(cell.config)
-    steps, adjust = shared.streams[cell.simulator]
-    shifts = None if shared.shifts is None else shared.shifts[cell.simulator]
-    pooled = cell.config.pooling is not None
-    if pooled and shared.cohort is None:
-        raise ValueError(f"cell {cell.name!r} pools across players: run it in cohort mode")
-    if shared.enroll_days > 1:
-        yield from _play_enrolled(cell, shared, policy, with_probabilities)
-        return
-    state = policy.init(steps.shape[1])
-    draws = shared.u_draw.get(cell.config.n_arms) if policy.samples else None
-    prior: PriorBatch | None = None
-    for t in range(1, steps.shape[0] + 1):
-        d = policy.decide(state, t, shared.u_coin[t - 1], shared.u_pick[t - 1],
-                          None if draws is None else draws[t - 1], prior, with_probabilities=with_probabilities)
-        rewards = cell.simulator.rewards(steps[t - 1], adjust[t - 1], d.arms, shifts)
-        state = policy.update(state, d.arms, rewards)
-        if pooled and t % shared.refresh_days == 0:
-            assert shared.cohort is not None
-            priors = fit_priors(cell.config, state, shared.cohort)
-            prior = None if all(p is None for p in priors) else PriorBatch.of(cell.config, priors, shared.cohort)
-        yield d, rewards
-
-
-def _play_enrolled(cell: Cell, shared: _Shared, policy: Policy, with_probabilities: bool
-                   ) -> Iterator[tuple[Decision, FloatArray]]:
-    """``_play`` for rolling enrollment (``enroll_days`` > 1, cohort mode): a calendar-day loop in
-    which each player plays its study days 1..h from its start day (``enrollment_starts``) on; the
-    players who share a start share the study day and decide as one batch, with the prior fitted
-    at the end of the last refresh day from every player of the cohort with data. Yields the
-    decisions by study day, as ``_play`` does."""
-    assert shared.cohort is not None
-    steps, adjust = shared.streams[cell.simulator]
-    shifts = None if shared.shifts is None else shared.shifts[cell.simulator]
-    h, n = steps.shape
-    k = cell.config.n_arms
-    starts = enrollment_starts(n, shared.cohort, shared.enroll_days)
-    groups = {int(s): np.flatnonzero(starts == s) for s in np.unique(starts)}
-    draws = shared.u_draw.get(k) if policy.samples else None
-    arms = np.zeros((h, n), dtype=np.int64)
-    rewards = np.zeros((h, n))
-    forced = np.zeros((h, n), dtype=bool)
-    reason = np.zeros((h, n), dtype=np.int8)
-    probs = np.zeros((h, n, k)) if with_probabilities else None
-    state = policy.init(n)
-    prior: PriorBatch | None = None
-    for c in range(1, int(starts.max()) + h + 1):  # calendar day c
-        today = np.zeros(n, dtype=np.int64)
-        observed = np.zeros(n, dtype=bool)
-        for s, idx in groups.items():
-            t = c - s
-            if not 1 <= t <= h:
-                continue
-            d = policy.decide(policy.rows(state, idx), t, shared.u_coin[t - 1, idx], shared.u_pick[t - 1, idx],
-                              None if draws is None else draws[t - 1, idx], None if prior is None else prior.rows(idx),
-                              with_probabilities=with_probabilities)
-            r = cell.simulator.rewards(steps[t - 1, idx], adjust[t - 1, idx], d.arms,
-                                       None if shifts is None else shifts[idx])
-            arms[t - 1, idx], rewards[t - 1, idx], forced[t - 1, idx], reason[t - 1, idx] = d.arms, r, d.forced, d.reason
-            if probs is not None:
-                assert d.probabilities is not None
-                probs[t - 1, idx] = d.probabilities
-            today[idx], observed[idx] = d.arms, True
-        state = policy.update(state, today, rewards[np.clip(c - 1 - starts, 0, h - 1), np.arange(n)], observed)
-        if cell.config.pooling is not None and c % shared.refresh_days == 0:
-            priors = fit_priors(cell.config, state, shared.cohort)
-            prior = None if all(p is None for p in priors) else PriorBatch.of(cell.config, priors, shared.cohort)
-    for t in range(h):
-        p = None if probs is None else probs[t]
-        yield Decision(arms[t], None if p is None else p[np.arange(n), arms[t]], forced[t], p, reason[t]), rewards[t]
 
 
 # The engine's shared streams and day loop, for tools that check a re-implementation against it

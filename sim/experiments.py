@@ -13,6 +13,7 @@ from app.bandit import (
     RegressionOracleConfig,
     StrategyConfig,
 )
+from sim.context import ContextModel
 from sim.engine import Cell
 from sim.simulators import ARM_VALUES, Reading, Simulator, SimulatorName
 
@@ -54,8 +55,10 @@ FIG5_C = (1600.0, 10000.0)
 
 
 def simulator(name: SimulatorName, reading: Reading = "window", integer: bool = True,
-              heterogeneity: float = 0.0) -> Simulator:
-    return Simulator(name, reading if name == "pattern" else "window", integer, heterogeneity=heterogeneity)
+              heterogeneity: float = 0.0, context: ContextModel | None = None) -> Simulator:
+    """One of the paper's simulators; ``context``: its contextual variant (sim/context.py)."""
+    return Simulator(name, reading if name == "pattern" else "window", integer, heterogeneity=heterogeneity,
+                     context=context)
 
 
 _STRATEGY_CONFIG: TypeAdapter[StrategyConfig] = TypeAdapter(StrategyConfig)

@@ -108,6 +108,8 @@ def play(cell: Cell, shared: Shared, with_probabilities: bool = False) -> Iterat
     if cell.config.pooling is not None:
         raise ValueError("the field model does not run pooled cells")
     policy = Policy(cell.config)
+    if policy.contextual:  # an offline plan's days have no context yet (the service refuses it too)
+        raise ValueError("the field model does not run contextual cells (offline plans take no context)")
     steps, adjust = shared.streams[cell.simulator]
     shifts = None if shared.shifts is None else shared.shifts[cell.simulator]
     keys = shared.keys
@@ -138,7 +140,8 @@ def play(cell: Cell, shared: Shared, with_probabilities: bool = False) -> Iterat
                 np.where(offline, p.reason, d.reason),
             )
         was_offline = offline
-        rewards = cell.simulator.rewards(steps[t - 1], adjust[t - 1], d.arms, shifts)
+        rewards = cell.simulator.rewards(steps[t - 1], adjust[t - 1], d.arms, shifts,
+                                         shared.day_moderation(cell.simulator, t))
         observed = fd.delivered[t - 1] if field.ignore_undelivered else None
         state = policy.update(state, d.arms, rewards, observed)
         yield d, rewards

@@ -78,8 +78,9 @@ class Bound:
 
 def cohort_bound(sim: Simulator, seed: int, runs: int, cohort: int, chunk: int) -> Bound:
     """Each run plays its own best arm (``Simulator.best_arms``) every day on the engine's streams
-    of runs 0..runs-1; mean and SE over the cohorts' means."""
-    return _cohort_means(sim, seed, runs, cohort, chunk, sim.best_arms)
+    of runs 0..runs-1 (with a context model: its best arm in each day's context,
+    ``Simulator.best_arms_by_day``); mean and SE over the cohorts' means."""
+    return _cohort_means(sim, seed, runs, cohort, chunk, sim.best_arms, by_day=True)
 
 
 def cohort_fixed_arm(sim: Simulator, seed: int, runs: int, cohort: int, chunk: int) -> Bound:
@@ -90,7 +91,7 @@ def cohort_fixed_arm(sim: Simulator, seed: int, runs: int, cohort: int, chunk: i
 
 
 def _cohort_means(sim: Simulator, seed: int, runs: int, cohort: int, chunk: int,
-                  choose: Callable[[Any, int], Any]) -> Bound:
+                  choose: Callable[[Any, int], Any], by_day: bool = False) -> Bound:
     per_chunk = max(1, chunk // cohort) * cohort
     means: list[list[float]] = [[], []]
     for first in range(0, runs, per_chunk):
@@ -98,8 +99,13 @@ def _cohort_means(sim: Simulator, seed: int, runs: int, cohort: int, chunk: int,
         ids = np.arange(first, first + n)
         steps, adjust = sim.range_streams(seed, first, n)
         shifts = sim.shifts(seed, ids)
-        best = choose(shifts, n)
-        rewards = np.stack([sim.rewards(steps[t], adjust[t], best, shifts) for t in range(steps.shape[0])])
+        mod = sim.moderation(sim.contexts(seed, ids))
+        if by_day:
+            arms = sim.best_arms_by_day(shifts, mod, n)
+        else:
+            arms = np.broadcast_to(choose(shifts, n), steps.shape)
+        rewards = np.stack([sim.rewards(steps[t], adjust[t], arms[t], shifts, None if mod is None else mod[t])
+                            for t in range(steps.shape[0])])
         overall, last = rewards.sum(axis=0) / steps.shape[0], rewards[-LAST_DAYS:].sum(axis=0) / LAST_DAYS
         for s in range(0, n, cohort):
             means[0].append(math.fsum(overall[s : s + cohort]) / cohort)

@@ -23,6 +23,11 @@ block b come from ``SeedSequence([seed, simulator.code, b, SHIFT_STREAM])``, a s
 own: the base steps and adjustments do not depend on h, and h = 0 is the paper's simulator bit
 for bit (no shift is applied at all). The shifts are h * (2 u - 1) of the same uniforms u for
 every h, so the values of h share their random numbers too.
+
+The day's context (``context``, a ``sim.context.ContextModel``; None is the paper's simulator bit
+for bit): a weekend indicator, a weather value and rain per run and day, from a stream of their
+own (``CONTEXT_STREAM``), scale the base steps ``streams`` returns and move the arms' ranges
+(``moderation``); ``best_arms_by_day`` is then the per-context best arm. sim/context.py.
 """
 
 from __future__ import annotations
@@ -34,6 +39,8 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 
+from sim.context import CONTEXT_STREAM, ContextModel, DayContexts
+
 __all__ = [
     "ARM_HIGH",
     "ARM_LOW",
@@ -41,6 +48,7 @@ __all__ = [
     "ARM_VALUES",
     "BLOCK",
     "BURN_IN",
+    "CONTEXT_STREAM",
     "GAMMA_SCALE",
     "GAMMA_SHAPE",
     "HORIZON",
@@ -127,6 +135,7 @@ class Simulator:
     ``integer``: round rewards to whole steps (the service stores integers).
     ``heterogeneity``: h >= 0, the half-width of each player's per-arm shift of the adjustment
     range (see the module docstring); 0 is the paper's simulator.
+    ``context``: the day's context model (sim/context.py); None is the paper's simulator.
     """
 
     name: SimulatorName
@@ -135,6 +144,7 @@ class Simulator:
     horizon: int = HORIZON
     burn_in: int = BURN_IN
     heterogeneity: float = 0.0
+    context: ContextModel | None = None
 
     def __post_init__(self) -> None:
         if (self.name, self.reading) not in _CODES:
@@ -143,6 +153,8 @@ class Simulator:
             raise ValueError("horizon must be >= 1 and burn_in >= 0")
         if not 0.0 <= self.heterogeneity <= 1.0:
             raise ValueError("heterogeneity must lie in [0, 1]")
+        if self.context is not None and len(self.context.weekend_moderation) != len(ARM_NAMES):
+            raise ValueError("the context model needs one moderation per arm")
 
     @property
     def code(self) -> int:
@@ -186,7 +198,7 @@ class Simulator:
             s, u = self.block(seed, int(b))
             steps[:, sel] = s[:, ids[sel] - b * BLOCK]
             adjust[:, sel] = u[:, ids[sel] - b * BLOCK]
-        return steps, adjust
+        return self._in_context(seed, ids, steps), adjust
 
     def range_streams(self, seed: int, first: int, n: int) -> tuple[FloatArray, FloatArray]:
         """``streams`` for the contiguous runs [first, first + n), by slicing whole blocks."""
@@ -195,11 +207,45 @@ class Simulator:
         lo, hi = first // BLOCK, -(-(first + n) // BLOCK)
         blocks = [self.block(seed, b) for b in range(lo, hi)]
         cut = slice(first - lo * BLOCK, first - lo * BLOCK + n)
+        ids = np.arange(first, first + n, dtype=np.int64)
         if len(blocks) == 1:
-            return blocks[0][0][:, cut].copy(), blocks[0][1][:, cut].copy()
+            return self._in_context(seed, ids, blocks[0][0][:, cut].copy()), blocks[0][1][:, cut].copy()
         steps = np.concatenate([s for s, _ in blocks], axis=1)[:, cut]
         adjust = np.concatenate([u for _, u in blocks], axis=1)[:, cut]
-        return np.ascontiguousarray(steps), np.ascontiguousarray(adjust)
+        return self._in_context(seed, ids, np.ascontiguousarray(steps)), np.ascontiguousarray(adjust)
+
+    def _in_context(self, seed: int, ids: IntArray, steps: FloatArray) -> FloatArray:
+        """The base steps scaled by the day's context factor (unchanged without a context model)."""
+        if self.context is None:
+            return steps
+        ctx = self.contexts(seed, ids)
+        assert ctx is not None
+        return steps * self.context.step_factor(ctx)
+
+    def contexts(self, seed: int, run_ids: Sequence[int] | IntArray) -> DayContexts | None:
+        """The raw context values of the given runs, (h, n) per feature, in the given order; None
+        without a context model (sim/context.py)."""
+        if self.context is None:
+            return None
+        ids = np.asarray(run_ids, dtype=np.int64)
+        if ids.size and ids.min() < 0:
+            raise ValueError("run ids are non-negative")
+        h = self.horizon
+        weekend, rain = np.empty((h, ids.size), dtype=bool), np.empty((h, ids.size), dtype=bool)
+        weather, kappa = np.empty((h, ids.size)), np.empty(ids.size)
+        blocks = ids // BLOCK
+        for b in np.unique(blocks):
+            sel = np.flatnonzero(blocks == b)
+            rng = np.random.default_rng(np.random.SeedSequence([seed, self.code, int(b), CONTEXT_STREAM]))
+            c = self.context.block(rng, h, BLOCK)
+            at = ids[sel] - b * BLOCK
+            weekend[:, sel], weather[:, sel], rain[:, sel], kappa[sel] = (
+                c.weekend[:, at], c.weather[:, at], c.rain[:, at], c.kappa[at])
+        return DayContexts(weekend, weather, rain, kappa)
+
+    def moderation(self, ctx: DayContexts | None) -> FloatArray | None:
+        """Each run's per-arm range shift by the day's context (h, n, K); None without context."""
+        return None if self.context is None or ctx is None else self.context.moderation(ctx)
 
     def stream(self, seed: int, days: int) -> FloatArray:
         """One long series of base steps, shape (days,): the stationary simulator's i.i.d. draws,
@@ -234,15 +280,27 @@ class Simulator:
             return np.full(n, int(np.argmax(centre)), dtype=np.int64)
         return np.argmax(centre + shifts, axis=1).astype(np.int64)
 
+    def best_arms_by_day(self, shifts: FloatArray | None, moderation: FloatArray | None, n: int) -> IntArray:
+        """Each run's best arm on each day given the day's context, shape (h, n): the arm with the
+        highest expected reward (the context's step factor is common to the arms, so only the
+        range's centre, the player's shift and the day's moderation count)."""
+        if moderation is None:
+            return np.broadcast_to(self.best_arms(shifts, n), (self.horizon, n)).copy()
+        centre = (ARM_LOW + ARM_HIGH) / 2 + (0.0 if shifts is None else shifts[None, :, :])
+        return np.argmax(centre + moderation, axis=2).astype(np.int64)
+
     # --- rewards -------------------------------------------------------------------------------
 
     def rewards(self, steps: FloatArray, adjust: FloatArray, arms: IntArray,
-                shifts: FloatArray | None = None) -> FloatArray:
+                shifts: FloatArray | None = None, moderation: FloatArray | None = None) -> FloatArray:
         """Eq. (7) for one day: ``S * (1 + r)``, r = low + (high - low) * U of the pulled arms;
-        with ``shifts`` (n, K) (``Simulator.shifts``) each run's range moved by its arm's shift."""
+        with ``shifts`` (n, K) (``Simulator.shifts``) each run's range moved by its arm's shift,
+        with ``moderation`` (n, K) (the day's row of ``Simulator.moderation``) by the context's."""
         low = ARM_LOW[arms]
         r = low + (ARM_HIGH[arms] - low) * adjust
         if shifts is not None:
             r = r + shifts[np.arange(arms.shape[0]), arms]
+        if moderation is not None:
+            r = r + moderation[np.arange(arms.shape[0]), arms]
         reward = steps * (1.0 + r)
         return np.rint(reward) if self.integer else reward
