@@ -22,8 +22,9 @@ def core_check(result: CellReplay) -> tuple[int, list[str]]:
     ``Policy.draws(player_keys(seed, [player]), t)``; a pooled decision uses the prior of the
     snapshot the service says it used (the snapshot's own content is checked against the engine
     by ``compare_with_engine``). A decision matches when the arm, the
-    propensity, every arm's probability (bit for bit) and the reason agree. Returns (decisions,
-    mismatches).
+    propensity, every arm's probability (bit for bit) and the reason agree. A contextual cell's
+    decisions are recomputed with each decision's context as sent (and stored), encoded as the
+    service encodes it (``Policy.encode_context``). Returns (decisions, mismatches).
     """
     policy = Policy(result.cell.config)
     mismatches: list[str] = []
@@ -33,12 +34,16 @@ def core_check(result: CellReplay) -> tuple[int, list[str]]:
         keys = player_keys(result.seed, [pid])
         arms_all = np.array([d.arm for d in log], dtype=np.int64)
         steps_all = np.array([0.0 if d.steps is None else float(d.steps) for d in log])
+        cols = (np.array([policy.encode_context(d.context) for d in log], dtype=np.float64)
+                .reshape(1, len(log), policy.context_columns) if policy.contextual else None)
         for t, dec in enumerate(log):
             observed = np.array(dec.known_before, dtype=bool).reshape(1, t)
             rewards = np.where(observed[0], steps_all[:t], 0.0).reshape(1, t)
-            state = policy.fold(arms_all[:t].reshape(1, t), rewards, observed)
+            state = policy.fold(arms_all[:t].reshape(1, t), rewards, observed,
+                                None if cols is None else cols[:, :t])
             prior = result.prior_of(dec.prior_snapshot_id) if result.pooled else None
-            want = policy.decide(state, t + 1, *policy.draws(keys, t + 1), prior=prior)
+            want = policy.decide(state, t + 1, *policy.draws(keys, t + 1), prior=prior,
+                                 context=None if cols is None else cols[:, t])
             assert want.probabilities is not None and want.propensity is not None
             total += 1
             probabilities = tuple(want.probabilities[0].tolist())

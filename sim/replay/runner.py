@@ -11,6 +11,12 @@ back and must equal what was sent (``ReplayCheckError`` otherwise); every decisi
 recomputed with the core from exactly the rewards the service had when it was asked
 (``core_check``: arm, propensity, every arm's probability and the reason), which holds with
 faults too.
+
+A contextual cell (its oracle declares context features, in a simulator with a context model,
+sim/context.py): each next-arm sends the player's context of that study day
+(``sim.context.features``, the declared features only), the service must answer it and store it
+with the decision, and ``core_check`` recomputes from the stored contexts. A non-contextual cell
+in such a simulator sends none; the rewards move with the context either way.
 """
 
 from __future__ import annotations
@@ -26,8 +32,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.bandit import BanditConfig
+from app.bandit import BanditConfig, Policy, RegressionOracleConfig
 from app.bandit.pooling import Prior
+from sim.context import DayContexts, features
 from sim.engine import Cell, enrollment_starts
 from sim.experiments import FORCED_PULLS
 from sim.replay.client import ApiError, StrideClient
@@ -39,6 +46,7 @@ __all__ = [
     "ReplayCheckError",
     "SentDecision",
     "cell_label",
+    "context_names",
     "experiment_body",
     "is_forced",
     "read_back",
@@ -98,6 +106,7 @@ class SentDecision:
     plan_id: str | None = None
     plan_day: int = 0
     plan_basis: int = 0
+    context: dict[str, Any] | None = None  # the context sent with next-arm (None: none sent)
 
 
 @dataclass
@@ -184,9 +193,12 @@ class _CellRun:
     the problems found and the fault counts."""
 
     def __init__(self, client: StrideClient, key: str, ids: list[int], plan: FaultPlan, start: dt.date,
-                 starts: IntArray, horizon: int) -> None:
+                 starts: IntArray, horizon: int, contexts: DayContexts | None = None,
+                 context_names: list[str] | None = None, moderation: FloatArray | None = None) -> None:
         self.client, self.key, self.ids, self.plan, self.start = client, key, ids, plan, start
         self.starts, self.horizon = starts, horizon
+        # a contextual cell: the runs' contexts and the features sent; the arms' moderation by context
+        self.contexts, self.context_names, self.moderation = contexts, context_names, moderation
         n = len(ids)
         self.logs: list[list[SentDecision]] = [[] for _ in range(n)]
         self.pending: list[SentDecision | None] = [None] * n
@@ -212,9 +224,15 @@ class _CellRun:
             return None
         pid = str(self.ids[j])
         date = self.start + dt.timedelta(days=d - 1)
-        out = await client.next_arm(pid, date, key=key)
+        context = None
+        if self.contexts is not None and self.context_names is not None:
+            context = features(self.contexts, u, j, self.context_names)
+        extra = {} if context is None else {"context": context}
+        out = await client.next_arm(pid, date, key=key, **extra)
+        if out.get("context") != context:
+            problems.append(f"player {pid} {date}: next-arm answered context {out.get('context')}, sent {context}")
         if plan.retry[u - 1, j]:
-            again = await client.next_arm(pid, date, key=key)
+            again = await client.next_arm(pid, date, key=key, **extra)
             self.checks["retried_next_arm"] += 1
             if not _same_decision(out, again):
                 problems.append(f"player {pid} {date}: retried next-arm gave {again} after {out}")
@@ -227,7 +245,7 @@ class _CellRun:
             arm=int(out["arm"]["index"]), propensity=float(out["propensity"]), forced=bool(out.get("forced", False)),
             config_version=int(out["config_version"]), probabilities=_floats(out.get("probabilities")),
             reason=out.get("reason"), known_before=tuple(x.sent for x in log),
-            prior_snapshot_id=out.get("prior_snapshot_id"),
+            prior_snapshot_id=out.get("prior_snapshot_id"), context=context,
         )
         log.append(sent)
         return sent
@@ -278,7 +296,8 @@ class _CellRun:
             rows = np.array([decisions[j].calendar_day - 1 for j in present])  # type: ignore[union-attr]
             arms = np.array([decisions[j].arm for j in present], dtype=np.int64)  # type: ignore[union-attr]
             steps = simulator.rewards(base[rows, cols], adjust[rows, cols], arms,
-                                      None if shifts is None else shifts[cols])
+                                      None if shifts is None else shifts[cols],
+                                      None if self.moderation is None else self.moderation[rows, cols])
             for j, s in zip(present, steps, strict=True):
                 decisions[j].steps = int(s)  # type: ignore[union-attr]
         await asyncio.gather(*(self.reward(j, d, decisions[j]) for j in range(n)))
@@ -326,12 +345,16 @@ async def replay_cell(
     key = await client.create_key(exp_id, label="replay")
 
     starts = enrollment_starts(n, n, enroll_days)
+    contexts = simulator.contexts(seed, ids)
     if cell.field is not None:  # the field mode (sim.replay.field)
+        if contexts is not None:
+            raise ValueError("the field mode does not replay a simulator with a context model")
         from sim.replay.field import field_run
 
         run = field_run(client, key, ids, plan, start, cell, seed, faults)
     else:
-        run = _CellRun(client, key, ids, plan, start, starts, horizon)
+        run = _CellRun(client, key, ids, plan, start, starts, horizon, contexts, context_names(cell),
+                       simulator.moderation(contexts))
     priors: dict[int, dict[str, Any]] = {}
     pooled = cell.config.pooling is not None
     last = int(starts.max()) + horizon
@@ -356,6 +379,16 @@ async def replay_cell(
     if problems:
         raise ReplayCheckError(cell_label(cell), problems)
     return result
+
+
+def context_names(cell: Cell) -> list[str] | None:
+    """The context features a cell's next-arm sends (None: a cell without context features)."""
+    oracle = cell.config.oracle
+    if not Policy(cell.config).contextual or not isinstance(oracle, RegressionOracleConfig) or not oracle.context:
+        return None
+    if cell.simulator.context is None:
+        raise ValueError(f"cell {cell.name!r} declares context features but its simulator has no context model")
+    return [f.name for f in oracle.context]
 
 
 async def read_back(client: StrideClient, result: CellReplay, key: str) -> list[str]:
@@ -383,7 +416,7 @@ async def read_back(client: StrideClient, result: CellReplay, key: str) -> list[
                 "steps": exp.steps if exp.sent else None, "propensity": exp.propensity,
                 "probabilities": exp.probabilities, "reason": exp.reason,
                 "config_version": exp.config_version, "forced": exp.forced,
-                "prior_snapshot_id": exp.prior_snapshot_id,
+                "prior_snapshot_id": exp.prior_snapshot_id, "context": exp.context,
             }
             have = {k: got.get(k) for k in want}
             have["arm"] = got["arm"]["index"]
