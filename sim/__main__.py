@@ -243,13 +243,16 @@ POOLING_ON = PoolingConfig(kind="empirical_bayes")
 
 
 def cmd_bench(a: argparse.Namespace) -> int:
-    sim = simulator("stationary", integer=not a.continuous)
+    from sim.context import ContextModel
+    from sim.context_cells import named_cell
+
+    sim = simulator("stationary", integer=not a.continuous, context=ContextModel() if a.context else None)
     rates: dict[str, float] = {}
     where = f"the Dask cluster at {a.scheduler}" if a.scheduler else f"{a.workers} workers"
-    print(f"{a.runs:,} runs x 70 days, stationary simulator, no forced exploration, {where}, "
+    print(f"{a.runs:,} runs x 70 days, {'contextual ' if a.context else ''}stationary simulator, no forced exploration, {where}, "
           f"median of {a.repeat}; wall-clock decisions/s (decisions per CPU-second in brackets)"
           + (f"; cohort mode, cohorts of {a.cohort:,}, each strategy unpooled then pooled" if a.cohort else ""))
-    if any(":" in s for s in a.strategies) and not a.cohort:
+    if any(":" in s for s in a.strategies) and not a.cohort and not a.context:
         print("bench: a personalizing cell (strategy:model) needs --cohort", file=sys.stderr)
         return 2
     from sim.pooled import personalized_cell
@@ -259,7 +262,8 @@ def cmd_bench(a: argparse.Namespace) -> int:
         for pool in ((POOLING_ON,) if ":" in s else (None, POOLING_ON))]
     for s, pool in variants:
         label = s if not a.cohort or ":" in s else f"{s}{' pooled' if pool else ''}"
-        one = personalized_cell(s, sim) if ":" in s else cell(s, sim, False, pooling=pool)
+        one = (named_cell(s, sim) if a.context else personalized_cell(s, sim) if ":" in s
+               else cell(s, sim, False, pooling=pool))
         walls, cpus = [], []
         for _ in range(a.repeat):
             c0 = _cpu()
@@ -364,6 +368,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--cohort", type=int, help="cohort mode: each strategy unpooled and pooled, cohorts of this size")
     p.add_argument("--refresh-days", type=int, default=1, help="cohort mode: the prior's refresh period")
     p.add_argument("--enroll-days", type=int, default=1, help="cohort mode: each cohort enrolls over this many days")
+    p.add_argument("--context", action="store_true", help="the contextual stationary simulator (sim/context.py); "
+                   "strategies may name contextual cells, e.g. egreedy_reg:indicator:weekend (sim context's names)")
     p.add_argument("--json")
     p.set_defaults(func=cmd_bench)
 

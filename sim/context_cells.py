@@ -37,7 +37,7 @@ from sim.engine import Cell, CellResult, run
 from sim.experiments import SIMULATORS, cell, simulator
 from sim.simulators import Simulator
 
-__all__ = ["STRATEGIES", "TWIN_STRATEGIES", "VARIANTS", "add_context_command", "context_cells", "contextual_oracle",
+__all__ = ["STRATEGIES", "TWIN_STRATEGIES", "VARIANTS", "add_context_command", "context_cells", "contextual_oracle", "named_cell",
            "results_json", "write_report"]
 
 TWIN_STRATEGIES = ("ucbt_reg", "egreedy_reg", "thompson_reg")
@@ -55,6 +55,18 @@ def contextual_oracle(arm_effects: str, interactions: Sequence[str] = (), ridge:
     declared = [f.model_dump(mode="json") for f in CONTEXT_FEATURES if f.name in features]
     return RegressionOracleConfig.model_validate({"context": declared, "arm_effects": arm_effects,
                                                   "interactions": list(interactions), "ridge": ridge})
+
+
+def named_cell(name: str, sim: Simulator, forced: bool = False) -> Cell:
+    """The cell of a ``variant_name``-style name, ``strategy[:arm_effects[:feature+feature]]``
+    (a bare strategy: its twin, without context), in ``sim``."""
+    strategy, *rest = name.split(":")
+    if not rest:
+        return cell(strategy, sim, forced, name=name)
+    if len(rest) > 2 or rest[0] not in ("value", "indicator"):
+        raise ValueError(f"unknown contextual cell {name!r} (strategy:value|indicator[:feature+feature])")
+    inter = tuple(x for x in rest[1].split("+") if x) if len(rest) == 2 else ()
+    return cell(strategy, sim, forced, regression=contextual_oracle(rest[0], inter), name=name)
 
 
 def variant_name(strategy: str, arm_effects: str, interactions: Sequence[str]) -> str:
