@@ -25,10 +25,16 @@ With ``contexts`` (``run_ope``; a ``ContextStream``: each run's context values p
 name -> value as next-arm takes them) every target with context features is computed at each
 logged decision in that day's context, encoded under the target's own features
 (``encode_contexts``), as the service's evaluation reads stored contexts; the truth uses the same
-distributions. The logging policy is the engine's, which does not take contexts here: a logging
-policy with context features is refused by the core. ``--contexts calendar`` is
+distributions. A stream reaches the targets only (the engine's logging policy does not see it:
+one with context features is refused by the core there). ``--contexts calendar`` is
 ``calendar_contexts``, a simple stream whose values do not change the simulator's rewards (a
 check of the estimators with targets that decide in context).
+
+With ``--contexts simulator`` the simulator is its contextual variant (``sim.context``: weekend,
+weather and rain scale the base steps and move the arms' ranges per player): the engine passes
+each day's context to a logging policy with features, every target with features is computed
+in it (``sim.context.encode_days`` under the target's features), and the truth's expected
+rewards include the day's moderation of the arms' ranges (``expected_rewards``'s offset).
 """
 
 from __future__ import annotations
@@ -49,7 +55,9 @@ from pydantic import ValidationError
 from tqdm import tqdm
 
 from app.bandit import BanditConfig, Policy
+from app.bandit.config import ContextFeature, RegressionOracleConfig
 from app.bandit.ope import LoggedDecisions, PlayerSums, player_sums, summarise, target_view
+from sim.context import ContextModel, encode_days
 from sim.engine import Cell, trajectories
 from sim.experiments import SIMULATORS, STRATEGIES, cell, simulator
 from sim.field import Field
@@ -73,15 +81,17 @@ def _rint_integral(y: FloatArray) -> FloatArray:
     return n * (n - 1.0) / 2.0 + n * (y - n)
 
 
-def expected_rewards(sim: Simulator, steps: FloatArray) -> FloatArray:
+def expected_rewards(sim: Simulator, steps: FloatArray, offset: FloatArray | None = None) -> FloatArray:
     """E[reward of arm a | base steps S] for every arm, shape steps.shape + (K,).
 
-    The reward is S (1 + r), r uniform on [low_a, high_a], rounded to an integer when the
-    simulator rounds: then the mean of rint over the interval, exactly (by the antiderivative
-    of rint), else S (1 + (low_a + high_a) / 2).
+    The reward is S (1 + r), r uniform on [low_a, high_a] (moved by ``offset``, shape
+    steps.shape + (K,): the player's shift and the day's context moderation, where the simulator
+    has them), rounded to an integer when the simulator rounds: then the mean of rint over the
+    interval, exactly (by the antiderivative of rint), else S (1 + (low_a + high_a) / 2).
     """
     s = steps[..., None]
-    lo, hi = s * (1.0 + ARM_LOW), s * (1.0 + ARM_HIGH)
+    move = 0.0 if offset is None else offset
+    lo, hi = s * (1.0 + ARM_LOW + move), s * (1.0 + ARM_HIGH + move)
     if not sim.integer:
         return (lo + hi) / 2.0
     width = hi - lo
@@ -131,14 +141,23 @@ class OpeRun:
 def simulated_log(sim: Simulator, logging: BanditConfig, seed: int, ids: npt.NDArray[np.int64],
                   unavailable: tuple[float, ...] = ()) -> tuple[LoggedDecisions, FloatArray]:
     """The logging policy's decisions for runs ``ids`` in the engine, and each run's expected
-    reward per arm and day (the simulator's truth), for the estimators and their scoring;
+    reward per arm and day (the simulator's truth: with the players' shifts and, in a contextual
+    simulator, the day's moderation of the arms' ranges), for the estimators and their scoring;
     ``unavailable``: each arm's daily probability of being unavailable (none: every arm)."""
     field = Field(unavailable=unavailable) if unavailable else None
     tr = trajectories(Cell("logging", sim, logging, field), seed, ids)
     log = LoggedDecisions(tr.arms, tr.rewards, np.ones(tr.arms.shape, dtype=bool), tr.propensity, tr.probabilities,
                           available=tr.available)
-    steps, _ = sim.streams(seed, ids)
-    return log, expected_rewards(sim, steps.T)
+    steps, _ = sim.streams(seed, ids)  # a contextual simulator's: scaled by the day's context
+    offset = None
+    shifts, moderation = sim.shifts(seed, ids), sim.moderation(sim.contexts(seed, ids))
+    if shifts is not None or moderation is not None:
+        offset = np.zeros((ids.size, sim.horizon, len(ARM_VALUES)))
+        if shifts is not None:
+            offset += shifts[:, None, :]
+        if moderation is not None:
+            offset += moderation.transpose(1, 0, 2)
+    return log, expected_rewards(sim, steps.T, offset)
 
 
 def calendar_contexts(seed: int, ids: npt.NDArray[np.int64], horizon: int = 70) -> list[list[ContextValues]]:
@@ -179,6 +198,11 @@ def encode_contexts(config: BanditConfig, values: Sequence[Sequence[ContextValue
     return out
 
 
+def _features(config: BanditConfig) -> tuple[ContextFeature, ...]:
+    oracle = config.oracle
+    return oracle.context if isinstance(oracle, RegressionOracleConfig) else ()
+
+
 def concat_sums(parts: list[PlayerSums]) -> PlayerSums:
     """Per-player sums of several batches of players, as one."""
     return PlayerSums(**{f: np.concatenate([getattr(p, f) for p in parts]) for f in PlayerSums.__dataclass_fields__})
@@ -188,11 +212,14 @@ def run_ope(sim: Simulator, logging: BanditConfig, targets: Sequence[BanditConfi
             seed: int, chunk: int = DEFAULT_CHUNK, progress: bool = False,
             unavailable: tuple[float, ...] = (), contexts: ContextStream | None = None) -> OpeRun:
     """Log ``repeats`` x ``players`` players and evaluate every target on them, chunk by chunk;
-    ``contexts``: the runs' daily contexts, for targets with context features (module docstring).
+    ``contexts``: the runs' daily contexts, for targets with context features (module docstring);
+    a contextual simulator (``sim.context``) gives its own instead, to the logging policy too.
 
     The direct model's value for a player without history is the mean logged reward of the
     player's repeat (what an analyst with that repeat's data has).
     """
+    if contexts is not None and sim.context is not None:
+        raise ValueError("a contextual simulator has its own contexts: no other stream")
     total = players * repeats
     per_chunk = max(1, chunk // players) * players  # whole repeats per chunk
     sums: list[list[PlayerSums]] = [[] for _ in targets]
@@ -204,8 +231,11 @@ def run_ope(sim: Simulator, logging: BanditConfig, targets: Sequence[BanditConfi
             per_player = log.rewards.mean(axis=1).reshape(-1, players)
             fallback = np.repeat(per_player.mean(axis=1), players)
             values = contexts(seed, ids) if contexts is not None else None
+            days = sim.contexts(seed, ids)  # a contextual simulator's own (h, n) per feature
             for k, target in enumerate(targets):
                 encoded = None if values is None else encode_contexts(target, values)
+                if days is not None and Policy(target).context_columns:
+                    encoded = encode_days(_features(target), days).transpose(1, 0, 2)
                 view = target_view(target, log, fallback, context=encoded)
                 sums[k].append(player_sums(log, view))
                 truth[k].append(((view.probabilities * mu).sum(axis=2) * log.used).sum(axis=1))
@@ -259,7 +289,8 @@ def score(sums: PlayerSums, truth: FloatArray, players: int) -> dict[str, Any]:
 
 
 def cmd_ope(a: argparse.Namespace) -> int:
-    sim = simulator(a.simulator, integer=not a.continuous)
+    own = a.contexts == "simulator"  # the simulator's contextual variant (sim.context)
+    sim = simulator(a.simulator, integer=not a.continuous, context=ContextModel() if own else None)
     try:
         log_name, logging = parse_config(a.logging, sim)
         targets = [parse_config(t, sim) for t in a.target]
@@ -276,7 +307,7 @@ def cmd_ope(a: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     result = run_ope(sim, logging, [c for _, c in targets], a.players, a.repeats, a.seed, a.chunk,
                      progress=not a.no_progress and sys.stderr.isatty(), unavailable=a.unavailable,
-                     contexts=CONTEXT_STREAMS[a.contexts] if a.contexts else None)
+                     contexts=CONTEXT_STREAMS[a.contexts] if a.contexts and not own else None)
     elapsed = time.perf_counter() - t0
     doc: dict[str, Any] = {
         "simulator": a.simulator, "players": a.players, "repeats": a.repeats, "seed": a.seed,
@@ -332,8 +363,10 @@ def add_ope_command(sub: Any) -> None:
     p.add_argument("--continuous", action="store_true", help="real-valued rewards instead of integer steps")
     p.add_argument("--unavailable", type=lambda s: tuple(float(x) for x in s.split(",")), default=(),
                    metavar="P1,P2,..", help="each arm's probability of being unavailable on a day (sim.field)")
-    p.add_argument("--contexts", choices=sorted(CONTEXT_STREAMS),
-                   help="a daily context stream passed to targets with context features (see sim.ope)")
+    p.add_argument("--contexts", choices=[*sorted(CONTEXT_STREAMS), "simulator"],
+                   help="the day's context for configs with context features: a stream for the targets only "
+                        "(calendar), or the simulator's contextual variant (simulator: sim.context; its rewards "
+                        "depend on the context and the logging policy may decide in it too)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json")
     p.set_defaults(func=cmd_ope)

@@ -29,6 +29,18 @@ def test_expected_rewards_match_the_mean_over_the_adjustment(integer: bool) -> N
         np.testing.assert_allclose(expected_rewards(sim, steps)[:, a], brute, atol=1e-4)
 
 
+@pytest.mark.parametrize("integer", [True, False])
+def test_expected_rewards_with_an_offset_of_the_ranges(integer: bool) -> None:
+    sim = simulator("stationary", integer=integer)
+    steps = np.array([0.0, 7.3, 8000.7, 31_234.5])
+    offset = np.array([[0.0, 0.15, -0.06], [0.1, -0.2, 0.0], [0.3, 0.0, -0.1], [-0.05, 0.02, 0.4]])
+    u = (np.arange(400_000) + 0.5) / 400_000
+    for a in range(3):
+        raw = steps[:, None] * (1.0 + ARM_LOW[a] + offset[:, a:a + 1] + (ARM_HIGH[a] - ARM_LOW[a]) * u)
+        brute = (np.rint(raw) if integer else raw).mean(axis=1)
+        np.testing.assert_allclose(expected_rewards(sim, steps, offset)[:, a], brute, atol=1e-4)
+
+
 def _engine_log(config: BanditConfig, n: int, seed: int) -> LoggedDecisions:
     tr = trajectories(Cell("log", simulator("pattern"), config), seed, np.arange(n))
     return LoggedDecisions(tr.arms, tr.rewards, np.ones(tr.arms.shape, dtype=bool), tr.propensity, tr.probabilities)
@@ -211,3 +223,53 @@ def test_cli_contexts_reach_a_contextual_target(tmp_path: Path) -> None:
     assert main([*args, "--contexts", "calendar", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["contexts"] == "calendar" and doc["targets"][0]["estimators"]["ips"]["identifiable"]
+
+
+SIM_FEATURES = [{"name": "weekend", "kind": "binary", "missing": False},
+                {"name": "weather", "kind": "numeric", "low": -3, "high": 3, "missing": 0.0},
+                {"name": "rain", "kind": "binary", "missing": False}]
+SIM_ORACLE = RegressionOracleConfig.model_validate({"lags": 7, "ridge": 0.01, "arm_effects": "indicator",
+                                                    "interactions": ["weekend", "weather"], "context": SIM_FEATURES})
+
+
+def test_a_contextual_simulators_log_truth_and_targets() -> None:
+    from sim.context import ContextModel
+    from sim.ope import simulated_log
+
+    sim = simulator("pattern", context=ContextModel())
+    logging = BanditConfig(arm_values=ARM_VALUES, strategy=EGreedyConfig(epsilon=0.2), oracle=SIM_ORACLE,
+                           min_propensity=0.05)
+    ids = np.arange(400)
+    log, mu = simulated_log(sim, logging, 8, ids)
+    # the truth's expected rewards include the day's moderation: the logged rewards average to them
+    got = np.take_along_axis(mu, log.arms[..., None], axis=2)[..., 0]
+    resid = (log.rewards - got).mean(axis=1)
+    assert abs(resid.mean()) < 4 * resid.std(ddof=1) / np.sqrt(resid.size)
+    plain, _ = simulated_log(simulator("pattern"), BanditConfig(arm_values=ARM_VALUES, strategy=UCBTConfig(),
+                                                                min_propensity=0.05), 8, ids)
+    assert not np.array_equal(mu, expected_rewards(sim, sim.streams(8, ids)[0].T))  # moderation moves them
+    # the logging policy as a target, in the simulator's contexts: the engine's own distributions
+    result = run_ope(sim, logging, [logging], players=100, repeats=2, seed=8)
+    view_sums = result.sums[0]
+    assert view_sums.weight.sum() == pytest.approx(view_sums.decisions.sum(), rel=1e-12)
+    with pytest.raises(ValueError, match="own contexts"):
+        run_ope(sim, logging, [logging], players=10, repeats=1, seed=8, contexts=calendar_contexts)
+    assert plain.arms.shape == log.arms.shape
+
+
+@pytest.mark.slow
+def test_intervals_cover_the_truth_in_the_contextual_simulator() -> None:
+    # The contextual stationary simulator: rewards depend on the day's context, the logging policy
+    # (floored UCBT, no features) and the targets (features, indicator effects, interactions) see it.
+    from sim.context import ContextModel
+
+    sim = simulator("stationary", context=ContextModel())
+    logging = BanditConfig(arm_values=ARM_VALUES, strategy=UCBTConfig(), min_propensity=0.05)
+    targets = [BanditConfig(arm_values=ARM_VALUES, strategy=EGreedyConfig(epsilon=0.11), oracle=SIM_ORACLE)]
+    result = run_ope(sim, logging, targets, players=200, repeats=100, seed=13)
+    scored = score(result.sums[0], result.truth[0], 200)
+    assert scored["unsupported_share"] == 0
+    for name in ("ips", "snips", "dr"):
+        s = scored["estimators"][name]
+        assert 0.88 <= s["coverage"] <= 0.99, (name, s)
+        assert abs(s["bias"]) < 4 * s["bias_se"], (name, s)
