@@ -100,7 +100,11 @@ async def export(
     "/{experiment_id}/report",
     response_model=StudyReport,
     responses=problem_responses(401, 403, 404, 422),
-    summary="The study report: per version and study day, and per arm",
+    summary="The study report: per version and study day, per arm, and per context level",
+    description="SQL aggregates over the experiment's decisions. With context features, `context` gives per "
+    "feature of the current version and per level (binary true/false, a categorical level, a quarter of a "
+    "numeric feature's declared range, or missing) the decisions, mean steps, arm mix and each arm's mean "
+    "steps (docs/context.md).",
 )
 async def report(experiment_id: ExperimentId, tx: TxDep) -> StudyReport:
     return await tx.read(lambda s: service.report(s, tx.versions, experiment_id))
