@@ -20,6 +20,21 @@ With ``--unavailable P1,P2,..`` each arm is unavailable on a day with its probab
 (``sim.field``, reproducible from the seed): the logging policy decides among the available arms,
 the log carries each decision's available set, and every target's distribution (estimators and
 truth alike) is computed on that set, as the service's evaluation does.
+
+With ``contexts`` (``run_ope``; a ``ContextStream``: each run's context values per day, feature
+name -> value as next-arm takes them) every target with context features is computed at each
+logged decision in that day's context, encoded under the target's own features
+(``encode_contexts``), as the service's evaluation reads stored contexts; the truth uses the same
+distributions. A stream reaches the targets only (the engine's logging policy does not see it:
+one with context features is refused by the core there). ``--contexts calendar`` is
+``calendar_contexts``, a simple stream whose values do not change the simulator's rewards (a
+check of the estimators with targets that decide in context).
+
+With ``--contexts simulator`` the simulator is its contextual variant (``sim.context``: weekend,
+weather and rain scale the base steps and move the arms' ranges per player): the engine passes
+each day's context to a logging policy with features, every target with features is computed
+in it (``sim.context.encode_days`` under the target's features), and the truth's expected
+rewards include the day's moderation of the arms' ranges (``expected_rewards``'s offset).
 """
 
 from __future__ import annotations
@@ -29,7 +44,7 @@ import json
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,17 +54,22 @@ import numpy.typing as npt
 from pydantic import ValidationError
 from tqdm import tqdm
 
-from app.bandit import BanditConfig
+from app.bandit import BanditConfig, Policy
+from app.bandit.config import ContextFeature, RegressionOracleConfig
 from app.bandit.ope import LoggedDecisions, PlayerSums, player_sums, summarise, target_view
+from sim.context import ContextModel, encode_days
 from sim.engine import Cell, trajectories
 from sim.experiments import SIMULATORS, STRATEGIES, cell, simulator
 from sim.field import Field
 from sim.simulators import ARM_HIGH, ARM_LOW, ARM_VALUES, Simulator
 
-__all__ = ["ESTIMATORS", "OpeRun", "add_ope_command", "concat_sums", "expected_rewards", "parse_config", "run_ope",
-           "simulated_log"]
+__all__ = ["CONTEXT_STREAMS", "ESTIMATORS", "ContextStream", "OpeRun", "add_ope_command", "calendar_contexts",
+           "concat_sums", "encode_contexts", "expected_rewards", "parse_config", "run_ope", "simulated_log"]
 
 FloatArray = npt.NDArray[np.float64]
+ContextValues = dict[str, Any] | None
+ContextStream = Callable[[int, npt.NDArray[np.int64]], Sequence[Sequence[ContextValues]]]
+"""(seed, run ids) -> for each run, its context values on each day (None: none given)."""
 ESTIMATORS = ("ips", "snips", "dr", "dm")
 DEFAULT_CHUNK = 8192
 
@@ -61,15 +81,17 @@ def _rint_integral(y: FloatArray) -> FloatArray:
     return n * (n - 1.0) / 2.0 + n * (y - n)
 
 
-def expected_rewards(sim: Simulator, steps: FloatArray) -> FloatArray:
+def expected_rewards(sim: Simulator, steps: FloatArray, offset: FloatArray | None = None) -> FloatArray:
     """E[reward of arm a | base steps S] for every arm, shape steps.shape + (K,).
 
-    The reward is S (1 + r), r uniform on [low_a, high_a], rounded to an integer when the
-    simulator rounds: then the mean of rint over the interval, exactly (by the antiderivative
-    of rint), else S (1 + (low_a + high_a) / 2).
+    The reward is S (1 + r), r uniform on [low_a, high_a] (moved by ``offset``, shape
+    steps.shape + (K,): the player's shift and the day's context moderation, where the simulator
+    has them), rounded to an integer when the simulator rounds: then the mean of rint over the
+    interval, exactly (by the antiderivative of rint), else S (1 + (low_a + high_a) / 2).
     """
     s = steps[..., None]
-    lo, hi = s * (1.0 + ARM_LOW), s * (1.0 + ARM_HIGH)
+    move = 0.0 if offset is None else offset
+    lo, hi = s * (1.0 + ARM_LOW + move), s * (1.0 + ARM_HIGH + move)
     if not sim.integer:
         return (lo + hi) / 2.0
     width = hi - lo
@@ -119,14 +141,66 @@ class OpeRun:
 def simulated_log(sim: Simulator, logging: BanditConfig, seed: int, ids: npt.NDArray[np.int64],
                   unavailable: tuple[float, ...] = ()) -> tuple[LoggedDecisions, FloatArray]:
     """The logging policy's decisions for runs ``ids`` in the engine, and each run's expected
-    reward per arm and day (the simulator's truth), for the estimators and their scoring;
+    reward per arm and day (the simulator's truth: with the players' shifts and, in a contextual
+    simulator, the day's moderation of the arms' ranges), for the estimators and their scoring;
     ``unavailable``: each arm's daily probability of being unavailable (none: every arm)."""
     field = Field(unavailable=unavailable) if unavailable else None
     tr = trajectories(Cell("logging", sim, logging, field), seed, ids)
     log = LoggedDecisions(tr.arms, tr.rewards, np.ones(tr.arms.shape, dtype=bool), tr.propensity, tr.probabilities,
                           available=tr.available)
-    steps, _ = sim.streams(seed, ids)
-    return log, expected_rewards(sim, steps.T)
+    steps, _ = sim.streams(seed, ids)  # a contextual simulator's: scaled by the day's context
+    offset = None
+    shifts, moderation = sim.shifts(seed, ids), sim.moderation(sim.contexts(seed, ids))
+    if shifts is not None or moderation is not None:
+        offset = np.zeros((ids.size, sim.horizon, len(ARM_VALUES)))
+        if shifts is not None:
+            offset += shifts[:, None, :]
+        if moderation is not None:
+            offset += moderation.transpose(1, 0, 2)
+    return log, expected_rewards(sim, steps.T, offset)
+
+
+def calendar_contexts(seed: int, ids: npt.NDArray[np.int64], horizon: int = 70) -> list[list[ContextValues]]:
+    """A simple context stream reproducible from (seed, run): ``weekend`` (each run starts on a
+    uniform weekday; days 6 and 7 of each week), ``temp`` uniform on [-3, 3] rounded to 0.5,
+    missing on 10 % of the days, and no context at all on 5 %. Independent of the simulator's
+    streams (its own generator per run), so the rewards do not depend on it."""
+    out: list[list[ContextValues]] = []
+    for i in ids:
+        rng = np.random.default_rng([seed, int(i), 25])
+        start, temp = int(rng.integers(7)), rng.uniform(-3, 3, horizon)
+        gone, none = rng.random(horizon), rng.random(horizon)
+        out.append([None if none[t] < 0.05 else {"weekend": (start + t) % 7 in (5, 6),
+                                                 "temp": None if gone[t] < 0.1 else float(np.round(temp[t] * 2) / 2)}
+                    for t in range(horizon)])
+    return out
+
+
+CONTEXT_STREAMS: dict[str, ContextStream] = {"calendar": calendar_contexts}
+
+
+def encode_contexts(config: BanditConfig, values: Sequence[Sequence[ContextValues]]) -> FloatArray | None:
+    """The runs' daily context values as ``config``'s columns, (n, T, c) (``Policy.encode_context``,
+    each distinct set of values once); None for a config without context features."""
+    policy = Policy(config)
+    if not policy.context_columns:
+        return None
+    n, horizon = len(values), len(values[0]) if values else 0
+    out = np.empty((n, horizon, policy.context_columns))
+    seen: dict[tuple[tuple[str, Any], ...], list[float]] = {}
+    for i, run in enumerate(values):
+        for t, v in enumerate(run):
+            key = () if v is None else tuple(sorted(v.items()))
+            columns = seen.get(key)
+            if columns is None:
+                columns = seen[key] = policy.encode_context(v)
+            out[i, t] = columns
+    return out
+
+
+def _features(config: BanditConfig) -> tuple[ContextFeature, ...]:
+    oracle = config.oracle
+    return oracle.context if isinstance(oracle, RegressionOracleConfig) else ()
 
 
 def concat_sums(parts: list[PlayerSums]) -> PlayerSums:
@@ -136,12 +210,16 @@ def concat_sums(parts: list[PlayerSums]) -> PlayerSums:
 
 def run_ope(sim: Simulator, logging: BanditConfig, targets: Sequence[BanditConfig], players: int, repeats: int,
             seed: int, chunk: int = DEFAULT_CHUNK, progress: bool = False,
-            unavailable: tuple[float, ...] = ()) -> OpeRun:
-    """Log ``repeats`` x ``players`` players and evaluate every target on them, chunk by chunk.
+            unavailable: tuple[float, ...] = (), contexts: ContextStream | None = None) -> OpeRun:
+    """Log ``repeats`` x ``players`` players and evaluate every target on them, chunk by chunk;
+    ``contexts``: the runs' daily contexts, for targets with context features (module docstring);
+    a contextual simulator (``sim.context``) gives its own instead, to the logging policy too.
 
     The direct model's value for a player without history is the mean logged reward of the
     player's repeat (what an analyst with that repeat's data has).
     """
+    if contexts is not None and sim.context is not None:
+        raise ValueError("a contextual simulator has its own contexts: no other stream")
     total = players * repeats
     per_chunk = max(1, chunk // players) * players  # whole repeats per chunk
     sums: list[list[PlayerSums]] = [[] for _ in targets]
@@ -152,8 +230,13 @@ def run_ope(sim: Simulator, logging: BanditConfig, targets: Sequence[BanditConfi
             log, mu = simulated_log(sim, logging, seed, ids, unavailable)
             per_player = log.rewards.mean(axis=1).reshape(-1, players)
             fallback = np.repeat(per_player.mean(axis=1), players)
+            values = contexts(seed, ids) if contexts is not None else None
+            days = sim.contexts(seed, ids)  # a contextual simulator's own (h, n) per feature
             for k, target in enumerate(targets):
-                view = target_view(target, log, fallback)
+                encoded = None if values is None else encode_contexts(target, values)
+                if days is not None and Policy(target).context_columns:
+                    encoded = encode_days(_features(target), days).transpose(1, 0, 2)
+                view = target_view(target, log, fallback, context=encoded)
                 sums[k].append(player_sums(log, view))
                 truth[k].append(((view.probabilities * mu).sum(axis=2) * log.used).sum(axis=1))
             bar.update(ids.size)
@@ -206,24 +289,30 @@ def score(sums: PlayerSums, truth: FloatArray, players: int) -> dict[str, Any]:
 
 
 def cmd_ope(a: argparse.Namespace) -> int:
-    sim = simulator(a.simulator, integer=not a.continuous)
+    own = a.contexts == "simulator"  # the simulator's contextual variant (sim.context)
+    sim = simulator(a.simulator, integer=not a.continuous, context=ContextModel() if own else None)
     try:
         log_name, logging = parse_config(a.logging, sim)
         targets = [parse_config(t, sim) for t in a.target]
     except (ValueError, OSError, ValidationError) as exc:
         print(f"python -m sim ope: invalid config: {exc}", file=sys.stderr)
         return 2
+    if not a.contexts and any(Policy(c).context_columns for _, c in targets):
+        print("python -m sim ope: a target has context features: give a daily context stream (--contexts)",
+              file=sys.stderr)
+        return 2
     if a.unavailable and len(a.unavailable) != logging.n_arms:
         print(f"python -m sim ope: --unavailable needs one probability per arm ({logging.n_arms})", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
     result = run_ope(sim, logging, [c for _, c in targets], a.players, a.repeats, a.seed, a.chunk,
-                     progress=not a.no_progress and sys.stderr.isatty(), unavailable=a.unavailable)
+                     progress=not a.no_progress and sys.stderr.isatty(), unavailable=a.unavailable,
+                     contexts=CONTEXT_STREAMS[a.contexts] if a.contexts and not own else None)
     elapsed = time.perf_counter() - t0
     doc: dict[str, Any] = {
         "simulator": a.simulator, "players": a.players, "repeats": a.repeats, "seed": a.seed,
         "horizon": sim.horizon, "logging": {"name": log_name, **logging.model_dump(mode="json")},
-        "seconds": round(elapsed, 1), "unavailable": list(a.unavailable), "targets": [],
+        "seconds": round(elapsed, 1), "unavailable": list(a.unavailable), "contexts": a.contexts, "targets": [],
     }
     print(f"{a.simulator} simulator, logging {log_name}: {a.repeats} repeats x {a.players:,} players x "
           f"{sim.horizon} days in {elapsed:.1f} s; bias / RMSE / coverage of the 95 % interval")
@@ -274,6 +363,10 @@ def add_ope_command(sub: Any) -> None:
     p.add_argument("--continuous", action="store_true", help="real-valued rewards instead of integer steps")
     p.add_argument("--unavailable", type=lambda s: tuple(float(x) for x in s.split(",")), default=(),
                    metavar="P1,P2,..", help="each arm's probability of being unavailable on a day (sim.field)")
+    p.add_argument("--contexts", choices=[*sorted(CONTEXT_STREAMS), "simulator"],
+                   help="the day's context for configs with context features: a stream for the targets only "
+                        "(calendar), or the simulator's contextual variant (simulator: sim.context; its rewards "
+                        "depend on the context and the logging policy may decide in it too)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--json")
     p.set_defaults(func=cmd_ope)

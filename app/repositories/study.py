@@ -11,6 +11,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, cast
 
+import numpy as np
+import numpy.typing as npt
 from sqlalchemy import Connection, Float, Table, Text, case, func, select, tuple_
 from sqlalchemy import cast as sql_cast
 
@@ -19,10 +21,12 @@ from app.repositories._util import utc
 
 __all__ = [
     "ArmTotals",
+    "ContextGroups",
     "DayAggregate",
     "DayArmCount",
     "ExportRow",
     "arm_totals",
+    "context_groups",
     "count_decisions",
     "day_aggregates",
     "day_arm_counts",
@@ -61,13 +65,13 @@ def _probabilities_text() -> Any:
 
 def evaluation_rows(session: Connection, experiment_id: int, batch: int = 20_000) -> Iterator[list[Any]]:
     """Batches of (player, day, arm_index, steps, propensity, probabilities JSON text or None,
-    config_version, available_arms JSON text or None, delivered, plan_id, date) rows ordered by player and day,
-    streamed (a server-side cursor on PostgreSQL)."""
+    config_version, available_arms JSON text or None, delivered, plan_id, date, context JSON text or None)
+    rows ordered by player and day, streamed (a server-side cursor on PostgreSQL)."""
     stmt = (
         select(
             _dec.c.player_id, _dec.c.day, _dec.c.arm_index, _dec.c.steps, _dec.c.propensity,
             _probabilities_text(), _dec.c.config_version, sql_cast(_dec.c.available_arms, Text), _dec.c.delivered,
-            _dec.c.plan_id, _dec.c.date,
+            _dec.c.plan_id, _dec.c.date, _dec.c.context,
         )
         .where(_scope(experiment_id))
         .order_by(_dec.c.player_id, _dec.c.day)
@@ -218,3 +222,29 @@ def arm_totals(session: Connection, experiment_id: int) -> tuple[list[ArmTotals]
     ).scalar_one()
     return [ArmTotals(int(r[0]), int(r[1]), int(r[2]), float(r[3]), float(r[4]), int(r[5]), int(r[6]))
             for r in rows], int(players)
+
+
+@dataclass(frozen=True)
+class ContextGroups:
+    """The decisions by stored context text: ``contexts[j]`` (None: none sent) and, per arm a < k,
+    ``totals[j, 4 a: 4 a + 4]`` = (decisions, rewards, sum of steps, sum of squared steps)."""
+
+    contexts: list[str | None]
+    totals: npt.NDArray[np.float64]  # (groups, 4 k)
+
+
+def context_groups(session: Connection, experiment_id: int, k: int) -> ContextGroups:
+    """The experiment's decisions grouped by stored context, with per-arm totals for arm indices
+    below ``k`` (the report by context level; the caller parses each distinct text once)."""
+    cols: list[Any] = []
+    for a in range(k):
+        arm = _dec.c.arm_index == a
+        cols += [
+            func.coalesce(func.sum(case((arm, 1), else_=0)), 0),
+            func.coalesce(func.sum(case((arm & _dec.c.steps.is_not(None), 1), else_=0)), 0),
+            func.coalesce(func.sum(case((arm, _steps()), else_=0.0)), 0.0),
+            func.coalesce(func.sum(case((arm, _steps() * _steps()), else_=0.0)), 0.0),
+        ]
+    rows = session.execute(select(_dec.c.context, *cols).where(_scope(experiment_id)).group_by(_dec.c.context)).all()
+    totals = np.array([r[1:] for r in rows], dtype=np.float64).reshape(len(rows), 4 * k)
+    return ContextGroups([r[0] for r in rows], totals)
