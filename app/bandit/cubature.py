@@ -1,0 +1,249 @@
+"""Thompson sampling over correlated arms: the arms' predictions jointly multivariate t.
+
+With indicator arm effects (``app.bandit.contextual``) arm a's predicted reward in today's
+context is ``shared + d_a' beta``, ``d_a`` the arm's columns (its indicator and the indicator's
+interactions with context); arm 1's are zero. Under the coefficients' posterior (multivariate t,
+location beta_hat, scale sigma^2 A^-1 with A = X'X (+ ridge, or + the pooled prior's precision),
+nu degrees of freedom) the vector of the arms' contrasts Y_a - Y_1 is multivariate t with
+location ``value_a - value_1`` and scale matrix ``C_ab = sigma^2 d_a' A^-1 d_b`` (row and column
+of arm 1 zero): the estimate's ``arm_cov``, ``effect_dof`` being nu. Thompson's ``scale``
+multiplies the posterior's scale (C by scale^2). Only contrasts matter for the argmax, and C is
+computed from the contrasts' own columns, so no shared term cancels.
+
+**The probabilities** ``contrast_probabilities``: P(arm a has the largest draw) is the orthant
+probability P(X_b <= v_a - v_b for every b != a) of X ~ t_nu(0, S), m = K - 1 dimensions, with
+``S_bc = C_bc - C_ba - C_ac + C_aa``. It is computed by Genz's separation of variables: the
+constraints ordered by their standardised limits (smallest first), S = L L', then
+
+    e_1 = F_nu(b_1 / L_11),  y_k = s_k Q_{nu+k-1}(w_k e_k),  s_k^2 = (nu + y_1^2 + ...) / (nu+k-1),
+    e_{k+1} = F_{nu+k}((b_{k+1} - sum_j L_{k+1,j} y_j) / (L_{k+1,k+1} s_{k+1})),
+
+P = integral over w in [0, 1]^(m-1) of e_1 ... e_m (each conditional of a multivariate t is a
+univariate t with nu + k degrees of freedom). K = 2 is the t CDF itself. For K >= 3 the
+(K - 2)-dimensional integral is a fixed rank-1 lattice rule: ``POINTS[K]`` points of the
+Cools-Kuo-Nuyens order-2 extensible base-2 lattice (generating vector 1, 182667, 469891, 498753),
+after the degree-5 polynomial periodizing transform x^3 (10 - 15 x + 6 x^2) (Jacobian
+30 x^2 (1 - x)^2), the points' weighted values summed by a fixed binary tree. F and Q are
+``app.bandit.thompson``'s table lookups. Every operation is elementwise over the batch (no
+reduction whose order depends on it), so a row's bits do not depend on the batch it is in; each
+row is normalised to sum to 1.
+
+Accuracy (tests/core/test_cubature.py; docs/context.md has the measured table): K = 2 and K = 3
+are within 2e-7 of the exact values (the tables' own accuracy), K = 4 within 1e-6 of a 2^18-point
+reference, K = 5 and 6 within 1e-6 on well-conditioned scale matrices; a nearly singular S
+(condition number >> 1e3) can leave errors up to ~1e-4 at K = 5, 6. Arms are limited to
+``MAX_ARMS``.
+
+**The draw** ``contrast_draw`` (what the engine uses; it skips the probabilities): with the
+decision's posterior uniforms u_1..u_{K-1}, T_1 = Q_nu(u_1), T_k = s_k Q_{nu+k-1}(u_k) (s_k as
+above with the T's), a standard multivariate t; the contrasts X = v - v_1 + L T with S = L L' the
+Cholesky factor of C's contrasts to the first arm; the arm with the largest of 0, X_2, ..., X_K.
+So the chosen arm's distribution is the probabilities' (to their accuracy). A row whose C is
+zero (sigma = 0: a point mass) chooses among the arms of the largest value uniformly by
+``u_pick``, the probabilities sharing 1 among them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from app.bandit.estimates import BoolArray, FloatArray, IntArray, _pick, _row_sum
+from app.bandit.tdist import _TABLES, _lookup, _w, t_quantile
+
+__all__ = ["GENERATOR", "MAX_ARMS", "POINTS", "contrast_draw", "contrast_probabilities", "lattice"]
+
+MAX_ARMS = 6
+GENERATOR = (1, 182667, 469891, 498753)  # Cools, Kuo and Nuyens (2006), exod2_base2_m20
+POINTS = {3: 256, 4: 4096, 5: 16384, 6: 32768}  # lattice points by number of arms (powers of 2)
+_TINY = 1e-300
+_U_LOW = 2.0**-33  # t_quantile's domain
+
+
+def lattice(n: int, d: int) -> tuple[FloatArray, FloatArray]:
+    """The ``n``-point rule in ``d`` dimensions: points (d, n) after the periodizing transform,
+    and their weights (n,) (the Jacobian over n). Constants: computed once per shape."""
+    key = (n, d)
+    got = _LATTICES.get(key)
+    if got is None:
+        i = np.arange(n, dtype=np.float64)[None, :]
+        x = (i * np.array(GENERATOR[:d], dtype=np.float64)[:, None] / n) % 1.0
+        w = x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
+        weight = np.prod(30.0 * x * x * (1.0 - x) ** 2, axis=0) / n
+        got = _LATTICES[key] = (w, weight)
+    return got
+
+
+_LATTICES: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
+
+
+def _tree_sum(x: FloatArray) -> FloatArray:
+    """Sum over the last axis (a power of 2 long) by halving: the same additions whatever the batch."""
+    while x.shape[-1] > 1:
+        h = x.shape[-1] // 2
+        x = x[..., :h] + x[..., h:]
+    return x[..., 0]
+
+
+def _cholesky(s: FloatArray) -> list[list[FloatArray]]:
+    """Lower factor of the scale matrices ``s`` (..., m, m), entry by entry (pivots floored)."""
+    m = s.shape[-1]
+    low: list[list[FloatArray]] = [[np.zeros(0)] * m for _ in range(m)]
+    for j in range(m):
+        t = s[..., j, j]
+        for k in range(j):
+            t = t - low[j][k] * low[j][k]
+        d = np.sqrt(np.maximum(t, _TINY))
+        low[j][j] = d
+        for i in range(j + 1, m):
+            t = s[..., i, j]
+            for k in range(j):
+                t = t - low[i][k] * low[j][k]
+            low[i][j] = t / d
+    return low
+
+
+def _contrasts(cov: FloatArray, ref: IntArray, others: IntArray) -> FloatArray:
+    """S_bc = C_bc - C_b,ref - C_ref,c + C_ref,ref for b, c in ``others`` (per reference arm):
+    cov (n, K, K), ref (R,), others (R, m) -> (n, R, m, m)."""
+    c_bc = cov[:, others[:, :, None], others[:, None, :]]
+    c_br = cov[:, others, ref[:, None]][:, :, :, None]
+    c_rc = cov[:, ref[:, None], others][:, :, None, :]
+    c_rr = cov[:, ref, ref][:, :, None, None]
+    out: FloatArray = c_bc - c_br - c_rc + c_rr
+    return out
+
+
+def _cdf(z: FloatArray, dof: IntArray) -> FloatArray:
+    tables = _TABLES.upto(int(dof.max()))
+    return _lookup(tables[0], tables[1], dof, _w(z))
+
+
+def _quantile(u: FloatArray, dof: IntArray) -> FloatArray:
+    u = np.minimum(np.maximum(u, _U_LOW), 1.0 - _U_LOW)
+    return t_quantile(u, np.broadcast_to(dof, u.shape).copy())
+
+
+def contrast_probabilities(value: FloatArray, cov: FloatArray, dof: IntArray, scale: float) -> FloatArray:
+    """P(arm a has the largest draw), (n, K), for the arms' draws multivariate t with location
+    ``value`` (n, K), contrast scale matrix ``cov`` (n, K, K) times ``scale``^2, ``dof`` (n,)
+    degrees of freedom (>= 1); see the module docstring."""
+    n, k = value.shape
+    if k > MAX_ARMS:
+        raise ValueError(f"the contrast cubature supports at most {MAX_ARMS} arms")
+    cov = cov * (scale * scale)
+    out = np.empty((n, k))
+    point = _point_mass(cov)
+    if point.any():
+        out[point] = _largest(value[point])
+    rows = ~point
+    if rows.any():
+        out[rows] = _orthants(value[rows], cov[rows], dof[rows])
+    return out
+
+
+def _point_mass(cov: FloatArray) -> BoolArray:
+    """Rows whose contrasts all have zero scale."""
+    diag = np.diagonal(cov, axis1=1, axis2=2)
+    zero: BoolArray = np.all(diag == 0.0, axis=1)
+    return zero
+
+
+def _largest(value: FloatArray) -> FloatArray:
+    top = value[:, 0]
+    for a in range(1, value.shape[1]):
+        top = np.maximum(top, value[:, a])
+    best = (value == top[:, None]).astype(np.float64)
+    out: FloatArray = best / _row_sum(best)[:, None]
+    return out
+
+
+def _orthants(value: FloatArray, cov: FloatArray, dof: IntArray) -> FloatArray:
+    n, k = value.shape
+    m = k - 1
+    ref = np.arange(k)
+    others = np.array([[b for b in range(k) if b != a] for a in range(k)], dtype=np.int64)
+    s = _contrasts(cov, ref, others)  # (n, K, m, m): arm a's orthant
+    b = value[:, :, None] - value[:, others]  # (n, K, m): arm a's limits v_a - v_b
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        key = b / np.sqrt(np.maximum(np.diagonal(s, axis1=2, axis2=3), _TINY))
+        order = np.argsort(key, axis=2, kind="stable")
+        b = np.take_along_axis(b, order, axis=2)
+        s = np.take_along_axis(np.take_along_axis(s, order[:, :, :, None], axis=2), order[:, :, None, :], axis=3)
+        low = _cholesky(s)  # entries (n, K)
+        nu = dof[:, None]
+        first = _cdf(b[:, :, 0] / low[0][0], np.broadcast_to(nu, (n, k)))
+        if m == 1:
+            p = first
+        else:
+            w, weight = lattice(POINTS[k], m - 1)
+            nu3 = nu[:, :, None]
+            e = first[:, :, None] * np.ones(w.shape[1])
+            prod = e
+            ys: list[FloatArray] = []
+            ss: FloatArray | float = 0.0
+            for step in range(m - 1):
+                y = _quantile(w[step] * e, np.broadcast_to(nu3 + step, e.shape))
+                if step:
+                    y = np.sqrt((nu3 + ss) / (nu3 + step)) * y
+                ys.append(y)
+                ss = ss + y * y
+                c = b[:, :, step + 1, None]
+                for j in range(step + 1):
+                    c = c - low[step + 1][j][:, :, None] * ys[j]
+                scale_k = low[step + 1][step + 1][:, :, None] * np.sqrt((nu3 + ss) / (nu3 + step + 1))
+                e = _cdf(c / scale_k, np.broadcast_to(nu3 + step + 1, c.shape))
+                prod = prod * e
+            p = _tree_sum(prod * weight)
+    total = _row_sum(p)
+    out: FloatArray = p / total[:, None]
+    return out
+
+
+def contrast_draw(value: FloatArray, cov: FloatArray, dof: IntArray, scale: float, u_draw: FloatArray,
+                  u_pick: FloatArray) -> IntArray:
+    """The arm of each row, (n,): the largest of a multivariate t draw of the arms (see the
+    module docstring), ``u_draw`` (n, K) the decision's posterior uniforms (the first K - 1 used)."""
+    n, k = value.shape
+    cov = cov * (scale * scale)
+    arms = np.empty(n, dtype=np.int64)
+    point = _point_mass(cov)
+    if point.any():
+        best = _largest(value[point])
+        arms[point] = _pick(best, _row_sum(best), u_pick[point])
+    rows = ~point
+    if rows.any():
+        arms[rows] = _draw(value[rows], cov[rows], dof[rows], u_draw[rows], u_pick[rows])
+    return arms
+
+
+def _draw(value: FloatArray, cov: FloatArray, dof: IntArray, u_draw: FloatArray, u_pick: FloatArray) -> IntArray:
+    n, k = value.shape
+    m = k - 1
+    others = np.arange(1, k, dtype=np.int64)[None, :]
+    s = _contrasts(cov, np.zeros(1, dtype=np.int64), others)[:, 0]  # (n, m, m)
+    low = _cholesky(s)  # entries (n,)
+    with np.errstate(over="ignore", invalid="ignore"):
+        ts: list[FloatArray] = []
+        ss: FloatArray | float = 0.0
+        for j in range(m):
+            t = _quantile(u_draw[:, j], dof + j)
+            if j:
+                t = np.sqrt((dof + ss) / (dof + j)) * t
+            ts.append(t)
+            ss = ss + t * t
+        top = np.zeros(n)
+        arm = np.zeros(n, dtype=np.int64)
+        draws = [top]
+        for i in range(m):
+            x = value[:, i + 1] - value[:, 0]
+            for j in range(i + 1):
+                x = x + low[i][j] * ts[j]
+            draws.append(x)
+            arm = np.where(x > top, i + 1, arm)
+            top = np.maximum(top, x)
+    d = np.stack(draws, axis=1)
+    tied = (d == top[:, None]).sum(axis=1) > 1
+    if tied.any():
+        member = (d[tied] == top[tied, None]).astype(np.float64)
+        arm[tied] = _pick(member, _row_sum(member), u_pick[tied])
+    return arm
