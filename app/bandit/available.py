@@ -42,7 +42,7 @@ Rule = Callable[..., RuleResult]
 
 def unusable(est: Estimate) -> BoolArray:
     """Rows (n,) whose estimate the rule cannot use: a NaN or -inf value (+inf is an arm without
-    observations, by design), a NaN standard error, effect or effect standard error."""
+    observations, by design), a NaN standard error, effect, effect standard error or arm scale matrix entry."""
     value = est.value
     bad = np.isnan(value) | (value == -np.inf)
     if est.stderr is not None:
@@ -50,6 +50,8 @@ def unusable(est: Estimate) -> BoolArray:
     out: BoolArray = bad.any(axis=1)
     if est.effect is not None and est.effect_stderr is not None:
         out = out | np.isnan(est.effect) | np.isnan(est.effect_stderr)
+    if est.arm_cov is not None:
+        out = out | np.isnan(est.arm_cov).any(axis=(1, 2))
     return out
 
 
@@ -58,6 +60,8 @@ def unusable_one(est: PlayerEstimate) -> bool:
     if any(v != v or v == -math.inf for v in est.value):
         return True
     if est.stderr is not None and any(s != s for s in est.stderr):
+        return True
+    if est.arm_cov is not None and any(c != c for row in est.arm_cov for c in row):
         return True
     return est.effect is not None and est.effect_stderr is not None and (
         est.effect != est.effect or est.effect_stderr != est.effect_stderr)

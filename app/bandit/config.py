@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 __all__ = [
     "MAX_ABS_ARM_VALUE",
     "MAX_ARMS",
+    "MAX_CORRELATED_ARMS",
     "MAX_FORCED_PULLS",
     "MIN_ARMS",
     "BanditConfig",
@@ -35,6 +36,7 @@ __all__ = [
 
 # A bandit's limits, declared here only; the API's schemas (app.schemas.experiments) use them.
 MIN_ARMS, MAX_ARMS = 2, 64
+MAX_CORRELATED_ARMS = 6  # Thompson over indicator arm effects (app.bandit.cubature.MAX_ARMS)
 MAX_ABS_ARM_VALUE = 1e9
 MAX_FORCED_PULLS = 1000
 
@@ -102,7 +104,8 @@ class ThompsonConfig(_StrictConfig):
     coefficients have the flat-prior multivariate-t posterior (``scale`` times its standard
     errors), and as the arms differ only in the O_a term the best arm is decided by the sign of
     its coefficient (see ``app.bandit.thompson``; with context, of today's gamma = beta_O +
-    sum_j c_j beta_Oj, docs/context.md; indicator arm effects are refused). ``scale`` widens (> 1) or narrows (< 1) the
+    sum_j c_j beta_Oj, docs/context.md; with indicator arm effects, the arms' draws are jointly
+    multivariate t, ``app.bandit.cubature``, at most 6 arms). ``scale`` widens (> 1) or narrows (< 1) the
     posterior. Each arm is pulled ``min_pulls`` times before the policy engages (2 makes every
     arm's t posterior proper).
     """
@@ -317,8 +320,9 @@ class BanditConfig(_Config):
     def _contextual_support(self) -> BanditConfig:
         oracle = self.oracle
         if isinstance(oracle, RegressionOracleConfig) and self.strategy.kind == "thompson" and (
-                oracle.arm_effects != "value"):
-            raise ValueError("thompson with arm_effects=indicator is not supported yet")
+                oracle.arm_effects != "value") and len(self.arm_values) > MAX_CORRELATED_ARMS:
+            raise ValueError(f"thompson with arm_effects=indicator supports at most {MAX_CORRELATED_ARMS} arms "
+                             "(its probabilities' cubature, app.bandit.cubature)")
         return self
 
     @model_validator(mode="after")

@@ -40,7 +40,20 @@ from app.bandit.estimates import (
 from app.bandit.linalg import _backward, _cholesky, _cholesky_floats, _dot, _forward
 from app.bandit.regression import RegressionOracle
 
-__all__ = ["ContextualRegressionOracle", "regression_oracle"]
+__all__ = ["ContextualRegressionOracle", "regression_oracle", "stack_cov"]
+
+
+def _stack_cov(cov: list[list[Any]], used: BoolArray) -> FloatArray:
+    """``arm_cov``'s entries (each (n,) or a float 0) as (n, K, K), zero where not ``used``."""
+    k = len(cov)
+    out = np.zeros((used.shape[0], k, k))
+    for a in range(1, k):
+        for b in range(1, k):
+            out[:, a, b] = np.where(used, cov[a][b], 0.0)
+    return out
+
+
+stack_cov = _stack_cov
 
 
 def regression_oracle(config: RegressionOracleConfig, arm_values: tuple[float, ...]) -> RegressionOracle:
@@ -108,6 +121,29 @@ class ContextualRegressionOracle(RegressionOracle):
     def has_effect(self) -> bool:
         """Whether the estimates carry the effect fields (value arm effects)."""
         return self._effect
+
+    @property
+    def has_arm_cov(self) -> bool:
+        """Whether the estimates carry ``arm_cov`` (indicator arm effects)."""
+        return not self._effect
+
+    def arm_cov(self, low: list[list[Any]], sigma2: Any, c: list[Any], zero: Any) -> list[list[Any]]:
+        """With indicator arm effects: the arms' contrast scale matrix C_ab = sigma2 d_a' A^-1 d_b
+        scale^2 (``app.bandit.cubature``; A = L L'), d_a arm a's columns in today's context
+        columns ``c`` (arm 1's zero; the shared columns are zero in every d_a, so the solve runs on
+        L's trailing block, the same numbers); batch (``zero``: an (n,) array) or one player (floats)."""
+        start = self.n_coef - self._n_arm * (1 + len(self._inter))
+        block = [row[start:] for row in low[start:]]
+        zs = []
+        for cols in self._arm_cols[1:]:
+            zs.append(_forward(block, [*cols, *(c[j] * col for j in self._inter for col in cols)]))
+        scale2 = self.config.scale * self.config.scale
+        k = self.n_arms
+        out: list[list[Any]] = [[zero] * k for _ in range(k)]
+        for a in range(1, k):
+            for b in range(1, a + 1):
+                out[a][b] = out[b][a] = sigma2 * _dot(zs[a - 1], zs[b - 1]) * scale2
+        return out
 
     def slope(self, beta: list[Any], low: list[list[Any]], c: list[Any], zero: Any, one: Any) -> tuple[Any, Any]:
         """With interactions: today's gamma = w'beta (w = e_O + sum_j c_j e_Oj, ``c`` today's context
@@ -226,6 +262,7 @@ class ContextualRegressionOracle(RegressionOracle):
         stderr: FloatArray | None = None
         dof: IntArray | None = None
         effect: tuple[Any, Any, Any] = (None, None, None)
+        arm_cov: FloatArray | None = None
         if with_stderr:
             resid_dof = state["rows"] - p
             rss = state["yty"] - _dot(xty, beta)
@@ -245,6 +282,11 @@ class ContextualRegressionOracle(RegressionOracle):
                 else:  # O_a is the last feature: as the paper oracle's effect fields
                     g, g_se = beta[p - 1] * scale, np.sqrt(sigma2) / low[p - 1][p - 1] * scale
                 effect = (np.where(used, g, 0.0), np.where(used, g_se, np.inf), np.where(used, resid_dof, 0))
+            else:
+                used = ok & (resid_dof > 0)
+                cols_c = [ctx[:, j] for j in range(self.n_context)]
+                arm_cov = _stack_cov(self.arm_cov(low, sigma2, cols_c, np.zeros(n)), used)
+                effect = (None, None, np.where(used, resid_dof, 0))
         bad = ~ok
         if bad.any():
             if self.config.underdetermined == "min_norm":
@@ -256,7 +298,7 @@ class ContextualRegressionOracle(RegressionOracle):
                 assert mean.stderr is not None and mean.dof is not None
                 stderr = np.where(bad[:, None], mean.stderr, stderr)
                 dof = np.where(bad[:, None], mean.dof, dof)
-        return Estimate(value, stderr, dof, mean.count, *effect)
+        return Estimate(value, stderr, dof, mean.count, *effect, arm_cov=arm_cov)
 
     def estimate_one(self, state: PlayerState, with_stderr: bool = False,  # type: ignore[override]
                      context: Sequence[float] | None = None) -> PlayerEstimate:
@@ -284,8 +326,9 @@ class ContextualRegressionOracle(RegressionOracle):
                 value = self._min_norm(batch, np.ones(1, dtype=bool), ctx)[0].tolist()
             if not with_stderr:
                 return PlayerEstimate(value, None, None, mean.count)
-            tail: tuple[Any, Any, Any] = (0.0, math.inf, 0) if self._effect else (None, None, None)
-            return PlayerEstimate(value, mean.stderr, mean.dof, mean.count, *tail)
+            if self._effect:
+                return PlayerEstimate(value, mean.stderr, mean.dof, mean.count, 0.0, math.inf, 0)
+            return PlayerEstimate(value, mean.stderr, mean.dof, mean.count, None, None, 0, arm_cov=self.zero_cov())
         beta = _backward(low, _forward(low, xty))
         xs = self.arm_x_one(state["lag"], context)
         value = [_dot(x, beta) * scale for x in xs]
@@ -299,16 +342,23 @@ class ContextualRegressionOracle(RegressionOracle):
         for x in xs:
             z = _forward(low, x)
             stderr.append(math.sqrt(sigma2 * _dot(z, z)) * scale if resid_dof > 0 else math.inf)
-        effect: tuple[Any, Any, Any] = (None, None, None)
-        if self._effect:
-            if resid_dof <= 0:
-                effect = (0.0, math.inf, 0)
-            elif self._inter:
-                gamma, q = self.slope(beta, low, list(context), 0.0, 1.0)
-                effect = (gamma * scale, math.sqrt(sigma2 * q) * scale, resid_dof)
-            else:
-                effect = (beta[p - 1] * scale, math.sqrt(sigma2) / low[p - 1][p - 1] * scale, resid_dof)
+        if not self._effect:  # indicator arm effects: the arms' contrast scale matrix
+            cov = self.arm_cov(low, sigma2, list(context), 0.0) if resid_dof > 0 else self.zero_cov()
+            return PlayerEstimate(value, stderr, [resid_dof] * self.n_arms, count, None, None,
+                                  resid_dof if resid_dof > 0 else 0, arm_cov=cov)
+        effect: tuple[Any, Any, Any]
+        if resid_dof <= 0:
+            effect = (0.0, math.inf, 0)
+        elif self._inter:
+            gamma, q = self.slope(beta, low, list(context), 0.0, 1.0)
+            effect = (gamma * scale, math.sqrt(sigma2 * q) * scale, resid_dof)
+        else:
+            effect = (beta[p - 1] * scale, math.sqrt(sigma2) / low[p - 1][p - 1] * scale, resid_dof)
         return PlayerEstimate(value, stderr, [resid_dof] * self.n_arms, count, *effect)
+
+    def zero_cov(self) -> list[list[float]]:
+        """``arm_cov`` where the fit is not used: zeros."""
+        return [[0.0] * self.n_arms for _ in range(self.n_arms)]
 
     def _min_norm(self, state: State, rows: BoolArray, ctx: FloatArray) -> FloatArray:
         """Minimum-norm least-squares predictions for the selected players, shape (r, K)."""

@@ -47,12 +47,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from app.bandit.config import MAX_CORRELATED_ARMS
 from app.bandit.estimates import BoolArray, FloatArray, IntArray, _pick, _row_sum
 from app.bandit.tdist import _TABLES, _lookup, _w, t_quantile
 
 __all__ = ["GENERATOR", "MAX_ARMS", "POINTS", "contrast_draw", "contrast_probabilities", "lattice"]
 
-MAX_ARMS = 6
+MAX_ARMS = MAX_CORRELATED_ARMS
 GENERATOR = (1, 182667, 469891, 498753)  # Cools, Kuo and Nuyens (2006), exod2_base2_m20
 POINTS = {3: 256, 4: 4096, 5: 16384, 6: 32768}  # lattice points by number of arms (powers of 2)
 _TINY = 1e-300

@@ -37,6 +37,12 @@ class Estimate:
 
     ``noise``: the standard deviation of one observation of each arm, (n, K), where the
     estimate knows it (the pooled posterior of the "effects" model); else None.
+
+    ``arm_cov`` (n, K, K): with indicator arm effects (the contextual regression oracle, asked
+    for stderr), the scale matrix of the arms' joint multivariate-t posterior relative to arm 1,
+    C_ab = scale matrix entry of (Y_a - Y_1, Y_b - Y_1) (row and column of arm 1 zero), its
+    location ``value`` and its degrees of freedom ``effect_dof`` (0 where the fit is not used:
+    then C is 0 and ``effect`` / ``effect_stderr`` are None); see ``app.bandit.cubature``.
     """
 
     value: FloatArray
@@ -47,13 +53,14 @@ class Estimate:
     effect_stderr: FloatArray | None = None
     effect_dof: IntArray | None = None
     noise: FloatArray | None = None
+    arm_cov: FloatArray | None = None
 
 
 @dataclass(frozen=True)
 class PlayerEstimate:
     """One player's ``Estimate``, its row of the batch path's arrays bit for bit, as lists of
     length K: ``value`` and ``stderr`` floats, ``dof`` and ``count`` ints; the ``effect``
-    fields as a float, float and int."""
+    fields as a float, float and int; ``arm_cov`` K lists of K floats."""
 
     value: list[float]
     stderr: list[float] | None
@@ -63,6 +70,7 @@ class PlayerEstimate:
     effect_stderr: float | None = None
     effect_dof: int | None = None
     noise: list[float] | None = None
+    arm_cov: list[list[float]] | None = None
 
 
 def _maximum(a: float, b: float) -> float:
@@ -119,8 +127,10 @@ def columns(est: Estimate, rows: IntArray, cols: IntArray) -> Estimate:
     def per_row(x: npt.NDArray[Any] | None) -> Any:
         return None if x is None else x[rows]
 
+    cov = None if est.arm_cov is None else est.arm_cov[rows][:, cols][:, :, cols]
     return Estimate(per_arm(est.value), per_arm(est.stderr), per_arm(est.dof), per_arm(est.count),
-                    per_row(est.effect), per_row(est.effect_stderr), per_row(est.effect_dof), per_arm(est.noise))
+                    per_row(est.effect), per_row(est.effect_stderr), per_row(est.effect_dof), per_arm(est.noise),
+                    cov)
 
 
 def columns_one(est: PlayerEstimate, cols: list[int]) -> PlayerEstimate:
@@ -128,5 +138,6 @@ def columns_one(est: PlayerEstimate, cols: list[int]) -> PlayerEstimate:
     def pick(x: list[Any] | None) -> Any:
         return None if x is None else [x[c] for c in cols]
 
+    cov = None if est.arm_cov is None else [[est.arm_cov[r][c] for c in cols] for r in cols]
     return PlayerEstimate(pick(est.value), pick(est.stderr), pick(est.dof), pick(est.count),
-                          est.effect, est.effect_stderr, est.effect_dof, pick(est.noise))
+                          est.effect, est.effect_stderr, est.effect_dof, pick(est.noise), cov)

@@ -53,6 +53,7 @@ import numpy.typing as npt
 from scipy import special
 
 from app.bandit.config import ThompsonConfig
+from app.bandit.cubature import contrast_draw, contrast_probabilities
 from app.bandit.estimates import BoolArray, Estimate, FloatArray, IntArray, PlayerEstimate, _pick, _row_sum
 from app.bandit.tdist import _TABLES, BINADES, PER_BINADE, TABLE, _lookup, _w, _z, t_quantile, warm_quantiles
 
@@ -159,7 +160,11 @@ class Thompson:
         out = np.full((n, k), 1.0 / k)
         live = np.ones(n, dtype=bool) if live is None else live
         used = live & (np.zeros(n, dtype=bool) if est.effect_dof is None else est.effect_dof > 0)
-        if used.any():
+        if used.any() and est.arm_cov is not None:  # indicator arm effects: correlated arms
+            assert est.effect_dof is not None
+            out[used] = contrast_probabilities(est.value[used], est.arm_cov[used], est.effect_dof[used],
+                                               self.config.scale)
+        elif used.any():
             assert est.effect is not None and est.effect_stderr is not None and est.effect_dof is not None
             out[used] = coefficient_sign(est.effect[used], est.effect_stderr[used], est.effect_dof[used],
                                          self.config.scale, arm_values)
@@ -177,7 +182,10 @@ class Thompson:
             return _independent_draw(est.value, self.config.scale * est.stderr, est.dof, u_draw, u_pick)
         arms = np.empty(n, dtype=np.int64)
         used = est.effect_dof > 0
-        if used.any():
+        if used.any() and est.arm_cov is not None:  # indicator arm effects: correlated arms
+            arms[used] = contrast_draw(est.value[used], est.arm_cov[used], est.effect_dof[used], self.config.scale,
+                                       u_draw[used], u_pick[used])
+        elif used.any():
             assert est.effect is not None and est.effect_stderr is not None and est.effect_dof is not None
             arms[used] = _sign_draw(est.effect[used], est.effect_stderr[used], est.effect_dof[used],
                                     self.config.scale, arm_values, u_draw[used, 0], u_pick[used])
@@ -205,7 +213,8 @@ def _batch_of_one(est: PlayerEstimate) -> Estimate:
         np.array([est.value], dtype=np.float64), arr(est.stderr, np.float64),  # type: ignore[arg-type]
         arr(est.dof, np.int64), np.array([est.count], dtype=np.int64),  # type: ignore[arg-type]
         arr(est.effect, np.float64), arr(est.effect_stderr, np.float64),  # type: ignore[arg-type]
-        arr(est.effect_dof, np.int64),  # type: ignore[arg-type]
+        arr(est.effect_dof, np.int64), arr(est.noise, np.float64),  # type: ignore[arg-type]
+        arr(est.arm_cov, np.float64),  # type: ignore[arg-type]
     )
 
 

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from app.bandit.config import BanditConfig
-from app.bandit.contextual import ContextualRegressionOracle
+from app.bandit.contextual import ContextualRegressionOracle, stack_cov
 from app.bandit.estimates import Estimate, PlayerEstimate, PlayerState, State, _row_sum
 from app.bandit.linalg import _backward, _cholesky, _cholesky_floats, _dot, _forward
 from app.bandit.mean import MeanOracle
@@ -128,6 +128,14 @@ def _regression_posterior(
     dofs = np.where(use[:, None], dof[:, None], est.dof)
     g, g_se = beta[p - 1] * scale, sigma / low[p - 1][p - 1] * scale
     if isinstance(oracle, ContextualRegressionOracle):
+        if oracle.has_arm_cov:  # indicator arm effects: the contrasts' scale matrix under the prior
+            n = lag.shape[0]
+            ctx = oracle.context_of(context, n)
+            cov = stack_cov(oracle.arm_cov(low, a["sigma2"], [ctx[:, j] for j in range(oracle.n_context)],
+                                           np.zeros(n)), use)
+            assert est.arm_cov is not None and est.effect_dof is not None
+            return Estimate(value, stderr, dofs, est.count, None, None, np.where(use, dof, est.effect_dof),
+                            arm_cov=np.where(use[:, None, None], cov, est.arm_cov))
         if not oracle.has_effect:
             return Estimate(value, stderr, dofs, est.count)
         if oracle.n_coef - 1 != oracle._o:  # interactions: gamma = w'beta in today's context
@@ -255,6 +263,9 @@ def _regression_posterior_one(
     dof = int(row["players"]) - 1
     g, g_se = beta[p - 1] * scale, sigma / low[p - 1][p - 1] * scale
     if isinstance(oracle, ContextualRegressionOracle):
+        if oracle.has_arm_cov:  # as the batch
+            cov = oracle.arm_cov(low, row["sigma2"], today, 0.0)
+            return PlayerEstimate(value, stderr, [dof] * len(value), count, None, None, dof, arm_cov=cov)
         if not oracle.has_effect:
             return PlayerEstimate(value, stderr, [dof] * len(value), count)
         if oracle.n_coef - 1 != oracle._o:  # interactions, as the batch
