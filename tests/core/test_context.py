@@ -81,8 +81,12 @@ def test_invalid_config(oracle: dict[str, Any]) -> None:
 
 
 def test_refusals() -> None:
-    with pytest.raises(ValidationError, match="thompson with arm_effects=indicator is not supported yet"):
-        _cfg({"kind": "thompson"}, arm_effects="indicator")
+    _cfg({"kind": "thompson"}, arm_effects="indicator")  # correlated arms: app.bandit.cubature
+    with pytest.raises(ValidationError, match="thompson with arm_effects=indicator supports at most 6 arms"):
+        BanditConfig(arm_values=tuple(float(v) for v in range(7)), strategy={"kind": "thompson"},
+                     oracle={"kind": "regression", "arm_effects": "indicator"})
+    BanditConfig(arm_values=tuple(float(v) for v in range(7)), strategy={"kind": "ucbt"},
+                 oracle={"kind": "regression", "arm_effects": "indicator"})
     _cfg({"kind": "thompson"}, context=FEATURES, interactions=["weekend"])  # value arm effects: supported
     _cfg({"kind": "thompson"}, context=FEATURES)  # context as main effects only: supported
     policy = Policy(_cfg({"kind": "ucbt"}, context=FEATURES))
@@ -279,3 +283,56 @@ def test_thompson_with_value_arms_and_an_interaction(pooled: bool) -> None:
             got = policy.decide_one(one, t + 1, *policy.draws_one(player_key(2, ids[i]), t + 1), prior=batch,
                                     context=[w])
             assert (got.arm, got.probabilities) == (int(d.arms[i]), tuple(d.probabilities[i].tolist()))
+
+
+@pytest.mark.parametrize("pooled", [False, True])
+def test_thompson_with_indicator_arms_and_an_interaction(pooled: bool) -> None:
+    """Indicator arm effects, arm 2's effect reversed on weekends: the oracle's contrast scale
+    matrix is sigma^2 D (X'X)^-1 D' of the fit computed directly (D: the arms' columns minus arm
+    1's in today's context), the probabilities follow the context, and the one-player path is
+    the batch row bit for bit (pooled too)."""
+    oracle = {"kind": "regression", "lags": 0, "arm_effects": "indicator", "interactions": ["weekend"],
+              "context": [{"name": "weekend", "kind": "binary", "missing": False}]}
+    cfg = BanditConfig(arm_values=(0.0, 1.0, 2.0), strategy={"kind": "thompson"}, oracle=oracle,
+                       pooling={} if pooled else None)
+    policy = Policy(cfg)
+    rng = np.random.default_rng(11)
+    n, t = 30 if pooled else 4, 80
+    arms = rng.integers(0, 3, (n, t))
+    weekend = (rng.random((n, t)) < 0.4).astype(float)
+    rewards = 5000 + 1000 * (arms == 1) * (1 - 2 * weekend) + 300 * (arms == 2) + rng.normal(0, 300, (n, t))
+    state = policy.fold(arms, rewards, np.ones((n, t), dtype=bool), weekend[:, :, None])
+    prior = fit_prior(cfg, state) if pooled else None
+    assert (prior is not None) == pooled
+    ids = [str(i) for i in range(n)]
+    for w in (0.0, 1.0):
+        today = np.full((n, 1), w)
+        est = policy.oracle.estimate(state, True, today)  # type: ignore[call-arg]
+        assert est.arm_cov is not None and est.effect is None and (est.effect_dof == t - 6).all()
+        if not pooled:
+            for i in range(n):
+                ind = np.stack([arms[i] == 1, arms[i] == 2], axis=1).astype(float)
+                x = np.concatenate([np.ones((t, 1)), weekend[i, :, None], ind, weekend[i, :, None] * ind], axis=1)
+                y = rewards[i] / 10_000
+                beta, *_ = np.linalg.lstsq(x, y, rcond=None)
+                cov = np.linalg.inv(x.T @ x) * ((y - x @ beta) ** 2).sum() / (t - 6) * 10_000**2
+                d = np.array([[0, 0, 0, 0, 0, 0], [0, 0, 1, 0, w, 0], [0, 0, 0, 1, 0, w]], dtype=float)
+                np.testing.assert_allclose(est.arm_cov[i], d @ cov @ d.T, rtol=1e-8, atol=1e-9)
+        d = policy.decide(state, t + 1, *policy.draws(player_keys(2, ids), t + 1), prior=prior, context=today)
+        assert d.probabilities is not None
+        np.testing.assert_allclose(d.probabilities.sum(axis=1), 1.0, atol=1e-15)
+        best = 1 if w == 0.0 else 2
+        assert (d.probabilities[:, best] > 0.9).all()
+        batch = PriorBatch.of(cfg, [prior]) if pooled else None
+        for i in range(3):
+            one = policy.fold_one(arms[i].tolist(), rewards[i].tolist(), [True] * t, weekend[i, :, None].tolist())
+            got = policy.decide_one(one, t + 1, *policy.draws_one(player_key(2, ids[i]), t + 1), prior=batch,
+                                    context=[w])
+            assert (got.arm, got.probabilities) == (int(d.arms[i]), tuple(d.probabilities[i].tolist()))
+    if pooled:  # the pooled posterior is not the players' own fit
+        assert prior is not None
+        own = policy.decide(state, t + 1, *policy.draws(player_keys(2, ids), t + 1), context=np.zeros((n, 1)))
+        pool = policy.decide(state, t + 1, *policy.draws(player_keys(2, ids), t + 1), prior=prior,
+                             context=np.zeros((n, 1)))
+        assert own.probabilities is not None and pool.probabilities is not None
+        assert not np.array_equal(own.probabilities, pool.probabilities)

@@ -130,8 +130,12 @@ def _assert_estimate_row(one: PlayerEstimate, batch: Any, b: int) -> None:
         assert one.stderr is not None and one.dof is not None
         assert _bits(one.stderr) == batch.stderr[b].tobytes()
         assert one.dof == batch.dof[b].tolist()
-    if batch.effect is None:
-        assert one.effect is None and one.effect_stderr is None and one.effect_dof is None
+    if batch.arm_cov is not None:  # indicator arm effects: the contrast scale matrix and its dof
+        assert one.arm_cov is not None and one.effect is None and one.effect_stderr is None
+        assert _bits([c for row in one.arm_cov for c in row]) == batch.arm_cov[b].tobytes()
+        assert one.effect_dof == int(batch.effect_dof[b]) and type(one.effect_dof) is int
+    elif batch.effect is None:
+        assert one.effect is None and one.effect_stderr is None and one.effect_dof is None and one.arm_cov is None
     else:
         assert (_bits(one.effect), _bits(one.effect_stderr)) == (batch.effect[b].tobytes(), batch.effect_stderr[b].tobytes())
         assert one.effect_dof == int(batch.effect_dof[b]) and type(one.effect_dof) is int
@@ -277,8 +281,6 @@ def context_cases(draw: st.DrawFn, max_t: int = 80) -> tuple[BanditConfig, int, 
     strategy = base.strategy.model_dump()
     effects = draw(st.sampled_from(["value", "indicator"]))
     inter = draw(st.lists(st.sampled_from(names), unique=True)) if names else []
-    if strategy["kind"] == "thompson":
-        effects = "value"
     oracle = draw(ORACLES.filter(lambda o: o["kind"] == "regression"))
     cfg = BanditConfig(arm_values=base.arm_values, strategy=strategy, forced_pulls=base.forced_pulls,
                        min_propensity=base.min_propensity, pooling=draw(st.sampled_from([None, {}])),
