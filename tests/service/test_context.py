@@ -9,6 +9,7 @@ import json
 from typing import Any
 
 import numpy as np
+import pytest
 from sqlalchemy import create_engine, text
 
 from app.bandit import BanditConfig, Policy, PriorBatch, fit_prior, player_key
@@ -46,10 +47,18 @@ def _next(api: Api, key: dict[str, str], player: str, day: int, context: Any) ->
     return api.c.post(f"/players/{player}/next-arm", json=body, headers=key)
 
 
-def test_decisions_in_context_are_the_cores_and_the_context_is_kept(api: Api) -> None:
-    exp_id, key = api.experiment_with_key(seed=11, **CONFIG)
+THOMPSON = {**CONFIG, "strategy": {"kind": "thompson"}}  # correlated arms: app.bandit.cubature
+
+
+@pytest.mark.parametrize(("config", "reason", "days"), [(CONFIG, "exploit", 14), (THOMPSON, "sample", 30)],
+                         ids=["egreedy", "thompson"])
+def test_decisions_in_context_are_the_cores_and_the_context_is_kept(api: Api, config: dict[str, Any],
+                                                                     reason: str, days: int) -> None:
+    """(Thompson: 30 days, so that the fit has residual degrees of freedom and the arms' joint
+    posterior decides from some day on.)"""
+    exp_id, key = api.experiment_with_key(seed=11, **config)
     made = []
-    for day in range(1, 15):
+    for day in range(1, days + 1):
         r = _next(api, key, "p1", day, _context(day))
         assert r.status_code == 201, r.text
         d = r.json()
@@ -58,7 +67,7 @@ def test_decisions_in_context_are_the_cores_and_the_context_is_kept(api: Api) ->
             steps = 4000 + (2500 if weekend == (d["arm"]["index"] == 1) else 0) + 17 * day
             assert api.reward(key, "p1", d["decision_id"], steps).status_code == 201
         made.append(d)
-    policy = Policy(BanditConfig(arm_values=(-0.2, -0.1, 0.0), **CONFIG))
+    policy = Policy(BanditConfig(arm_values=(-0.2, -0.1, 0.0), **config))
     history = api.c.get("/players/p1/history", headers=key).json()["items"]
     contexts = []
     for t, (d, h) in enumerate(zip(made, history, strict=True)):
@@ -74,7 +83,7 @@ def test_decisions_in_context_are_the_cores_and_the_context_is_kept(api: Api) ->
         assert (d["arm"]["index"], tuple(d["probabilities"]), d["reason"]) == (want.arm, want.probabilities,
                                                                               want.reason)
         contexts.append(today)
-    assert {d["reason"] for d in made} >= {"forced", "exploit"}
+    assert {d["reason"] for d in made} >= {"forced", reason}
     # a retried date answers the decision as made, whatever context it sends now
     again = _next(api, key, "p1", 2, {"weekend": True})
     assert again.status_code == 200 and again.json() == history[1]
