@@ -14,7 +14,7 @@ from app.repositories.players import LogRow, PlayerLog
 from app.services.experiments import compile_version
 from app.services.players import compute_decision
 from sim.bench import cli
-from sim.bench.bandit_cpu import ARMS, PAIRS, bandit_cpu, decide, history
+from sim.bench.bandit_cpu import ARMS, CONTEXT_CASES, PAIRS, bandit_cpu, context_cpu, decide, history
 from sim.bench.baseline import TELEMETRY_OFF
 from sim.harness.server import settings_env
 
@@ -39,6 +39,12 @@ def test_bandit_cpu_reports_every_pair() -> None:
     out = bandit_cpu(days=50, calls=3)
     assert set(out) == {f"{s['kind']}+{o['kind']}" for s, o in PAIRS}
     assert all(0 < t["median_ms"] <= t["max_ms"] for t in out.values())
+
+
+def test_context_cpu_reports_every_case() -> None:
+    out = context_cpu(days=40, calls=2, runs=1)
+    assert set(out) == set(CONTEXT_CASES)
+    assert all(0 < t["decide_ms"] and 0 < t["fold_decide_ms"] for t in out.values())
 
 
 def test_the_baseline_has_the_service_telemetry_settings() -> None:
