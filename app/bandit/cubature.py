@@ -204,7 +204,7 @@ def contrast_draw(value: FloatArray, cov: FloatArray, dof: IntArray, scale: floa
                   u_pick: FloatArray) -> IntArray:
     """The arm of each row, (n,): the largest of a multivariate t draw of the arms (see the
     module docstring), ``u_draw`` (n, K) the decision's posterior uniforms (the first K - 1 used)."""
-    n, k = value.shape
+    n = value.shape[0]
     cov = cov * (scale * scale)
     arms = np.empty(n, dtype=np.int64)
     point = _point_mass(cov)

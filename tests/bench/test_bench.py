@@ -44,7 +44,7 @@ def test_bandit_cpu_reports_every_pair() -> None:
 def test_context_cpu_reports_every_case() -> None:
     out = context_cpu(days=40, calls=2, runs=1)
     assert set(out) == set(CONTEXT_CASES)
-    assert all(0 < t["decide_ms"] and 0 < t["fold_decide_ms"] for t in out.values())
+    assert all(t["decide_ms"] > 0 and t["fold_decide_ms"] > 0 for t in out.values())
 
 
 def test_the_baseline_has_the_service_telemetry_settings() -> None:

@@ -316,8 +316,8 @@ def test_thompson_with_indicator_arms_and_an_interaction(pooled: bool) -> None:
                 y = rewards[i] / 10_000
                 beta, *_ = np.linalg.lstsq(x, y, rcond=None)
                 cov = np.linalg.inv(x.T @ x) * ((y - x @ beta) ** 2).sum() / (t - 6) * 10_000**2
-                d = np.array([[0, 0, 0, 0, 0, 0], [0, 0, 1, 0, w, 0], [0, 0, 0, 1, 0, w]], dtype=float)
-                np.testing.assert_allclose(est.arm_cov[i], d @ cov @ d.T, rtol=1e-8, atol=1e-9)
+                dm = np.array([[0, 0, 0, 0, 0, 0], [0, 0, 1, 0, w, 0], [0, 0, 0, 1, 0, w]], dtype=float)
+                np.testing.assert_allclose(est.arm_cov[i], dm @ cov @ dm.T, rtol=1e-8, atol=1e-9)
         d = policy.decide(state, t + 1, *policy.draws(player_keys(2, ids), t + 1), prior=prior, context=today)
         assert d.probabilities is not None
         np.testing.assert_allclose(d.probabilities.sum(axis=1), 1.0, atol=1e-15)
