@@ -13,7 +13,8 @@ computed from the contrasts' own columns, so no shared term cancels.
 **The probabilities** ``contrast_probabilities``: P(arm a has the largest draw) is the orthant
 probability P(X_b <= v_a - v_b for every b != a) of X ~ t_nu(0, S), m = K - 1 dimensions, with
 ``S_bc = C_bc - C_ba - C_ac + C_aa``. It is computed by Genz's separation of variables: the
-constraints ordered by their standardised limits (smallest first), S = L L', then
+constraints in Genz and Bretz's priority order (at each step the remaining one with the smallest
+conditional limit, the chosen ones at their truncated normal means), S = L L' so permuted, then
 
     e_1 = F_nu(b_1 / L_11),  y_k = s_k Q_{nu+k-1}(w_k e_k),  s_k^2 = (nu + y_1^2 + ...) / (nu+k-1),
     e_{k+1} = F_{nu+k}((b_{k+1} - sum_j L_{k+1,j} y_j) / (L_{k+1,k+1} s_{k+1})),
@@ -46,6 +47,7 @@ zero (sigma = 0: a point mass) chooses among the arms of the largest value unifo
 from __future__ import annotations
 
 import numpy as np
+from scipy import special
 
 from app.bandit.config import MAX_CORRELATED_ARMS
 from app.bandit.estimates import BoolArray, FloatArray, IntArray, _pick, _row_sum
@@ -101,6 +103,51 @@ def _cholesky(s: FloatArray) -> list[list[FloatArray]]:
                 t = t - low[i][k] * low[j][k]
             low[i][j] = t / d
     return low
+
+
+def _prioritised(b: FloatArray, s: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Genz and Bretz's variable prioritisation with the Cholesky factor: at step k the remaining
+    constraint with the smallest conditional limit (given the chosen ones at their truncated normal
+    means) comes k-th. b (..., m), s (..., m, m) -> b permuted, the lower factor (..., m, m) of s
+    permuted. Elementwise over the leading axes (first minimum on ties)."""
+    m = b.shape[-1]
+    b, s = b.copy(), s.copy()
+    low = np.zeros(s.shape)
+    y = np.zeros(b.shape)
+    pos = np.arange(m)
+    for k in range(m):
+        v = s[..., pos[k:], pos[k:]]
+        c = b[..., k:]
+        for j in range(k):
+            v = v - low[..., k:, j] * low[..., k:, j]
+            c = c - low[..., k:, j] * y[..., j, None]
+        c = c / np.sqrt(np.maximum(v, _TINY))
+        pick = k + np.argmin(c, axis=-1)[..., None]  # (..., 1)
+        perm = np.where(pos == k, pick, np.where(pos == pick, k, pos))  # swap k and pick
+        b = np.take_along_axis(b, perm, axis=-1)
+        s = np.take_along_axis(np.take_along_axis(s, perm[..., :, None], axis=-2), perm[..., None, :], axis=-1)
+        low = np.take_along_axis(low, perm[..., :, None], axis=-2)
+        t = s[..., k, k]
+        for j in range(k):
+            t = t - low[..., k, j] * low[..., k, j]
+        d = np.sqrt(np.maximum(t, _TINY))
+        low[..., k, k] = d
+        for i in range(k + 1, m):
+            t = s[..., i, k]
+            for j in range(k):
+                t = t - low[..., i, j] * low[..., k, j]
+            low[..., i, k] = t / d
+        if k < m - 1:
+            lim = b[..., k]
+            for j in range(k):
+                lim = lim - low[..., k, j] * y[..., j]
+            lim = lim / d
+            # the standard normal's mean below lim: -phi(lim) / Phi(lim) (scipy's elementwise functions)
+            y[..., k] = -(special.expm1(-0.5 * lim * lim - special.log_ndtr(lim)) + 1.0) * _INV_SQRT_2PI
+    return b, low
+
+
+_INV_SQRT_2PI = 0.3989422804014327
 
 
 def _contrasts(cov: FloatArray, ref: IntArray, others: IntArray) -> FloatArray:
@@ -166,11 +213,8 @@ def _orthants(value: FloatArray, cov: FloatArray, dof: IntArray) -> FloatArray:
     s = _contrasts(cov, ref, others)  # (n, K, m, m): arm a's orthant
     b = value[:, :, None] - value[:, others]  # (n, K, m): arm a's limits v_a - v_b
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        key = b / np.sqrt(np.maximum(np.diagonal(s, axis1=2, axis2=3), _TINY))
-        order = np.argsort(key, axis=2, kind="stable")
-        b = np.take_along_axis(b, order, axis=2)
-        s = np.take_along_axis(np.take_along_axis(s, order[:, :, :, None], axis=2), order[:, :, None, :], axis=3)
-        low = _cholesky(s)  # entries (n, K)
+        b, factor = _prioritised(b, s)
+        low = [[factor[..., i, j] for j in range(m)] for i in range(m)]  # entries (n, K)
         nu = dof[:, None]
         first = _cdf(b[:, :, 0] / low[0][0], np.broadcast_to(nu, (n, k)))
         if m == 1:
