@@ -27,6 +27,12 @@ every arm strictly between them is never chosen, whatever the data (equal O_a ev
 uniform). With a ridge penalty the same formula is read as the posterior under the penalty's
 Gaussian prior.
 
+**Correlated arms** (indicator arm effects of the contextual oracle, whose estimate carries
+``arm_cov``): the arms' draws are jointly multivariate t with a general scale matrix; the
+probabilities are a lattice cubature and the draw is by sequential conditionals, both in
+``app.bandit.cubature`` (rows whose fit is not used, ``effect_dof`` 0, take the independent arms'
+formula on the per-arm estimates, as over the regression posterior).
+
 **The draw** (``Thompson.choose``) is Thompson sampling itself: each arm's mean is drawn from its
 posterior with its own counter-based uniform (``rng.posterior_uniforms``) by the inverse CDF,
 ``m_a + s_a Q_{nu_a}(u_a)``, and the arm with the largest draw is chosen (ties, which only
@@ -38,7 +44,7 @@ probabilities give (up to the accuracy of each: the quantile below is within 1e-
 inverse in probability, the probabilities within 1e-6), and drawing needs no integral: the
 simulation engine, which does not log probabilities, skips them.
 
-``Q_nu`` is a cubic Hermite interpolation of the exact t quantile (values and slopes from
+``Q_nu`` (``app.bandit.tdist``, with the CDF tables) is a cubic Hermite interpolation of the exact t quantile (values and slopes from
 ``scipy.special.stdtrit`` and the t density) on a grid that is uniform within each binade of
 ``v = min(u, 1 - u)`` (``BINADES`` binades down to 2**-33, ``PER_BINADE`` cells each), located
 with ``frexp``: only exactly rounded operations, so a row's bits do not depend on its batch.
