@@ -336,3 +336,49 @@ def test_thompson_with_indicator_arms_and_an_interaction(pooled: bool) -> None:
                              context=np.zeros((n, 1)))
         assert own.probabilities is not None and pool.probabilities is not None
         assert not np.array_equal(own.probabilities, pool.probabilities)
+
+
+def test_indicator_thompson_with_a_floor_and_unavailable_arms() -> None:
+    """The floor mixes the cubature's probabilities as f + (1 - K f) p; with an arm unavailable the
+    rule runs on the other arms' sub-matrix of ``arm_cov`` (the arm gets 0); the one-player path
+    is the batch row bit for bit in both."""
+    from app.bandit.cubature import contrast_probabilities
+
+    oracle = {"kind": "regression", "lags": 1, "ridge": 0.01, "arm_effects": "indicator", "interactions": ["weekend"],
+              "context": [{"name": "weekend", "kind": "binary", "missing": False}]}
+    values = (0.0, 1.0, 2.0, 3.0)
+    cfg = BanditConfig(arm_values=values, strategy={"kind": "thompson"}, oracle=oracle, min_propensity=0.05)
+    plain = Policy(BanditConfig(arm_values=values, strategy={"kind": "thompson"}, oracle=oracle))
+    policy = Policy(cfg)
+    rng = np.random.default_rng(3)
+    n, t = 6, 60
+    arms = rng.integers(0, 4, (n, t))
+    weekend = (rng.random((n, t)) < 0.3).astype(float)
+    rewards = 5000 + 400 * (arms == 2) - 300 * (arms == 3) * weekend + rng.normal(0, 500, (n, t))
+    observed = np.ones((n, t), dtype=bool)
+    state = policy.fold(arms, rewards, observed, weekend[:, :, None])
+    today = np.ones((n, 1))
+    ids = [str(i) for i in range(n)]
+    draws = policy.draws(player_keys(4, ids), t + 1)
+    est = policy.oracle.estimate(state, True, today)  # type: ignore[call-arg]
+    assert est.arm_cov is not None and est.effect_dof is not None and (est.effect_dof > 0).all()
+    p = contrast_probabilities(est.value, est.arm_cov, est.effect_dof, 1.0)
+    d = policy.decide(state, t + 1, *draws, context=today)
+    bare = plain.decide(state, t + 1, *draws, context=today)
+    assert d.probabilities is not None and bare.probabilities is not None
+    assert bare.probabilities.tobytes() == p.tobytes()
+    assert d.probabilities.tobytes() == (0.05 + (1 - 4 * 0.05) * p).tobytes()
+    avail = np.ones((n, 4), dtype=bool)
+    avail[:, 2] = False
+    r = policy.decide(state, t + 1, *draws, context=today, available=avail)
+    assert r.probabilities is not None and (r.probabilities[:, 2] == 0.0).all() and (r.arms != 2).all()
+    cols = np.array([0, 1, 3])
+    sub = contrast_probabilities(est.value[:, cols], est.arm_cov[:, cols][:, :, cols], est.effect_dof, 1.0)
+    np.testing.assert_array_equal(r.probabilities[:, cols], 0.05 + (1 - 3 * 0.05) * sub)
+    for i in range(n):
+        one = policy.fold_one(arms[i].tolist(), rewards[i].tolist(), [True] * t, weekend[i, :, None].tolist())
+        for mask, ref in ((None, d), (avail[i].tolist(), r)):
+            got = policy.decide_one(one, t + 1, *policy.draws_one(player_key(4, ids[i]), t + 1), context=[1.0],
+                                    available=mask)
+            assert ref.probabilities is not None
+            assert (got.arm, got.probabilities) == (int(ref.arms[i]), tuple(ref.probabilities[i].tolist()))
