@@ -1,6 +1,6 @@
 """The contrast cubature's accuracy (app.bandit.cubature) against a finer rule of the same kind.
 
-``python docs/scripts/cubature_accuracy.py [--cases 12] [--reference 18]``
+``python docs/scripts/cubature_accuracy.py [--cases 12] [--reference 18] [--arms 3 4 5 6] [--points K:N ...]``
 
 For K = 3..6 it draws scale matrices of two kinds, (a) random (A A' with rows scaled by
 exp(N(0, spread^2)), spread 0.3 / 1 / 2, nu from 1 to 1,000) and (b) regression-like (the
@@ -9,7 +9,8 @@ numeric feature, the arm indicators and the binary x arm interaction, with unbal
 drawn from a Dirichlet(0.7) so that some arms have none, today's binary feature 0 or 1), and
 prints the largest and median absolute error of the production rule (``POINTS[K]`` lattice
 points) against the same code on 2^reference points, with the range of the scale matrices'
-condition numbers. A self-convergence figure: the t tables' own error (about 1e-7) is common to
+condition numbers (``--points 5:32768`` measures another rule size for K = 5). A
+self-convergence figure: the t tables' own error (about 1e-7) is common to
 both; tests/core/test_cubature.py checks against independent references.
 """
 
@@ -51,12 +52,19 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument("--cases", type=int, default=12)
     ap.add_argument("--reference", type=int, default=18)
+    ap.add_argument("--arms", type=int, nargs="*", default=[3, 4, 5, 6])
+    ap.add_argument("--points", nargs="*", default=[], help="K:N, the rule's points for K arms")
     args = ap.parse_args()
+    for item in args.points:
+        k, n = item.split(":")
+        cubature.POINTS[int(k)] = int(n)
     rng = np.random.default_rng(20261220)
     for kind in ("random", "regression"):
         for k in (3, 4, 5, 6):
             cases = [_random(rng, k, (0.3, 1.0, 2.0)[i % 3]) if kind == "random" else _regression(rng, k)
-                     for i in range(args.cases)]
+                     for i in range(args.cases)]  # drawn for every K: the same cases whatever --arms
+            if k not in args.arms:
+                continue
             mu = np.array([c[0] for c in cases])
             cov = np.array([c[1] for c in cases])
             nu = np.array([c[2] for c in cases])
