@@ -29,11 +29,11 @@ after the degree-5 polynomial periodizing transform x^3 (10 - 15 x + 6 x^2) (Jac
 reduction whose order depends on it), so a row's bits do not depend on the batch it is in; each
 row is normalised to sum to 1.
 
-Accuracy (tests/core/test_cubature.py; docs/context.md has the measured table): K = 2 and K = 3
-are within 2e-7 of the exact values (the tables' own accuracy), K = 4 within 1e-6 of a 2^18-point
-reference, K = 5 and 6 within 1e-6 on well-conditioned scale matrices; a nearly singular S
-(condition number >> 1e3) can leave errors up to ~1e-4 at K = 5, 6. Arms are limited to
-``MAX_ARMS``.
+Accuracy (tests/core/test_cubature.py; docs/benchmarks.md, "Context"): K = 2 and 3, and
+exchangeable arms up to K = 6, within 1e-6 of independent quadrature (the tables' own error is
+about 1e-7); against the same rule on 2^18 points K = 3 and 4 within 1e-9, K = 5 and 6 a median
+below 1e-6 but up to 2e-6 (K = 5) and 5e-6 (K = 6) on some scale matrices; a nearly singular one
+(condition number 10^4) was measured 3e-4 off by Monte Carlo. Arms are limited to ``MAX_ARMS``.
 
 **The draw** ``contrast_draw`` (what the engine uses; it skips the probabilities): with the
 decision's posterior uniforms u_1..u_{K-1}, T_1 = Q_nu(u_1), T_k = s_k Q_{nu+k-1}(u_k) (s_k as
