@@ -57,7 +57,7 @@ __all__ = ["GENERATOR", "MAX_ARMS", "POINTS", "contrast_draw", "contrast_probabi
 
 MAX_ARMS = MAX_CORRELATED_ARMS
 GENERATOR = (1, 182667, 469891, 498753)  # Cools, Kuo and Nuyens (2006), exod2_base2_m20
-POINTS = {3: 256, 4: 4096, 5: 16384, 6: 32768}  # lattice points by number of arms (powers of 2)
+POINTS = {3: 128, 4: 1024, 5: 8192, 6: 16384}  # lattice points by number of arms (powers of 2)
 _TINY = 1e-300
 _U_LOW = 2.0**-33  # t_quantile's domain
 
