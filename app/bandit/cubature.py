@@ -31,7 +31,7 @@ row is normalised to sum to 1.
 
 Accuracy (tests/core/test_cubature.py; docs/benchmarks.md, "Context"): K = 2 and 3, and
 exchangeable arms up to K = 6, within 1e-6 of independent quadrature (the tables' own error is
-about 1e-7); against the same rule on 2^18 points K = 3 and 4 within 1e-9, K = 5 and 6 a median
+about 1e-7); against the same rule on 2^18 points K = 3 and 4 within 5e-8, K = 5 and 6 a median
 below 1e-6 but up to 2e-6 (K = 5) and 5e-6 (K = 6) on some scale matrices; a nearly singular one
 (condition number 10^4) was measured 3e-4 off by Monte Carlo. Arms are limited to ``MAX_ARMS``.
 
