@@ -15,41 +15,75 @@ headroom is (cell - fixed) / (bound - fixed). Cohorts start together or enroll o
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from app.bandit import BanditConfig, PoolingConfig
+from app.bandit import BanditConfig, MeanOracleConfig, PoolingConfig, RegressionOracleConfig
 from sim.engine import LAST_DAYS, Cell, CellResult
 from sim.experiments import SIMULATORS, STRATEGIES, cell, simulator
 from sim.simulators import ARM_HIGH, ARM_LOW, ARM_VALUES, Simulator
 
-__all__ = ["PERSONALIZED", "POOLED_STRATEGIES", "Bound", "cohort_bound", "cohort_fixed_arm", "personalized_cell",
+__all__ = ["PERSONALIZED", "POOLED_STRATEGIES", "Bound", "cohort_bound", "cohort_fixed_arm", "personalized_cell", "personalized_oracle",
            "pooled_cells", "results_json", "write_report"]
 
 POOLED_STRATEGIES = (*STRATEGIES, "thompson")
 POOLING = PoolingConfig(kind="empirical_bayes")
 # Personalizing cells, "<strategy>:<pooling model>[:<min_players>]": the knowledge gradient
-# with the study's horizon, the greedy choice (epsilon-greedy at 0), UCBT or Thompson sampling
-# (their defaults) over the "arms" / "effects" posterior, with no forced phase (a new player starts on what the population's prior says is
-# best); min_players (default 2) players with data for every arm before a prior is used.
+# with the study's horizon ("kg", or "kg<days>" for another horizon), the greedy choice
+# (epsilon-greedy at 0), UCBT or Thompson sampling (their defaults) over a mean-oracle
+# posterior ("arms" / "effects" / "levels") or over the regression oracle's pooled coefficients
+# ("reg-indicator": one 0/1 effect per arm; "reg-value": the paper's O_a column; optional
+# "-l<lags>" (default the paper's 7) and "-r<ridge>" (default REG_RIDGE)), with no forced phase (a
+# new player starts on what the population's prior says is best); min_players (default 2)
+# players with data for every arm (every coefficient) before a prior is used.
 PERSONALIZED = ("kg:arms:100", "kg:effects:100", "greedy:effects:100")
-_PERSONAL_STRATEGY = {"kg": lambda sim: {"kind": "kg", "horizon": sim.horizon},
-                      "greedy": lambda sim: {"kind": "egreedy", "epsilon": 0.0},
-                      "ucbt": lambda sim: {"kind": "ucbt"}, "thompson": lambda sim: {"kind": "thompson"}}
+# The regression cells' ridge (scaled units, rewards / 10,000): a player's own fit with indicator
+# arm effects is singular until it has pulled every arm; the penalty makes it usable from its first
+# rows (the unpulled arm's effect at 0 with a huge variance), see docs/pooling.md.
+REG_RIDGE = 1e-3
+_PERSONAL_STRATEGY = {"kg": lambda sim, h: {"kind": "kg", "horizon": h or sim.horizon},
+                      "greedy": lambda sim, h: {"kind": "egreedy", "epsilon": 0.0},
+                      "ucbt": lambda sim, h: {"kind": "ucbt"}, "thompson": lambda sim, h: {"kind": "thompson"}}
+_STRATEGY_NAME = re.compile(r"^(kg|greedy|ucbt|thompson)(\d*)$")
+_REG_MODEL = re.compile(r"^reg-(indicator|value)(?:-l(\d+))?(?:-r([0-9.e+-]+))?(-every)?$")
+
+
+def personalized_oracle(model: str) -> tuple[RegressionOracleConfig, str] | None:
+    """The regression oracle of a personalizing cell's model token and its pooling's
+    ``coefficients`` ("identified", or "every" with the suffix "-every"); None: a mean-oracle model."""
+    found = _REG_MODEL.match(model)
+    if found is None:
+        return None
+    effects, lags, ridge, every = found.groups()
+    oracle = RegressionOracleConfig(arm_effects=effects, lags=int(lags) if lags else 7,
+                                    ridge=float(ridge) if ridge else REG_RIDGE)
+    return oracle, "every" if every else "identified"
 
 
 def personalized_cell(name: str, sim: Simulator) -> Cell:
     """The cell of a ``PERSONALIZED``-style name in ``sim`` (named ``name``)."""
     strategy, model, *rest = name.split(":") + ([] if ":" in name else [""])
-    if strategy not in _PERSONAL_STRATEGY or model not in ("arms", "effects", "levels") or len(rest) > 1 or (
+    kind = _STRATEGY_NAME.match(strategy)
+    try:
+        reg = personalized_oracle(model)
+    except ValueError:
+        reg, kind = None, None
+    known = reg is not None or model in ("arms", "effects", "levels")
+    if kind is None or (kind.group(2) and kind.group(1) != "kg") or not known or len(rest) > 1 or (
             rest and not rest[0].isdigit()):
-        raise ValueError(f"unknown personalizing cell {name!r} (strategy:model[:min_players], e.g. kg:arms:100)")
-    pooling = {"kind": "empirical_bayes", "model": model, "min_players": int(rest[0]) if rest else 2}
-    config = BanditConfig(arm_values=ARM_VALUES, strategy=_PERSONAL_STRATEGY[strategy](sim), forced_pulls=0,
-                          pooling=pooling)
+        raise ValueError(f"unknown personalizing cell {name!r} (strategy:model[:min_players], e.g. kg:arms:100, "
+                         "greedy:reg-indicator-l7:100)")
+    horizon = int(kind.group(2)) if kind.group(2) else None
+    pooling: dict[str, Any] = {"kind": "empirical_bayes", "model": "levels" if reg is not None else model,
+                               "min_players": int(rest[0]) if rest else 2}
+    if reg is not None:
+        pooling["coefficients"] = reg[1]
+    config = BanditConfig(arm_values=ARM_VALUES, strategy=_PERSONAL_STRATEGY[kind.group(1)](sim, horizon),
+                          oracle=reg[0] if reg is not None else MeanOracleConfig(), forced_pulls=0, pooling=pooling)
     return Cell(name, sim, config)
 
 

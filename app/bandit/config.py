@@ -268,11 +268,20 @@ class PoolingConfig(_StrictConfig):
     ``min_players``: an arm's (or a coefficient's) prior is estimated only from at least this many
     players with data for it; below it that arm keeps the player's unpooled estimate, and a prior
     with no usable arm is not made at all (decisions stay unpooled).
+
+    ``coefficients`` (regression oracle): ``"every"``, a player's fit counts only where every
+    coefficient is estimated (its matrix positive definite without help); ``"identified"``, each
+    coefficient's spread is estimated from the players whose own data determine it (at least half
+    of its variance from the data rather than the oracle's ``ridge``), so a player who has not
+    pulled every arm still informs the rest, and before ``min_players`` players have fits the
+    prior is the stacked fit of all the players' rows with no spread (docs/pooling.md,
+    "Personalization through the regression oracle").
     """
 
     kind: Literal["empirical_bayes"] = "empirical_bayes"
     min_players: int = Field(2, ge=2, le=1_000_000)
     model: Literal["levels", "effects", "arms"] = "levels"
+    coefficients: Literal["every", "identified"] = "every"
 
 
 # --- a whole bandit ---------------------------------------------------------------------------
@@ -311,6 +320,11 @@ class BanditConfig(_Config):
         if self.pooling is not None and self.pooling.model != "levels" and self.oracle.kind != "mean":
             raise ValueError(f"pooling model {self.pooling.model!r} needs the mean oracle (the regression "
                              "oracle pools its coefficients with the \"levels\" model)")
+        if self.pooling is not None and self.pooling.coefficients != "every" and self.oracle.kind != "regression":
+            raise ValueError("pooling coefficients \"identified\" needs the regression oracle")
+        if self.pooling is not None and self.pooling.coefficients != "every" and self.oracle.ridge == 0.0:  # type: ignore[union-attr]
+            raise ValueError("pooling coefficients \"identified\" needs a ridge > 0 (a player who has not pulled "
+                             "every arm has no fit without it)")
         return self
 
     @model_validator(mode="after")

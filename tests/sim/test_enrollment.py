@@ -34,8 +34,13 @@ def test_unpooled_cells_decide_alike_whatever_the_enrollment() -> None:
         assert (a.overall, a.overall_se, a.last7) == (b.overall, b.overall_se, b.last7)
 
 
+REG = BanditConfig(arm_values=(-0.2, -0.1, 0.0), strategy={"kind": "kg"}, forced_pulls=0,
+                   oracle={"kind": "regression", "lags": 1, "arm_effects": "indicator", "ridge": 1e-3},
+                   pooling={"kind": "empirical_bayes", "coefficients": "identified"})
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("config", [EFFECTS, LEVELS], ids=["kg-effects", "thompson-levels"])
+@pytest.mark.parametrize("config", [EFFECTS, LEVELS, REG], ids=["kg-effects", "thompson-levels", "kg-reg-indicator"])
 def test_each_decision_uses_the_prior_of_everyone_with_data_the_day_before(config: BanditConfig) -> None:
     """Player i (start s_i) decides on calendar day c (study day c - s_i) with fit_prior of every
     cohort player's log up to the end of day c - 1, as the service's daily snapshot would hold it,

@@ -13,7 +13,7 @@ from sim.__main__ import main
 from sim.beyond import bound
 from sim.engine import CellResult, run, trajectories
 from sim.experiments import cell, simulator
-from sim.pooled import cohort_bound, cohort_fixed_arm
+from sim.pooled import cohort_bound, cohort_fixed_arm, personalized_cell
 from sim.simulators import ARM_HIGH, ARM_LOW, BLOCK, Simulator
 
 POOL = PoolingConfig(kind="empirical_bayes")
@@ -123,12 +123,17 @@ def test_unpooled_cells_decide_alike_in_cohort_mode(cohorts: list[CellResult]) -
     assert plain.overall_se == pytest.approx(per_run.std(ddof=1) / np.sqrt(360), rel=1e-9)
 
 
-@pytest.mark.parametrize("index", [0, 1])
+# personalization through the regression oracle: indicator arm effects, "identified" coefficients
+REG_CELLS = [personalized_cell("greedy:reg-indicator-l1", simulator("pattern", heterogeneity=0.2)),
+             personalized_cell("kg:reg-indicator", simulator("pattern", heterogeneity=0.2))]
+
+
+@pytest.mark.parametrize("index", [0, 1, pytest.param(3, marks=pytest.mark.slow), pytest.param(4, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("refresh", [1, 3])
 def test_cohort_mode_decides_with_fit_prior_of_the_cohort_states(index: int, refresh: int) -> None:
     """Day t's decisions are the policy's with fit_prior of the cohort's states after the last
     refresh day, as the service would compute them from its log."""
-    c = CELLS[index]
+    c = [*CELLS, *REG_CELLS][index]
     ids = np.arange(40, 80)
     tr = trajectories(c, 7, ids, cohort=40, refresh_days=refresh)
     policy = Policy(c.config)

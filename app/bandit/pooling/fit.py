@@ -99,7 +99,7 @@ def fit_priors(config: BanditConfig, state: State, group: int) -> list[Prior | N
             return _fit_mean_effects(state, group, pooling.min_players, pooling.model == "effects")
         return _fit_mean(state, group, pooling.min_players)
     oracle = regression_oracle(config.oracle, config.arm_values)  # type: ignore[arg-type]
-    return _fit_regression(oracle, state, group, pooling.min_players)
+    return _fit_regression(oracle, state, group, pooling.min_players, pooling.coefficients == "identified")
 
 
 def _levels(total: Any, count: Any, mean: Any) -> Any:
@@ -285,13 +285,22 @@ def _fit_mean_effects(state: State, group: int, min_players: int, with_levels: b
                         lambda g: {"model": model, "level_var": float(level_var[g])})
 
 
-def _fit_regression(oracle: RegressionOracle, state: State, group: int, min_players: int) -> list[Prior | None]:
+def _fit_regression(oracle: RegressionOracle, state: State, group: int, min_players: int,
+                    identified: bool = False) -> list[Prior | None]:
+    """Each coefficient's b_j, tau_j^2, V_j by DerSimonian-Laird over the players' own fits.
+
+    ``identified`` (``PoolingConfig.coefficients``): player i's coefficient j counts where its
+    data determine it, data share 1 - r |P A^-1 e_j|^2 / (A^-1)_jj >= 1/2 (A = X'X + r P, P the
+    penalized coordinates, r the oracle's ridge: the share of the coefficient's variance that the
+    rows rather than the penalty account for), instead of only players with every coefficient;
+    a group with too few such players gets ``_stacked``'s prior."""
     p = oracle.n_coef
     low, ok = _cholesky(oracle._matrix(state), oracle.REL_TOL)
     xty = list(state["xty"])
     beta = _backward(low, _forward(low, xty))
     resid_dof = state["rows"] - p
-    if oracle.config.ridge == 0.0:
+    ridge = oracle.config.ridge
+    if ridge == 0.0:
         ok = ok & (state["rows"] > p)
     rss = np.maximum(state["yty"] - _dot(xty, beta), 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -300,32 +309,50 @@ def _fit_regression(oracle: RegressionOracle, state: State, group: int, min_play
     n = valid.shape[0]
     unit = [np.zeros(n) for _ in range(p)]
     inv_diag = []
+    share = []
     for j in range(p):  # (A^-1)_jj = |L^-1 e_j|^2
         e = list(unit)
         e[j] = np.ones(n)
         z = _forward(low, e)
         inv_diag.append(_dot(z, z))
+        if identified:
+            col = _backward(low, z)  # A^-1 e_j
+            pen = np.zeros(n)
+            for i in range(oracle._icpt, p):
+                pen = pen + col[i] * col[i]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                share.append(1.0 - ridge * pen / inv_diag[j])
     y = np.stack(beta, axis=1)  # (n, p)
-    v = s2[:, None] * np.stack(inv_diag, axis=1)
     g_count = n // group
+    if identified:  # every player's variances with the group's pooled residual variance
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pooled = _psum(np.where(valid, rss, 0.0).reshape(g_count, group)) / np.where(
+                valid, resid_dof, 0).reshape(g_count, group).sum(axis=1)
+        s2 = np.where(valid, np.repeat(pooled, group), s2)
+    v = s2[:, None] * np.stack(inv_diag, axis=1)
     cols = valid[:, None] & np.isfinite(y) & np.isfinite(v) & (v > 0.0)
-    every = cols.all(axis=1)
-    cols = cols & every[:, None]
+    if identified:
+        cols = cols & (np.stack(share, axis=1) >= 0.5)
+        every = valid
+    else:
+        every = cols.all(axis=1)
+        cols = cols & every[:, None]
     m, tau2, var_b = _dersimonian_laird(_players_last(y, group), _players_last(v, group), _players_last(cols, group),
                                         _psum, _last)
     used = every.reshape(g_count, group)
     with np.errstate(divide="ignore", invalid="ignore"):
         sigma2 = _psum(np.where(used, rss.reshape(g_count, group), 0.0)) / np.where(
             used, resid_dof.reshape(g_count, group), 0).sum(axis=1)
-    k = used.sum(axis=1)
+    k = _players_last(cols, group).sum(axis=-1).min(axis=-1) if identified else used.sum(axis=1)
     spread = tau2 + var_b
     usable = (k >= min_players) & (sigma2 > 0.0) & np.isfinite(sigma2)
     usable &= (np.isfinite(m) & np.isfinite(spread) & (spread > 0.0)).all(axis=1)
     rows = np.where(used, state["rows"].reshape(g_count, group), 0).sum(axis=1)
+    stacked = _stacked(oracle, state, group, min_players) if identified and not usable.all() else None
     out: list[Prior | None] = []
     for g in range(g_count):
         if not usable[g]:
-            out.append(None)
+            out.append(None if stacked is None else stacked[g])
             continue
         params = {
             "oracle": "regression",
@@ -338,3 +365,56 @@ def _fit_regression(oracle: RegressionOracle, state: State, group: int, min_play
         out.append(Prior(params, int(k[g]), int(rows[g])))
     return out
 
+
+def _stacked(oracle: RegressionOracle, state: State, group: int, min_players: int) -> list[Prior | None]:
+    """The prior of a group before its players have fits of their own: the fit of every player's
+    rows stacked (X'X, X'y, y'y summed over the players) on the intercept and arm columns alone,
+    b_J its coefficients, V_J = s^2 (A_J^-1)_jj, s^2 its residual variance; the lags' b = 0 with
+    V = s^2 / ridge (lambda = the oracle's ridge: the player's own rows alone decide them; the
+    lags of the first rows are padding, which a stacked fit would read as a level); no spread
+    (tau^2 = 0). None where fewer than ``min_players`` players have rows, the rows do not exceed
+    the columns or A_J is singular."""
+    p, lags, icpt = oracle.n_coef, oracle.config.lags, oracle._icpt
+    cols = [j for j in range(p) if not icpt <= j < icpt + lags]
+    q = len(cols)
+    pos = {pair: k for k, pair in enumerate(oracle._tri)}
+    xtx = _psum(_players_last(np.stack([state["xtx"][pos[(i, j)]] for a, i in enumerate(cols) for j in cols[: a + 1]],
+                                       axis=1), group))  # (G, q(q+1)/2)
+    xty = _psum(_players_last(np.stack([state["xty"][j] for j in cols], axis=1), group))  # (G, q)
+    yty = _psum(_players_last(state["yty"][:, None], group))[:, 0]
+    rows = state["rows"].reshape(-1, group)
+    n_rows, players = rows.sum(axis=1), (rows > 0).sum(axis=1)
+    g_count = yty.shape[0]
+    a: list[list[Any]] = [[np.zeros(0)] * q for _ in range(q)]
+    k = 0
+    for i in range(q):
+        for j in range(i + 1):
+            a[i][j] = xtx[:, k] + (oracle.config.ridge if i == j and cols[i] >= icpt + lags else 0.0)
+            k += 1
+    low, ok = _cholesky(a, oracle.REL_TOL)
+    rhs = [xty[:, j] for j in range(q)]
+    beta = _backward(low, _forward(low, rhs))
+    inv_diag = []
+    for j in range(q):
+        e = [np.zeros(g_count) for _ in range(q)]
+        e[j] = np.ones(g_count)
+        z = _forward(low, e)
+        inv_diag.append(_dot(z, z))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s2 = np.maximum(yty - _dot(rhs, beta), 0.0) / np.where(n_rows > q, n_rows - q, 1)
+        var_j = s2[:, None] * np.stack(inv_diag, axis=1)
+        var_lag = s2 / oracle.config.ridge
+    good = ok & (players >= min_players) & (n_rows > q) & (s2 > 0.0) & np.isfinite(s2)
+    good &= (np.isfinite(var_j) & (var_j > 0.0)).all(axis=1) & np.isfinite(var_lag)
+    out: list[Prior | None] = []
+    for g in range(g_count):
+        if not good[g]:
+            out.append(None)
+            continue
+        coef, coef_var = [0.0] * p, [float(var_lag[g])] * p
+        for k, j in enumerate(cols):
+            coef[j], coef_var[j] = float(beta[k][g]), float(var_j[g, k])
+        params = {"oracle": "regression", "coef": coef, "tau2": [0.0] * p, "coef_var": coef_var,
+                  "sigma2": float(s2[g]), "players": int(players[g]), "fit": "stacked"}
+        out.append(Prior(params, int(players[g]), int(n_rows[g])))
+    return out
