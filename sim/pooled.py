@@ -25,7 +25,7 @@ import numpy as np
 from app.bandit import BanditConfig, MeanOracleConfig, PoolingConfig, RegressionOracleConfig
 from sim.engine import LAST_DAYS, Cell, CellResult
 from sim.experiments import SIMULATORS, STRATEGIES, cell, simulator
-from sim.simulators import ARM_HIGH, ARM_LOW, ARM_VALUES, Simulator
+from sim.simulators import ARM_HIGH, ARM_LOW, ARM_NAMES, ARM_VALUES, Simulator
 
 __all__ = ["PERSONALIZED", "POOLED_STRATEGIES", "Bound", "cohort_bound", "cohort_fixed_arm", "personalized_cell", "personalized_oracle",
            "pooled_cells", "results_json", "write_report"]
@@ -37,7 +37,8 @@ POOLING = PoolingConfig(kind="empirical_bayes")
 # (epsilon-greedy at 0), UCBT or Thompson sampling (their defaults) over a mean-oracle
 # posterior ("arms" / "effects" / "levels") or over the regression oracle's pooled coefficients
 # ("reg-indicator": one 0/1 effect per arm; "reg-value": the paper's O_a column; optional
-# "-l<lags>" (default the paper's 7) and "-r<ridge>" (default REG_RIDGE)), with no forced phase (a
+# "-l<lags>" (default the paper's 7), "-r<ridge>" (default REG_RIDGE), "-ref<arm>" (default
+# REG_REFERENCE) and "-every" (PoolingConfig.coefficients "every"; default "identified")), with no forced phase (a
 # new player starts on what the population's prior says is best); min_players (default 2)
 # players with data for every arm (every coefficient) before a prior is used.
 PERSONALIZED = ("kg:arms:100", "kg:effects:100", "greedy:effects:100")
@@ -49,7 +50,11 @@ _PERSONAL_STRATEGY = {"kg": lambda sim, h: {"kind": "kg", "horizon": h or sim.ho
                       "greedy": lambda sim, h: {"kind": "egreedy", "epsilon": 0.0},
                       "ucbt": lambda sim, h: {"kind": "ucbt"}, "thompson": lambda sim, h: {"kind": "thompson"}}
 _STRATEGY_NAME = re.compile(r"^(kg|greedy|ucbt|thompson)(\d*)$")
-_REG_MODEL = re.compile(r"^reg-(indicator|value)(?:-l(\d+))?(?:-r([0-9.e+-]+))?(-every)?$")
+_REG_MODEL = re.compile(r"^reg-(indicator|value)(?:-l(\d+))?(?:-r([0-9.e+-]+))?(?:-ref([ABC]))?(-every)?$")
+# The indicator cells' reference arm (no indicator; the intercept is its level): the arm most
+# players play, the population-best C, so that a player who plays only it has its coefficients
+# identified (relative to A, only players who pulled A and the other arm would inform B's).
+REG_REFERENCE = "C"
 
 
 def personalized_oracle(model: str) -> tuple[RegressionOracleConfig, str] | None:
@@ -58,9 +63,12 @@ def personalized_oracle(model: str) -> tuple[RegressionOracleConfig, str] | None
     found = _REG_MODEL.match(model)
     if found is None:
         return None
-    effects, lags, ridge, every = found.groups()
+    effects, lags, ridge, ref, every = found.groups()
+    if ref and effects != "indicator":
+        raise ValueError("a reference arm needs indicator arm effects")
+    reference = ARM_NAMES.index(ref or REG_REFERENCE) if effects == "indicator" else 0
     oracle = RegressionOracleConfig(arm_effects=effects, lags=int(lags) if lags else 7,
-                                    ridge=float(ridge) if ridge else REG_RIDGE)
+                                    ridge=float(ridge) if ridge else REG_RIDGE, reference_arm=reference)
     return oracle, "every" if every else "identified"
 
 

@@ -211,7 +211,10 @@ class RegressionOracleConfig(_StrictConfig):
 
     Context (docs/context.md): ``context`` declares the day's features, which enter the model
     as main effects after the lags; ``arm_effects`` is ``"value"`` (the single O_a column) or
-    ``"indicator"`` (one 0/1 column per arm but the first, so that any arm can be best);
+    ``"indicator"`` (one 0/1 column per arm but ``reference_arm``, the first by default, so that
+    any arm can be best; the intercept is then the reference arm's level, and a player's
+    coefficients are identified from its own rows once it has pulled the reference arm: with
+    pooling, the arm most players will play, docs/pooling.md);
     ``interactions`` names context features whose columns multiply the arm column(s) (effect
     moderation). With none of the three the oracle is the paper's, bit for bit.
     """
@@ -225,6 +228,7 @@ class RegressionOracleConfig(_StrictConfig):
     scale: float = Field(10_000.0, gt=0.0, le=1e12)
     context: tuple[ContextFeature, ...] = Field((), max_length=16, strict=False)
     arm_effects: Literal["value", "indicator"] = "value"
+    reference_arm: int = Field(0, ge=0, lt=MAX_ARMS)
     interactions: tuple[Annotated[str, Field(strict=True)], ...] = Field((), max_length=16, strict=False)
 
     @model_validator(mode="after")
@@ -235,6 +239,12 @@ class RegressionOracleConfig(_StrictConfig):
         unknown = [n for n in self.interactions if n not in names]
         if unknown or len(set(self.interactions)) != len(self.interactions):
             raise ValueError(f"interactions must name distinct context features (unknown: {unknown})")
+        return self
+
+    @model_validator(mode="after")
+    def _reference_with_indicators(self) -> RegressionOracleConfig:
+        if self.reference_arm and self.arm_effects != "indicator":
+            raise ValueError("reference_arm applies to arm_effects=indicator only")
         return self
 
     @property
@@ -333,6 +343,12 @@ class BanditConfig(_Config):
         if isinstance(oracle, RegressionOracleConfig) and self.strategy.kind == "thompson" and (
                 oracle.arm_effects != "value"):
             raise ValueError("thompson with arm_effects=indicator is not supported yet")
+        return self
+
+    @model_validator(mode="after")
+    def _reference_arm_exists(self) -> BanditConfig:
+        if isinstance(self.oracle, RegressionOracleConfig) and self.oracle.reference_arm >= self.n_arms:
+            raise ValueError(f"reference_arm must be an arm's index, below {self.n_arms}")
         return self
 
     @model_validator(mode="after")

@@ -4,9 +4,9 @@ Features of an observation of arm a in context c (the encoded columns of ``app.b
 
     [1] + (lag_1..lag_m) + c + arm(a) + [c_j * arm(a)_k for j in the interactions' columns, k]
 
-``arm(a)`` is ``[O_a]`` (``arm_effects="value"``) or the 0/1 indicators of arms 2..K
-(``"indicator"``). The fit is least squares (plus ``ridge`` off the intercept) over every past
-observation, each with the context of its own decision; the estimate of arm a is the fit at
+``arm(a)`` is ``[O_a]`` (``arm_effects="value"``) or the 0/1 indicators of the arms but
+``reference_arm`` (``"indicator"``; by default arms 2..K). The fit is least squares (plus
+``ridge`` off the intercept) over every past observation, each with the context of its own decision; the estimate of arm a is the fit at
 today's lags and today's context. The state is the paper oracle's with p grown to the number of
 features; ``update`` and ``fold`` take the observations' contexts, ``estimate`` today's.
 
@@ -58,7 +58,7 @@ class ContextualRegressionOracle(RegressionOracle):
         self._inter = [j for name in config.interactions for j in value_columns(config.context, name)]
         arm_cols: list[list[float]] = (
             [[float(v)] for v in arm_values] if config.arm_effects == "value"
-            else [[1.0 if a == b else 0.0 for b in range(1, k)] for a in range(k)]
+            else [[1.0 if a == b else 0.0 for b in range(k) if b != config.reference_arm] for a in range(k)]
         )
         self._arm_cols = arm_cols
         self._n_arm = len(arm_cols[0])

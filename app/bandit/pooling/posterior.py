@@ -126,10 +126,12 @@ def _regression_posterior(
     dof = a["players"] - 1
     stderr = np.where(use[:, None], np.stack(cols, axis=1), est.stderr)
     dofs = np.where(use[:, None], dof[:, None], est.dof)
+    # one observation's standard deviation (the knowledge gradient's noise): sigma, for every arm
+    noise = np.where(use[:, None], (sigma * scale)[:, None] + np.zeros_like(stderr), np.nan)
     g, g_se = beta[p - 1] * scale, sigma / low[p - 1][p - 1] * scale
     if isinstance(oracle, ContextualRegressionOracle):
         if not oracle.has_effect:
-            return Estimate(value, stderr, dofs, est.count)
+            return Estimate(value, stderr, dofs, est.count, noise=noise)
         if oracle.n_coef - 1 != oracle._o:  # interactions: gamma = w'beta in today's context
             n = lag.shape[0]
             ctx = oracle.context_of(context, n)
@@ -138,7 +140,7 @@ def _regression_posterior(
     effect = np.where(use, g, 0.0 if est.effect is None else est.effect)
     effect_se = np.where(use, g_se, np.inf if est.effect_stderr is None else est.effect_stderr)
     effect_dof = np.where(use, dof, 0 if est.effect_dof is None else est.effect_dof)
-    return Estimate(value, stderr, dofs, est.count, effect, effect_se, effect_dof)
+    return Estimate(value, stderr, dofs, est.count, effect, effect_se, effect_dof, noise)
 
 
 def posterior_one(
@@ -253,14 +255,15 @@ def _regression_posterior_one(
         z = _forward(low, x)
         stderr.append(sigma * math.sqrt(_dot(z, z)) * scale)
     dof = int(row["players"]) - 1
+    noise = [sigma * scale + 0.0] * len(value)
     g, g_se = beta[p - 1] * scale, sigma / low[p - 1][p - 1] * scale
     if isinstance(oracle, ContextualRegressionOracle):
         if not oracle.has_effect:
-            return PlayerEstimate(value, stderr, [dof] * len(value), count)
+            return PlayerEstimate(value, stderr, [dof] * len(value), count, noise=noise)
         if oracle.n_coef - 1 != oracle._o:  # interactions, as the batch
             gamma, q = oracle.slope(beta, low, today, 0.0, 1.0)
             g, g_se = gamma * scale, sigma * math.sqrt(q) * scale
-    return PlayerEstimate(value, stderr, [dof] * len(value), count, g, g_se, dof)
+    return PlayerEstimate(value, stderr, [dof] * len(value), count, g, g_se, dof, noise)
 
 
 def forced_threshold(default: int, config: BanditConfig, prior: PriorBatch) -> Any:
