@@ -91,7 +91,8 @@ def personalized_cell(name: str, sim: Simulator) -> Cell:
     if reg is not None:
         pooling["coefficients"] = reg[1]
     config = BanditConfig(arm_values=ARM_VALUES, strategy=_PERSONAL_STRATEGY[kind.group(1)](sim, horizon),
-                          oracle=reg[0] if reg is not None else MeanOracleConfig(), forced_pulls=0, pooling=pooling)
+                          oracle=reg[0] if reg is not None else MeanOracleConfig(), forced_pulls=0,
+                          pooling=PoolingConfig.model_validate(pooling))
     return Cell(name, sim, config)
 
 

@@ -34,6 +34,9 @@ from app.settings import Settings
 
 ARMS = [{"name": "A", "value": -0.2}, {"name": "B", "value": -0.1}, {"name": "C", "value": 0.0}]
 LEVELS: dict[str, Any] = {"kind": "empirical_bayes"}
+# sim pooled's reg-indicator-l1 cells: one lag, indicator arm effects relative to C, a small ridge
+REG_INDICATOR: dict[str, Any] = {"kind": "regression", "lags": 1, "arm_effects": "indicator", "ridge": 1e-3,
+                                 "reference_arm": 2}
 # (strategy, oracle, pooling, forced pulls): the personalizing cells of `sim pooled` last.
 PAIRS: list[tuple[dict[str, Any], dict[str, Any], dict[str, Any], int]] = [
     ({"kind": "thompson"}, {"kind": "mean"}, LEVELS, 1),
@@ -43,6 +46,8 @@ PAIRS: list[tuple[dict[str, Any], dict[str, Any], dict[str, Any], int]] = [
     ({"kind": "kg"}, {"kind": "mean"}, {"kind": "empirical_bayes", "model": "arms"}, 0),
     ({"kind": "kg"}, {"kind": "mean"}, {"kind": "empirical_bayes", "model": "effects"}, 0),
     ({"kind": "ucbt"}, {"kind": "mean"}, {"kind": "empirical_bayes", "model": "arms"}, 0),
+    ({"kind": "kg"}, REG_INDICATOR, {"kind": "empirical_bayes", "coefficients": "identified", "min_players": 100}, 0),
+    ({"kind": "kg"}, REG_INDICATOR, {"kind": "empirical_bayes", "coefficients": "every", "min_players": 100}, 0),
 ]
 
 
@@ -75,12 +80,12 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=400)
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--days", type=int, nargs="+", default=[5, 70])
-    parser.add_argument("--models", nargs="+", default=["levels", "arms", "effects"],
+    parser.add_argument("--models", nargs="+", default=["levels", "arms", "effects", "reg-identified", "reg-every"],
                         help="only the pairs pooling with these models")
     args = parser.parse_args()
     print(f"{'strategy/oracle/model':28} {'days':>4} {'unpooled us':>12} {'pooled us':>10} {'ratio':>6}")
     for strategy, oracle, pooling, forced in PAIRS:
-        model = pooling.get("model", "levels")
+        model = pooling.get("model", f"reg-{pooling['coefficients']}" if "coefficients" in pooling else "levels")
         if model not in args.models:
             continue
         base = {"arms": ARMS, "strategy": strategy, "oracle": oracle, "forced_pulls": forced, "seed": 3}

@@ -102,3 +102,53 @@ def test_a_coefficient_counts_the_players_whose_data_determine_it() -> None:
     assert prior is not None and prior.players == 15 and "fit" not in prior.params
     every = _config("every")
     assert fit_prior(every, Policy(every).fold(arms, rewards, observed)).players == 60  # type: ignore[union-attr]
+
+
+def test_reference_arm_is_a_reparametrization_and_is_validated() -> None:
+    """Without a ridge the OLS predictions do not depend on which arm has no indicator."""
+    rng = np.random.default_rng(3)
+    arms = rng.integers(0, 3, (50, 30))
+    rewards = np.rint(rng.gamma(2.8, 3100.0, (50, 30)) * (1.0 + np.array([-0.1, 0.0, 0.1])[arms]))
+    observed = rng.random((50, 30)) > 0.1
+    est = []
+    for ref in (0, 2):
+        cfg = BanditConfig(arm_values=ARMS, strategy={"kind": "ucbt"}, oracle={**ORACLE, "ridge": 0.0, "reference_arm": ref})
+        policy = Policy(cfg)
+        est.append(policy.oracle.estimate(policy.fold(arms, rewards, observed), True))
+    np.testing.assert_allclose(est[0].value, est[1].value, rtol=1e-9)
+    np.testing.assert_allclose(est[0].stderr, est[1].stderr, rtol=1e-7)  # type: ignore[arg-type]
+    with pytest.raises(pydantic.ValidationError, match="indicator"):
+        BanditConfig(arm_values=ARMS, strategy={"kind": "ucbt"}, oracle={"kind": "regression", "reference_arm": 1})
+    with pytest.raises(pydantic.ValidationError, match="reference_arm"):
+        BanditConfig(arm_values=ARMS, strategy={"kind": "ucbt"}, oracle={**ORACLE, "reference_arm": 3})
+
+
+@pytest.mark.parametrize("lags", [1, 7])
+@pytest.mark.parametrize("strategy", [{"kind": "kg", "horizon": 70}, {"kind": "ucbt"}, {"kind": "egreedy", "epsilon": 0.1}])
+def test_single_player_posterior_and_decision_equal_the_batch_row(lags: int, strategy: dict[str, Any]) -> None:
+    """posterior_one and decide_one against the batch, every field bit for bit (the knowledge
+    gradient's noise included), with the stacked prior and with the players' fits' prior."""
+    from app.bandit import player_key
+    from app.bandit.pooling import PriorBatch, posterior, posterior_one
+
+    cfg = _config(strategy=strategy, lags=lags, reference_arm=2)
+    policy = Policy(cfg)
+    arms, rewards, observed = _players(7, 40, 25, spread=0.2)
+    for t in (1, 2, 25):
+        state = policy.fold(arms[:, :t], rewards[:, :t], observed[:, :t])
+        prior = fit_prior(cfg, state)
+        assert prior is not None and ("fit" in prior.params) == (t < lags + 4)
+        batch_prior = PriorBatch.of(cfg, [prior])
+        est = posterior(policy.oracle, state, policy.oracle.estimate(state, True), batch_prior, True)
+        assert est.noise is not None
+        ids = [str(i) for i in range(40)]
+        d = policy.decide(state, t + 1, *policy.draws(player_keys(9, ids), t + 1), prior=prior)
+        for row in range(40):
+            h = (arms[row, :t].tolist(), rewards[row, :t].tolist(), observed[row, :t].tolist())
+            one_state = policy.fold_one(*h)
+            one = posterior_one(policy.oracle, one_state, batch_prior, True)
+            for field in ("value", "stderr", "noise"):
+                assert np.asarray(getattr(one, field)).tobytes() == getattr(est, field)[row].tobytes(), (t, row, field)
+            assert one.dof == est.dof[row].tolist()  # type: ignore[union-attr]
+            got = policy.decide_one(one_state, t + 1, *policy.draws_one(player_key(9, ids[row]), t + 1), prior=prior)
+            assert got.arm == d.arms[row] and np.asarray(got.probabilities).tobytes() == d.probabilities[row].tobytes()

@@ -45,7 +45,8 @@ def test_pooled_cohort_replay_has_zero_mismatches_against_the_engine(replay_serv
     replayed = cells()
 
     doc = replay_matching_the_engine(replay_server, replayed, PLAYERS, SEED)
-    assert all(row["config"]["pooling"] == {"kind": "empirical_bayes", "min_players": 2, "model": "levels"}
+    assert all(row["config"]["pooling"] == {"kind": "empirical_bayes", "min_players": 2, "model": "levels",
+                                            "coefficients": "every"}
                for row in doc["cells"])
 
 

@@ -206,7 +206,7 @@ def test_pooling_and_schedule_are_versioned(api: Api) -> None:
                                "prior_refresh": {"daily_at_utc_hour": 3}}, headers=ADMIN)
     assert r.status_code == 200, r.text
     assert r.json()["version"] == 2
-    assert r.json()["pooling"] == {"kind": "empirical_bayes", "min_players": 3, "model": "levels"}
+    assert r.json()["pooling"] == {"kind": "empirical_bayes", "min_players": 3, "model": "levels", "coefficients": "every"}
     assert api.c.get(f"{url}/versions/1", headers=ADMIN).json()["pooling"] is None
     assert api.c.get(f"{url}/versions/2", headers=ADMIN).json()["prior_refresh"] == {"daily_at_utc_hour": 3}
     for bad in ({"prior_refresh": {"daily_at_utc_hour": 24}}, {"prior_refresh": {"daily_at_utc_hour": "3"}},
