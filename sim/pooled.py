@@ -67,8 +67,9 @@ def personalized_oracle(model: str) -> tuple[RegressionOracleConfig, str] | None
     if ref and effects != "indicator":
         raise ValueError("a reference arm needs indicator arm effects")
     reference = ARM_NAMES.index(ref or REG_REFERENCE) if effects == "indicator" else 0
-    oracle = RegressionOracleConfig(arm_effects=effects, lags=int(lags) if lags else 7,
-                                    ridge=float(ridge) if ridge else REG_RIDGE, reference_arm=reference)
+    oracle = RegressionOracleConfig.model_validate(
+        {"kind": "regression", "arm_effects": effects, "lags": int(lags) if lags else 7,
+         "ridge": float(ridge) if ridge else REG_RIDGE, "reference_arm": reference})
     return oracle, "every" if every else "identified"
 
 
