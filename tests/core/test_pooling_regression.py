@@ -76,30 +76,22 @@ def test_the_stacked_prior_exists_from_the_second_day_and_fits_the_arms_alone() 
 
 def test_a_coefficient_counts_the_players_whose_data_determine_it() -> None:
     """Players who never pulled arm B (index 1) inform the intercept, the lag and C's effect but
-    not B's: its DerSimonian-Laird runs over the players with B pulls only."""
+    not B's: the prior's players are the 15 who pulled B, and with min_players 16 the fitted
+    prior gives way to the stacked one; "every" counts all 60 (the ridge makes their fits usable)."""
     rng = np.random.default_rng(2)
     n, t = 60, 20
     arms = rng.integers(0, 3, (n, t))
     arms[:45] = np.where(arms[:45] == 1, 2, arms[:45])  # 45 players without B
     rewards = np.rint(rng.gamma(2.8, 3100.0, (n, t)) * (1.0 + np.array([-0.1, 0.0, 0.1])[arms]))
     observed = np.ones((n, t), dtype=bool)
-    counts = []
-    import app.bandit.pooling.fit as fit
-
-    real = fit._dersimonian_laird
-
-    def spy(y: Any, v: Any, valid: Any, total: Any, expand: Any) -> Any:
-        counts.append(valid.sum(axis=-1)[0].tolist())
-        return real(y, v, valid, total, expand)
-
-    fit._dersimonian_laird = spy
-    try:
-        cfg = _config()
-        prior = fit_prior(cfg, Policy(cfg).fold(arms, rewards, observed))
-    finally:
-        fit._dersimonian_laird = real
-    assert counts == [[60, 60, 15, 60]]
+    cfg = _config()
+    state = Policy(cfg).fold(arms, rewards, observed)
+    prior = fit_prior(cfg, state)
     assert prior is not None and prior.players == 15 and "fit" not in prior.params
+    strict = BanditConfig.model_validate({**cfg.model_dump(), "pooling": {**cfg.pooling.model_dump(),  # type: ignore[union-attr]
+                                                                           "min_players": 16}})
+    stacked = fit_prior(strict, state)
+    assert stacked is not None and stacked.params["fit"] == "stacked" and stacked.players == 60
     every = _config("every")
     assert fit_prior(every, Policy(every).fold(arms, rewards, observed)).players == 60  # type: ignore[union-attr]
 
