@@ -201,3 +201,19 @@ def test_the_fixed_arm_baseline_plays_the_population_best_arm() -> None:
     means = daily.mean(axis=0).reshape(4, 50).mean(axis=1)
     assert fixed.overall == pytest.approx(means.mean(), rel=1e-12)
     assert fixed.overall_se == pytest.approx(means.std(ddof=1) / 2, rel=1e-9)
+
+
+def test_personalizing_cell_names_over_the_regression_oracle() -> None:
+    sim = simulator("pattern", heterogeneity=0.2)
+    c = personalized_cell("kg35:reg-indicator-l1-r0.01:100", sim).config
+    assert c.strategy.kind == "kg" and c.strategy.horizon == 35  # type: ignore[union-attr]
+    assert c.oracle.kind == "regression" and (c.oracle.lags, c.oracle.ridge, c.oracle.arm_effects,  # type: ignore[union-attr]
+                                              c.oracle.reference_arm) == (1, 0.01, "indicator", 2)  # type: ignore[union-attr]
+    assert c.pooling is not None and (c.pooling.coefficients, c.pooling.min_players, c.forced_pulls) == (
+        "identified", 100, 0)
+    every = personalized_cell("ucbt:reg-indicator-refA-every", sim).config
+    assert every.oracle.reference_arm == 0 and every.pooling.coefficients == "every"  # type: ignore[union-attr]
+    assert personalized_cell("greedy:reg-value", sim).config.oracle.arm_effects == "value"  # type: ignore[union-attr]
+    for bad in ("greedy35:reg-indicator", "kg:reg-value-refC", "kg:reg-both", "thompson:reg-indicator"):
+        with pytest.raises(ValueError):
+            personalized_cell(bad, sim)
