@@ -214,7 +214,10 @@ class RegressionOracleConfig(_StrictConfig):
 
     Context (docs/context.md): ``context`` declares the day's features, which enter the model
     as main effects after the lags; ``arm_effects`` is ``"value"`` (the single O_a column) or
-    ``"indicator"`` (one 0/1 column per arm but the first, so that any arm can be best);
+    ``"indicator"`` (one 0/1 column per arm but ``reference_arm``, the first by default, so that
+    any arm can be best; the intercept is then the reference arm's level, and a player's
+    coefficients are identified from its own rows once it has pulled the reference arm: with
+    pooling, the arm most players will play, docs/pooling.md);
     ``interactions`` names context features whose columns multiply the arm column(s) (effect
     moderation). With none of the three the oracle is the paper's, bit for bit.
     """
@@ -228,6 +231,7 @@ class RegressionOracleConfig(_StrictConfig):
     scale: float = Field(10_000.0, gt=0.0, le=1e12)
     context: tuple[ContextFeature, ...] = Field((), max_length=16, strict=False)
     arm_effects: Literal["value", "indicator"] = "value"
+    reference_arm: int = Field(0, ge=0, lt=MAX_ARMS)
     interactions: tuple[Annotated[str, Field(strict=True)], ...] = Field((), max_length=16, strict=False)
 
     @model_validator(mode="after")
@@ -238,6 +242,12 @@ class RegressionOracleConfig(_StrictConfig):
         unknown = [n for n in self.interactions if n not in names]
         if unknown or len(set(self.interactions)) != len(self.interactions):
             raise ValueError(f"interactions must name distinct context features (unknown: {unknown})")
+        return self
+
+    @model_validator(mode="after")
+    def _reference_with_indicators(self) -> RegressionOracleConfig:
+        if self.reference_arm and self.arm_effects != "indicator":
+            raise ValueError("reference_arm applies to arm_effects=indicator only")
         return self
 
     @property
@@ -271,11 +281,20 @@ class PoolingConfig(_StrictConfig):
     ``min_players``: an arm's (or a coefficient's) prior is estimated only from at least this many
     players with data for it; below it that arm keeps the player's unpooled estimate, and a prior
     with no usable arm is not made at all (decisions stay unpooled).
+
+    ``coefficients`` (regression oracle): ``"every"``, a player's fit counts only where every
+    coefficient is estimated (its matrix positive definite without help); ``"identified"``, each
+    coefficient's spread is estimated from the players whose own data determine it (at least half
+    of its variance from the data rather than the oracle's ``ridge``), so a player who has not
+    pulled every arm still informs the rest, and before ``min_players`` players have fits the
+    prior is the stacked fit of all the players' rows with no spread (docs/pooling.md,
+    "Personalization through the regression oracle").
     """
 
     kind: Literal["empirical_bayes"] = "empirical_bayes"
     min_players: int = Field(2, ge=2, le=1_000_000)
     model: Literal["levels", "effects", "arms"] = "levels"
+    coefficients: Literal["every", "identified"] = "every"
 
 
 # --- a whole bandit ---------------------------------------------------------------------------
@@ -314,6 +333,11 @@ class BanditConfig(_Config):
         if self.pooling is not None and self.pooling.model != "levels" and self.oracle.kind != "mean":
             raise ValueError(f"pooling model {self.pooling.model!r} needs the mean oracle (the regression "
                              "oracle pools its coefficients with the \"levels\" model)")
+        if self.pooling is not None and self.pooling.coefficients != "every" and self.oracle.kind != "regression":
+            raise ValueError("pooling coefficients \"identified\" needs the regression oracle")
+        if self.pooling is not None and self.pooling.coefficients != "every" and self.oracle.ridge == 0.0:  # type: ignore[union-attr]
+            raise ValueError("pooling coefficients \"identified\" needs a ridge > 0 (a player who has not pulled "
+                             "every arm has no fit without it)")
         return self
 
     @model_validator(mode="after")
@@ -323,6 +347,12 @@ class BanditConfig(_Config):
                 oracle.arm_effects != "value") and len(self.arm_values) > MAX_CORRELATED_ARMS:
             raise ValueError(f"thompson with arm_effects=indicator supports at most {MAX_CORRELATED_ARMS} arms "
                              "(its probabilities' cubature, app.bandit.cubature)")
+        return self
+
+    @model_validator(mode="after")
+    def _reference_arm_exists(self) -> BanditConfig:
+        if isinstance(self.oracle, RegressionOracleConfig) and self.oracle.reference_arm >= self.n_arms:
+            raise ValueError(f"reference_arm must be an arm's index, below {self.n_arms}")
         return self
 
     @model_validator(mode="after")
