@@ -146,11 +146,13 @@ def test_non_contextual_cells_in_the_paper_simulators_are_unchanged() -> None:
         assert (x.overall, x.overall_se, x.last7) == (y.overall, y.overall_se, y.last7)
 
 
-def test_contextual_cells_decide_as_the_single_player_path() -> None:
+@pytest.mark.parametrize("strategy", ["ucbt_reg", "thompson_reg"])
+def test_contextual_cells_decide_as_the_single_player_path(strategy: str) -> None:
     """Each engine decision of a contextual cell equals the core's single-player path (the
-    service's) folded from the run's history with each day's encoded context dict."""
+    service's) folded from the run's history with each day's encoded context dict; Thompson over
+    indicator arm effects draws from the correlated posterior (app.bandit.cubature)."""
     sim = simulator("pattern", context=MODEL)
-    c = cell("ucbt_reg", sim, False, regression=contextual_oracle("indicator", ("weekend", "weather")))
+    c = cell(strategy, sim, False, regression=contextual_oracle("indicator", ("weekend", "weather")))
     ids = np.array([2, 4100])
     tr = trajectories(c, SEED, ids)
     ctx = sim.contexts(SEED, ids)
