@@ -214,6 +214,7 @@ def test_personalizing_cell_names_over_the_regression_oracle() -> None:
     every = personalized_cell("ucbt:reg-indicator-refA-every", sim).config
     assert every.oracle.reference_arm == 0 and every.pooling.coefficients == "every"  # type: ignore[union-attr]
     assert personalized_cell("greedy:reg-value", sim).config.oracle.arm_effects == "value"  # type: ignore[union-attr]
-    for bad in ("greedy35:reg-indicator", "kg:reg-value-refC", "kg:reg-both", "thompson:reg-indicator"):
+    assert personalized_cell("thompson:reg-indicator", sim).config.strategy.kind == "thompson"  # the cubature's
+    for bad in ("greedy35:reg-indicator", "kg:reg-value-refC", "kg:reg-both"):
         with pytest.raises(ValueError):
             personalized_cell(bad, sim)
