@@ -16,8 +16,15 @@ beyond``'s; it has its own command because its simulators, bound and twins diffe
 paper's (``sim beyond``'s cells stay the paper simulators'). Pooling with context runs in ``sim
 pooled`` (its cohort bound is per context when the simulator has a context model).
 
-Thompson sampling runs with value arm effects only (indicator arm effects are refused by the
-core for it).
+Pooled cells (``--cohort``, the engine's cohort mode, the prior refreshed daily as in ``sim
+pooled``): a personalizing cell of ``sim.pooled.personalized_cell`` over the pooled regression
+oracle (``strategy:reg-<effects>[-l<lags>...][:min_players]``) is the twin, and
+``<that name>@ctx[:feature+feature]`` the same cell with the three features (and the
+interactions): same strategy, same pooling, same lags, ridge and reference arm. The bound and the
+fixed arm are then ``sim.pooled.cohort_bound`` / ``cohort_fixed_arm`` (per context, SEs over
+cohorts), and every SE is over cohorts.
+
+Thompson sampling runs with value arm effects only among the unpooled cells (``context_cells``).
 """
 
 from __future__ import annotations
@@ -30,15 +37,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from app.bandit import RegressionOracleConfig
+from app.bandit import BanditConfig, RegressionOracleConfig
 from sim.beyond import bound
 from sim.context import CONTEXT_FEATURES, ContextModel
 from sim.engine import Cell, CellResult, run
 from sim.experiments import SIMULATORS, cell, simulator
+from sim.pooled import cohort_bound, cohort_fixed_arm, personalized_cell
 from sim.simulators import Simulator
 
 __all__ = ["STRATEGIES", "TWIN_STRATEGIES", "VARIANTS", "add_context_command", "context_cells", "contextual_oracle", "named_cell",
-           "results_json", "write_report"]
+           "pooled_context_cell", "results_json", "write_report"]
 
 TWIN_STRATEGIES = ("ucbt_reg", "egreedy_reg", "thompson_reg")
 STRATEGIES = TWIN_STRATEGIES
@@ -90,18 +98,61 @@ def context_cells(sims: dict[str, Simulator], strategies: Sequence[str] = STRATE
     return out
 
 
+CONTEXT_MARK = "@ctx"
+
+
+def pooled_context_cell(name: str, sim: Simulator) -> Cell:
+    """A pooled cell in ``sim``: a personalizing cell's name over the regression oracle (its
+    twin, ``sim.pooled.personalized_cell``), or that name + ``@ctx[:feature+feature]``: the twin's
+    config with the three features of the simulated context and those interactions."""
+    base, mark, rest = name.partition(CONTEXT_MARK)
+    twin = personalized_cell(base, sim)
+    oracle = twin.config.oracle
+    if not isinstance(oracle, RegressionOracleConfig):
+        raise ValueError(f"pooled contextual cells need a regression model (reg-indicator..., reg-value...): {name!r}")
+    if not mark:
+        return twin
+    if rest and not rest.startswith(":"):
+        raise ValueError(f"unknown pooled contextual cell {name!r} (<personalizing cell>@ctx[:feature+feature])")
+    inter = [x for x in rest[1:].split("+") if x]
+    ctx = contextual_oracle(oracle.arm_effects, inter)
+    oracle_json = {**oracle.model_dump(mode="json"), "context": ctx.model_dump(mode="json")["context"],
+                   "interactions": inter}
+    config = BanditConfig.model_validate({**twin.config.model_dump(mode="json"), "oracle": oracle_json})
+    return Cell(name, sim, config)
+
+
+def twin_name(name: str) -> str:
+    """A cell's non-contextual twin: the name before ``@ctx`` (pooled) or before the first ``:``."""
+    return name.partition(CONTEXT_MARK)[0] if CONTEXT_MARK in name else name.split(":")[0]
+
+
+def pooled_context_cells(sims: dict[str, Simulator], personalized: Sequence[str],
+                         interactions: Sequence[tuple[str, ...]] = ((), INTERACTIONS)) -> list[Cell]:
+    """Per simulator and personalizing cell: the twin, then the contextual cell with each set of
+    interactions."""
+    out = []
+    for sim in sims.values():
+        for p in personalized:
+            out.append(pooled_context_cell(p, sim))
+            out.extend(pooled_context_cell(f"{p}{CONTEXT_MARK}" + (f":{'+'.join(i)}" if i else ""), sim)
+                       for i in interactions)
+    return out
+
+
 def _entry(r: CellResult) -> dict[str, Any]:
     oracle = r.cell.config.oracle
     assert isinstance(oracle, RegressionOracleConfig)
-    return {"simulator": r.cell.simulator.name, "cell": r.cell.name, "twin": r.cell.name.split(":")[0],
-            "contextual": oracle.contextual, "arm_effects": oracle.arm_effects,
+    return {"simulator": r.cell.simulator.name, "cell": r.cell.name,
+            "twin": twin_name(r.cell.name) if oracle.context else r.cell.name,
+            "pooled": r.cell.config.pooling is not None, "contextual": bool(oracle.context), "arm_effects": oracle.arm_effects,
             "interactions": list(oracle.interactions), "features": [f.name for f in oracle.context],
             "overall": r.overall, "overall_se": r.overall_se, "last7": r.last7, "last7_se": r.last7_se}
 
 
 def results_json(results: Sequence[CellResult], bounds: dict[str, Any], fixed: dict[str, Any], runs: int,
-                 seed: int, settings: dict[str, Any]) -> dict[str, Any]:
-    return {"runs": runs, "seed": seed, "settings": settings, "cells": [_entry(r) for r in results],
+                 seed: int, settings: dict[str, Any], cohort: int | None = None) -> dict[str, Any]:
+    return {"runs": runs, "cohort": cohort, "seed": seed, "settings": settings, "cells": [_entry(r) for r in results],
             "bound": {k: vars(b) for k, b in bounds.items()}, "fixed_arm": {k: vars(b) for k, b in fixed.items()}}
 
 
@@ -111,12 +162,15 @@ def _z(a: dict[str, Any], b: dict[str, Any]) -> float:
 
 
 def write_report(path: Path, data: dict[str, Any]) -> None:
-    lines = [f"# Decisions with the day's context: {data['runs']:,} runs, seed {data['seed']}", ""]
+    cohorts = f" in {data['runs'] // data['cohort']} cohorts of {data['cohort']:,}" if data.get("cohort") else ""
+    lines = [f"# Decisions with the day's context: {data['runs']:,} runs{cohorts}, seed {data['seed']}", ""]
     lines += [f"- {k}: {v}" for k, v in data["settings"].items()] + [""]
     lines += ["Contextual simulators (sim/context.py). Bound: every day the arm best in that day's context for "
               "that player. Fixed arm: C every day. Twin: the same strategy over the regression oracle without "
               "context, same runs. Differences in steps per day; z = difference / combined SE (the two treated as "
-              "independent, which overstates the paired difference's SE).", ""]
+              "independent, which overstates the paired difference's SE)." + (
+                  " Cohort mode: SEs over cohorts; pooled cells share a prior per cohort, refreshed daily; "
+                  "a pooled contextual cell (name@ctx[:interactions]) has its pooled twin." if cohorts else ""), ""]
     for sim in SIMULATORS:
         cells = [c for c in data["cells"] if c["simulator"] == sim]
         if not cells:
@@ -151,18 +205,32 @@ def cmd_context(a: argparse.Namespace) -> int:
     variants = VARIANTS if a.variants is None else tuple(
         (v.split(":")[0], tuple(x for x in v.split(":")[1].split("+") if x) if ":" in v else ()) for v in a.variants)
     cells = context_cells(sims, a.strategies, variants, a.reg_ridge, a.forced)
+    if a.personalized and not a.cohort:
+        raise SystemExit("sim context: pooled cells (--personalized) need --cohort")
+    inter = [tuple(x for x in v.split("+") if x and v != "none") for v in a.pooled_interactions]
+    cells += pooled_context_cells(sims, a.personalized, inter)
+    chunk = a.chunk if not a.cohort else max(1, a.chunk // a.cohort) * a.cohort
     t0 = time.perf_counter()
-    results = run(cells, a.seed, a.runs, workers=a.workers, chunk=a.chunk, scheduler=a.scheduler,
-                  progress=False if a.no_progress else None)
+    results = run(cells, a.seed, a.runs, workers=a.workers, chunk=chunk, scheduler=a.scheduler,
+                  progress=False if a.no_progress else None, cohort=a.cohort, refresh_days=1,
+                  enroll_days=a.enroll_days)
     engine_s = time.perf_counter() - t0
-    bounds = {n: bound(sim, a.seed, a.runs, a.chunk) for n, sim in sims.items()}
-    fixed = {n: bound(sim, a.seed, a.runs, a.chunk, fixed=True) for n, sim in sims.items()}
+    bounds: dict[str, Any]
+    fixed: dict[str, Any]
+    if a.cohort:
+        bounds = {n: cohort_bound(sim, a.seed, a.runs, a.cohort, chunk) for n, sim in sims.items()}
+        fixed = {n: cohort_fixed_arm(sim, a.seed, a.runs, a.cohort, chunk) for n, sim in sims.items()}
+    else:
+        bounds = {n: bound(sim, a.seed, a.runs, chunk) for n, sim in sims.items()}
+        fixed = {n: bound(sim, a.seed, a.runs, chunk, fixed=True) for n, sim in sims.items()}
     settings = {"rewards": "continuous" if a.continuous else "integer steps", "pattern reading": a.simulator_reading,
                 "forced exploration": "yes (4 pulls)" if a.forced else "no (1 pull)", "ridge": a.reg_ridge,
                 "context model": repr(model), "workers": a.workers,
+                **({"cohort mode": f"cohorts of {a.cohort:,}, prior refreshed every day, enrollment over "
+                                   f"{a.enroll_days} day(s), chunk {chunk}"} if a.cohort else {}),
                 "engine time": f"{engine_s:.1f} s for {len(cells)} cells "
                                f"({a.runs * 70 * len(cells) / engine_s / 1e6:.2f} M decisions/s)"}
-    data = results_json(results, bounds, fixed, a.runs, a.seed, settings)
+    data = results_json(results, bounds, fixed, a.runs, a.seed, settings, a.cohort)
     (out / "results.json").write_text(json.dumps(data, indent=2) + "\n")
     write_report(out / "report.md", data)
     print(f"{len(cells)} cells x {a.runs:,} runs in {time.perf_counter() - t0:.1f} s; wrote {out}/results.json, "
@@ -181,4 +249,13 @@ def add_context_command(sub: Any, engine_args: Any) -> None:
                    help="arm_effects[:feature+feature], e.g. indicator:weekend+weather (default: all four)")
     p.add_argument("--reg-ridge", type=float, default=0.0, help="the contextual oracles' ridge")
     p.add_argument("--forced", action="store_true", help="four forced pulls per arm (default one)")
+    p.add_argument("--cohort", type=int, help="cohort mode: players per cohort (runs a multiple of it), the prior "
+                   "refreshed daily; SEs over cohorts")
+    p.add_argument("--enroll-days", type=int, default=1, help="cohort mode: each cohort enrolls over this many days")
+    p.add_argument("--personalized", type=lambda s: [x for x in s.split(",") if x], default=[],
+                   help="cohort mode: pooled twins, personalizing cells over the regression oracle (e.g. "
+                   "kg:reg-indicator-l1:100), each beside its contextual cells (name@ctx[:interactions])")
+    p.add_argument("--pooled-interactions", type=lambda s: [x for x in s.split(",") if x],
+                   default=["none", "weekend+weather"],
+                   help="the pooled contextual cells' interactions, 'none' or feature+feature (default: both)")
     p.set_defaults(func=cmd_context)

@@ -12,14 +12,16 @@ import pytest
 from app.bandit import Policy, PoolingConfig, RegressionOracleConfig, player_keys
 from app.bandit.context import encode
 from app.bandit.contextual import ContextualRegressionOracle
+from app.bandit.pooling import fit_prior
 from app.bandit.regression import RegressionOracle
 from sim.__main__ import main
 from sim.beyond import bound
 from sim.context import CONTEXT_FEATURES, ContextModel, encode_days, features
-from sim.context_cells import contextual_oracle
+from sim.context_cells import contextual_oracle, pooled_context_cell
 from sim.engine import run, trajectories
 from sim.experiments import cell, simulator
 from sim.field import Field
+from sim.pooled import cohort_bound, cohort_fixed_arm
 from sim.simulators import ARM_HIGH, ARM_LOW
 
 MODEL = ContextModel()
@@ -205,3 +207,65 @@ def test_sim_context_command(tmp_path: Path) -> None:
     assert "per-context bound" in report and "vs twin" in report
 
 
+
+
+def test_a_pooled_contextual_cell_is_its_twin_with_the_features() -> None:
+    sim = simulator("stationary", context=MODEL)
+    twin = pooled_context_cell("kg:reg-indicator-l1:100", sim)
+    ctx = pooled_context_cell("kg:reg-indicator-l1:100@ctx:weekend+weather", sim)
+    a, b = twin.config.model_dump(mode="json"), ctx.config.model_dump(mode="json")
+    assert b["oracle"]["interactions"] == ["weekend", "weather"]
+    assert [f["name"] for f in b["oracle"]["context"]] == ["weekend", "weather", "rain"] and not a["oracle"]["context"]
+    for k in ("context", "interactions"):
+        a["oracle"].pop(k), b["oracle"].pop(k)
+    assert a == b and a["pooling"]["min_players"] == 100 and a["oracle"]["lags"] == 1
+    assert not pooled_context_cell("greedy:reg-value-l1@ctx", sim).config.oracle.interactions  # type: ignore[union-attr]
+    with pytest.raises(ValueError, match="regression model"):
+        pooled_context_cell("kg:arms:100@ctx", sim)
+    with pytest.raises(ValueError, match="unknown pooled contextual cell"):
+        pooled_context_cell("kg:reg-indicator-l1@ctxweekend", sim)
+
+
+def test_a_pooled_contextual_cell_in_cohort_mode_decides_as_decide_one() -> None:
+    """Each engine decision of a pooled contextual cell (cohort mode, the prior refreshed daily)
+    equals the single-player path with fit_prior of the cohort's states after the previous day."""
+    sim = simulator("stationary", context=MODEL)
+    c = pooled_context_cell("kg:reg-indicator-l1:2@ctx:weekend+weather", sim)
+    ids = np.arange(30, 60)
+    tr = trajectories(c, SEED, ids, cohort=30)
+    contexts = sim.contexts(SEED, ids)
+    assert contexts is not None
+    x = encode_days(CONTEXT_FEATURES, contexts).transpose(1, 0, 2)  # (n, h, c)
+    policy = Policy(c.config)
+    keys = player_keys(SEED, [str(i) for i in ids])
+    observed = np.ones(tr.arms.shape, dtype=bool)
+    pooled = 0
+    for t in range(1, 71, 6):
+        prior = fit_prior(c.config, policy.fold(tr.arms[:, : t - 1], tr.rewards[:, : t - 1], observed[:, : t - 1],
+                                                x[:, : t - 1]))
+        pooled += prior is not None
+        for j in range(0, 30, 3):
+            state = policy.fold_one(tr.arms[j, : t - 1].tolist(), tr.rewards[j, : t - 1].tolist(), [True] * (t - 1),
+                                    x[j, : t - 1].tolist())
+            d = policy.decide_one(state, t, *policy.draws_one(int(keys[j]), t), prior=prior, context=x[j, t - 1].tolist())
+            assert d.arm == tr.arms[j, t - 1] and d.probabilities == tuple(tr.probabilities[j, t - 1].tolist()), (t, j)
+    assert pooled >= 10
+
+
+def test_sim_context_command_in_cohort_mode(tmp_path: Path) -> None:
+    args = ["context", "--runs", "40", "--seed", "3", "--workers", "1", "--no-progress", "--out", str(tmp_path),
+            "--simulators", "stationary", "--strategies", "", "--personalized", "greedy:reg-indicator-l1:2"]
+    with pytest.raises(SystemExit, match="--cohort"):
+        main(args)
+    assert main([*args, "--cohort", "20", "--chunk", "40"]) == 0
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert doc["cohort"] == 20
+    got = {c["cell"]: (c["twin"], c["pooled"], c["contextual"]) for c in doc["cells"]}
+    twin = "greedy:reg-indicator-l1:2"
+    assert got == {twin: (twin, True, False), f"{twin}@ctx": (twin, True, True),
+                   f"{twin}@ctx:weekend+weather": (twin, True, True)}
+    sim = simulator("stationary", context=ContextModel())
+    assert doc["bound"]["stationary"] == vars(cohort_bound(sim, 3, 40, 20, 40))
+    assert doc["fixed_arm"]["stationary"] == vars(cohort_fixed_arm(sim, 3, 40, 20, 40))
+    report = (tmp_path / "report.md").read_text()
+    assert "2 cohorts of 20" in report and f"| {twin}@ctx | " in report

@@ -137,7 +137,7 @@ def _regression_posterior(
                                            np.zeros(n)), use)
             assert est.arm_cov is not None and est.effect_dof is not None
             return Estimate(value, stderr, dofs, est.count, None, None, np.where(use, dof, est.effect_dof),
-                            arm_cov=np.where(use[:, None, None], cov, est.arm_cov))
+                            noise=noise, arm_cov=np.where(use[:, None, None], cov, est.arm_cov))
         if not oracle.has_effect:
             return Estimate(value, stderr, dofs, est.count, noise=noise)
         if oracle.n_coef - 1 != oracle._o:  # interactions: gamma = w'beta in today's context
@@ -268,7 +268,7 @@ def _regression_posterior_one(
     if isinstance(oracle, ContextualRegressionOracle):
         if oracle.has_arm_cov:  # as the batch
             cov = oracle.arm_cov(low, row["sigma2"], today, 0.0)
-            return PlayerEstimate(value, stderr, [dof] * len(value), count, None, None, dof, arm_cov=cov)
+            return PlayerEstimate(value, stderr, [dof] * len(value), count, None, None, dof, noise=noise, arm_cov=cov)
         if not oracle.has_effect:
             return PlayerEstimate(value, stderr, [dof] * len(value), count, noise=noise)
         if oracle.n_coef - 1 != oracle._o:  # interactions, as the batch
