@@ -130,11 +130,13 @@ def twin_name(name: str) -> str:
 def pooled_context_cells(sims: dict[str, Simulator], personalized: Sequence[str],
                          interactions: Sequence[tuple[str, ...]] = ((), INTERACTIONS)) -> list[Cell]:
     """Per simulator and personalizing cell: the twin, then the contextual cell with each set of
-    interactions."""
+    interactions (a name with ``@ctx``: that cell alone)."""
     out = []
     for sim in sims.values():
         for p in personalized:
             out.append(pooled_context_cell(p, sim))
+            if CONTEXT_MARK in p:
+                continue
             out.extend(pooled_context_cell(f"{p}{CONTEXT_MARK}" + (f":{'+'.join(i)}" if i else ""), sim)
                        for i in interactions)
     return out
@@ -254,8 +256,8 @@ def add_context_command(sub: Any, engine_args: Any) -> None:
     p.add_argument("--enroll-days", type=int, default=1, help="cohort mode: each cohort enrolls over this many days")
     p.add_argument("--personalized", type=lambda s: [x for x in s.split(",") if x], default=[],
                    help="cohort mode: pooled twins, personalizing cells over the regression oracle (e.g. "
-                   "kg:reg-indicator-l1:100), each beside its contextual cells (name@ctx[:interactions])")
+                   "kg:reg-indicator-l1:100), each beside its contextual cells (name@ctx[:interactions]; a name with @ctx: that cell alone)")
     p.add_argument("--pooled-interactions", type=lambda s: [x for x in s.split(",") if x],
                    default=["none", "weekend+weather"],
-                   help="the pooled contextual cells' interactions, 'none' or feature+feature (default: both)")
+                   help="the pooled contextual cells' interactions, 'none' or feature+feature (default: both; '' for none)")
     p.set_defaults(func=cmd_context)

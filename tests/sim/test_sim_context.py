@@ -269,3 +269,8 @@ def test_sim_context_command_in_cohort_mode(tmp_path: Path) -> None:
     assert doc["fixed_arm"]["stationary"] == vars(cohort_fixed_arm(sim, 3, 40, 20, 40))
     report = (tmp_path / "report.md").read_text()
     assert "2 cohorts of 20" in report and f"| {twin}@ctx | " in report
+    # named contextual cells alone, no expansion
+    assert main([*args[:-1], f"{twin}@ctx:weekend,greedy:reg-value-l1:2", "--pooled-interactions", "",
+                 "--cohort", "20", "--chunk", "40"]) == 0
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert [c["cell"] for c in doc["cells"]] == [f"{twin}@ctx:weekend", "greedy:reg-value-l1:2"]
