@@ -11,10 +11,10 @@ the arm best in that day's context for that player, ``sim.beyond.bound``), the p
 fixed arm (C every day), each contextual cell against its twin (difference and combined SE) and
 every cell's gap to the bound in %.
 
-Where it fits: players are independent (no pooling), so the comparison is over runs, as ``sim
-beyond``'s; it has its own command because its simulators, bound and twins differ from the
-paper's (``sim beyond``'s cells stay the paper simulators'). Pooling with context runs in ``sim
-pooled`` (its cohort bound is per context when the simulator has a context model).
+Where it fits: without ``--cohort`` players are independent (no pooling), so the comparison is
+over runs, as ``sim beyond``'s; it has its own command because its simulators, bound and twins
+differ from the paper's (``sim beyond``'s cells stay the paper simulators', ``sim pooled``'s the
+paper simulators with heterogeneity shifts).
 
 Pooled cells (``--cohort``, the engine's cohort mode, the prior refreshed daily as in ``sim
 pooled``): a personalizing cell of ``sim.pooled.personalized_cell`` over the pooled regression
