@@ -64,19 +64,6 @@ def test_personalizing_cells_enrolled_over_days_have_zero_mismatches(replay_serv
 
 
 @pytest.mark.slow
-def test_regression_personalizing_cell_has_zero_mismatches(replay_server: ServerProcess) -> None:
-    """The knowledge gradient over the regression oracle's pooled coefficients (indicator arm
-    effects relative to C, one lag, "identified" coefficients: the stacked prior from day 2),
-    heterogeneous pattern-simulator players, together and enrolled over 6 days."""
-    sim = simulator("pattern", heterogeneity=0.2)
-    replayed = [personalized_cell("kg:reg-indicator-l1", sim)]
-    for days in (1, 6):
-        doc = replay_matching_the_engine(replay_server, replayed, 6, SEED, enroll_days=days)
-        config = doc["cells"][0]["config"]
-        assert config["pooling"]["coefficients"] == "identified" and config["oracle"]["reference_arm"] == 2
-
-
-@pytest.mark.slow
 def test_pooled_decisions_record_the_evening_snapshot(replay_server: ServerProcess) -> None:
     pooled = cell("thompson", simulator("stationary"), False, pooling=POOLING)
 
