@@ -108,11 +108,15 @@ def _regression_posterior(
     beta = _backward(low, _forward(low, rhs))
     use = prior.usable & good
     lag = state["lag"]
+    n = lag.shape[0]
+    today: list[Any] = []  # today's context columns, each (n,) (contextual oracle)
     if isinstance(oracle, ContextualRegressionOracle):  # every arm's features in today's context
-        xs = oracle.arm_x(lag, oracle.context_of(context, lag.shape[0]))
+        ctx = oracle.context_of(context, n)
+        today = [ctx[:, j] for j in range(oracle.n_context)]
+        xs = oracle.arm_x(lag, ctx)
         pred = np.stack([_dot(x, beta) * scale for x in xs], axis=1)
     else:
-        xs = [oracle._features(lag, np.full(lag.shape[0], v)) for v in oracle.arm_values]
+        xs = [oracle._features(lag, np.full(n, v)) for v in oracle.arm_values]
         pred = oracle._predict(beta, lag)
     value = np.where(use[:, None], pred, est.value)
     if not with_stderr:
@@ -131,19 +135,14 @@ def _regression_posterior(
     g, g_se = beta[p - 1] * scale, sigma / low[p - 1][p - 1] * scale
     if isinstance(oracle, ContextualRegressionOracle):
         if oracle.has_arm_cov:  # indicator arm effects: the contrasts' scale matrix under the prior
-            n = lag.shape[0]
-            ctx = oracle.context_of(context, n)
-            cov = stack_cov(oracle.arm_cov(low, a["sigma2"], [ctx[:, j] for j in range(oracle.n_context)],
-                                           np.zeros(n)), use)
+            cov = stack_cov(oracle.arm_cov(low, a["sigma2"], today, np.zeros(n)), use)
             assert est.arm_cov is not None and est.effect_dof is not None
             return Estimate(value, stderr, dofs, est.count, None, None, np.where(use, dof, est.effect_dof),
                             noise=noise, arm_cov=np.where(use[:, None, None], cov, est.arm_cov))
         if not oracle.has_effect:
             return Estimate(value, stderr, dofs, est.count, noise=noise)
         if oracle.n_coef - 1 != oracle._o:  # interactions: gamma = w'beta in today's context
-            n = lag.shape[0]
-            ctx = oracle.context_of(context, n)
-            gamma, q = oracle.slope(beta, low, [ctx[:, j] for j in range(oracle.n_context)], np.zeros(n), np.ones(n))
+            gamma, q = oracle.slope(beta, low, today, np.zeros(n), np.ones(n))
             g, g_se = gamma * scale, sigma * np.sqrt(q) * scale
     effect = np.where(use, g, 0.0 if est.effect is None else est.effect)
     effect_se = np.where(use, g_se, np.inf if est.effect_stderr is None else est.effect_stderr)
