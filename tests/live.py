@@ -44,7 +44,10 @@ def server_env() -> dict[str, str]:
 def server(backend: Backend, server_env: dict[str, str], tmp_path_factory: pytest.TempPathFactory
            ) -> Iterator[LiveServer]:
     logdir = tmp_path_factory.mktemp("server")
-    s = LiveServer(backend.url, logdir / "server.log", env=server_env)
+    # These modules check what the service answers, not when it sheds load: the event-loop lag
+    # shedding is off (a loaded machine's lag would turn a correct answer into a 503); the shedding
+    # has tests of its own (tests/limits/test_middleware.py, tests/replay/test_load.py).
+    s = LiveServer(backend.url, logdir / "server.log", env={"STRIDE_SHED_LAG_MS": "0", **server_env})
     s.start()
     try:
         yield s
