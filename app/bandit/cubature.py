@@ -21,19 +21,27 @@ conditional limit, the chosen ones at their truncated normal means), S = L L' so
 
 P = integral over w in [0, 1]^(m-1) of e_1 ... e_m (each conditional of a multivariate t is a
 univariate t with nu + k degrees of freedom). K = 2 is the t CDF itself. For K >= 3 the
-(K - 2)-dimensional integral is a fixed rank-1 lattice rule: ``POINTS[K]`` points of the
-Cools-Kuo-Nuyens order-2 extensible base-2 lattice (generating vector 1, 182667, 469891, 498753),
-after the degree-5 polynomial periodizing transform x^3 (10 - 15 x + 6 x^2) (Jacobian
-30 x^2 (1 - x)^2), the points' weighted values summed by a fixed binary tree. F and Q are
+(K - 2)-dimensional integral is a rank-1 lattice rule over the points i z / N mod 1 of an
+extensible base-2 lattice, z = ``GENERATOR`` (constructed component by component for this use,
+``docs/scripts/cubature_lattice.py``: each prefix minimises the largest ratio, over N = 2^9 ..
+2^16, of its order-2 worst-case error to the best fixed-N component-by-component one's), after
+the degree-5 polynomial periodizing transform x^3 (10 - 15 x + 6 x^2) (Jacobian
+30 x^2 (1 - x)^2), the points' weighted values summed by a fixed binary tree. K = 3 uses
+``POINTS[3]`` points. K = 4..6 refine: the rule of ``START[K]`` points and the one of twice as
+many (its points plus their odd points (i + 1/2) z / N, the same lattice's next size), doubled
+again while for some arm the two estimates differ by more than ``TOLERANCE``, up to ``CAP``
+points; the last (largest) estimate is kept. The decision to refine is the row's own, so a row's
+bits do not depend on its batch; rows are integrated in groups of bounded size. F and Q are
 ``app.bandit.thompson``'s table lookups. Every operation is elementwise over the batch (no
-reduction whose order depends on it), so a row's bits do not depend on the batch it is in; each
-row is normalised to sum to 1.
+reduction whose order depends on it); each row is normalised to sum to 1.
 
-Accuracy (tests/core/test_cubature.py; docs/benchmarks.md, "Context"): K = 2 and 3, and
-exchangeable arms up to K = 6, within 1e-6 of independent quadrature (the tables' own error is
-about 1e-7); against the same rule on 2^18 points K = 3 and 4 within 5e-8, K = 5 and 6 a median
-below 1e-6 but up to 2e-6 (K = 5) and 5e-6 (K = 6) on some scale matrices; a nearly singular one
-(condition number 10^4) was measured 3e-4 off by Monte Carlo. Arms are limited to ``MAX_ARMS``.
+Accuracy (docs/benchmarks.md, "Context"; ``docs/scripts/cubature_accuracy.py``, against an
+independent reference: exact scipy t functions, the constraints unprioritised, 8 random shifts of
+the 2^16-point lattice): ACCURACY_PLACEHOLDER. The tables' own error (the CDF's linear
+interpolation, up to about 3e-7 in these probabilities) is part of it. Unit tests
+(tests/core/test_cubature.py): K = 2 and 3 against the t CDF and adaptive quadrature, exchangeable
+arms up to K = 6 against a 2-D quadrature, within 1e-6; Monte Carlo (10^6 draws) bounds gross
+errors. Arms are limited to ``MAX_ARMS``.
 
 **The draw** ``contrast_draw`` (what the engine uses; it skips the probabilities): with the
 decision's posterior uniforms u_1..u_{K-1}, T_1 = Q_nu(u_1), T_k = s_k Q_{nu+k-1}(u_k) (s_k as
@@ -53,22 +61,27 @@ from app.bandit.config import MAX_CORRELATED_ARMS
 from app.bandit.estimates import BoolArray, FloatArray, IntArray, _pick, _row_sum
 from app.bandit.tdist import _TABLES, _lookup, _w, t_quantile
 
-__all__ = ["GENERATOR", "MAX_ARMS", "POINTS", "contrast_draw", "contrast_probabilities", "lattice"]
+__all__ = ["CAP", "GENERATOR", "MAX_ARMS", "POINTS", "START", "TOLERANCE", "contrast_draw", "contrast_probabilities",
+           "lattice"]
 
 MAX_ARMS = MAX_CORRELATED_ARMS
-GENERATOR = (1, 182667, 469891, 498753)  # Cools, Kuo and Nuyens (2006), exod2_base2_m20
-POINTS = {3: 128, 4: 1024, 5: 8192, 6: 16384}  # lattice points by number of arms (powers of 2)
+GENERATOR = (1, 1245, 6463, 1651)  # docs/scripts/cubature_lattice.py
+POINTS = {3: 128}  # a fixed rule's points, by number of arms
+START = {4: 2**9, 5: 2**11, 6: 2**12}  # the refined rules' first size, by number of arms
+CAP = 2**16  # their largest
+TOLERANCE = 2.5e-7  # successive estimates agreeing within this (every arm) stop the refinement
 _TINY = 1e-300
 _U_LOW = 2.0**-33  # t_quantile's domain
 
 
-def lattice(n: int, d: int) -> tuple[FloatArray, FloatArray]:
+def lattice(n: int, d: int, odd: bool = False) -> tuple[FloatArray, FloatArray]:
     """The ``n``-point rule in ``d`` dimensions: points (d, n) after the periodizing transform,
-    and their weights (n,) (the Jacobian over n). Constants: computed once per shape."""
-    key = (n, d)
+    and their weights (n,) (the Jacobian over n); ``odd``: instead the n points that the 2n-point
+    rule adds, i + 1/2 for i. Constants: computed once per shape."""
+    key = (n, d, odd)
     got = _LATTICES.get(key)
     if got is None:
-        i = np.arange(n, dtype=np.float64)[None, :]
+        i = np.arange(n, dtype=np.float64)[None, :] + (0.5 if odd else 0.0)
         x = (i * np.array(GENERATOR[:d], dtype=np.float64)[:, None] / n) % 1.0
         w = x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
         weight = np.prod(30.0 * x * x * (1.0 - x) ** 2, axis=0) / n
@@ -76,7 +89,7 @@ def lattice(n: int, d: int) -> tuple[FloatArray, FloatArray]:
     return got
 
 
-_LATTICES: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
+_LATTICES: dict[tuple[int, int, bool], tuple[FloatArray, FloatArray]] = {}
 
 
 def _tree_sum(x: FloatArray) -> FloatArray:
@@ -214,33 +227,69 @@ def _orthants(value: FloatArray, cov: FloatArray, dof: IntArray) -> FloatArray:
     b = value[:, :, None] - value[:, others]  # (n, K, m): arm a's limits v_a - v_b
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         b, factor = _prioritised(b, s)
-        low = [[factor[..., i, j] for j in range(m)] for i in range(m)]  # entries (n, K)
         nu = dof[:, None]
-        first = _cdf(b[:, :, 0] / low[0][0], np.broadcast_to(nu, (n, k)))
+        first = _cdf(b[:, :, 0] / factor[:, :, 0, 0], np.broadcast_to(nu, (n, k)))
         if m == 1:
             p = first
+        elif k in POINTS:
+            p = _rule(first, b, factor, nu, *lattice(POINTS[k], m - 1))
         else:
-            w, weight = lattice(POINTS[k], m - 1)
-            nu3 = nu[:, :, None]
-            e = first[:, :, None] * np.ones(w.shape[1])
-            prod = e
-            ys: list[FloatArray] = []
-            ss: FloatArray | float = 0.0
-            for step in range(m - 1):
-                y = _quantile(w[step] * e, np.broadcast_to(nu3 + step, e.shape))
-                if step:
-                    y = np.sqrt((nu3 + ss) / (nu3 + step)) * y
-                ys.append(y)
-                ss = ss + y * y
-                c = b[:, :, step + 1, None]
-                for j in range(step + 1):
-                    c = c - low[step + 1][j][:, :, None] * ys[j]
-                scale_k = low[step + 1][step + 1][:, :, None] * np.sqrt((nu3 + ss) / (nu3 + step + 1))
-                e = _cdf(c / scale_k, np.broadcast_to(nu3 + step + 1, c.shape))
-                prod = prod * e
-            p = _tree_sum(prod * weight)
+            p = _refined(first, b, factor, nu)
     total = _row_sum(p)
     out: FloatArray = p / total[:, None]
+    return out
+
+
+def _refined(first: FloatArray, b: FloatArray, factor: FloatArray, nu: IntArray) -> FloatArray:
+    """The embedded rules from ``START[K]`` points, doubled while a row's successive estimates
+    differ by more than ``TOLERANCE`` for some arm (up to ``CAP`` points): the last estimate."""
+    k = first.shape[1]
+    d = k - 2
+    size = START[k]
+    est = _rule(first, b, factor, nu, *lattice(size, d))
+    out = np.empty_like(est)
+    active = np.arange(first.shape[0])
+    while active.size:
+        more = _rule(first[active], b[active], factor[active], nu[active], *lattice(size, d, odd=True))
+        new = 0.5 * (est + more)  # the 2 size-point rule: the size-point one and its odd points
+        size *= 2
+        done = np.abs(new - est).max(axis=1) <= TOLERANCE if size < CAP else np.ones(active.size, dtype=bool)
+        out[active[done]] = new[done]
+        active, est = active[~done], new[~done]
+    return out
+
+
+_CHUNK = 2**21  # values per intermediate array at most: rows are integrated in groups (each row on its own)
+
+
+def _rule(first: FloatArray, b: FloatArray, factor: FloatArray, nu: IntArray, w: FloatArray,
+          weight: FloatArray) -> FloatArray:
+    """The lattice rule (points ``w`` (d, N), ``weight`` (N,)) for every row and arm: (n, K)."""
+    n, k = first.shape
+    group = max(1, _CHUNK // (k * w.shape[1]))
+    if n > group:
+        return np.concatenate([_rule(first[i : i + group], b[i : i + group], factor[i : i + group],
+                                     nu[i : i + group], w, weight) for i in range(0, n, group)])
+    m = k - 1
+    low = [[factor[..., i, j] for j in range(m)] for i in range(m)]  # entries (n, K)
+    nu3 = nu[:, :, None]
+    e = first[:, :, None] * np.ones(w.shape[1])
+    prod = e
+    ys: list[FloatArray] = []
+    ss: FloatArray | float = 0.0
+    for step in range(m - 1):
+        y = _quantile(w[step] * e, np.broadcast_to(nu3 + step, e.shape))
+        if step:
+            y = np.sqrt((nu3 + ss) / (nu3 + step)) * y
+        ys.append(y)
+        ss = ss + y * y
+        c = b[:, :, step + 1, None]
+        for j in range(step + 1):
+            c = c - low[step + 1][j][:, :, None] * ys[j]
+        scale_k = low[step + 1][step + 1][:, :, None] * np.sqrt((nu3 + ss) / (nu3 + step + 1))
+        e = _cdf(c / scale_k, np.broadcast_to(nu3 + step + 1, c.shape))
+        prod = prod * e
+    out: FloatArray = _tree_sum(prod * weight)
     return out
 
 

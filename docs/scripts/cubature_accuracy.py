@@ -1,25 +1,32 @@
-"""The contrast cubature's accuracy (app.bandit.cubature) against a finer rule of the same kind.
+"""The contrast cubature's accuracy (app.bandit.cubature) against an independent reference.
 
-``python docs/scripts/cubature_accuracy.py [--cases 12] [--reference 18] [--arms 3 4 5 6] [--points K:N ...]``
+``python docs/scripts/cubature_accuracy.py [--cases 12] [--arms 3 4 5 6] [--reference 16] [--shifts 8]``
 
-For K = 3..6 it draws scale matrices of two kinds, (a) random (A A' with rows scaled by
-exp(N(0, spread^2)), spread 0.3 / 1 / 2, nu from 1 to 1,000) and (b) regression-like (the
-contrast block sigma^2 D (X'X + 0.01 I)^-1 D' of 70 observations of an intercept, a binary and a
-numeric feature, the arm indicators and the binary x arm interaction, with unbalanced pulls
-drawn from a Dirichlet(0.7) so that some arms have none, today's binary feature 0 or 1), and
-prints the largest and median absolute error of the production rule (``POINTS[K]`` lattice
-points) against the same code on 2^reference points, with the range of the scale matrices'
-condition numbers (``--points 5:32768`` measures another rule size for K = 5). A
-self-convergence figure: the t tables' own error (about 1e-7) is common to
-both; tests/core/test_cubature.py checks against independent references.
+For K = 3..6 it draws scale matrices of three kinds, (a) random (A A' with rows scaled by
+exp(N(0, spread^2)), spread 0.3 / 1 / 2, nu from 1 to 1,000), (b) regression-like (the contrast
+block sigma^2 D (X'X + 0.01 I)^-1 D' of 70 observations of an intercept, a binary and a numeric
+feature, the arm indicators and the binary x arm interaction, with unbalanced pulls drawn from a
+Dirichlet(0.7) so that some arms have none, today's binary feature 0 or 1) and (c) ill-conditioned
+(random ones made nearly singular: one direction's variance divided by 10^3 to 10^5), and prints
+the largest and median absolute error of ``contrast_probabilities`` against the reference, with
+the reference's own largest standard error, the range of the scale matrices' condition numbers
+and how many rows needed each rule size.
+
+The reference is computed here, independently of the production code's tables and rule: for
+every arm its orthant probability by Genz's separation of variables with scipy's exact t CDF and
+quantile (``special.stdtr``, ``stdtrit``), the constraints in their own order (plain Cholesky of
+the contrasts to the arm, no prioritisation), averaged over ``--shifts`` random shifts of the
+2^reference-point lattice; the standard error is the shifts' spread over sqrt(shifts).
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 from typing import Any
 
 import numpy as np
+from scipy import special
 
 import app.bandit.cubature as cubature
 
@@ -48,37 +55,88 @@ def _regression(rng: np.random.Generator, k: int) -> tuple[Any, Any, int]:
     return mu, c, n - x.shape[1]
 
 
+def _singular(rng: np.random.Generator, k: int) -> tuple[Any, Any, int]:
+    mu, c, nu = _random(rng, k, 1.0)
+    vals, vecs = np.linalg.eigh(c[1:, 1:])
+    vals[0] = vals[-1] * 10.0 ** -rng.uniform(3, 5)
+    c[1:, 1:] = (vecs * vals) @ vecs.T
+    return mu, c, nu
+
+
+def _case(kind: str, rng: np.random.Generator, k: int, i: int) -> tuple[Any, Any, int]:
+    if kind == "random":
+        return _random(rng, k, (0.3, 1.0, 2.0)[i % 3])
+    return _regression(rng, k) if kind == "regression" else _singular(rng, k)
+
+
+def reference(mu: Any, cov: Any, nu: int, log2n: int, shifts: int, rng: np.random.Generator) -> tuple[Any, Any]:
+    """Every arm's probability and its standard error (see the module docstring)."""
+    k = len(mu)
+    n = 2**log2n
+    base = np.arange(n, dtype=np.float64)[None, :] * np.array(cubature.GENERATOR[: k - 2], dtype=np.float64)[:, None] / n
+    est = np.zeros((shifts, k))
+    for r in range(shifts):
+        x = (base + rng.random((k - 2, 1))) % 1.0
+        w = x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
+        jac = np.prod(30.0 * x * x * (1.0 - x) ** 2, axis=0)
+        for a in range(k):
+            o = [b for b in range(k) if b != a]
+            d = np.zeros((k - 1, k))
+            d[np.arange(k - 1), o] = 1.0
+            d[:, a] = -1.0
+            est[r, a] = _weighted(mu[a] - mu[o], d @ cov @ d.T, nu, w, jac)
+    return est.mean(0), est.std(0, ddof=1) / np.sqrt(shifts)
+
+
+def _weighted(b: Any, s: Any, nu: int, w: Any, jac: Any) -> float:
+    """P(X <= b), X ~ t_nu(0, s) (m dims): the separation of variables' integrand at the
+    periodized points ``w`` (m - 1, N) times their Jacobian ``jac``, averaged."""
+    low = np.linalg.cholesky(s)
+    m = len(b)
+    e = special.stdtr(nu, b[0] / low[0, 0]) * np.ones(w.shape[1])
+    prod = e * jac
+    ys: list[Any] = []
+    ss = 0.0
+    for k in range(1, m):
+        u = np.clip(w[k - 1] * e, 1e-100, 1.0 - 2.0**-53)
+        y = special.stdtrit(nu + k - 1, u) * np.sqrt((nu + ss) / (nu + k - 1))
+        ys.append(y)
+        ss = ss + y * y
+        c = b[k] - sum(low[k, j] * ys[j] for j in range(k))
+        e = special.stdtr(nu + k, c / (low[k, k] * np.sqrt((nu + ss) / (nu + k))))
+        prod = prod * e
+    return float(prod.mean())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument("--cases", type=int, default=12)
-    ap.add_argument("--reference", type=int, default=18)
     ap.add_argument("--arms", type=int, nargs="*", default=[3, 4, 5, 6])
-    ap.add_argument("--points", nargs="*", default=[], help="K:N, the rule's points for K arms")
+    ap.add_argument("--reference", type=int, default=16)
+    ap.add_argument("--shifts", type=int, default=8)
     args = ap.parse_args()
-    for item in args.points:
-        k, n = item.split(":")
-        cubature.POINTS[int(k)] = int(n)
     rng = np.random.default_rng(20261220)
-    for kind in ("random", "regression"):
+    ref_rng = np.random.default_rng(1)
+    for kind in ("random", "regression", "singular"):
         for k in (3, 4, 5, 6):
-            cases = [_random(rng, k, (0.3, 1.0, 2.0)[i % 3]) if kind == "random" else _regression(rng, k)
-                     for i in range(args.cases)]  # drawn for every K: the same cases whatever --arms
+            cases = [_case(kind, rng, k, i) for i in range(args.cases)]  # drawn for every K: the same cases whatever --arms
             if k not in args.arms:
                 continue
             mu = np.array([c[0] for c in cases])
             cov = np.array([c[1] for c in cases])
             nu = np.array([c[2] for c in cases])
-            got = cubature.contrast_probabilities(mu, cov, nu, 1.0)
-            keep = cubature.POINTS[k]
-            cubature.POINTS[k] = 2**args.reference
-            try:
-                ref = cubature.contrast_probabilities(mu, cov, nu, 1.0)
-            finally:
-                cubature.POINTS[k] = keep
+            t0 = time.process_time()
+            got = np.array([cubature.contrast_probabilities(mu[i : i + 1], cov[i : i + 1], nu[i : i + 1], 1.0)[0]
+                            for i in range(len(cases))])
+            ms = (time.process_time() - t0) / len(cases) * 1e3
+            refs = [reference(mu[i], cov[i], int(nu[i]), args.reference, args.shifts, ref_rng) for i in range(len(cases))]
+            ref = np.array([r[0] for r in refs])
+            se = np.array([r[1] for r in refs])
             err = np.abs(got - ref).max(axis=1)
             cond = [np.linalg.cond(c[1:, 1:]) for c in cov]
-            print(f"{kind:10s} K={k} points={keep:6d}: max {err.max():.1e}, median {np.median(err):.1e} "
-                  f"(condition numbers {min(cond):.0f}-{max(cond):.0f})")
+            print(f"{kind:10s} K={k}: max {err.max():.1e}, median {np.median(err):.1e} (reference SE <= "
+                  f"{se.max():.1e}; condition numbers {min(cond):.0f}-{max(cond):.0e}; {ms:.1f} ms CPU a row)",
+                  flush=True)
 
 
 if __name__ == "__main__":
