@@ -1,16 +1,19 @@
 """The contrast cubature's accuracy (app.bandit.cubature) against an independent reference.
 
-``python docs/scripts/cubature_accuracy.py [--cases 12] [--arms 3 4 5 6] [--reference 16] [--shifts 8]``
+``python docs/scripts/cubature_accuracy.py [--cases 12] [--arms 3 4 5 6] [--kinds random regression singular]
+[--reference 16] [--shifts 8]``
 
 For K = 3..6 it draws scale matrices of three kinds, (a) random (A A' with rows scaled by
 exp(N(0, spread^2)), spread 0.3 / 1 / 2, nu from 1 to 1,000), (b) regression-like (the contrast
 block sigma^2 D (X'X + 0.01 I)^-1 D' of 70 observations of an intercept, a binary and a numeric
 feature, the arm indicators and the binary x arm interaction, with unbalanced pulls drawn from a
 Dirichlet(0.7) so that some arms have none, today's binary feature 0 or 1) and (c) ill-conditioned
-(random ones made nearly singular: one direction's variance divided by 10^3 to 10^5), and prints
+(random ones made nearly singular: the smallest eigenvalue of the contrasts to arm 1 set to
+the largest over 10^3 to 10^5), and prints
 the largest and median absolute error of ``contrast_probabilities`` against the reference, with
 the reference's own largest standard error, the range of the scale matrices' condition numbers
-and how many rows needed each rule size.
+and the production call's CPU time per row (one row a call, after a first call has built the
+tables' rows).
 
 The reference is computed here, independently of the production code's tables and rule: for
 every arm its orthant probability by Genz's separation of variables with scipy's exact t CDF and
@@ -114,17 +117,19 @@ def main() -> None:
     ap.add_argument("--arms", type=int, nargs="*", default=[3, 4, 5, 6])
     ap.add_argument("--reference", type=int, default=16)
     ap.add_argument("--shifts", type=int, default=8)
+    ap.add_argument("--kinds", nargs="*", default=["random", "regression", "singular"])
     args = ap.parse_args()
     rng = np.random.default_rng(20261220)
     ref_rng = np.random.default_rng(1)
     for kind in ("random", "regression", "singular"):
         for k in (3, 4, 5, 6):
             cases = [_case(kind, rng, k, i) for i in range(args.cases)]  # drawn for every K: the same cases whatever --arms
-            if k not in args.arms:
+            if k not in args.arms or kind not in args.kinds:
                 continue
             mu = np.array([c[0] for c in cases])
             cov = np.array([c[1] for c in cases])
             nu = np.array([c[2] for c in cases])
+            cubature.contrast_probabilities(mu, cov, nu, 1.0)  # the tables' rows for these dofs, built first
             t0 = time.process_time()
             got = np.array([cubature.contrast_probabilities(mu[i : i + 1], cov[i : i + 1], nu[i : i + 1], 1.0)[0]
                             for i in range(len(cases))])

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy import integrate, special, stats
 
+import app.bandit.cubature as cubature
 from app.bandit.cubature import MAX_ARMS, contrast_draw, contrast_probabilities, lattice
 
 U_LOW = 2.0**-33
@@ -154,6 +155,24 @@ def test_the_draw_has_the_probabilities(k: int) -> None:
     assert (np.abs(f - p) <= 5 * se).all(), (p, f)
 
 
+@pytest.mark.parametrize("seed", [0, 4])
+def test_the_refinement_reaches_the_finest_rule(seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """K = 6, nu = 3, ill-conditioned contrasts (condition numbers 10^3 - 10^4), where the first
+    rule pair alone is more than 1e-6 from the finest rule (``CAP`` points): the refined rows
+    within 1e-7 of the finest (seed 0 stops before it, seed 4 reaches it)."""
+    mu, cov = _case(np.random.default_rng(seed), 6, 1.0)
+    args = (mu[None], _contrast_cov(cov)[None], np.array([3]), 1.0)
+    p = contrast_probabilities(*args)
+    with monkeypatch.context() as mp:
+        mp.setitem(cubature.START, 6, cubature.CAP // 2)
+        finest = contrast_probabilities(*args)
+    with monkeypatch.context() as mp:
+        mp.setattr(cubature, "CAP", 2 * cubature.START[6])
+        first = contrast_probabilities(*args)
+    assert np.abs(first - finest).max() > 1e-6
+    assert np.abs(p - finest).max() <= 1e-7, (p, finest)
+
+
 @pytest.mark.parametrize("k", [3, 5])
 def test_a_row_has_the_same_bits_in_any_batch(k: int) -> None:
     rng = np.random.default_rng(k)
@@ -190,5 +209,11 @@ def test_lattice_and_limits() -> None:
     w, weight = lattice(1024, 3)
     assert w.shape == (3, 1024) and ((w >= 0) & (w <= 1)).all()
     assert weight.sum() == pytest.approx(1.0, abs=1e-5)  # the periodizing Jacobian integrates to 1
+    # the embedded rules: the 2n-point rule is the n-point one and its odd points
+    odd, odd_weight = lattice(1024, 3, odd=True)
+    both = np.concatenate([w, odd], axis=1)
+    w2, weight2 = lattice(2048, 3)
+    assert sorted(map(tuple, both.T.tolist())) == sorted(map(tuple, w2.T.tolist()))
+    assert sorted(np.concatenate([weight, odd_weight]) / 2) == pytest.approx(sorted(weight2), rel=1e-12)
     with pytest.raises(ValueError, match="at most 6 arms"):
         contrast_probabilities(np.zeros((1, MAX_ARMS + 1)), np.zeros((1, 7, 7)), np.array([3]), 1.0)
