@@ -26,8 +26,8 @@ extensible base-2 lattice, z = ``GENERATOR`` (constructed component by component
 ``docs/scripts/cubature_lattice.py``: each prefix minimises the largest ratio, over N = 2^9 ..
 2^16, of its order-2 worst-case error to the best fixed-N component-by-component one's), after
 the degree-5 polynomial periodizing transform x^3 (10 - 15 x + 6 x^2) (Jacobian
-30 x^2 (1 - x)^2), the points' weighted values summed by a fixed binary tree. K = 3 uses
-``POINTS[3]`` points. K = 4..6 refine: the rule of ``START[K]`` points and the one of twice as
+30 x^2 (1 - x)^2), the points' weighted values summed by a fixed binary tree. The rule refines: the rule of
+``START[K]`` points and the one of twice as
 many (its points plus their odd points (i + 1/2) z / N, the same lattice's next size), doubled
 again while for some arm the two estimates differ by more than ``TOLERANCE``, up to ``CAP``
 points; the last (largest) estimate is kept. The decision to refine is the row's own, so a row's
@@ -61,13 +61,12 @@ from app.bandit.config import MAX_CORRELATED_ARMS
 from app.bandit.estimates import BoolArray, FloatArray, IntArray, _pick, _row_sum
 from app.bandit.tdist import _TABLES, _lookup, _w, t_quantile
 
-__all__ = ["CAP", "GENERATOR", "MAX_ARMS", "POINTS", "START", "TOLERANCE", "contrast_draw", "contrast_probabilities",
+__all__ = ["CAP", "GENERATOR", "MAX_ARMS", "START", "TOLERANCE", "contrast_draw", "contrast_probabilities",
            "lattice"]
 
 MAX_ARMS = MAX_CORRELATED_ARMS
 GENERATOR = (1, 1245, 6463, 1651)  # docs/scripts/cubature_lattice.py
-POINTS = {3: 128}  # a fixed rule's points, by number of arms
-START = {4: 2**9, 5: 2**11, 6: 2**12}  # the refined rules' first size, by number of arms
+START = {3: 2**6, 4: 2**9, 5: 2**11, 6: 2**12}  # the first rule's points, by number of arms
 CAP = 2**16  # their largest
 TOLERANCE = 2.5e-7  # successive estimates agreeing within this (every arm) stop the refinement
 _TINY = 1e-300
@@ -229,12 +228,7 @@ def _orthants(value: FloatArray, cov: FloatArray, dof: IntArray) -> FloatArray:
         b, factor = _prioritised(b, s)
         nu = dof[:, None]
         first = _cdf(b[:, :, 0] / factor[:, :, 0, 0], np.broadcast_to(nu, (n, k)))
-        if m == 1:
-            p = first
-        elif k in POINTS:
-            p = _rule(first, b, factor, nu, *lattice(POINTS[k], m - 1))
-        else:
-            p = _refined(first, b, factor, nu)
+        p = first if m == 1 else _refined(first, b, factor, nu)
     total = _row_sum(p)
     out: FloatArray = p / total[:, None]
     return out
@@ -246,34 +240,51 @@ def _refined(first: FloatArray, b: FloatArray, factor: FloatArray, nu: IntArray)
     k = first.shape[1]
     d = k - 2
     size = START[k]
-    est = _rule(first, b, factor, nu, *lattice(size, d))
+    both = _rule(first, b, factor, nu, *_pair(size, d))  # the first rule and its odd points at once
+    est, more = both[..., 0], both[..., 1]
     out = np.empty_like(est)
     active = np.arange(first.shape[0])
-    while active.size:
-        more = _rule(first[active], b[active], factor[active], nu[active], *lattice(size, d, odd=True))
+    while True:
         new = 0.5 * (est + more)  # the 2 size-point rule: the size-point one and its odd points
         size *= 2
         done = np.abs(new - est).max(axis=1) <= TOLERANCE if size < CAP else np.ones(active.size, dtype=bool)
+        if done.all() and active.size == out.shape[0]:
+            return new
         out[active[done]] = new[done]
         active, est = active[~done], new[~done]
-    return out
+        if not active.size:
+            return out
+        more = _rule(first[active], b[active], factor[active], nu[active], *lattice(size, d, odd=True))
 
 
+def _pair(n: int, d: int) -> tuple[FloatArray, FloatArray]:
+    """The n-point rule and its odd points stacked: points (d, 2, n), weights (2, n)."""
+    key = (n, d)
+    got = _PAIRS.get(key)
+    if got is None:
+        (w, weight), (w_odd, weight_odd) = lattice(n, d), lattice(n, d, odd=True)
+        got = _PAIRS[key] = (np.stack([w, w_odd], axis=1), np.stack([weight, weight_odd]))
+    return got
+
+
+_PAIRS: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
 _CHUNK = 2**21  # values per intermediate array at most: rows are integrated in groups (each row on its own)
 
 
 def _rule(first: FloatArray, b: FloatArray, factor: FloatArray, nu: IntArray, w: FloatArray,
           weight: FloatArray) -> FloatArray:
-    """The lattice rule (points ``w`` (d, N), ``weight`` (N,)) for every row and arm: (n, K)."""
+    """The lattice rule (points ``w`` (d, ..., N), ``weight`` (..., N)) for every row and arm:
+    (n, K, ...), the sum over the last axis."""
     n, k = first.shape
-    group = max(1, _CHUNK // (k * w.shape[1]))
+    group = max(1, _CHUNK // (k * weight.size))
     if n > group:
         return np.concatenate([_rule(first[i : i + group], b[i : i + group], factor[i : i + group],
                                      nu[i : i + group], w, weight) for i in range(0, n, group)])
     m = k - 1
-    low = [[factor[..., i, j] for j in range(m)] for i in range(m)]  # entries (n, K)
-    nu3 = nu[:, :, None]
-    e = first[:, :, None] * np.ones(w.shape[1])
+    tail = (1,) * (w.ndim - 1)
+    low = [[factor[..., i, j].reshape((n, k, *tail)) for j in range(m)] for i in range(m)]
+    nu3 = nu.reshape(nu.shape + tail)
+    e = first.reshape((n, k, *tail)) * np.ones(w.shape[1:])
     prod = e
     ys: list[FloatArray] = []
     ss: FloatArray | float = 0.0
@@ -283,10 +294,10 @@ def _rule(first: FloatArray, b: FloatArray, factor: FloatArray, nu: IntArray, w:
             y = np.sqrt((nu3 + ss) / (nu3 + step)) * y
         ys.append(y)
         ss = ss + y * y
-        c = b[:, :, step + 1, None]
+        c = b[:, :, step + 1].reshape((n, k, *tail))
         for j in range(step + 1):
-            c = c - low[step + 1][j][:, :, None] * ys[j]
-        scale_k = low[step + 1][step + 1][:, :, None] * np.sqrt((nu3 + ss) / (nu3 + step + 1))
+            c = c - low[step + 1][j] * ys[j]
+        scale_k = low[step + 1][step + 1] * np.sqrt((nu3 + ss) / (nu3 + step + 1))
         e = _cdf(c / scale_k, np.broadcast_to(nu3 + step + 1, c.shape))
         prod = prod * e
     out: FloatArray = _tree_sum(prod * weight)

@@ -17,8 +17,8 @@ tables' rows).
 
 The reference is computed here, independently of the production code's tables and rule: for
 every arm its orthant probability by Genz's separation of variables with scipy's exact t CDF and
-quantile (``special.stdtr``, ``stdtrit``), the constraints in their own order (plain Cholesky of
-the contrasts to the arm, no prioritisation), averaged over ``--shifts`` random shifts of the
+quantile (``special.stdtr``, ``stdtrit``), the constraints in Genz and Bretz's order (computed
+here by Schur complements, then numpy's Cholesky factor), averaged over ``--shifts`` random shifts of the
 2^reference-point lattice; the standard error is the shifts' spread over sqrt(shifts).
 """
 
@@ -29,7 +29,7 @@ import time
 from typing import Any
 
 import numpy as np
-from scipy import special
+from scipy import special, stats
 
 import app.bandit.cubature as cubature
 
@@ -91,9 +91,34 @@ def reference(mu: Any, cov: Any, nu: int, log2n: int, shifts: int, rng: np.rando
     return est.mean(0), est.std(0, ddof=1) / np.sqrt(shifts)
 
 
+def _ordered(b: Any, s: Any) -> tuple[Any, Any]:
+    """The constraints reordered, at each step the one with the smallest limit conditional on the
+    earlier ones at their standard normal means below their limits (Genz and Bretz's rule, here
+    by Schur complements of s, one orthant at a time)."""
+    order: list[int] = []
+    means: list[float] = []
+    rest = list(range(len(b)))
+    while rest:
+        best, pick, mean_pick = np.inf, rest[0], 0.0
+        for i in rest:
+            if order:
+                coef = np.linalg.solve(s[np.ix_(order, order)], s[order, i])
+                mean, var = float(coef @ np.array(means)), float(s[i, i] - s[i, order] @ coef)
+            else:
+                mean, var = 0.0, float(s[i, i])
+            lim = (b[i] - mean) / np.sqrt(max(var, 1e-300))
+            if lim < best:
+                best, pick, mean_pick, sd = lim, i, mean, np.sqrt(max(var, 1e-300))
+        order.append(pick)
+        rest.remove(pick)
+        means.append(mean_pick - sd * np.exp(stats.norm.logpdf(best) - stats.norm.logcdf(best)))
+    return b[order], s[np.ix_(order, order)]
+
+
 def _weighted(b: Any, s: Any, nu: int, w: Any, jac: Any) -> float:
     """P(X <= b), X ~ t_nu(0, s) (m dims): the separation of variables' integrand at the
     periodized points ``w`` (m - 1, N) times their Jacobian ``jac``, averaged."""
+    b, s = _ordered(b, s)
     low = np.linalg.cholesky(s)
     m = len(b)
     e = special.stdtr(nu, b[0] / low[0, 0]) * np.ones(w.shape[1])
