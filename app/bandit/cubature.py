@@ -66,7 +66,7 @@ __all__ = ["CAP", "GENERATOR", "MAX_ARMS", "START", "TOLERANCE", "contrast_draw"
 
 MAX_ARMS = MAX_CORRELATED_ARMS
 GENERATOR = (1, 1245, 6463, 1651)  # docs/scripts/cubature_lattice.py
-START = {3: 2**6, 4: 2**9, 5: 2**11, 6: 2**12}  # the first rule's points, by number of arms
+START = {3: 2**6, 4: 2**8, 5: 2**10, 6: 2**11}  # the first rule's points, by number of arms
 CAP = 2**16  # their largest
 TOLERANCE = 2.5e-7  # successive estimates agreeing within this (every arm) stop the refinement
 _TINY = 1e-300
@@ -235,39 +235,48 @@ def _orthants(value: FloatArray, cov: FloatArray, dof: IntArray) -> FloatArray:
 
 
 def _refined(first: FloatArray, b: FloatArray, factor: FloatArray, nu: IntArray) -> FloatArray:
-    """The embedded rules from ``START[K]`` points, doubled while a row's successive estimates
-    differ by more than ``TOLERANCE`` for some arm (up to ``CAP`` points): the last estimate."""
+    """The embedded rules from ``START[K]`` points, doubled until a row's last two estimates (K = 3;
+    the last three for K >= 4) agree within ``TOLERANCE`` for every arm (or ``CAP`` points): the
+    last estimate."""
     k = first.shape[1]
     d = k - 2
-    size = START[k]
-    both = _rule(first, b, factor, nu, *_pair(size, d))  # the first rule and its odd points at once
-    est, more = both[..., 0], both[..., 1]
+    s = _rule(first, b, factor, nu, *_first(START[k], d))  # the first rules at once, (n, K, 2 or 4)
+    older = old = s[..., 0]
+    est = 0.5 * (s[..., 0] + s[..., 1])
+    size = 2 * START[k]
+    if d > 1:
+        older, old, est = old, est, 0.5 * (est + 0.5 * (s[..., 2] + s[..., 3]))
+        size *= 2
     out = np.empty_like(est)
     active = np.arange(first.shape[0])
     while True:
-        new = 0.5 * (est + more)  # the 2 size-point rule: the size-point one and its odd points
-        size *= 2
-        done = np.abs(new - est).max(axis=1) <= TOLERANCE if size < CAP else np.ones(active.size, dtype=bool)
+        done = ((np.abs(est - old).max(axis=1) <= TOLERANCE) & (np.abs(old - older).max(axis=1) <= TOLERANCE)
+                if size < CAP else np.ones(active.size, dtype=bool))
         if done.all() and active.size == out.shape[0]:
-            return new
-        out[active[done]] = new[done]
-        active, est = active[~done], new[~done]
+            return est
+        out[active[done]] = est[done]
+        active, older, old = active[~done], (old if d > 1 else est)[~done], est[~done]
         if not active.size:
             return out
         more = _rule(first[active], b[active], factor[active], nu[active], *lattice(size, d, odd=True))
+        est = 0.5 * (old + more)  # the 2 size-point rule: the size-point one and its odd points
+        size *= 2
 
 
-def _pair(n: int, d: int) -> tuple[FloatArray, FloatArray]:
-    """The n-point rule and its odd points stacked: points (d, 2, n), weights (2, n)."""
+def _first(n: int, d: int) -> tuple[FloatArray, FloatArray]:
+    """The n-point rule and its odd points (and for d > 1 the 2n-point rule's odd points), in
+    groups of n: points (d, 2 or 4, n), weights (2 or 4, n) (each the Jacobian over n)."""
     key = (n, d)
-    got = _PAIRS.get(key)
+    got = _FIRST.get(key)
     if got is None:
-        (w, weight), (w_odd, weight_odd) = lattice(n, d), lattice(n, d, odd=True)
-        got = _PAIRS[key] = (np.stack([w, w_odd], axis=1), np.stack([weight, weight_odd]))
+        parts = [lattice(n, d), lattice(n, d, odd=True)] + ([lattice(2 * n, d, odd=True)] if d > 1 else [])
+        groups = 2 * len(parts) - 2
+        got = _FIRST[key] = (np.concatenate([w for w, _ in parts], axis=1).reshape(d, groups, n),
+                             np.concatenate([wt * (j // 2 + 1) for j, (_, wt) in enumerate(parts)]).reshape(groups, n))
     return got
 
 
-_PAIRS: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
+_FIRST: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
 _CHUNK = 2**21  # values per intermediate array at most: rows are integrated in groups (each row on its own)
 
 
