@@ -22,23 +22,25 @@ conditional limit, the chosen ones at their truncated normal means), S = L L' so
 P = integral over w in [0, 1]^(m-1) of e_1 ... e_m (each conditional of a multivariate t is a
 univariate t with nu + k degrees of freedom). K = 2 is the t CDF itself. For K >= 3 the
 (K - 2)-dimensional integral is a rank-1 lattice rule over the points i z / N mod 1 of an
-extensible base-2 lattice, z = ``GENERATOR`` (constructed component by component for this use,
-``docs/scripts/cubature_lattice.py``: each prefix minimises the largest ratio, over N = 2^9 ..
-2^16, of its order-2 worst-case error to the best fixed-N component-by-component one's), after
-the degree-5 polynomial periodizing transform x^3 (10 - 15 x + 6 x^2) (Jacobian
-30 x^2 (1 - x)^2), the points' weighted values summed by a fixed binary tree. The rule refines: the rule of
-``START[K]`` points and the one of twice as
-many (its points plus their odd points (i + 1/2) z / N, the same lattice's next size), doubled
-again while for some arm the two estimates differ by more than ``TOLERANCE``, up to ``CAP``
-points; the last (largest) estimate is kept. The decision to refine is the row's own, so a row's
-bits do not depend on its batch; rows are integrated in groups of bounded size. F and Q are
-``app.bandit.thompson``'s table lookups. Every operation is elementwise over the batch (no
-reduction whose order depends on it); each row is normalised to sum to 1.
+extensible base-2 lattice, z = ``GENERATOR``, after the degree-5 polynomial periodizing transform
+x^3 (10 - 15 x + 6 x^2) (Jacobian 30 x^2 (1 - x)^2), the points' weighted values summed by a
+fixed binary tree. z is constructed component by component for this use
+(``docs/scripts/cubature_lattice.py``: each prefix minimises the largest ratio, over N = 2^9 ..
+2^16, of its order-2 worst-case error to the best fixed-N component-by-component one's).
 
-Accuracy (docs/benchmarks.md, "Context"; ``docs/scripts/cubature_accuracy.py``, against an
-independent reference: exact scipy t functions, the constraints unprioritised, 8 random shifts of
-the 2^16-point lattice): ACCURACY_PLACEHOLDER. The tables' own error (the CDF's linear
-interpolation, up to about 3e-7 in these probabilities) is part of it. Unit tests
+The rule refines per row: from ``START[K]`` points it doubles (the 2N-point rule is the N-point
+one and its odd points (i + 1/2) z / N) until the last two estimates (K = 3; for K >= 4 the last
+three, as an embedded lattice's error can stay on a plateau over two sizes) agree within
+``TOLERANCE`` for every arm, or ``CAP`` points; the last estimate is kept. The decision to refine
+is the row's own and rows are integrated in groups of bounded size, so a row's bits do not depend
+on its batch. F and Q are ``app.bandit.thompson``'s table lookups. Every operation is elementwise
+over the batch (no reduction whose order depends on it); each row is normalised to sum to 1.
+
+Accuracy (docs/benchmarks.md, "Context"; ``docs/scripts/cubature_accuracy.py``): against an
+independent reference (scipy's exact t CDF and quantile, the constraints ordered by the script's
+own code, 8 random shifts of a 2^14-point lattice) on random, regression-like and ill-conditioned
+scale matrices (condition numbers up to 10^6): ACCURACY_DOC. The tables' own error (the t CDF's
+linear interpolation, up to about 3e-7 here) is part of it. Unit tests
 (tests/core/test_cubature.py): K = 2 and 3 against the t CDF and adaptive quadrature, exchangeable
 arms up to K = 6 against a 2-D quadrature, within 1e-6; Monte Carlo (10^6 draws) bounds gross
 errors. Arms are limited to ``MAX_ARMS``.

@@ -158,16 +158,16 @@ def test_the_draw_has_the_probabilities(k: int) -> None:
 @pytest.mark.parametrize("seed", [0, 4])
 def test_the_refinement_reaches_the_finest_rule(seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
     """K = 6, nu = 3, ill-conditioned contrasts (condition numbers 10^3 - 10^4), where the first
-    rule pair alone is more than 1e-6 from the finest rule (``CAP`` points): the refined rows
-    within 1e-7 of the finest (seed 0 stops before it, seed 4 reaches it)."""
+    three rules (up to 4 ``START`` points) are more than 1e-6 from the finest rule (``CAP``
+    points): the refined rows within 1e-7 of the finest."""
     mu, cov = _case(np.random.default_rng(seed), 6, 1.0)
     args = (mu[None], _contrast_cov(cov)[None], np.array([3]), 1.0)
     p = contrast_probabilities(*args)
     with monkeypatch.context() as mp:
-        mp.setitem(cubature.START, 6, cubature.CAP // 2)
+        mp.setitem(cubature.START, 6, cubature.CAP // 4)
         finest = contrast_probabilities(*args)
     with monkeypatch.context() as mp:
-        mp.setattr(cubature, "CAP", 2 * cubature.START[6])
+        mp.setattr(cubature, "CAP", 4 * cubature.START[6])
         first = contrast_probabilities(*args)
     assert np.abs(first - finest).max() > 1e-6
     assert np.abs(p - finest).max() <= 1e-7, (p, finest)
