@@ -39,8 +39,11 @@ over the batch (no reduction whose order depends on it); each row is normalised 
 Accuracy (docs/benchmarks.md, "Context"; ``docs/scripts/cubature_accuracy.py``): against an
 independent reference (scipy's exact t CDF and quantile, the constraints ordered by the script's
 own code, 8 random shifts of a 2^14-point lattice) on random, regression-like and ill-conditioned
-scale matrices (condition numbers up to 10^6): ACCURACY_DOC. The tables' own error (the t CDF's
-linear interpolation, up to about 3e-7 here) is part of it. Unit tests
+scale matrices (condition numbers to 10^5): K = 3, 4, 5 within 2.1e-7 on all three kinds, K = 6
+within 1.4e-7 on regression-like ones; K = 6 rows with small nu (1 or 3) and condition numbers of
+2e3 and more reach ``CAP`` and are not established below 1e-6 (measured up to 2.3e-5 off a
+reference that is itself good to about 1e-5 there). The tables' own error (the t CDF's linear
+interpolation, up to about 3e-7 here) is part of it. Unit tests
 (tests/core/test_cubature.py): K = 2 and 3 against the t CDF and adaptive quadrature, exchangeable
 arms up to K = 6 against a 2-D quadrature, within 1e-6; Monte Carlo (10^6 draws) bounds gross
 errors. Arms are limited to ``MAX_ARMS``.
