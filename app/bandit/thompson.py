@@ -41,7 +41,8 @@ uniformly with ``u_pick``). Over the regression posterior one uniform draws the 
 positive iff ``Q_nu(u) > -beta_hat_O / (scale se_O)``, then an arm of the largest (or smallest)
 O_a uniformly with ``u_pick``. So the chosen arm has exactly the distribution the module's
 probabilities give (up to the accuracy of each: the quantile below is within 1e-9 of the t CDF's
-inverse in probability, the probabilities within 1e-6), and drawing needs no integral: the
+inverse in probability, the probabilities within 1e-6 but for the correlated arms' limits in
+``app.bandit.cubature``), and drawing needs no integral: the
 simulation engine, which does not log probabilities, skips them.
 
 ``Q_nu`` (``app.bandit.tdist``, with the CDF tables) is a cubic Hermite interpolation of the exact t quantile (values and slopes from
