@@ -21,19 +21,32 @@ conditional limit, the chosen ones at their truncated normal means), S = L L' so
 
 P = integral over w in [0, 1]^(m-1) of e_1 ... e_m (each conditional of a multivariate t is a
 univariate t with nu + k degrees of freedom). K = 2 is the t CDF itself. For K >= 3 the
-(K - 2)-dimensional integral is a fixed rank-1 lattice rule: ``POINTS[K]`` points of the
-Cools-Kuo-Nuyens order-2 extensible base-2 lattice (generating vector 1, 182667, 469891, 498753),
-after the degree-5 polynomial periodizing transform x^3 (10 - 15 x + 6 x^2) (Jacobian
-30 x^2 (1 - x)^2), the points' weighted values summed by a fixed binary tree. F and Q are
-``app.bandit.thompson``'s table lookups. Every operation is elementwise over the batch (no
-reduction whose order depends on it), so a row's bits do not depend on the batch it is in; each
-row is normalised to sum to 1.
+(K - 2)-dimensional integral is a rank-1 lattice rule over the points i z / N mod 1 of an
+extensible base-2 lattice, z = ``GENERATOR``, after the degree-5 polynomial periodizing transform
+x^3 (10 - 15 x + 6 x^2) (Jacobian 30 x^2 (1 - x)^2), the points' weighted values summed by a
+fixed binary tree. z is constructed component by component for this use
+(``docs/scripts/cubature_lattice.py``: each prefix minimises the largest ratio, over N = 2^9 ..
+2^16, of its order-2 worst-case error to the best fixed-N component-by-component one's).
 
-Accuracy (tests/core/test_cubature.py; docs/benchmarks.md, "Context"): K = 2 and 3, and
-exchangeable arms up to K = 6, within 1e-6 of independent quadrature (the tables' own error is
-about 1e-7); against the same rule on 2^18 points K = 3 and 4 within 5e-8, K = 5 and 6 a median
-below 1e-6 but up to 2e-6 (K = 5) and 5e-6 (K = 6) on some scale matrices; a nearly singular one
-(condition number 10^4) was measured 3e-4 off by Monte Carlo. Arms are limited to ``MAX_ARMS``.
+The rule refines per row: from ``START[K]`` points it doubles (the 2N-point rule is the N-point
+one and its odd points (i + 1/2) z / N) until the last two estimates (K = 3; for K >= 4 the last
+three, as an embedded lattice's error can stay on a plateau over two sizes) agree within
+``TOLERANCE`` for every arm, or ``CAP`` points; the last estimate is kept. The decision to refine
+is the row's own and rows are integrated in groups of bounded size, so a row's bits do not depend
+on its batch. F and Q are ``app.bandit.thompson``'s table lookups. Every operation is elementwise
+over the batch (no reduction whose order depends on it); each row is normalised to sum to 1.
+
+Accuracy (docs/benchmarks.md, "Context"; ``docs/scripts/cubature_accuracy.py``): against an
+independent reference (scipy's exact t CDF and quantile, the constraints ordered by the script's
+own code, 8 random shifts of a 2^14-point lattice) on random, regression-like and ill-conditioned
+scale matrices (condition numbers to 10^5): K = 3, 4, 5 within 2.1e-7 on all three kinds, K = 6
+within 1.4e-7 on regression-like ones; K = 6 rows with small nu (1 or 3) and condition numbers of
+2e3 and more reach ``CAP`` and are not established below 1e-6 (measured up to 2.3e-5 off a
+reference that is itself good to about 1e-5 there). The tables' own error (the t CDF's linear
+interpolation, up to about 3e-7 here) is part of it. Unit tests
+(tests/core/test_cubature.py): K = 2 and 3 against the t CDF and adaptive quadrature, exchangeable
+arms up to K = 6 against a 2-D quadrature, within 1e-6; Monte Carlo (10^6 draws) bounds gross
+errors. Arms are limited to ``MAX_ARMS``.
 
 **The draw** ``contrast_draw`` (what the engine uses; it skips the probabilities): with the
 decision's posterior uniforms u_1..u_{K-1}, T_1 = Q_nu(u_1), T_k = s_k Q_{nu+k-1}(u_k) (s_k as
@@ -53,22 +66,26 @@ from app.bandit.config import MAX_CORRELATED_ARMS
 from app.bandit.estimates import BoolArray, FloatArray, IntArray, _pick, _row_sum
 from app.bandit.tdist import _TABLES, _lookup, _w, t_quantile
 
-__all__ = ["GENERATOR", "MAX_ARMS", "POINTS", "contrast_draw", "contrast_probabilities", "lattice"]
+__all__ = ["CAP", "GENERATOR", "MAX_ARMS", "START", "TOLERANCE", "contrast_draw", "contrast_probabilities",
+           "lattice"]
 
 MAX_ARMS = MAX_CORRELATED_ARMS
-GENERATOR = (1, 182667, 469891, 498753)  # Cools, Kuo and Nuyens (2006), exod2_base2_m20
-POINTS = {3: 128, 4: 1024, 5: 8192, 6: 16384}  # lattice points by number of arms (powers of 2)
+GENERATOR = (1, 1245, 6463, 1651)  # docs/scripts/cubature_lattice.py
+START = {3: 2**6, 4: 2**8, 5: 2**10, 6: 2**11}  # the first rule's points, by number of arms
+CAP = 2**16  # their largest
+TOLERANCE = 2.5e-7  # successive estimates agreeing within this (every arm) stop the refinement
 _TINY = 1e-300
 _U_LOW = 2.0**-33  # t_quantile's domain
 
 
-def lattice(n: int, d: int) -> tuple[FloatArray, FloatArray]:
+def lattice(n: int, d: int, odd: bool = False) -> tuple[FloatArray, FloatArray]:
     """The ``n``-point rule in ``d`` dimensions: points (d, n) after the periodizing transform,
-    and their weights (n,) (the Jacobian over n). Constants: computed once per shape."""
-    key = (n, d)
+    and their weights (n,) (the Jacobian over n); ``odd``: instead the n points that the 2n-point
+    rule adds, i + 1/2 for i. Constants: computed once per shape."""
+    key = (n, d, odd)
     got = _LATTICES.get(key)
     if got is None:
-        i = np.arange(n, dtype=np.float64)[None, :]
+        i = np.arange(n, dtype=np.float64)[None, :] + (0.5 if odd else 0.0)
         x = (i * np.array(GENERATOR[:d], dtype=np.float64)[:, None] / n) % 1.0
         w = x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
         weight = np.prod(30.0 * x * x * (1.0 - x) ** 2, axis=0) / n
@@ -76,7 +93,7 @@ def lattice(n: int, d: int) -> tuple[FloatArray, FloatArray]:
     return got
 
 
-_LATTICES: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
+_LATTICES: dict[tuple[int, int, bool], tuple[FloatArray, FloatArray]] = {}
 
 
 def _tree_sum(x: FloatArray) -> FloatArray:
@@ -214,33 +231,90 @@ def _orthants(value: FloatArray, cov: FloatArray, dof: IntArray) -> FloatArray:
     b = value[:, :, None] - value[:, others]  # (n, K, m): arm a's limits v_a - v_b
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         b, factor = _prioritised(b, s)
-        low = [[factor[..., i, j] for j in range(m)] for i in range(m)]  # entries (n, K)
         nu = dof[:, None]
-        first = _cdf(b[:, :, 0] / low[0][0], np.broadcast_to(nu, (n, k)))
-        if m == 1:
-            p = first
-        else:
-            w, weight = lattice(POINTS[k], m - 1)
-            nu3 = nu[:, :, None]
-            e = first[:, :, None] * np.ones(w.shape[1])
-            prod = e
-            ys: list[FloatArray] = []
-            ss: FloatArray | float = 0.0
-            for step in range(m - 1):
-                y = _quantile(w[step] * e, np.broadcast_to(nu3 + step, e.shape))
-                if step:
-                    y = np.sqrt((nu3 + ss) / (nu3 + step)) * y
-                ys.append(y)
-                ss = ss + y * y
-                c = b[:, :, step + 1, None]
-                for j in range(step + 1):
-                    c = c - low[step + 1][j][:, :, None] * ys[j]
-                scale_k = low[step + 1][step + 1][:, :, None] * np.sqrt((nu3 + ss) / (nu3 + step + 1))
-                e = _cdf(c / scale_k, np.broadcast_to(nu3 + step + 1, c.shape))
-                prod = prod * e
-            p = _tree_sum(prod * weight)
+        first = _cdf(b[:, :, 0] / factor[:, :, 0, 0], np.broadcast_to(nu, (n, k)))
+        p = first if m == 1 else _refined(first, b, factor, nu)
     total = _row_sum(p)
     out: FloatArray = p / total[:, None]
+    return out
+
+
+def _refined(first: FloatArray, b: FloatArray, factor: FloatArray, nu: IntArray) -> FloatArray:
+    """The embedded rules from ``START[K]`` points, doubled until a row's last two estimates (K = 3;
+    the last three for K >= 4) agree within ``TOLERANCE`` for every arm (or ``CAP`` points): the
+    last estimate."""
+    k = first.shape[1]
+    d = k - 2
+    s = _rule(first, b, factor, nu, *_first(START[k], d))  # the first rules at once, (n, K, 2 or 4)
+    older = old = s[..., 0]
+    est = 0.5 * (s[..., 0] + s[..., 1])
+    size = 2 * START[k]
+    if d > 1:
+        older, old, est = old, est, 0.5 * (est + 0.5 * (s[..., 2] + s[..., 3]))
+        size *= 2
+    out = np.empty_like(est)
+    active = np.arange(first.shape[0])
+    while True:
+        done = ((np.abs(est - old).max(axis=1) <= TOLERANCE) & (np.abs(old - older).max(axis=1) <= TOLERANCE)
+                if size < CAP else np.ones(active.size, dtype=bool))
+        if done.all() and active.size == out.shape[0]:
+            return est
+        out[active[done]] = est[done]
+        active, older, old = active[~done], (old if d > 1 else est)[~done], est[~done]
+        if not active.size:
+            return out
+        more = _rule(first[active], b[active], factor[active], nu[active], *lattice(size, d, odd=True))
+        est = 0.5 * (old + more)  # the 2 size-point rule: the size-point one and its odd points
+        size *= 2
+
+
+def _first(n: int, d: int) -> tuple[FloatArray, FloatArray]:
+    """The n-point rule and its odd points (and for d > 1 the 2n-point rule's odd points), in
+    groups of n: points (d, 2 or 4, n), weights (2 or 4, n) (each the Jacobian over n)."""
+    key = (n, d)
+    got = _FIRST.get(key)
+    if got is None:
+        parts = [lattice(n, d), lattice(n, d, odd=True)] + ([lattice(2 * n, d, odd=True)] if d > 1 else [])
+        groups = 2 * len(parts) - 2
+        got = _FIRST[key] = (np.concatenate([w for w, _ in parts], axis=1).reshape(d, groups, n),
+                             np.concatenate([wt * (j // 2 + 1) for j, (_, wt) in enumerate(parts)]).reshape(groups, n))
+    return got
+
+
+_FIRST: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
+_CHUNK = 2**21  # values per intermediate array at most: rows are integrated in groups (each row on its own)
+
+
+def _rule(first: FloatArray, b: FloatArray, factor: FloatArray, nu: IntArray, w: FloatArray,
+          weight: FloatArray) -> FloatArray:
+    """The lattice rule (points ``w`` (d, ..., N), ``weight`` (..., N)) for every row and arm:
+    (n, K, ...), the sum over the last axis."""
+    n, k = first.shape
+    group = max(1, _CHUNK // (k * weight.size))
+    if n > group:
+        return np.concatenate([_rule(first[i : i + group], b[i : i + group], factor[i : i + group],
+                                     nu[i : i + group], w, weight) for i in range(0, n, group)])
+    m = k - 1
+    tail = (1,) * (w.ndim - 1)
+    low = [[factor[..., i, j].reshape((n, k, *tail)) for j in range(m)] for i in range(m)]
+    nu3 = nu.reshape(nu.shape + tail)
+    e = first.reshape((n, k, *tail)) * np.ones(w.shape[1:])
+    prod = e
+    ys: list[FloatArray] = []
+    ss: FloatArray | float = 0.0
+    for step in range(m - 1):
+        y = _quantile(w[step] * e, np.broadcast_to(nu3 + step, e.shape))
+        if step:
+            y = np.sqrt((nu3 + ss) / (nu3 + step)) * y
+        ys.append(y)
+        ss = ss + y * y
+        c = b[:, :, step + 1].reshape((n, k, *tail))
+        for j in range(step + 1):
+            c = c - low[step + 1][j] * ys[j]
+        scale_k = low[step + 1][step + 1] * np.sqrt((nu3 + ss) / (nu3 + step + 1))
+        e = _cdf(c / scale_k, np.broadcast_to(nu3 + step + 1, c.shape))
+        prod = prod * e
+    out: FloatArray = _tree_sum(prod * weight)
     return out
 
 
