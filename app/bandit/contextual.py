@@ -8,7 +8,7 @@ Features of an observation of arm a in context c (the encoded columns of ``app.b
 ``reference_arm`` (``"indicator"``; by default arms 2..K). The fit is least squares (plus
 ``ridge`` off the intercept) over every past observation, each with the context of its own decision; the estimate of arm a is the fit at
 today's lags and today's context. The state is the paper oracle's with p grown to the number of
-features; ``update`` and ``fold`` take the observations' contexts, ``estimate`` today's.
+features, plus the running factor of the normal matrix (the class docstring); ``update`` and ``fold`` take the observations' contexts, ``estimate`` today's.
 
 A config with no context, value arm effects and no interactions never reaches this class: the
 policy uses ``RegressionOracle`` itself, so those decisions are the paper oracle's bit for bit.
@@ -37,7 +37,16 @@ from app.bandit.estimates import (
     State,
     _maximum,
 )
-from app.bandit.linalg import _backward, _cholesky, _cholesky_floats, _dot, _forward
+from app.bandit.linalg import (
+    _backward,
+    _dot,
+    _forward,
+    _refactor,
+    _refactor_floats,
+    _rotate,
+    _rotate_floats,
+    _usable,
+)
 from app.bandit.regression import RegressionOracle
 
 __all__ = ["ContextualRegressionOracle", "regression_oracle", "stack_cov"]
@@ -62,7 +71,18 @@ def regression_oracle(config: RegressionOracleConfig, arm_values: tuple[float, .
 
 
 class ContextualRegressionOracle(RegressionOracle):
-    """The regression oracle over lags, context and the arm; see the module docstring."""
+    """The regression oracle over lags, context and the arm; see the module docstring.
+
+    Besides the paper oracle's state it keeps ``factor`` (batch axis last): the lower Cholesky
+    factor of the augmented normal matrix [[X'X + ridge, X'y], [y'X, .]], rows 0..p by columns
+    0..p-1 packed row by row (row p is z = L^-1 X'y, so beta = L'^-1 z). Each fitted row is
+    rotated into it (``linalg._rotate``, O(p^2)) instead of refactoring X'X every day (O(p^3)), and
+    it is computed afresh from X'X and X'y (``linalg._refactor``) at every ``REFACTOR_ROWS``-th
+    fitted row, so that the single-player fold rotates at most ``REFACTOR_ROWS`` - 1 rows.
+    """
+
+    BATCH_LAST = frozenset({"xtx", "xty", "factor"})
+    REFACTOR_ROWS = 8
 
     def __init__(self, config: RegressionOracleConfig, arm_values: tuple[float, ...]) -> None:
         super().__init__(config, arm_values)
@@ -77,6 +97,10 @@ class ContextualRegressionOracle(RegressionOracle):
         self._n_arm = len(arm_cols[0])
         p = self.n_coef = self._icpt + config.lags + self.n_context + self._n_arm * (1 + len(self._inter))
         self._tri = [(i, j) for i in range(p) for j in range(i + 1)]
+        self._ftri = [(i, j) for i in range(p + 1) for j in range(min(i, p - 1) + 1)]  # the factor's packing
+        # the factor's products: X'X packed, X'y, y'y (column p is y)
+        pairs = [*self._tri, *((i, p) for i in range(p)), (p, p)]
+        self._prod = (np.array([i for i, _ in pairs]), np.array([j for _, j in pairs]))
         # The effect fields (Thompson's sign rule) exist with value arm effects: arm a's features
         # differ from the others' only in O_a and c_j O_a, so its prediction is shared + gamma O_a with
         # gamma = beta_O + sum_j c_j beta_Oj, one linear combination w'beta of the coefficients.
@@ -179,6 +203,31 @@ class ContextualRegressionOracle(RegressionOracle):
 
     # --- state ----------------------------------------------------------------------------------
 
+    def init(self, n: int) -> State:
+        state = super().init(n)
+        factor = np.zeros((len(self._ftri), n))
+        if self.config.ridge:
+            for j in range(self._icpt, self.n_coef):
+                factor[j * (j + 1) // 2 + j] = math.sqrt(self.config.ridge)
+        state["factor"] = factor
+        return state
+
+    def _unpack(self, packed: Any) -> list[list[Any]]:
+        """The factor's packed entries (arrays or floats) as rows 0..p of lists."""
+        low: list[list[Any]] = [[0.0] * self.n_coef for _ in range(self.n_coef + 1)]
+        for k, (i, j) in enumerate(self._ftri):
+            low[i][j] = packed[k]
+        return low
+
+    def _augmented(self, xtx: Any, xty: Any) -> list[list[Any]]:
+        """[[X'X + ridge, X'y]] as rows 0..p (a[i][j], j <= min(i, p - 1)), arrays or floats."""
+        p, ridge = self.n_coef, self.config.ridge
+        a: list[list[Any]] = [[0.0] * p for _ in range(p + 1)]
+        for k, (i, j) in enumerate(self._tri):
+            a[i][j] = xtx[k] + ridge if ridge and i == j and i >= self._icpt else xtx[k]
+        a[p] = [xty[j] for j in range(p)]
+        return a
+
     def update(self, state: State, arms: IntArray, rewards: FloatArray, observed: BoolArray,  # type: ignore[override]
                context: Any = None) -> State:
         m = self.config.lags
@@ -187,13 +236,27 @@ class ContextualRegressionOracle(RegressionOracle):
         y = rewards / self.config.scale
         x = self._x(state["lag"], ctx, self._arm_batch(arms))
         use = observed if self.config.padding == "zero" else observed & (state["filled"] >= m)
-        xtx = np.empty_like(state["xtx"])
-        xty = np.empty_like(state["xty"])
-        for k, (i, j) in enumerate(self._tri):
-            xtx[k] = np.where(use, state["xtx"][k] + x[i] * x[j], state["xtx"][k])
+        everyone = bool(use.all())
+        fit_y = y
+        if not everyone:  # rows not fitted add zeros: X'X, X'y and y'y keep their bits
+            x = [np.where(use, v, 0.0) for v in x]
+            fit_y = np.where(use, y, 0.0)
+        xtx, xty = np.empty_like(state["xtx"]), np.empty_like(state["xty"])
+        tmp = np.empty_like(y)
+        for k, (i, j) in enumerate(self._tri):  # in place: old + x_i x_j
+            np.add(state["xtx"][k], np.multiply(x[i], x[j], out=tmp), out=xtx[k])
         for i in range(self.n_coef):
-            xty[i] = np.where(use, state["xty"][i] + x[i] * y, state["xty"][i])
-        new.update(xtx=xtx, xty=xty, yty=np.where(use, state["yty"] + y * y, state["yty"]), rows=state["rows"] + use)
+            np.add(state["xty"][i], np.multiply(x[i], fit_y, out=tmp), out=xty[i])
+        rows = state["rows"] + use
+        factor = np.empty_like(state["factor"])
+        _rotate(self._unpack(state["factor"]), [*x, fit_y], None if everyone else use, self._unpack(factor))
+        due = use & (rows % self.REFACTOR_ROWS == 0)
+        if due.any():  # afresh from X'X and X'y where this is a REFACTOR_ROWS-th fitted row
+            idx = slice(None) if due.all() else np.flatnonzero(due)
+            fresh = _refactor(self._augmented(xtx[:, idx], xty[:, idx]), self.REL_TOL)
+            for k, (i, j) in enumerate(self._ftri):
+                factor[k, idx] = fresh[i][j]
+        new.update(xtx=xtx, xty=xty, yty=state["yty"] + fit_y * fit_y, rows=rows, factor=factor)
         if m:
             shifted = np.concatenate([y[:, None], state["lag"][:, : m - 1]], axis=1)
             new["lag"] = np.where(observed[:, None], shifted, state["lag"])
@@ -215,15 +278,18 @@ class ContextualRegressionOracle(RegressionOracle):
 
     def fold_one(self, arms: Sequence[int], rewards: Sequence[float], observed: Sequence[bool],  # type: ignore[override]
                  context: Sequence[Sequence[float]] | None = None) -> PlayerState:
-        """``fold`` for one player (``context``: T rows of c floats), on Python floats."""
+        """``fold`` for one player (``context``: T rows of c floats): the batch row's bits. The sums
+        are one numpy accumulation over the fitted rows (the same additions in the same order);
+        the factor is ``_refactor`` at the last multiple of ``REFACTOR_ROWS`` fitted rows, then the
+        rows after it rotated in, on Python floats."""
         if context is None:
             if self.n_context:
                 raise ValueError("this oracle has context features: pass each decision's context")
             context = [[] for _ in arms]
         state = self._mean.fold_one(arms, rewards, observed)
         m, scale, p = self.config.lags, self.config.scale, self.n_coef
-        xtx, xty = [0.0] * len(self._tri), [0.0] * p
-        yty, rows, filled = 0.0, 0, 0
+        fitted: list[list[float]] = []  # [x, y] of every fitted row
+        filled = 0
         lag = [0.0] * m
         for a, r, o, c in zip(arms, rewards, observed, context, strict=True):
             if len(c) != self.n_context:
@@ -232,17 +298,27 @@ class ContextualRegressionOracle(RegressionOracle):
                 continue
             y = r / scale
             if self.config.padding == "zero" or filled >= m:
-                x = self._x_one(lag, c, self._arm_cols[a])
-                for k, (i, j) in enumerate(self._tri):
-                    xtx[k] = xtx[k] + x[i] * x[j]
-                for i in range(p):
-                    xty[i] = xty[i] + x[i] * y
-                yty = yty + y * y
-                rows += 1
+                fitted.append([*self._x_one(lag, c, self._arm_cols[a]), y])
             if m:
                 lag = [y, *lag[: m - 1]]
             filled = min(filled + 1, m)
-        state.update(xtx=xtx, xty=xty, yty=yty, rows=rows, lag=lag, filled=filled)
+        k = len(fitted)
+        rows = np.zeros((k + 1, p + 1))
+        if k:
+            rows[1:] = fitted
+        # sums[r]: the sums over the first r fitted rows (row 0 zeros: 0 + the first product, as update)
+        sums = np.add.accumulate(rows[:, self._prod[0]] * rows[:, self._prod[1]], axis=0)
+        last, n_tri = k - k % self.REFACTOR_ROWS, len(self._tri)
+        if last:
+            at = sums[last].tolist()
+            low = _refactor_floats(self._augmented(at[:n_tri], at[n_tri:-1]), self.REL_TOL)
+        else:
+            low = self._unpack(self.init(1)["factor"][:, 0].tolist())
+        for v in fitted[last:]:
+            _rotate_floats(low, v)
+        flat = sums[k].tolist()
+        state.update(xtx=flat[:n_tri], xty=flat[n_tri:-1], yty=flat[-1], rows=k, lag=lag, filled=filled,
+                     factor=[low[i][j] for i, j in self._ftri])
         return state
 
     # --- estimates ------------------------------------------------------------------------------
@@ -253,8 +329,8 @@ class ContextualRegressionOracle(RegressionOracle):
         ctx = self._check(context, n)
         mean = self._mean.estimate(state, with_stderr)
         xty: list[FloatArray] = list(state["xty"])
-        low, ok = _cholesky(self._matrix(state), self.REL_TOL)
-        beta = _backward(low, _forward(low, xty))
+        low, ok = self._factor(state["factor"], state["xtx"], np.ones(n, dtype=bool))
+        beta = _backward(low, low[p])
         if self.config.ridge == 0.0:
             ok &= state["rows"] > p
         xs = self.arm_x(state["lag"], ctx)
@@ -308,13 +384,7 @@ class ContextualRegressionOracle(RegressionOracle):
         context = self.context_one(context)
         rows: int = state["rows"]
         xty: list[float] = state["xty"]
-        a = [[0.0] * p for _ in range(p)]
-        for k, (i, j) in enumerate(self._tri):
-            a[i][j] = state["xtx"][k]
-        if ridge:
-            for i in range(self._icpt, p):
-                a[i][i] = a[i][i] + ridge
-        low, ok = _cholesky_floats(a, self.REL_TOL)
+        low, ok = self._factor(state["factor"], state["xtx"], True)
         ok = ok and (ridge != 0.0 or rows > p)
         if not ok:
             mean = self._mean.estimate_one(state, with_stderr)
@@ -329,7 +399,7 @@ class ContextualRegressionOracle(RegressionOracle):
             if self._effect:
                 return PlayerEstimate(value, mean.stderr, mean.dof, mean.count, 0.0, math.inf, 0)
             return PlayerEstimate(value, mean.stderr, mean.dof, mean.count, None, None, 0, arm_cov=self.zero_cov())
-        beta = _backward(low, _forward(low, xty))
+        beta = _backward(low, low[p])
         xs = self.arm_x_one(state["lag"], context)
         value = [_dot(x, beta) * scale for x in xs]
         count: list[int] = state["count"]
@@ -355,6 +425,15 @@ class ContextualRegressionOracle(RegressionOracle):
         else:
             effect = (beta[p - 1] * scale, math.sqrt(sigma2) / low[p - 1][p - 1] * scale, resid_dof)
         return PlayerEstimate(value, stderr, [resid_dof] * self.n_arms, count, *effect)
+
+    def _factor(self, packed: Any, xtx: Any, ok: Any) -> tuple[list[list[Any]], Any]:
+        """The state's factor as rows 0..p (row p: z) with ``linalg._usable``'s pivot check against
+        the diagonal of X'X + ridge; batch (``ok``: (n,) of True) or one player (floats, True)."""
+        ridge, diag = self.config.ridge, []
+        for j in range(self.n_coef):
+            a = xtx[j * (j + 1) // 2 + j]
+            diag.append(a + ridge if ridge and j >= self._icpt else a)
+        return _usable(self._unpack(packed), diag, self.REL_TOL, ok)
 
     def zero_cov(self) -> list[list[float]]:
         """``arm_cov`` where the fit is not used: zeros."""

@@ -131,3 +131,117 @@ def _dot(a: list[Vec], b: list[Vec]) -> Vec:
     for i in range(1, len(a)):
         total = total + a[i] * b[i]
     return total
+
+
+# --- the running factor of the contextual oracle ---------------------------------------------------
+# The factor of the augmented normal matrix [[A, X'y], [y'X, .]] (A = X'X + the ridge): rows 0..p,
+# columns 0..p-1 (row p is z = L^-1 X'y; the corner is never formed). ``_rotate`` adds one row
+# [x, y] by Givens rotations (L L' + v v' = L' L'' exactly in exact arithmetic), ``_refactor``
+# computes it afresh; each has its Python-float mirror (the same IEEE operations in the same order).
+
+
+def _rotate(low: list[list[Vec]], v: list[Vec], gate: BoolArray | None, out: list[list[Vec]]) -> None:
+    """Rotate the row ``v`` (p + 1 entries, each (n,)) into the augmented factor ``low``, writing
+    the new factor into the arrays ``out`` (the same layout; may not alias ``low``). Column j:
+    r = sqrt(L_jj^2 + v_j^2), c = L_jj / r, s = v_j / r; L_ij <- c L_ij + s v_i, v_i <- c v_i -
+    s L_ij. Where r = 0 (an empty column) or ``gate`` is False the rotation is the identity
+    (c = 1, s = 0). The arithmetic is in place (``out=``), the same operations as the expressions."""
+    p = len(low) - 1
+    work = np.array(v)  # (p + 1, n): the row being rotated, owned here
+    tmp = np.empty_like(work[0])
+    mul, add, sub = np.multiply, np.add, np.subtract
+    for j in range(p):
+        d, vj = low[j][j], work[j]
+        r2 = d * d + vj * vj
+        rot = r2 > 0.0 if gate is None else (r2 > 0.0) & gate
+        r = np.sqrt(np.where(rot, r2, 1.0))
+        c = np.where(rot, d / r, 1.0)
+        s = np.where(rot, vj / r, 0.0)
+        np.copyto(out[j][j], np.where(rot, r, d))
+        for i in range(j + 1, p + 1):
+            lij, vi, o = low[i][j], work[i], out[i][j]
+            add(mul(c, lij, out=o), mul(s, vi, out=tmp), out=o)
+            if j + 1 < p:
+                sub(mul(c, vi, out=vi), mul(s, lij, out=tmp), out=vi)
+
+
+def _rotate_floats(low: list[list[float]], v: list[float]) -> None:
+    """``_rotate`` of one row on Python floats (every row used: no gate)."""
+    p = len(low) - 1
+    v = list(v)
+    for j in range(p):
+        lj = low[j]
+        d, vj = lj[j], v[j]
+        r2 = d * d + vj * vj
+        if r2 > 0.0:
+            r = math.sqrt(r2)
+            c, s = d / r, vj / r
+            lj[j] = r
+        else:
+            c, s = 1.0, 0.0
+        last = j + 1 >= p
+        for i in range(j + 1, p + 1):
+            li = low[i]
+            lij, vi = li[j], v[i]
+            li[j] = c * lij + s * vi
+            if not last:
+                v[i] = c * vi - s * lij
+
+
+def _refactor(a: list[list[Vec]], rel_tol: float) -> list[list[Vec]]:
+    """The augmented factor of ``a`` (rows 0..p, a[i][j] for j <= min(i, p - 1), each (n,)) afresh:
+    ``_cholesky``'s operations, except that a column whose pivot falls below ``rel_tol`` times its
+    diagonal entry is dropped (zero), so that later rotations build it from the rows to come."""
+    p = len(a) - 1
+    low: list[list[Vec]] = [[0.0] * p for _ in range(p + 1)]
+    for j in range(p):
+        s = a[j][j]
+        for k in range(j):
+            s = s - low[j][k] * low[j][k]
+        good = s > rel_tol * a[j][j]
+        d = _pivot(good, s)
+        low[j][j] = np.where(good, d, 0.0)
+        for i in range(j + 1, p + 1):
+            s = a[i][j]
+            for k in range(j):
+                s = s - low[i][k] * low[j][k]
+            low[i][j] = np.where(good, s / d, 0.0)
+    return low
+
+
+def _refactor_floats(a: list[list[float]], rel_tol: float) -> list[list[float]]:
+    """``_refactor`` of one matrix on Python floats."""
+    p = len(a) - 1
+    low = [[0.0] * p for _ in range(p + 1)]
+    for j in range(p):
+        lj = low[j]
+        s = a[j][j]
+        for k in range(j):
+            s = s - lj[k] * lj[k]
+        good = s > rel_tol * a[j][j]
+        d = math.sqrt(s) if good else 1.0
+        lj[j] = d if good else 0.0
+        for i in range(j + 1, p + 1):
+            li = low[i]
+            s = a[i][j]
+            for k in range(j):
+                s = s - li[k] * lj[k]
+            li[j] = s / d if good else 0.0
+    return low
+
+
+def _usable(low: list[list[Vec]], diag: list[Vec], rel_tol: float, ok: Vec) -> tuple[list[list[Vec]], Vec]:
+    """A running factor checked as ``_cholesky`` checks its pivots: usable where every L_jj^2 is
+    above ``rel_tol`` times ``diag[j]`` (the matrix's diagonal entry); a pivot that is not is
+    replaced by 1 (such rows must not be used). Batch (``ok`` an (n,) array of True, modified
+    lists returned) or one matrix (floats, ``ok`` True)."""
+    for j in range(len(diag)):
+        d = low[j][j]
+        good = d * d > rel_tol * diag[j]
+        if isinstance(good, np.ndarray):
+            low[j][j] = np.where(good, d, 1.0)
+            ok = ok & good
+        elif not good:
+            low[j][j] = 1.0
+            ok = False
+    return low, ok

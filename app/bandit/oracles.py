@@ -36,8 +36,9 @@ __all__ = ["Estimate", "MeanOracle", "Oracle", "PlayerEstimate", "PlayerState", 
 Oracle = MeanOracle | RegressionOracle
 
 
-# The state keys stored feature-major, with the batch axis last (the regression oracle's X'X and X'y).
-_BATCH_LAST = frozenset({"xtx", "xty"})
+# The state keys stored feature-major, with the batch axis last (the regression oracle's X'X and X'y,
+# the contextual one's factor too).
+_BATCH_LAST = frozenset({"xtx", "xty", "factor"})
 
 
 def where_rows(rows: BoolArray, a: State, b: State) -> State:

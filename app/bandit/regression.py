@@ -81,8 +81,8 @@ class RegressionOracle:
         return state
 
     def rows(self, state: State, idx: IntArray) -> State:
-        """The state of the rows ``idx`` (a copy); X'X and X'y hold the players on their last axis."""
-        return {key: v[:, idx] if key in ("xtx", "xty") else v[idx] for key, v in state.items()}
+        """The state of the rows ``idx`` (a copy); the ``BATCH_LAST`` entries hold the players on their last axis."""
+        return {key: v[:, idx] if key in self.BATCH_LAST else v[idx] for key, v in state.items()}
 
     def _features(self, lag: FloatArray, arm_value: FloatArray) -> list[FloatArray]:
         """The p feature vectors, each of shape (n,), for lags (n, m) and arm values (n,)."""

@@ -44,7 +44,7 @@ def _players(seed: int, n: int, t: int, spread: float = 0.0) -> tuple[Any, Any, 
 
 
 def _permute(state: dict[str, Any], perm: Any) -> dict[str, Any]:
-    return {k: (v[:, perm] if k in ("xtx", "xty") else v[perm]) for k, v in state.items()}
+    return {k: (v[:, perm] if k in ("xtx", "xty", "factor") else v[perm]) for k, v in state.items()}
 
 
 ORACLES = [{"kind": "mean"}, {"kind": "regression"}, {"kind": "regression", "lags": 2, "ridge": 0.5},

@@ -114,7 +114,7 @@ def _batch(hist: list[tuple[list[int], list[float], list[bool]]]) -> tuple[Any, 
 def _assert_state_row(one: dict[str, Any], batch: State, b: int) -> None:
     assert set(one) == set(batch)
     for key, value in batch.items():
-        row = value[:, b] if key in ("xtx", "xty") else value[b]
+        row = value[:, b] if key in ("xtx", "xty", "factor") else value[b]
         if row.dtype == np.float64:
             assert _bits(one[key]) == row.tobytes(), key
         else:
