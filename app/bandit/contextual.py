@@ -40,7 +40,9 @@ from app.bandit.estimates import (
 from app.bandit.linalg import (
     _backward,
     _dot,
+    _dots_shared,
     _forward,
+    _quads_shared,
     _refactor,
     _refactor_floats,
     _rotate,
@@ -71,15 +73,11 @@ def regression_oracle(config: RegressionOracleConfig, arm_values: tuple[float, .
 
 
 class ContextualRegressionOracle(RegressionOracle):
-    """The regression oracle over lags, context and the arm; see the module docstring.
-
-    Besides the paper oracle's state it keeps ``factor`` (batch axis last): the lower Cholesky
-    factor of the augmented normal matrix [[X'X + ridge, X'y], [y'X, .]], rows 0..p by columns
-    0..p-1 packed row by row (row p is z = L^-1 X'y, so beta = L'^-1 z). Each fitted row is
-    rotated into it (``linalg._rotate``, O(p^2)) instead of refactoring X'X every day (O(p^3)), and
-    it is computed afresh from X'X and X'y (``linalg._refactor``) at every ``REFACTOR_ROWS``-th
-    fitted row, so that the single-player fold rotates at most ``REFACTOR_ROWS`` - 1 rows.
-    """
+    """The regression oracle over lags, context and the arm (the module docstring). Its state also
+    holds ``factor`` (batch axis last): the lower Cholesky factor of [[X'X + ridge, X'y], [y'X, .]],
+    rows 0..p x columns 0..p-1 packed by rows (row p: z = L^-1 X'y, so beta = L'^-1 z). Each fitted
+    row is rotated in (``linalg._rotate``, O(p^2)); at every ``REFACTOR_ROWS``-th fitted row it is
+    computed afresh (``linalg._refactor``), so the single-player fold rotates at most 7 rows."""
 
     BATCH_LAST = frozenset({"xtx", "xty", "factor"})
     REFACTOR_ROWS = 8
@@ -106,6 +104,10 @@ class ContextualRegressionOracle(RegressionOracle):
         # gamma = beta_O + sum_j c_j beta_Oj, one linear combination w'beta of the coefficients.
         self._effect = config.arm_effects == "value"
         self._o = p - 1 - len(self._inter)  # beta_O's index (value arm effects)
+        self._shared = p - self._n_arm * (1 + len(self._inter))  # the features every arm shares
+        # refactored at every row without features (then the paper oracle's numbers bit for bit)
+        self._every = self.REFACTOR_ROWS if config.contextual else 1
+        self._arm_zero = [[v == 0.0 for v in cols] * (1 + len(self._inter)) for cols in arm_cols]
 
     # --- features -------------------------------------------------------------------------------
 
@@ -205,11 +207,8 @@ class ContextualRegressionOracle(RegressionOracle):
 
     def init(self, n: int) -> State:
         state = super().init(n)
-        factor = np.zeros((len(self._ftri), n))
-        if self.config.ridge:
-            for j in range(self._icpt, self.n_coef):
-                factor[j * (j + 1) // 2 + j] = math.sqrt(self.config.ridge)
-        state["factor"] = factor
+        state["factor"] = np.zeros((len(self._ftri), n))  # the ridge's factor: sqrt(ridge) off the intercept
+        state["factor"][[j * (j + 1) // 2 + j for j in range(self._icpt, self.n_coef)]] = math.sqrt(self.config.ridge)
         return state
 
     def _unpack(self, packed: Any) -> list[list[Any]]:
@@ -234,7 +233,8 @@ class ContextualRegressionOracle(RegressionOracle):
         ctx = self._check(context, arms.shape[0])
         new = self._mean.update(state, arms, rewards, observed)
         y = rewards / self.config.scale
-        x = self._x(state["lag"], ctx, self._arm_batch(arms))
+        # column-major copies: contiguous feature columns make the products below faster
+        x = self._x(np.asfortranarray(state["lag"]), np.asfortranarray(ctx), self._arm_batch(arms))
         use = observed if self.config.padding == "zero" else observed & (state["filled"] >= m)
         everyone = bool(use.all())
         fit_y = y
@@ -248,9 +248,10 @@ class ContextualRegressionOracle(RegressionOracle):
         for i in range(self.n_coef):
             np.add(state["xty"][i], np.multiply(x[i], fit_y, out=tmp), out=xty[i])
         rows = state["rows"] + use
-        factor = np.empty_like(state["factor"])
-        _rotate(self._unpack(state["factor"]), [*x, fit_y], None if everyone else use, self._unpack(factor))
-        due = use & (rows % self.REFACTOR_ROWS == 0)
+        factor = np.empty_like(state["factor"]) if self._every > 1 else state["factor"].copy()
+        if self._every > 1:
+            _rotate(self._unpack(state["factor"]), [*x, fit_y], None if everyone else use, self._unpack(factor))
+        due = use & (rows % self._every == 0)
         if due.any():  # afresh from X'X and X'y where this is a REFACTOR_ROWS-th fitted row
             idx = slice(None) if due.all() else np.flatnonzero(due)
             fresh = _refactor(self._augmented(xtx[:, idx], xty[:, idx]), self.REL_TOL)
@@ -308,7 +309,7 @@ class ContextualRegressionOracle(RegressionOracle):
             rows[1:] = fitted
         # sums[r]: the sums over the first r fitted rows (row 0 zeros: 0 + the first product, as update)
         sums = np.add.accumulate(rows[:, self._prod[0]] * rows[:, self._prod[1]], axis=0)
-        last, n_tri = k - k % self.REFACTOR_ROWS, len(self._tri)
+        last, n_tri = k - k % self._every, len(self._tri)
         if last:
             at = sums[last].tolist()
             low = _refactor_floats(self._augmented(at[:n_tri], at[n_tri:-1]), self.REL_TOL)
@@ -334,7 +335,7 @@ class ContextualRegressionOracle(RegressionOracle):
         if self.config.ridge == 0.0:
             ok &= state["rows"] > p
         xs = self.arm_x(state["lag"], ctx)
-        value = np.stack([_dot(x, beta) * scale for x in xs], axis=1)
+        value = np.stack([v * scale for v in _dots_shared(xs, beta, self._shared)], axis=1)
         stderr: FloatArray | None = None
         dof: IntArray | None = None
         effect: tuple[Any, Any, Any] = (None, None, None)
@@ -343,10 +344,7 @@ class ContextualRegressionOracle(RegressionOracle):
             resid_dof = state["rows"] - p
             rss = state["yty"] - _dot(xty, beta)
             sigma2 = np.maximum(rss, 0.0) / np.where(resid_dof > 0, resid_dof, 1)
-            cols = []
-            for x in xs:
-                z = _forward(low, x)
-                cols.append(np.sqrt(sigma2 * _dot(z, z)) * scale)
+            cols = [np.sqrt(sigma2 * q) * scale for q in _quads_shared(low, xs, self._shared, self._arm_zero)]
             stderr = np.where((resid_dof > 0)[:, None], np.stack(cols, axis=1), np.inf)
             dof = np.repeat(resid_dof[:, None], self.n_arms, axis=1)
             if self._effect:
@@ -401,17 +399,15 @@ class ContextualRegressionOracle(RegressionOracle):
             return PlayerEstimate(value, mean.stderr, mean.dof, mean.count, None, None, 0, arm_cov=self.zero_cov())
         beta = _backward(low, low[p])
         xs = self.arm_x_one(state["lag"], context)
-        value = [_dot(x, beta) * scale for x in xs]
+        value = [v * scale for v in _dots_shared(xs, beta, self._shared)]
         count: list[int] = state["count"]
         if not with_stderr:
             return PlayerEstimate(value, None, None, count)
         resid_dof = rows - p
         rss = state["yty"] - _dot(xty, beta)
         sigma2 = _maximum(rss, 0.0) / (resid_dof if resid_dof > 0 else 1)
-        stderr = []
-        for x in xs:
-            z = _forward(low, x)
-            stderr.append(math.sqrt(sigma2 * _dot(z, z)) * scale if resid_dof > 0 else math.inf)
+        quads = _quads_shared(low, xs, self._shared, self._arm_zero)
+        stderr = [math.sqrt(sigma2 * q) * scale if resid_dof > 0 else math.inf for q in quads]
         if not self._effect:  # indicator arm effects: the arms' contrast scale matrix
             cov = self.arm_cov(low, sigma2, list(context), 0.0) if resid_dof > 0 else self.zero_cov()
             return PlayerEstimate(value, stderr, [resid_dof] * self.n_arms, count, None, None,

@@ -245,3 +245,52 @@ def _usable(low: list[list[Vec]], diag: list[Vec], rel_tol: float, ok: Vec) -> t
             low[j][j] = 1.0
             ok = False
     return low, ok
+
+
+# --- several right-hand sides that share their first entries (every arm's features) ---------------
+
+
+def _dots_shared(xs: list[list[Vec]], beta: list[Vec], s0: int) -> list[Vec]:
+    """``_dot(x, beta)`` for every x of ``xs`` (the same sums), whose first ``s0`` entries are the
+    same for all: their part of the sum once."""
+    if not s0:
+        return [_dot(x, beta) for x in xs]
+    head = _dot(xs[0][:s0], beta[:s0])
+    out = []
+    for x in xs:
+        total = head
+        for i in range(s0, len(beta)):
+            total = total + x[i] * beta[i]
+        out.append(total)
+    return out
+
+
+def _quads_shared(low: list[list[Vec]], xs: list[list[Vec]], s0: int, zero: list[list[bool]]) -> list[Vec]:
+    """|L^-1 x|^2 for every x of ``xs`` (``_forward`` then ``_dot``: the same operations), whose
+    first ``s0`` entries are the same for all: those rows solved once, and a later row's sum over
+    them once for all the x whose entry there is zero (``zero[a][i - s0]``: x_a's is 0)."""
+    if not s0:
+        return [_dot(z, z) for z in (_forward(low, x) for x in xs)]
+    p = len(xs[0])
+    head = _forward(low, xs[0][:s0])
+    hh = _dot(head, head)
+    at_zero: dict[int, Vec] = {}
+    out = []
+    for a, x in enumerate(xs):
+        z, q = list(head), hh
+        for i in range(s0, p):
+            flat = zero[a][i - s0]
+            if flat and i in at_zero:
+                t = at_zero[i]
+            else:
+                t = x[i]
+                for k in range(s0):
+                    t = t - low[i][k] * head[k]
+                if flat:
+                    at_zero[i] = t
+            for k in range(s0, i):
+                t = t - low[i][k] * z[k]
+            z.append(t / low[i][i])
+            q = q + z[i] * z[i]
+        out.append(q)
+    return out
