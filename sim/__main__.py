@@ -369,7 +369,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--refresh-days", type=int, default=1, help="cohort mode: the prior's refresh period")
     p.add_argument("--enroll-days", type=int, default=1, help="cohort mode: each cohort enrolls over this many days")
     p.add_argument("--context", action="store_true", help="the contextual stationary simulator (sim/context.py); "
-                   "strategies may name contextual cells, e.g. egreedy_reg:indicator:weekend (sim context's names)")
+                   "strategies may name contextual cells (sim context's names): egreedy_reg:indicator (the three "
+                   "features, indicator arm effects), egreedy_reg:indicator:weekend (and the weekend interaction)")
     p.add_argument("--json")
     p.set_defaults(func=cmd_bench)
 
