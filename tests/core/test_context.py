@@ -146,6 +146,48 @@ def test_generic_fit_without_context_agrees_with_the_paper_oracle(oracle: dict[s
     assert np.array_equal(e1.dof, e2.dof)  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize(("ridge", "padding"), [(0.0, "zero"), (0.01, "skip")])
+def test_the_running_factor_is_the_least_squares_fit(ridge: float, padding: str) -> None:
+    """The contextual oracle's running factor (each fitted row rotated in, a refactor at every
+    REFACTOR_ROWS-th fitted row, an empty column dropped until it fills) gives the direct solution
+    of the normal equations, and the single-player fold and estimate its bits; an arm not played
+    yet leaves the unpenalized fit unused, and once played (across refactors) the fit is usable."""
+    features = [FEATURES[0], {"name": "weekend", "kind": "binary", "missing": False}]
+    cfg = RegressionOracleConfig(lags=2, ridge=ridge, padding=padding, context=features, arm_effects="indicator",
+                                 interactions=["weekend"])
+    oracle = ContextualRegressionOracle(cfg, (-0.2, -0.1, 0.0))
+    p, rng = oracle.n_coef, np.random.default_rng(5)
+    n = 5
+    arms, rewards, observed = _history(rng, n, 45)
+    arms[:, :20] %= 2  # arm 3 first played on day 21: its columns stay empty over two refactors
+    ctx = np.stack([rng.uniform(-10.0, 40.0, (n, 45)), (rng.random((n, 45)) < 0.3).astype(float)], axis=2)
+    for t in (8, 15, 16, 19, 24, 45):
+        state = oracle.fold(arms[:, :t], rewards[:, :t], observed[:, :t], ctx[:, :t])
+        est = oracle.estimate(state, True, ctx[:, t - 1])
+        for b in range(n):
+            one = oracle.fold_one(arms[b, :t].tolist(), rewards[b, :t].tolist(), observed[b, :t].tolist(),
+                                  ctx[b, :t].tolist())
+            assert np.asarray(one["factor"]).tobytes() == state["factor"][:, b].tobytes()
+            got = oracle.estimate_one(one, True, ctx[b, t - 1].tolist())
+            assert np.asarray(got.value).tobytes() == est.value[b].tobytes()
+            assert np.asarray(got.stderr).tobytes() == est.stderr[b].tobytes()  # type: ignore[index]
+        a = np.zeros((n, p, p))
+        for i in range(p):
+            for j in range(i + 1):
+                a[:, i, j] = a[:, j, i] = state["xtx"][i * (i + 1) // 2 + j]
+        a += np.diag([0.0] + [ridge] * (p - 1))
+        ev = np.linalg.eigvalsh(a)
+        usable = (ev[:, 0] > 1e-12 * ev[:, -1]) & ((state["rows"] > p) | (ridge > 0.0))  # empty columns: 0
+        assert usable.any() or t <= 20
+        if ridge == 0.0:  # an unused fit decides on the means (no residual dof in the effect field)
+            assert np.array_equal(est.effect_dof > 0, usable)  # type: ignore[operator]
+        beta = np.linalg.solve(a[usable], state["xty"][:, usable].T[..., None])[..., 0]
+        xs = oracle.arm_x(state["lag"][usable], ctx[usable, t - 1])
+        direct = np.stack([sum(x[i] * beta[:, i] for i in range(p)) for x in xs], axis=1) * cfg.scale
+        np.testing.assert_allclose(est.value[usable], direct, rtol=1e-7)
+    assert usable.all()  # day 45: arm 3's columns, empty over the first refactors, are in every fit
+
+
 @pytest.mark.parametrize(("missing", "ridge"), [(False, 0.0), ("indicator", 1e-6)])
 def test_a_middle_arm_best_in_one_context(missing: Any, ridge: float) -> None:
     """Indicator arm effects with an interaction: the fit finds the best arm of each context,
