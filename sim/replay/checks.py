@@ -3,6 +3,8 @@ summary (``summarize``)."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import numpy.typing as npt
 
@@ -32,18 +34,13 @@ def core_check(result: CellReplay) -> tuple[int, list[str]]:
     for j, log in enumerate(result.logs):
         pid = str(result.run_ids[j])
         keys = player_keys(result.seed, [pid])
-        arms_all = np.array([d.arm for d in log], dtype=np.int64)
-        steps_all = np.array([0.0 if d.steps is None else float(d.steps) for d in log])
-        cols = (np.array([policy.encode_context(d.context) for d in log], dtype=np.float64)
-                .reshape(1, len(log), policy.context_columns) if policy.contextual else None)
+        states = _prefix_states(policy, log)
         for t, dec in enumerate(log):
-            observed = np.array(dec.known_before, dtype=bool).reshape(1, t)
-            rewards = np.where(observed[0], steps_all[:t], 0.0).reshape(1, t)
-            state = policy.fold(arms_all[:t].reshape(1, t), rewards, observed,
-                                None if cols is None else cols[:, :t])
+            state = policy.rows(states, np.array([t]))
             prior = result.prior_of(dec.prior_snapshot_id) if result.pooled else None
-            want = policy.decide(state, t + 1, *policy.draws(keys, t + 1), prior=prior,
-                                 context=None if cols is None else cols[:, t])
+            today = (np.array([policy.encode_context(dec.context)], dtype=np.float64)
+                     if policy.contextual else None)
+            want = policy.decide(state, t + 1, *policy.draws(keys, t + 1), prior=prior, context=today)
             assert want.probabilities is not None and want.propensity is not None
             total += 1
             probabilities = tuple(want.probabilities[0].tolist())
@@ -60,6 +57,28 @@ def core_check(result: CellReplay) -> tuple[int, list[str]]:
                     f"p={float(want.propensity[0])} probabilities={probabilities} reason={reason}"
                 )
     return total, mismatches
+
+
+def _prefix_states(policy: Policy, log: list[Any]) -> Any:
+    """The core's state before each of a player's decisions, as one batch (row t: the state for
+    study day t + 1): every prefix folded at once, row t holding the first t days with the rewards
+    known before decision t and its later days as not observed (a day without a reward leaves the
+    state as it is, so the row is the fold of the prefix alone; core_check's bit-for-bit
+    comparison with the service would show it otherwise)."""
+    n = len(log)
+    width = max(n - 1, 0)
+    arms = np.tile(np.array([d.arm for d in log[:width]], dtype=np.int64), (n, 1))
+    steps = np.array([0.0 if d.steps is None else float(d.steps) for d in log[:width]])
+    observed = np.zeros((n, width), dtype=bool)
+    for t, dec in enumerate(log):
+        observed[t, :t] = np.array(dec.known_before, dtype=bool)
+    rewards = np.where(observed, steps[None, :], 0.0)
+    cols = None
+    if policy.contextual:
+        days = np.array([policy.encode_context(d.context) for d in log[:width]], dtype=np.float64)
+        cols = np.broadcast_to(days.reshape(1, width, policy.context_columns),
+                               (n, width, policy.context_columns)).copy()
+    return policy.fold(arms, rewards, observed, cols)
 
 
 def summarize(rewards: FloatArray, last: int = 7) -> dict[str, float]:
