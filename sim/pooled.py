@@ -33,10 +33,14 @@ __all__ = ["PERSONALIZED", "POOLED_STRATEGIES", "Bound", "cohort_bound", "cohort
 POOLED_STRATEGIES = (*STRATEGIES, "thompson")
 POOLING = PoolingConfig(kind="empirical_bayes")
 # Personalizing cells, "<strategy>:<pooling model>[:<min_players>]": the knowledge gradient
-# with the study's horizon ("kg", or "kg<days>" for another horizon), the greedy choice
+# with the study's horizon ("kg", or "kg<days>" for another horizon; "kgm<pulls>": KG(*) looking
+# ahead up to <pulls> observations at once; a suffix "p<day>": a uniformly random pilot pull on
+# that study day of each player), the greedy choice
 # (epsilon-greedy at 0), UCBT or Thompson sampling (their defaults) over a mean-oracle
 # posterior ("arms" / "effects" / "levels") or over the regression oracle's pooled coefficients
-# ("reg-indicator": one 0/1 effect per arm; "reg-value": the paper's O_a column; optional
+# ("reg-indicator": one 0/1 effect per arm; "reg-value": the paper's O_a column; "reg-resid":
+# indicator effects with the lag-adjusted random-effects prior, PoolingConfig.coefficients
+# "residuals", padding "skip"; optional
 # "-l<lags>" (default the paper's 7), "-r<ridge>" (default REG_RIDGE), "-ref<arm>" (default
 # REG_REFERENCE) and "-every" (PoolingConfig.coefficients "every"; default "identified")), with no forced phase (a
 # new player starts on what the population's prior says is best); min_players (default 2)
@@ -47,10 +51,11 @@ PERSONALIZED = ("kg:arms:100", "kg:effects:100", "greedy:effects:100")
 # rows (the unpulled arm's effect at 0 with a huge variance), see docs/pooling.md.
 REG_RIDGE = 1e-3
 _PERSONAL_STRATEGY = {"kg": lambda sim, h: {"kind": "kg", "horizon": h or sim.horizon},
+                      "kgm": lambda sim, m: {"kind": "kg", "horizon": sim.horizon, "pulls": m},
                       "greedy": lambda sim, h: {"kind": "egreedy", "epsilon": 0.0},
                       "ucbt": lambda sim, h: {"kind": "ucbt"}, "thompson": lambda sim, h: {"kind": "thompson"}}
-_STRATEGY_NAME = re.compile(r"^(kg|greedy|ucbt|thompson)(\d*)$")
-_REG_MODEL = re.compile(r"^reg-(indicator|value)(?:-l(\d+))?(?:-r([0-9.e+-]+))?(?:-ref([ABC]))?(-every)?$")
+_STRATEGY_NAME = re.compile(r"^(kgm|kg|greedy|ucbt|thompson)(\d*)(?:p(\d+))?$")
+_REG_MODEL = re.compile(r"^reg-(indicator|value|resid)(?:-l(\d+))?(?:-r([0-9.e+-]+))?(?:-ref([ABC]))?(-every)?$")
 # The indicator cells' reference arm (no indicator; the intercept is its level): the arm most
 # players play, the population-best C, so that a player who plays only it has its coefficients
 # identified (relative to A, only players who pulled A and the other arm would inform B's).
@@ -64,13 +69,18 @@ def personalized_oracle(model: str) -> tuple[RegressionOracleConfig, str] | None
     if found is None:
         return None
     effects, lags, ridge, ref, every = found.groups()
+    resid = effects == "resid"
+    if resid and every:
+        raise ValueError("reg-resid has its own coefficients")
+    effects = "indicator" if resid else effects
     if ref and effects != "indicator":
         raise ValueError("a reference arm needs indicator arm effects")
     reference = ARM_NAMES.index(ref or REG_REFERENCE) if effects == "indicator" else 0
     oracle = RegressionOracleConfig.model_validate(
         {"kind": "regression", "arm_effects": effects, "lags": int(lags) if lags else 7,
-         "ridge": float(ridge) if ridge else REG_RIDGE, "reference_arm": reference})
-    return oracle, "every" if every else "identified"
+         "ridge": float(ridge) if ridge else REG_RIDGE, "reference_arm": reference,
+         **({"padding": "skip"} if resid else {})})
+    return oracle, "residuals" if resid else "every" if every else "identified"
 
 
 def personalized_cell(name: str, sim: Simulator) -> Cell:
@@ -82,7 +92,8 @@ def personalized_cell(name: str, sim: Simulator) -> Cell:
     except ValueError:
         reg, kind = None, None
     known = reg is not None or model in ("arms", "effects", "levels")
-    if kind is None or (kind.group(2) and kind.group(1) != "kg") or not known or len(rest) > 1 or (
+    if kind is None or (kind.group(2) and kind.group(1) not in ("kg", "kgm")) or (
+            kind.group(1) == "kgm" and not kind.group(2)) or not known or len(rest) > 1 or (
             rest and not rest[0].isdigit()):
         raise ValueError(f"unknown personalizing cell {name!r} (strategy:model[:min_players], e.g. kg:arms:100, "
                          "greedy:reg-indicator-l7:100)")
@@ -91,7 +102,12 @@ def personalized_cell(name: str, sim: Simulator) -> Cell:
                                "min_players": int(rest[0]) if rest else 2}
     if reg is not None:
         pooling["coefficients"] = reg[1]
-    config = BanditConfig(arm_values=ARM_VALUES, strategy=_PERSONAL_STRATEGY[kind.group(1)](sim, horizon),
+    strategy_config = _PERSONAL_STRATEGY[kind.group(1)](sim, horizon)
+    if kind.group(3):
+        if strategy_config["kind"] != "kg":
+            raise ValueError(f"a pilot day needs the knowledge gradient: {name!r}")
+        strategy_config["pilot_day"] = int(kind.group(3))
+    config = BanditConfig(arm_values=ARM_VALUES, strategy=strategy_config,
                           oracle=reg[0] if reg is not None else MeanOracleConfig(), forced_pulls=0,
                           pooling=PoolingConfig.model_validate(pooling))
     return Cell(name, sim, config)

@@ -126,10 +126,23 @@ class KnowledgeGradientConfig(_StrictConfig):
     observation's standard deviation). Exploration therefore fades as the study's end nears and
     stops on its last day (the arm with the best estimate). Deterministic: the decision's
     distribution is the argmax's (ties shared), exact.
+
+    ``pulls`` > 1 (KG(*), Frazier and Powell 2010): the bonus is the best, over m = 1, 2, 4, ...
+    up to ``pulls`` (and the days left), of (days left after the m observations) / m times the
+    gain of m observations at once (s~ with noise_a^2 / m): one observation of a noisy arm may be
+    worth nothing while a few are worth their cost, which the one-step gradient cannot see.
+    ``pulls`` 1 is the one-step score above, bit for bit.
+
+    ``pilot_day``: on the player's study day ``pilot_day`` the arm is uniformly random (the
+    explore probability is 1, so the logged distribution is exact), a randomized pilot pull that
+    lets the prior estimate how far players' arm effects spread (``PoolingConfig.coefficients``
+    "residuals" reads the spread from such pulls' contrasts); None (the default): no pilot.
     """
 
     kind: Literal["kg"] = "kg"
     horizon: int = Field(70, ge=1, le=100_000)
+    pulls: int = Field(1, ge=1, le=100_000)
+    pilot_day: int | None = Field(None, ge=1, le=100_000)
 
 
 StrategyConfig = Annotated[
@@ -288,13 +301,20 @@ class PoolingConfig(_StrictConfig):
     of its variance from the data rather than the oracle's ``ridge``), so a player who has not
     pulled every arm still informs the rest, and before ``min_players`` players have fits the
     prior is the stacked fit of all the players' rows with no spread (docs/pooling.md,
-    "Personalization through the regression oracle").
+    "Personalization through the regression oracle"); ``"residuals"`` (indicator arm effects, an
+    intercept, ``padding: "skip"``, no context), the lag-adjusted random-effects model: the
+    population's intercept, lags and arm effects from the stacked fit of every player's rows, the
+    players' lag-adjusted residual means per arm (each player's rows less the population's lag
+    prediction), and from their cross-section the random-effects mean and spread of the
+    intercept and of the arm effects (one spread for all arm effects, estimated on each
+    player's contrast of an arm with its reference arm), the lags shared by every player
+    (``app.bandit.pooling.residuals``; docs/pooling.md, "Lag-adjusted arm effects").
     """
 
     kind: Literal["empirical_bayes"] = "empirical_bayes"
     min_players: int = Field(2, ge=2, le=1_000_000)
     model: Literal["levels", "effects", "arms"] = "levels"
-    coefficients: Literal["every", "identified"] = "every"
+    coefficients: Literal["every", "identified", "residuals"] = "every"
 
 
 # --- a whole bandit ---------------------------------------------------------------------------
@@ -338,6 +358,12 @@ class BanditConfig(_Config):
         if self.pooling is not None and self.pooling.coefficients != "every" and self.oracle.ridge == 0.0:  # type: ignore[union-attr]
             raise ValueError("pooling coefficients \"identified\" needs a ridge > 0 (a player who has not pulled "
                              "every arm has no fit without it)")
+        oracle = self.oracle
+        if self.pooling is not None and self.pooling.coefficients == "residuals" and isinstance(
+                oracle, RegressionOracleConfig) and (oracle.arm_effects != "indicator" or not oracle.intercept
+                                                     or oracle.padding != "skip" or bool(oracle.context)):
+            raise ValueError("pooling coefficients \"residuals\" needs indicator arm effects, an intercept, "
+                             "padding \"skip\" and no context")
         return self
 
     @model_validator(mode="after")

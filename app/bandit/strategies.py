@@ -159,7 +159,9 @@ class KnowledgeGradient:
     An arm without a finite stderr (never or once observed, unpooled) scores +inf, so it is
     tried first. Each arm's one-observation noise is the estimate's ``noise`` where it has one
     (the pooled "effects" posterior), else ``stderr * sqrt(n_a)`` (the mean oracle's sample
-    standard deviation).
+    standard deviation). With ``pulls`` > 1 the bonus is KG(*)'s: the best over m = 1, 2, 4, ...
+    (at most ``pulls`` and the days left) of ((days left) + 1 - m) / m times the gain of m
+    observations (``KnowledgeGradientConfig``).
     """
 
     min_pulls = 0
@@ -170,7 +172,7 @@ class KnowledgeGradient:
         self.config = config
 
     def explore_probability(self, day: int) -> float:
-        return 0.0
+        return 1.0 if day == self.config.pilot_day else 0.0
 
     def scores(self, est: Estimate, day: int) -> FloatArray:
         assert est.stderr is not None
@@ -191,10 +193,19 @@ class KnowledgeGradient:
                 rival = others[0]
                 for o in others[1:]:
                     rival = np.maximum(rival, o)
-                z = -np.abs(value[:, a] - rival) / step[:, a]
+                gap = np.abs(value[:, a] - rival)
+                z = -gap / step[:, a]
                 gain = step[:, a] * (z * special.ndtr(z) + np.exp(-0.5 * z * z) / _SQRT_2PI)
                 gain = np.where(step[:, a] > 0.0, gain, 0.0)
-                out[:, a] = value[:, a] + left * gain
+                bonus = left * gain
+                m = 2
+                while m <= self.config.pulls and m <= left:  # KG(*): m observations at once
+                    step_m = var[:, a] / np.sqrt(var[:, a] + noise2[:, a] / m)
+                    z = -gap / step_m
+                    gain = step_m * (z * special.ndtr(z) + np.exp(-0.5 * z * z) / _SQRT_2PI)
+                    bonus = np.maximum(bonus, np.where(step_m > 0.0, gain, 0.0) * ((left + 1.0 - m) / m))
+                    m *= 2
+                out[:, a] = value[:, a] + bonus
         return np.where(np.isfinite(se) & np.isfinite(value), out, np.inf)
 
     def scores_one(self, est: PlayerEstimate, day: int) -> list[float]:

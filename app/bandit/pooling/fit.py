@@ -99,6 +99,10 @@ def fit_priors(config: BanditConfig, state: State, group: int) -> list[Prior | N
             return _fit_mean_effects(state, group, pooling.min_players, pooling.model == "effects")
         return _fit_mean(state, group, pooling.min_players)
     oracle = regression_oracle(config.oracle, config.arm_values)  # type: ignore[arg-type]
+    if pooling.coefficients == "residuals":
+        from app.bandit.pooling.residuals import fit_residuals  # it builds on this module's sums
+
+        return fit_residuals(oracle, state, group, pooling.min_players)
     return _fit_regression(oracle, state, group, pooling.min_players, pooling.coefficients == "identified")
 
 
