@@ -39,8 +39,15 @@ REG = BanditConfig(arm_values=(-0.2, -0.1, 0.0), strategy={"kind": "kg"}, forced
                    pooling={"kind": "empirical_bayes", "coefficients": "identified"})
 
 
+RESID = BanditConfig(arm_values=(-0.2, -0.1, 0.0), strategy={"kind": "kg", "pulls": 8, "pilot_day": 2}, forced_pulls=0,
+                     oracle={"kind": "regression", "lags": 1, "arm_effects": "indicator", "ridge": 1e-3,
+                             "padding": "skip", "reference_arm": 2},
+                     pooling={"kind": "empirical_bayes", "coefficients": "residuals"})
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("config", [EFFECTS, LEVELS, REG], ids=["kg-effects", "thompson-levels", "kg-reg-indicator"])
+@pytest.mark.parametrize("config", [EFFECTS, LEVELS, REG, RESID],
+                         ids=["kg-effects", "thompson-levels", "kg-reg-indicator", "kgm-reg-resid"])
 def test_each_decision_uses_the_prior_of_everyone_with_data_the_day_before(config: BanditConfig) -> None:
     """Player i (start s_i) decides on calendar day c (study day c - s_i) with fit_prior of every
     cohort player's log up to the end of day c - 1, as the service's daily snapshot would hold it,

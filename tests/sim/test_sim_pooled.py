@@ -125,10 +125,12 @@ def test_unpooled_cells_decide_alike_in_cohort_mode(cohorts: list[CellResult]) -
 
 # personalization through the regression oracle: indicator arm effects, "identified" coefficients
 REG_CELLS = [personalized_cell("greedy:reg-indicator-l1", simulator("pattern", heterogeneity=0.2)),
-             personalized_cell("kg:reg-indicator", simulator("pattern", heterogeneity=0.2))]
+             personalized_cell("kg:reg-indicator", simulator("pattern", heterogeneity=0.2)),
+             personalized_cell("kgm16p3:reg-resid-l1", simulator("pattern", heterogeneity=0.2))]
 
 
-@pytest.mark.parametrize("index", [0, 1, pytest.param(3, marks=pytest.mark.slow), pytest.param(4, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("index", [0, 1, pytest.param(3, marks=pytest.mark.slow), pytest.param(4, marks=pytest.mark.slow),
+                                   pytest.param(5, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("refresh", [1, 3])
 def test_cohort_mode_decides_with_fit_prior_of_the_cohort_states(index: int, refresh: int) -> None:
     """Day t's decisions are the policy's with fit_prior of the cohort's states after the last
@@ -215,6 +217,12 @@ def test_personalizing_cell_names_over_the_regression_oracle() -> None:
     assert every.oracle.reference_arm == 0 and every.pooling.coefficients == "every"  # type: ignore[union-attr]
     assert personalized_cell("greedy:reg-value", sim).config.oracle.arm_effects == "value"  # type: ignore[union-attr]
     assert personalized_cell("thompson:reg-indicator", sim).config.strategy.kind == "thompson"  # the cubature's
-    for bad in ("greedy35:reg-indicator", "kg:reg-value-refC", "kg:reg-both"):
+    resid = personalized_cell("kgm16p8:reg-resid-l7:100", sim).config
+    assert (resid.strategy.pulls, resid.strategy.pilot_day) == (16, 8)  # type: ignore[union-attr]
+    assert (resid.oracle.padding, resid.oracle.arm_effects, resid.oracle.reference_arm) == (  # type: ignore[union-attr]
+        "skip", "indicator", 2)
+    assert resid.pooling is not None and resid.pooling.coefficients == "residuals"
+    for bad in ("greedy35:reg-indicator", "kg:reg-value-refC", "kg:reg-both", "kgm:reg-resid", "greedyp3:arms",
+                "kg:reg-resid-every"):
         with pytest.raises(ValueError):
             personalized_cell(bad, sim)
