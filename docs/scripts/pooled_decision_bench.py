@@ -37,6 +37,8 @@ LEVELS: dict[str, Any] = {"kind": "empirical_bayes"}
 # sim pooled's reg-indicator-l1 cells: one lag, indicator arm effects relative to C, a small ridge
 REG_INDICATOR: dict[str, Any] = {"kind": "regression", "lags": 1, "arm_effects": "indicator", "ridge": 1e-3,
                                  "reference_arm": 2}
+# sim pooled's reg-resid cells: indicator effects relative to C, padding "skip", the same ridge
+REG_RESID: dict[str, Any] = {**REG_INDICATOR, "padding": "skip"}
 # (strategy, oracle, pooling, forced pulls): the personalizing cells of `sim pooled` last.
 PAIRS: list[tuple[dict[str, Any], dict[str, Any], dict[str, Any], int]] = [
     ({"kind": "thompson"}, {"kind": "mean"}, LEVELS, 1),
@@ -48,6 +50,10 @@ PAIRS: list[tuple[dict[str, Any], dict[str, Any], dict[str, Any], int]] = [
     ({"kind": "ucbt"}, {"kind": "mean"}, {"kind": "empirical_bayes", "model": "arms"}, 0),
     ({"kind": "kg"}, REG_INDICATOR, {"kind": "empirical_bayes", "coefficients": "identified", "min_players": 100}, 0),
     ({"kind": "kg"}, REG_INDICATOR, {"kind": "empirical_bayes", "coefficients": "every", "min_players": 100}, 0),
+    ({"kind": "egreedy", "epsilon": 0.0}, {**REG_RESID, "lags": 7},
+     {"kind": "empirical_bayes", "coefficients": "residuals", "min_players": 100}, 0),
+    ({"kind": "kg", "pulls": 16, "pilot_day": 8}, {**REG_RESID, "lags": 7},
+     {"kind": "empirical_bayes", "coefficients": "residuals", "min_players": 100}, 0),
 ]
 
 
@@ -80,7 +86,8 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=400)
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--days", type=int, nargs="+", default=[5, 70])
-    parser.add_argument("--models", nargs="+", default=["levels", "arms", "effects", "reg-identified", "reg-every"],
+    parser.add_argument("--models", nargs="+", default=["levels", "arms", "effects", "reg-identified", "reg-every",
+                                                        "reg-residuals"],
                         help="only the pairs pooling with these models")
     args = parser.parse_args()
     print(f"{'strategy/oracle/model':28} {'days':>4} {'unpooled us':>12} {'pooled us':>10} {'ratio':>6}")
