@@ -91,7 +91,15 @@ PERSONAL = {"strategy": {"kind": "kg", "horizon": 30}, "oracle": {"kind": "mean"
             "pooling": {"kind": "empirical_bayes", "model": "arms"}}
 
 
-@pytest.mark.parametrize("config", [{"pooling": POOLED, **THOMPSON_MEAN}, PERSONAL], ids=["thompson-levels", "kg-arms"])
+# KG(*) with a pilot over the regression oracle's lag-adjusted prior (docs/pooling.md, "Lag-adjusted arm effects")
+RESID = {"strategy": {"kind": "kg", "horizon": 30, "pulls": 8, "pilot_day": 9},
+         "oracle": {"kind": "regression", "lags": 1, "arm_effects": "indicator", "ridge": 1e-3, "reference_arm": 2,
+                    "padding": "skip"},
+         "forced_pulls": 0, "pooling": {"kind": "empirical_bayes", "coefficients": "residuals"}}
+
+
+@pytest.mark.parametrize("config", [{"pooling": POOLED, **THOMPSON_MEAN}, PERSONAL, RESID],
+                         ids=["thompson-levels", "kg-arms", "kgm-reg-resid"])
 def test_refresh_then_decisions_use_and_record_the_snapshot(api: Api, db_url: str, config: dict[str, Any]) -> None:
     body = experiment_body(**config)
     exp_id, key = api.experiment_with_key(**{k: v for k, v in body.items() if k != "name"})
@@ -104,7 +112,8 @@ def test_refresh_then_decisions_use_and_record_the_snapshot(api: Api, db_url: st
     snap = r.json()
     assert snap["pooled"] is True and snap["experiment_id"] == exp_id and snap["config_version"] == 1
     assert snap["players"] == 8 and snap["observations"] == 40
-    assert snap["period"].startswith("manual:") and snap["params"]["params"]["oracle"] == "mean"
+    assert snap["period"].startswith("manual:")
+    assert snap["params"]["params"]["oracle"] == config.get("oracle", {"kind": "mean"})["kind"]
     assert snap["params"]["params"].get("model", "levels") == config["pooling"].get("model", "levels")
     params = _stored_params(db_url, snap["id"])
     assert params is not None and json.loads(params) == snap["params"]

@@ -60,8 +60,14 @@ players, with a positive variance; else ``fit_prior`` gives None and decisions s
 bit for bit. With a prior the forced phase needs only the config's ``forced_pulls`` (a
 strategy's ``min_pulls`` exists to make its own posterior proper, which the prior already is).
 
+**Regression oracle, "residuals"** (``PoolingConfig.coefficients``): the lag-adjusted
+random-effects prior: the stacked fit's dynamics, the players' lag-adjusted residual means per
+arm, the intercept's and the arm effects' random-effects means and spreads from their
+cross-section (``residuals.fit_residuals``; docs/pooling.md, "Lag-adjusted arm effects"); the
+posterior is the ridge posterior above.
+
 The modules: ``prior`` (``Prior``, ``PriorBatch``, ``as_batch``), ``fit`` (``fit_prior``,
-``fit_priors``, the sums over players), ``posterior`` (``posterior``, ``posterior_one``,
+``fit_priors``, the sums over players), ``residuals`` (the "residuals" prior), ``posterior`` (``posterior``, ``posterior_one``,
 ``forced_threshold``).
 """
 
