@@ -129,8 +129,7 @@ REG_CELLS = [personalized_cell("greedy:reg-indicator-l1", simulator("pattern", h
              personalized_cell("kgm16p3:reg-resid-l1", simulator("pattern", heterogeneity=0.2))]
 
 
-@pytest.mark.parametrize("index", [0, 1, pytest.param(3, marks=pytest.mark.slow), pytest.param(4, marks=pytest.mark.slow),
-                                   pytest.param(5, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("index", [0, 1, pytest.param(3, marks=pytest.mark.slow), pytest.param(4, marks=pytest.mark.slow), 5])
 @pytest.mark.parametrize("refresh", [1, 3])
 def test_cohort_mode_decides_with_fit_prior_of_the_cohort_states(index: int, refresh: int) -> None:
     """Day t's decisions are the policy's with fit_prior of the cohort's states after the last
