@@ -169,8 +169,9 @@ def play_enrolled(cell: Cell, shared: Shared, policy: Policy, with_probabilities
                   ) -> Iterator[tuple[Decision, FloatArray]]:
     """``play`` for rolling enrollment (``enroll_days`` > 1, cohort mode): a calendar-day loop in
     which each player plays its study days 1..h from its start day (``enrollment_starts``) on; the
-    players who share a start share the study day and decide as one batch, with the prior fitted
-    at the end of the last refresh day from every player of the cohort with data. Yields the
+    players active on a calendar day decide as one batch, each on its own study day
+    (``Policy.decide``'s per-row days), with the prior fitted at the end of the last refresh day
+    from every player of the cohort with data. Yields the
     decisions by study day, as ``play`` does. A player's context is that of its study day."""
     assert shared.cohort is not None
     steps, adjust = shared.streams[cell.simulator]
@@ -179,7 +180,6 @@ def play_enrolled(cell: Cell, shared: Shared, policy: Policy, with_probabilities
     k = cell.config.n_arms
     ctx = context_columns(cell, shared, policy)
     starts = enrollment_starts(n, shared.cohort, shared.enroll_days)
-    groups = {int(s): np.flatnonzero(starts == s) for s in np.unique(starts)}
     draws = shared.u_draw.get(k) if policy.samples else None
     arms = np.zeros((h, n), dtype=np.int64)
     rewards = np.zeros((h, n))
@@ -189,27 +189,30 @@ def play_enrolled(cell: Cell, shared: Shared, policy: Policy, with_probabilities
     state = policy.init(n)
     prior: PriorBatch | None = None
     for c in range(1, int(starts.max()) + h + 1):  # calendar day c
+        day = c - starts  # each player's study day
+        idx = np.flatnonzero((day >= 1) & (day <= h))
+        t = day[idx]
+        row_ctx = None if ctx is None else ctx[t - 1, idx]
+        whole = idx.size == n
+        d = policy.decide(state if whole else policy.rows(state, idx), t, shared.u_coin[t - 1, idx],
+                          shared.u_pick[t - 1, idx], None if draws is None else draws[t - 1, idx],
+                          None if prior is None else prior if whole else prior.rows(idx),
+                          with_probabilities=with_probabilities, context=row_ctx)
+        mod = shared.moderation.get(cell.simulator)
+        r = cell.simulator.rewards(steps[t - 1, idx], adjust[t - 1, idx], d.arms,
+                                   None if shifts is None else shifts[idx], None if mod is None else mod[t - 1, idx])
+        arms[t - 1, idx], rewards[t - 1, idx], forced[t - 1, idx], reason[t - 1, idx] = d.arms, r, d.forced, d.reason
+        if probs is not None:
+            assert d.probabilities is not None
+            probs[t - 1, idx] = d.probabilities
         today = np.zeros(n, dtype=np.int64)
         observed = np.zeros(n, dtype=bool)
-        today_ctx = None if ctx is None else np.zeros((n, ctx.shape[2]))
-        for s, idx in groups.items():
-            t = c - s
-            if not 1 <= t <= h:
-                continue
-            row_ctx = None if ctx is None else ctx[t - 1, idx]
-            d = policy.decide(policy.rows(state, idx), t, shared.u_coin[t - 1, idx], shared.u_pick[t - 1, idx],
-                              None if draws is None else draws[t - 1, idx], None if prior is None else prior.rows(idx),
-                              with_probabilities=with_probabilities, context=row_ctx)
-            mod = shared.day_moderation(cell.simulator, t)
-            r = cell.simulator.rewards(steps[t - 1, idx], adjust[t - 1, idx], d.arms,
-                                       None if shifts is None else shifts[idx], None if mod is None else mod[idx])
-            arms[t - 1, idx], rewards[t - 1, idx], forced[t - 1, idx], reason[t - 1, idx] = d.arms, r, d.forced, d.reason
-            if probs is not None:
-                assert d.probabilities is not None
-                probs[t - 1, idx] = d.probabilities
-            if today_ctx is not None and row_ctx is not None:
-                today_ctx[idx] = row_ctx
-            today[idx], observed[idx] = d.arms, True
+        today[idx], observed[idx] = d.arms, True
+        today_ctx = None
+        if row_ctx is not None:
+            assert ctx is not None
+            today_ctx = np.zeros((n, ctx.shape[2]))
+            today_ctx[idx] = row_ctx
         state = policy.update(state, today, rewards[np.clip(c - 1 - starts, 0, h - 1), np.arange(n)], observed,
                               context=today_ctx)
         if cell.config.pooling is not None and c % shared.refresh_days == 0:

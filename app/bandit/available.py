@@ -11,6 +11,10 @@ The fallback, where the rule cannot compute (``unusable``: the oracle's estimate
 -inf value, a NaN standard error or effect, e.g. an overflowing fit; or the distribution is not
 finite; a row in the forced phase uses no estimate): a uniform arm among the available ones, drawn with ``u_pick`` as the floor's uniform arm is, each with probability 1 / m
 (the uniform distribution floored is itself).
+
+Rows on different study days (``by_day``: players who started on different days, decided as one
+batch) are decided by the rule per group of rows sharing a day, on their rows of the estimate
+computed once for the batch; each row's bits are those of a batch of its day alone.
 """
 
 from __future__ import annotations
@@ -110,4 +114,36 @@ def restricted(
             assert p is not None
             probabilities[rows[:, None], cols[None, :]] = p
         forced[rows], reason[rows] = f, r
+    return arms, probabilities, forced, reason
+
+
+def by_day(
+    rule: Rule, config: BanditConfig, est: Estimate, count: IntArray, pulls: Any, day: int | IntArray,
+    u_coin: FloatArray, u_pick: FloatArray, u_draw: FloatArray | None, available: BoolArray | None,
+    with_probabilities: bool,
+) -> RuleResult:
+    """``rule`` over all arms (``available`` None) or ``restricted`` to the available ones, for one
+    study day ``day`` or per group of rows with the same day ((n,) ints), scattered back."""
+    if not isinstance(day, np.ndarray):
+        if available is None:
+            return rule(est, count, pulls, day, u_coin, u_pick, u_draw, config.arm_values, config.min_propensity,
+                        with_probabilities)
+        return restricted(rule, config, est, count, pulls, day, u_coin, u_pick, u_draw, available,
+                          with_probabilities)
+    n, k = est.value.shape
+    arms = np.zeros(n, dtype=np.int64)
+    probabilities = np.zeros((n, k)) if with_probabilities else None
+    forced = np.zeros(n, dtype=bool)
+    reason = np.zeros(n, dtype=np.int8)
+    per_row = isinstance(pulls, np.ndarray) and pulls.shape[0] == n
+    every = np.arange(k)
+    for d in np.unique(day):
+        rows = np.flatnonzero(day == d)
+        a, p, f, r = by_day(rule, config, columns(est, rows, every), count[rows], pulls[rows] if per_row else pulls,
+                            int(d), u_coin[rows], u_pick[rows], None if u_draw is None else u_draw[rows],
+                            None if available is None else available[rows], with_probabilities)
+        arms[rows], forced[rows], reason[rows] = a, f, r
+        if probabilities is not None:
+            assert p is not None
+            probabilities[rows] = p
     return arms, probabilities, forced, reason

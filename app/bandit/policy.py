@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from app.bandit.available import fallback, restricted, unusable, unusable_one
+from app.bandit.available import by_day, fallback, unusable, unusable_one
 from app.bandit.config import (
     BanditConfig,
     EDecrConfig,
@@ -198,9 +198,9 @@ class Policy:
         return self.oracle.rows(state, idx)
 
     def decide(
-        self, state: State, day: int, u_coin: FloatArray, u_pick: FloatArray, u_draw: FloatArray | None = None,
-        prior: Prior | PriorBatch | None = None, *, with_probabilities: bool = True,
-        available: BoolArray | None = None, context: FloatArray | None = None,
+        self, state: State, day: int | IntArray, u_coin: FloatArray, u_pick: FloatArray,
+        u_draw: FloatArray | None = None, prior: Prior | PriorBatch | None = None, *,
+        with_probabilities: bool = True, available: BoolArray | None = None, context: FloatArray | None = None,
     ) -> Decision:
         """The decisions of day ``day``; ``prior`` (one ``Prior`` for every row, or a
         ``PriorBatch`` of one per row) replaces the oracle's estimates by the pooled posterior's
@@ -211,8 +211,9 @@ class Policy:
         arms (see ``restricted``); the others are decided exactly as without ``available``.
         With probabilities, a row whose distribution is not finite is replaced by the fallback
         (``fallback``). ``context`` (n, c): today's encoded context per row (a contextual oracle
-        needs it when it has context features; any other oracle ignores it)."""
-        if day < 1:
+        needs it when it has context features; any other oracle ignores it). ``day``: every row's
+        study day, or (n,) ints, each row's own (``available.by_day``)."""
+        if np.any(np.asarray(day) < 1):
             raise ValueError("day is 1-based")
         if self.strategy.samples and u_draw is None:
             raise ValueError("a sampling strategy needs u_draw, the posterior uniforms (rng.posterior_uniforms)")
@@ -228,14 +229,8 @@ class Policy:
                 pulls = forced_threshold(self.forced_pulls, self.config, batch)
         if available is not None and available.all():
             available = None
-        if available is None:
-            arms, probabilities, forced, reason = self._rule(
-                est, state["count"], pulls, day, u_coin, u_pick, u_draw, self.config.arm_values,
-                self.config.min_propensity, with_probabilities)
-        else:
-            arms, probabilities, forced, reason = restricted(
-                self._rule, self.config, est, state["count"], pulls, day, u_coin, u_pick, u_draw, available,
-                with_probabilities)
+        arms, probabilities, forced, reason = by_day(self._rule, self.config, est, state["count"], pulls, day, u_coin,
+                                                     u_pick, u_draw, available, with_probabilities)
         bad = np.asarray(unusable(est) & ~forced)
         if probabilities is not None:
             bad = bad | ~np.isfinite(probabilities).all(axis=1)

@@ -148,3 +148,31 @@ def test_a_non_finite_estimate_answers_the_fallback(strategy: dict[str, Any], av
     assert one.probabilities == tuple(d.probabilities[0].tolist())
     assert sorted(set(one.probabilities)) == ([1 / m] if m == 3 else [0.0, 0.5])
     assert one.arm == int(d.arms[0]) and one.propensity == 1 / m
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@given(cases(max_t=30), st.data())
+def test_rows_on_their_own_study_days_decide_as_each_day_alone(case: Any, data: st.DataObject) -> None:
+    """A batch whose rows are on different study days (rolling enrollment): each row's decision
+    is the single-player path's on its own day, bit for bit, also among available arms."""
+    cfg, _, hist = case
+    policy = Policy(cfg)
+    arms, rewards, observed = _batch(hist)
+    n, k = len(hist), cfg.n_arms
+    days = np.array([arms.shape[1] + data.draw(st.integers(1, 4)) for _ in range(n)], dtype=np.int64)
+    masks = _masks(data.draw, n, k) if data.draw(st.booleans()) else None
+    ids = [f"p{i}" for i in range(n)]
+    keys = player_keys(7, ids)
+    per_row = [policy.draws(keys[j:j + 1], int(days[j])) for j in range(n)]
+    u_coin, u_pick = (np.concatenate([u[i] for u in per_row]) for i in (0, 1))
+    u_draw = np.concatenate([u[2] for u in per_row]) if policy.samples else None
+    d = policy.decide(policy.fold(arms, rewards, observed), days, u_coin, u_pick, u_draw,
+                      available=None if masks is None else np.array(masks))
+    assert d.probabilities is not None and d.propensity is not None
+    for j in range(n):
+        got = policy.decide_one(policy.fold_one(*hist[j]), int(days[j]), *policy.draws_one(player_key(7, ids[j]),
+                                                                                           int(days[j])),
+                                available=None if masks is None else masks[j])
+        assert (got.arm, _bits(got.propensity), got.forced) == (int(d.arms[j]), d.propensity[j].tobytes(),
+                                                                bool(d.forced[j]))
+        assert _bits(got.probabilities) == d.probabilities[j].tobytes()
