@@ -82,7 +82,7 @@ def fallback(u_pick: FloatArray, available: BoolArray) -> tuple[IntArray, FloatA
 
 
 def restricted(
-    rule: Rule, config: BanditConfig, est: Estimate, count: IntArray, pulls: Any, day: int,
+    rule: Rule, config: BanditConfig, est: Estimate, count: IntArray, pulls: Any, day: int | IntArray,
     u_coin: FloatArray, u_pick: FloatArray, u_draw: FloatArray | None, available: BoolArray,
     with_probabilities: bool,
 ) -> RuleResult:
@@ -107,7 +107,8 @@ def restricted(
         sub_draw = None if u_draw is None else u_draw[rows][:, cols]
         values = tuple(config.arm_values[c] for c in cols)
         floor = min(config.min_propensity, 1.0 / cols.size)
-        a, p, f, r = rule(sub, count[rows][:, cols], sub_pulls, day, u_coin[rows], u_pick[rows], sub_draw,
+        a, p, f, r = rule(sub, count[rows][:, cols], sub_pulls, day[rows] if isinstance(day, np.ndarray) else day,
+                          u_coin[rows], u_pick[rows], sub_draw,
                           values, floor, with_probabilities)
         arms[rows] = cols[a]
         if probabilities is not None:
@@ -120,11 +121,13 @@ def restricted(
 def by_day(
     rule: Rule, config: BanditConfig, est: Estimate, count: IntArray, pulls: Any, day: int | IntArray,
     u_coin: FloatArray, u_pick: FloatArray, u_draw: FloatArray | None, available: BoolArray | None,
-    with_probabilities: bool,
+    with_probabilities: bool, per_row_days: bool = False,
 ) -> RuleResult:
     """``rule`` over all arms (``available`` None) or ``restricted`` to the available ones, for one
-    study day ``day`` or per group of rows with the same day ((n,) ints), scattered back."""
-    if not isinstance(day, np.ndarray):
+    study day ``day`` or for (n,) days: in one call where the strategy takes per-row days
+    (``per_row_days``: its day-dependent terms a column, the same operations), else per group of
+    rows with the same day, scattered back."""
+    if not isinstance(day, np.ndarray) or per_row_days:
         if available is None:
             return rule(est, count, pulls, day, u_coin, u_pick, u_draw, config.arm_values, config.min_propensity,
                         with_probabilities)

@@ -230,7 +230,8 @@ class Policy:
         if available is not None and available.all():
             available = None
         arms, probabilities, forced, reason = by_day(self._rule, self.config, est, state["count"], pulls, day, u_coin,
-                                                     u_pick, u_draw, available, with_probabilities)
+                                                     u_pick, u_draw, available, with_probabilities,
+                                                     self.strategy.per_row_days)
         bad = np.asarray(unusable(est) & ~forced)
         if probabilities is not None:
             bad = bad | ~np.isfinite(probabilities).all(axis=1)
@@ -249,7 +250,7 @@ class Policy:
         return fallback(u_pick, available)
 
     def _rule(
-        self, est: Estimate, count: IntArray, pulls: Any, day: int, u_coin: FloatArray, u_pick: FloatArray,
+        self, est: Estimate, count: IntArray, pulls: Any, day: int | IntArray, u_coin: FloatArray, u_pick: FloatArray,
         u_draw: FloatArray | None, arm_values: tuple[float, ...], floor: float, with_probabilities: bool,
     ) -> tuple[IntArray, FloatArray | None, BoolArray, npt.NDArray[np.int8]]:
         """The decision rule (module docstring) over the arms of ``arm_values`` (all K, or a
@@ -289,12 +290,13 @@ class Policy:
         return arms, probabilities, forced, reason
 
     def _explore_or_exploit(
-        self, est: Estimate, day: int, u_coin: FloatArray, u_pick: FloatArray, uniform: IntArray,
+        self, est: Estimate, day: int | IntArray, u_coin: FloatArray, u_pick: FloatArray, uniform: IntArray,
         with_probabilities: bool = True,
     ) -> tuple[IntArray, FloatArray | None, npt.NDArray[np.int8]]:
         """Steps 2 and 3 of the rule: (arms, p over the arms (n, K) or None, reason)."""
         k = est.value.shape[1]
-        scores = self.strategy.scores(est, day)  # type: ignore[union-attr]
+        # a strategy gets (n,) days only where it takes them (``per_row_days``; available.by_day)
+        scores = self.strategy.scores(est, day)  # type: ignore[union-attr, arg-type]
         scores = np.where(np.isnan(scores), -np.inf, scores)
         top = scores[:, 0]
         for a in range(1, k):
@@ -303,13 +305,15 @@ class Policy:
         n_best = _row_sum(best)
         greedy = _pick(best, n_best, u_pick)
 
-        e = self.strategy.explore_probability(day)
+        e: Any = self.strategy.explore_probability(day)  # type: ignore[arg-type]  # (n,) for per-row days
         explore = u_coin < e
         arms = np.where(explore, uniform, greedy)
         if not with_probabilities:
             return arms, None, np.where(explore, np.int8(EXPLORE), np.int8(EXPLOIT))
         # e = 0: e / k + (1 - e) * x is x exactly, so skip those two passes
-        probabilities = best / n_best[:, None] if e == 0.0 else e / k + (1.0 - e) * best / n_best[:, None]
+        if isinstance(e, np.ndarray):
+            e = e[:, None]
+        probabilities = best / n_best[:, None] if np.all(e == 0.0) else e / k + (1.0 - e) * best / n_best[:, None]
         return arms, probabilities, np.where(explore, np.int8(EXPLORE), np.int8(EXPLOIT))
 
     def fold_one(self, arms: Sequence[int], rewards: Sequence[float], observed: Sequence[bool],
@@ -418,7 +422,7 @@ class Policy:
                 top = _maximum(top, s)
             best = [1.0 if s == top else 0.0 for s in scores]
             n_best = _sum_one(best)
-            e = self.strategy.explore_probability(day)
+            e = float(self.strategy.explore_probability(day))
             coin = u_coin if not floor else (u_coin - kf) / (1.0 - kf) if kf < 1.0 else 0.0
             if coin < e:
                 arm, reason = uniform, "explore"

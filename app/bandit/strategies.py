@@ -6,12 +6,16 @@ uniformly at random) and a score per arm; otherwise the arm with the highest sco
 
 ``scores_one`` is ``scores`` for one player's ``PlayerEstimate`` (the service's single-player
 path): the same operations on Python floats, the same bits (tests/core/test_single_player.py).
+A strategy with ``per_row_days`` also takes (n,) days, each row's own (rolling enrollment decides
+players on different study days as one batch), its day-dependent terms then a column; the
+others are called per group of rows sharing a day (``app.bandit.available.by_day``).
 """
 
 from __future__ import annotations
 
 import math
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -23,6 +27,7 @@ from app.bandit.oracles import Estimate, PlayerEstimate
 __all__ = ["UCB1", "UCBT", "EDecr", "EGreedy", "KnowledgeGradient", "Strategy", "student_t_critical"]
 
 FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
 
 
 class EGreedy:
@@ -31,6 +36,7 @@ class EGreedy:
     min_pulls = 0
     needs_stderr = False
     samples = False
+    per_row_days = True
 
     def __init__(self, config: EGreedyConfig) -> None:
         self.config = config
@@ -51,6 +57,7 @@ class EDecr:
     min_pulls = 0
     needs_stderr = False
     samples = False
+    per_row_days = False
 
     def __init__(self, config: EDecrConfig) -> None:
         self.config = config
@@ -71,6 +78,7 @@ class UCB1:
     min_pulls = 0
     needs_stderr = False
     samples = False
+    per_row_days = False
 
     def __init__(self, config: UCB1Config) -> None:
         self.config = config
@@ -129,6 +137,7 @@ class UCBT:
 
     needs_stderr = True
     samples = False
+    per_row_days = True
 
     def __init__(self, config: UCBTConfig) -> None:
         self.config = config
@@ -167,17 +176,22 @@ class KnowledgeGradient:
     min_pulls = 0
     needs_stderr = True
     samples = False
+    per_row_days = True
 
     def __init__(self, config: KnowledgeGradientConfig) -> None:
         self.config = config
 
-    def explore_probability(self, day: int) -> float:
+    def explore_probability(self, day: int | IntArray) -> float | FloatArray:
+        if isinstance(day, np.ndarray):
+            return np.where(day == self.config.pilot_day, 1.0, 0.0)
         return 1.0 if day == self.config.pilot_day else 0.0
 
-    def scores(self, est: Estimate, day: int) -> FloatArray:
+    def scores(self, est: Estimate, day: int | IntArray) -> FloatArray:
+        """Also for (n,) days, each row's own: its days left a column (the same operations)."""
         assert est.stderr is not None
         value, se = est.value, est.stderr
-        left = float(max(self.config.horizon - day, 0))
+        left: Any = (np.maximum(self.config.horizon - day, 0).astype(np.float64) if isinstance(day, np.ndarray)
+                     else float(max(self.config.horizon - day, 0)))
         k = value.shape[1]
         if k == 1:  # one arm (the others unavailable): nothing to learn that would change the choice
             return np.where(np.isfinite(se) & np.isfinite(value), value, np.inf)
@@ -199,11 +213,12 @@ class KnowledgeGradient:
                 gain = np.where(step[:, a] > 0.0, gain, 0.0)
                 bonus = left * gain
                 m = 2
-                while m <= self.config.pulls and m <= left:  # KG(*): m observations at once
+                while m <= self.config.pulls and m <= np.max(left):  # KG(*): m observations at once
                     step_m = var[:, a] / np.sqrt(var[:, a] + noise2[:, a] / m)
                     z = -gap / step_m
                     gain = step_m * (z * special.ndtr(z) + np.exp(-0.5 * z * z) / _SQRT_2PI)
-                    bonus = np.maximum(bonus, np.where(step_m > 0.0, gain, 0.0) * ((left + 1.0 - m) / m))
+                    more = np.maximum(bonus, np.where(step_m > 0.0, gain, 0.0) * ((left + 1.0 - m) / m))
+                    bonus = np.where(m <= left, more, bonus)
                     m *= 2
                 out[:, a] = value[:, a] + bonus
         return np.where(np.isfinite(se) & np.isfinite(value), out, np.inf)

@@ -151,6 +151,7 @@ class Thompson:
 
     needs_stderr = True
     samples = True
+    per_row_days = True  # the day is not used
 
     def __init__(self, config: ThompsonConfig) -> None:
         self.config = config

@@ -185,6 +185,24 @@ def test_knowledge_gradient_scores_by_hand() -> None:
     assert longer[1] - value[1] > early[1] - value[1] > late[1] - value[1] > 0.0
 
 
+@pytest.mark.parametrize("pulls", [1, 4])
+def test_knowledge_gradient_on_per_row_days_scores_each_row_as_its_day_alone(pulls: int) -> None:
+    """Rolling enrollment's batches: rows on their own study days (past the horizon too) score
+    and explore bit for bit as a batch of their day alone."""
+    rng = np.random.default_rng(3)
+    n = 12
+    est = Estimate(rng.normal(9000.0, 300.0, (n, 3)), rng.uniform(100.0, 1500.0, (n, 3)), np.full((n, 3), 10),
+                   rng.integers(1, 30, (n, 3)), noise=rng.uniform(3000.0, 6000.0, (n, 3)))
+    days = np.array([1, 2, 2, 5, 33, 60, 66, 67, 68, 69, 70, 75], dtype=np.int64)
+    kg = KnowledgeGradient(KnowledgeGradientConfig(horizon=70, pulls=pulls, pilot_day=2))
+    scores, explore = kg.scores(est, days), kg.explore_probability(days)
+    for j, day in enumerate(days.tolist()):
+        one = Estimate(est.value[j:j + 1], est.stderr[j:j + 1], est.dof[j:j + 1], est.count[j:j + 1],
+                       noise=est.noise[j:j + 1])
+        assert scores[j].tobytes() == kg.scores(one, day)[0].tobytes()
+        assert explore[j] == kg.explore_probability(day)
+
+
 def test_knowledge_gradient_without_noise_uses_the_sample_deviation_and_tries_unknown_arms() -> None:
     """Unpooled (the mean oracle): noise = stderr sqrt(n); an arm without a finite stderr first."""
     cfg = BanditConfig(arm_values=ARMS, strategy={"kind": "kg", "horizon": 20})

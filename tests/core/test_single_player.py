@@ -44,7 +44,8 @@ STRATEGIES = st.one_of(
         min_pulls=st.integers(2, 4),
     ),
     st.builds(dict, kind=st.just("thompson"), scale=st.sampled_from([0.5, 1.0, 3.0]), min_pulls=st.integers(2, 3)),
-    st.builds(dict, kind=st.just("kg"), horizon=st.sampled_from([1, 10, 70])),
+    st.builds(dict, kind=st.just("kg"), horizon=st.sampled_from([1, 10, 70]), pulls=st.sampled_from([1, 1, 4]),
+              pilot_day=st.sampled_from([None, None, 2, 31])),
 )
 ORACLES = st.one_of(
     st.just({"kind": "mean"}),
