@@ -1,7 +1,7 @@
 """The contrast cubature's accuracy (app.bandit.cubature) against an independent reference.
 
 ``python docs/scripts/cubature_accuracy.py [--cases 12] [--arms 3 4 5 6] [--kinds random regression singular]
-[--reference 16] [--shifts 8]``
+[--reference 16] [--shifts 8] [--method mixture|t] [--nodes 16] [--rows]``
 
 For K = 3..6 it draws scale matrices of three kinds, (a) random (A A' with rows scaled by
 exp(N(0, spread^2)), spread 0.3 / 1 / 2, nu from 1 to 1,000), (b) regression-like (the contrast
@@ -15,10 +15,18 @@ the reference's own largest standard error, the range of the scale matrices' con
 and the production call's CPU time per row (one row a call, after a first call has built the
 tables' rows).
 
-The reference is computed here, independently of the production code's tables and rule: for
-every arm its orthant probability by Genz's separation of variables with scipy's exact t CDF and
-quantile (``special.stdtr``, ``stdtrit``), the constraints in Genz and Bretz's order (computed
-here by Schur complements, then numpy's Cholesky factor), averaged over ``--shifts`` random shifts of the
+The reference is computed here, independently of the production code's tables and rule, for
+every arm's orthant probability, by one of two methods. ``--method mixture`` (the default): the
+multivariate t as a scale mixture of normals, P(X <= b) = E_r[Phi_S(r b)], r = sqrt(W / nu), W
+chi-square with nu dof; the r integral by composite 12-point Gauss-Legendre over ``--nodes``
+panels between r's 1e-15 and 1 - 1e-15 quantiles (with chi's density as the weight), the
+Gaussian orthant Phi_S at every node by Genz's separation of variables with scipy's normal CDF
+and quantile (``special.ndtr``, ``ndtri``). ``--method t``: Genz's separation of variables for the t
+directly, with scipy's exact t CDF and quantile (``special.stdtr``, ``stdtrit``): the production
+method with exact functions, whose lattice error, for K = 6 with small nu and ill-conditioned
+scale matrices, is far larger than the mixture's (standard errors of 1e-5 against 1e-7 to 1e-9
+at the same lattice). Both: the constraints in Genz and Bretz's order (computed here by Schur
+complements, then numpy's Cholesky factor), averaged over ``--shifts`` random shifts of the
 2^reference-point lattice; the standard error is the shifts' spread over sqrt(shifts).
 """
 
@@ -72,13 +80,15 @@ def _case(kind: str, rng: np.random.Generator, k: int, i: int) -> tuple[Any, Any
     return _regression(rng, k) if kind == "regression" else _singular(rng, k)
 
 
-def reference(mu: Any, cov: Any, nu: int, log2n: int, shifts: int, rng: np.random.Generator) -> tuple[Any, Any]:
+def reference(mu: Any, cov: Any, nu: int, log2n: int, shifts: int, rng: np.random.Generator,
+              method: str = "mixture", panels: int = 16) -> tuple[Any, Any]:
     """Every arm's probability and its standard error (see the module docstring)."""
     k = len(mu)
+    r, wr = _chi_rule(nu, panels)
     n = 2**log2n
     base = np.arange(n, dtype=np.float64)[None, :] * np.array(cubature.GENERATOR[: k - 2], dtype=np.float64)[:, None] / n
     est = np.zeros((shifts, k))
-    for r in range(shifts):
+    for shift in range(shifts):
         x = (base + rng.random((k - 2, 1))) % 1.0
         w = x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
         jac = np.prod(30.0 * x * x * (1.0 - x) ** 2, axis=0)
@@ -87,7 +97,10 @@ def reference(mu: Any, cov: Any, nu: int, log2n: int, shifts: int, rng: np.rando
             d = np.zeros((k - 1, k))
             d[np.arange(k - 1), o] = 1.0
             d[:, a] = -1.0
-            est[r, a] = _weighted(mu[a] - mu[o], d @ cov @ d.T, nu, w, jac)
+            if method == "t":
+                est[shift, a] = _weighted(mu[a] - mu[o], d @ cov @ d.T, nu, w, jac)
+            else:
+                est[shift, a] = _mixture(mu[a] - mu[o], d @ cov @ d.T, r, wr, w, jac)
     return est.mean(0), est.std(0, ddof=1) / np.sqrt(shifts)
 
 
@@ -136,12 +149,42 @@ def _weighted(b: Any, s: Any, nu: int, w: Any, jac: Any) -> float:
     return float(prod.mean())
 
 
+def _chi_rule(nu: int, panels: int) -> tuple[Any, Any]:
+    """Nodes and weights for E over r = sqrt(W / nu), W ~ chi2_nu: composite 12-point Gauss-Legendre
+    between r's 1e-15 and 1 - 1e-15 quantiles, times chi's density."""
+    lo, hi = np.sqrt(stats.chi2.ppf([1e-15, 1.0 - 1e-15], nu) / nu)
+    x, w = np.polynomial.legendre.leggauss(12)
+    edges = np.linspace(lo, hi, panels + 1)
+    half = (edges[1:] - edges[:-1])[:, None] / 2
+    r = ((edges[1:] + edges[:-1])[:, None] / 2 + half * x).ravel()
+    return r, (half * w).ravel() * stats.chi.pdf(r * np.sqrt(nu), nu) * np.sqrt(nu)
+
+
+def _mixture(b: Any, s: Any, r: Any, wr: Any, w: Any, jac: Any) -> float:
+    """P(X <= b), X ~ t_nu(0, s): the r rule's weighted sum of the Gaussian orthants Phi_s(r b),
+    each by separation of variables at the periodized points ``w`` (m - 1, N) times ``jac``."""
+    b, s = _ordered(b, s)
+    low = np.linalg.cholesky(s)
+    c = r[:, None] * b[None, :]  # the limits at every node, (nodes, m)
+    e = special.ndtr(c[:, :1] / low[0, 0]) * np.ones(w.shape[1])
+    prod = e * jac
+    ys: list[Any] = []
+    for k in range(1, len(b)):
+        ys.append(special.ndtri(np.clip(w[k - 1] * e, 1e-300, 1.0 - 2.0**-53)))
+        e = special.ndtr((c[:, k : k + 1] - sum(low[k, j] * ys[j] for j in range(k))) / low[k, k])
+        prod = prod * e
+    return float(wr @ prod.mean(axis=1))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument("--cases", type=int, default=12)
     ap.add_argument("--arms", type=int, nargs="*", default=[3, 4, 5, 6])
     ap.add_argument("--reference", type=int, default=16)
     ap.add_argument("--shifts", type=int, default=8)
+    ap.add_argument("--rows", action="store_true", help="also print every case: nu, condition number, error, SE")
+    ap.add_argument("--method", choices=["mixture", "t"], default="mixture")
+    ap.add_argument("--nodes", type=int, default=16, help="the mixture's Gauss-Legendre panels (12 nodes each)")
     ap.add_argument("--kinds", nargs="*", default=["random", "regression", "singular"])
     args = ap.parse_args()
     rng = np.random.default_rng(20261220)
@@ -159,7 +202,8 @@ def main() -> None:
             got = np.array([cubature.contrast_probabilities(mu[i : i + 1], cov[i : i + 1], nu[i : i + 1], 1.0)[0]
                             for i in range(len(cases))])
             ms = (time.process_time() - t0) / len(cases) * 1e3
-            refs = [reference(mu[i], cov[i], int(nu[i]), args.reference, args.shifts, ref_rng) for i in range(len(cases))]
+            refs = [reference(mu[i], cov[i], int(nu[i]), args.reference, args.shifts, ref_rng, args.method, args.nodes)
+                    for i in range(len(cases))]
             ref = np.array([r[0] for r in refs])
             se = np.array([r[1] for r in refs])
             err = np.abs(got - ref).max(axis=1)
@@ -167,6 +211,8 @@ def main() -> None:
             print(f"{kind:10s} K={k}: max {err.max():.1e}, median {np.median(err):.1e} (reference SE <= "
                   f"{se.max():.1e}; condition numbers {min(cond):.0f}-{max(cond):.0e}; {ms:.1f} ms CPU a row)",
                   flush=True)
+            for i in range(len(cases)) if args.rows else ():
+                print(f"    nu {nu[i]:4d}  condition {cond[i]:.1e}  error {err[i]:.1e}  (SE {se[i].max():.0e})", flush=True)
 
 
 if __name__ == "__main__":
