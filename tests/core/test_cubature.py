@@ -173,6 +173,86 @@ def test_the_refinement_reaches_the_finest_rule(seed: int, monkeypatch: pytest.M
     assert np.abs(p - finest).max() <= 1e-7, (p, finest)
 
 
+def _ill_conditioned(seed: int, k: int, cond: float) -> tuple[np.ndarray, np.ndarray]:
+    """Random contrasts (scale matrix of Y_a - Y_1) whose smallest eigenvalue is the largest over ``cond``."""
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(k, k)) * np.exp(rng.normal(size=k))[:, None]
+    c = _contrast_cov(a @ a.T)
+    vals, vecs = np.linalg.eigh(c[1:, 1:])
+    vals[0] = vals[-1] / cond
+    c[1:, 1:] = (vecs * vals) @ vecs.T
+    return rng.normal(size=k) * np.sqrt(np.diag(c)[1:]).mean(), c
+
+
+def _genz_bretz(b: np.ndarray, s: np.ndarray) -> list[int]:
+    """The constraints' order: each the one of smallest limit given the earlier at their truncated means."""
+    order: list[int] = []
+    means: list[float] = []
+    while len(order) < len(b):
+        best = (np.inf, -1, 0.0)
+        for i in sorted(set(range(len(b))) - set(order)):
+            coef = np.linalg.solve(s[np.ix_(order, order)], s[order, i]) if order else np.zeros(0)
+            mean = float(coef @ np.array(means)) if order else 0.0
+            sd = float(np.sqrt(s[i, i] - s[i, order] @ coef))
+            lim = (b[i] - mean) / sd
+            if lim < best[0]:
+                best = (lim, i, mean - sd * np.exp(stats.norm.logpdf(lim) - stats.norm.logcdf(lim)))
+        order.append(best[1])
+        means.append(best[2])
+    return order
+
+
+def _scale_mixture(mu: np.ndarray, c: np.ndarray, nu: int, shift: int) -> np.ndarray:
+    """Every arm's orthant probability as E_r[Phi_S(r b)] (r = sqrt(chi2_nu / nu)): the r integral by
+    composite Gauss-Legendre (8 panels of 12 nodes between r's 1e-15 and 1 - 1e-15 quantiles), the
+    Gaussian orthant by separation of variables (scipy's normal CDF and quantile) on a randomly
+    shifted 2^13-point lattice: no t function, no table."""
+    k = len(mu)
+    lo, hi = np.sqrt(stats.chi2.ppf([1e-15, 1.0 - 1e-15], nu) / nu)
+    x, w = np.polynomial.legendre.leggauss(12)
+    edges = np.linspace(lo, hi, 9)
+    half = np.diff(edges)[:, None] / 2
+    r = ((edges[1:] + edges[:-1])[:, None] / 2 + half * x).ravel()
+    wr = (half * w).ravel() * stats.chi.pdf(r * np.sqrt(nu), nu) * np.sqrt(nu)
+    n = 2**13
+    z = np.array(cubature.GENERATOR[: k - 2], dtype=np.float64)[:, None]
+    pts = (np.arange(n)[None, :] * z / n + np.random.default_rng(shift).random((k - 2, 1))) % 1.0
+    u = pts**3 * (10 - 15 * pts + 6 * pts * pts)
+    jac = np.prod(30 * pts * pts * (1 - pts) ** 2, axis=0)
+    out = []
+    for a in range(k):
+        o = [b for b in range(k) if b != a]
+        d = np.zeros((k - 1, k))
+        d[np.arange(k - 1), o] = 1.0
+        d[:, a] = -1.0
+        s = d @ c @ d.T
+        order = _genz_bretz(mu[a] - mu[o], s)
+        lim, low = (mu[a] - mu[o])[order], np.linalg.cholesky(s[np.ix_(order, order)])
+        e = special.ndtr(r[:, None] * lim[0] / low[0, 0]) * np.ones(n)
+        prod = e * jac
+        ys: list[np.ndarray] = []
+        for j in range(1, k - 1):
+            ys.append(special.ndtri(np.clip(u[j - 1] * e, 1e-300, 1.0 - 2.0**-53)))
+            e = special.ndtr((r[:, None] * lim[j] - sum(low[j, i] * ys[i] for i in range(j))) / low[j, j])
+            prod = prod * e
+        out.append(wr @ prod.mean(axis=1))
+    return np.array(out)
+
+
+@pytest.mark.parametrize(("seed", "cond", "nu", "bound"), [(1, 1e4, 3, 1e-6), (2, 1e4, 10, 1e-6), (0, 1e3, 60, 1e-6),
+                                                           (0, 1e4, 1, 5e-6)])
+def test_six_arms_ill_conditioned_against_a_scale_mixture(seed: int, cond: float, nu: int, bound: float) -> None:
+    """K = 6, contrasts of condition number 1e3-1e4, against the normal scale mixture (two shifts,
+    which agree within 5e-7): within 1e-6 for these nu = 3, 10, 60; the nu = 1 row beyond the
+    1e-6 (the documented limit: rows with nu = 1 or 3 and condition numbers of 1e3 and more can be
+    off by more, measured to 1.3e-5) within its measured bound."""
+    mu, c = _ill_conditioned(seed, 6, cond)
+    one, two = _scale_mixture(mu, c, nu, 1), _scale_mixture(mu, c, nu, 2)
+    assert np.abs(one - two).max() <= 5e-7
+    err = np.abs(contrast_probabilities(mu[None], c[None], np.array([nu]), 1.0)[0] - (one + two) / 2).max()
+    assert err <= bound, err
+
+
 @pytest.mark.parametrize("k", [3, 5])
 def test_a_row_has_the_same_bits_in_any_batch(k: int) -> None:
     rng = np.random.default_rng(k)
