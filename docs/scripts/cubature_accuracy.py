@@ -1,7 +1,8 @@
 """The contrast cubature's accuracy (app.bandit.cubature) against an independent reference.
 
 ``python docs/scripts/cubature_accuracy.py [--cases 12] [--arms 3 4 5 6] [--kinds random regression singular]
-[--reference 16] [--shifts 8] [--method mixture|t] [--nodes 16] [--rows]``
+[--reference 16] [--shifts 8] [--method mixture|t] [--nodes 16] [--rows]
+[--caps 17 18]``
 
 For K = 3..6 it draws scale matrices of three kinds, (a) random (A A' with rows scaled by
 exp(N(0, spread^2)), spread 0.3 / 1 / 2, nu from 1 to 1,000), (b) regression-like (the contrast
@@ -176,6 +177,17 @@ def _mixture(b: Any, s: Any, r: Any, wr: Any, w: Any, jac: Any) -> float:
     return float(wr @ prod.mean(axis=1))
 
 
+def _with_cap(cap: int, mu: Any, cov: Any, nu: Any) -> Any:
+    """The production probabilities, one row a call, with ``cubature.CAP`` set to ``cap``."""
+    old = cubature.CAP
+    cubature.CAP = cap
+    try:
+        return np.array([cubature.contrast_probabilities(mu[i : i + 1], cov[i : i + 1], nu[i : i + 1], 1.0)[0]
+                         for i in range(len(mu))])
+    finally:
+        cubature.CAP = old
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument("--cases", type=int, default=12)
@@ -183,6 +195,9 @@ def main() -> None:
     ap.add_argument("--reference", type=int, default=16)
     ap.add_argument("--shifts", type=int, default=8)
     ap.add_argument("--rows", action="store_true", help="also print every case: nu, condition number, error, SE")
+    ap.add_argument("--caps", type=int, nargs="*", default=[],
+                    help="also the errors with CAP = 2^c points for each c (with --rows; K = 6's rule beyond 2^16 "
+                         "uses GENERATOR outside the sizes it was built for)")
     ap.add_argument("--method", choices=["mixture", "t"], default="mixture")
     ap.add_argument("--nodes", type=int, default=16, help="the mixture's Gauss-Legendre panels (12 nodes each)")
     ap.add_argument("--kinds", nargs="*", default=["random", "regression", "singular"])
@@ -211,8 +226,11 @@ def main() -> None:
             print(f"{kind:10s} K={k}: max {err.max():.1e}, median {np.median(err):.1e} (reference SE <= "
                   f"{se.max():.1e}; condition numbers {min(cond):.0f}-{max(cond):.0e}; {ms:.1f} ms CPU a row)",
                   flush=True)
+            capped = {c: _with_cap(2**c, mu, cov, nu) for c in args.caps}
             for i in range(len(cases)) if args.rows else ():
-                print(f"    nu {nu[i]:4d}  condition {cond[i]:.1e}  error {err[i]:.1e}  (SE {se[i].max():.0e})", flush=True)
+                more = "".join(f", CAP 2^{c} {np.abs(capped[c][i] - ref[i]).max():.1e}" for c in args.caps)
+                print(f"    nu {nu[i]:4d}  condition {cond[i]:.1e}  error {err[i]:.1e}  (SE {se[i].max():.0e}){more}",
+                      flush=True)
 
 
 if __name__ == "__main__":
