@@ -2,7 +2,7 @@
 
 ``python docs/scripts/cubature_accuracy.py [--cases 12] [--arms 3 4 5 6] [--kinds random regression singular]
 [--reference 16] [--shifts 8] [--method mixture|t] [--nodes 16] [--rows]
-[--caps 17 18]``
+[--caps 17 18] [--only 0 3]``
 
 For K = 3..6 it draws scale matrices of three kinds, (a) random (A A' with rows scaled by
 exp(N(0, spread^2)), spread 0.3 / 1 / 2, nu from 1 to 1,000), (b) regression-like (the contrast
@@ -195,6 +195,7 @@ def main() -> None:
     ap.add_argument("--reference", type=int, default=16)
     ap.add_argument("--shifts", type=int, default=8)
     ap.add_argument("--rows", action="store_true", help="also print every case: nu, condition number, error, SE")
+    ap.add_argument("--only", type=int, nargs="*", help="only these cases (indices; the others drawn all the same)")
     ap.add_argument("--caps", type=int, nargs="*", default=[],
                     help="also the errors with CAP = 2^c points for each c (with --rows; K = 6's rule beyond 2^16 "
                          "uses GENERATOR outside the sizes it was built for)")
@@ -209,6 +210,7 @@ def main() -> None:
             cases = [_case(kind, rng, k, i) for i in range(args.cases)]  # drawn for every K: the same cases whatever --arms
             if k not in args.arms or kind not in args.kinds:
                 continue
+            cases = [cases[i] for i in args.only] if args.only is not None else cases
             mu = np.array([c[0] for c in cases])
             cov = np.array([c[1] for c in cases])
             nu = np.array([c[2] for c in cases])
