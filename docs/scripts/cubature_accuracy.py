@@ -2,7 +2,7 @@
 
 ``python docs/scripts/cubature_accuracy.py [--cases 12] [--arms 3 4 5 6] [--kinds random regression singular]
 [--reference 16] [--shifts 8] [--method mixture|t] [--nodes 16] [--rows]
-[--caps 17 18] [--only 0 3]``
+[--caps 17 18] [--only 0 3] [--dof 4]``
 
 For K = 3..6 it draws scale matrices of three kinds, (a) random (A A' with rows scaled by
 exp(N(0, spread^2)), spread 0.3 / 1 / 2, nu from 1 to 1,000), (b) regression-like (the contrast
@@ -196,6 +196,7 @@ def main() -> None:
     ap.add_argument("--shifts", type=int, default=8)
     ap.add_argument("--rows", action="store_true", help="also print every case: nu, condition number, error, SE")
     ap.add_argument("--only", type=int, nargs="*", help="only these cases (indices; the others drawn all the same)")
+    ap.add_argument("--dof", type=int, help="every case's nu replaced by this")
     ap.add_argument("--caps", type=int, nargs="*", default=[],
                     help="also the errors with CAP = 2^c points for each c (with --rows; K = 6's rule beyond 2^16 "
                          "uses GENERATOR outside the sizes it was built for)")
@@ -211,6 +212,7 @@ def main() -> None:
             if k not in args.arms or kind not in args.kinds:
                 continue
             cases = [cases[i] for i in args.only] if args.only is not None else cases
+            cases = [(m, c, args.dof) for m, c, _ in cases] if args.dof else cases
             mu = np.array([c[0] for c in cases])
             cov = np.array([c[1] for c in cases])
             nu = np.array([c[2] for c in cases])
