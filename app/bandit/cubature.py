@@ -44,18 +44,19 @@ quantile, 8 random shifts of a 2^14-point lattice). K = 6 with ill-conditioned s
 (condition numbers 1e3 - 6e4), against a reference with standard errors of 1e-9 to 9e-7 there
 (the multivariate t as a normal scale mixture, the chi variable by Gauss-Legendre, each Gaussian
 orthant by separation of variables): within 1e-6 for nu >= 5 as measured (up to 6.2e-7; one nu =
-1000 row at 1.5e-6 with a reference standard error of 7e-7, unresolved); with nu <= 4 a row can
-be further off, up to 1.5e-5 measured (nu = 2, condition number 7e3; nu = 1: 1.3e-5). So the
-1e-6 holds at K = 6 for nu >= 5, and not for nu <= 4 once the condition number is about 1e3 or
-more. That error is the rule's own, not the tables' (the same rule with exact t functions is
-within 3e-8 of it), and more points do not remove it: the t integrand is rough there, and the
-rule at 2^17 - 2^19 points still leaves up to 3.2e-6 (an alternative, the chi variable
-integrated explicitly, is no better at comparable cost), so ``CAP`` stays 2^16. The tables' own
-error (the t CDF's linear interpolation, up to about 3e-7 here) is part of these figures. Unit
-tests (tests/core/test_cubature.py): K = 2 and 3 against the t CDF and adaptive quadrature,
-exchangeable arms up to K = 6 against a 2-D quadrature, within 1e-6; ill-conditioned K = 6 rows
-against the scale mixture (nu = 3, 10, 60 within 1e-6; a nu = 1 row, measured at 2.1e-6, within
-5e-6); Monte Carlo (10^6 draws) bounds gross errors. Arms are limited to ``MAX_ARMS``.
+1000 row at 1.5e-6 and 8.1e-7 in two runs, reference standard errors 7e-7 and 9e-7, unresolved);
+with nu <= 4 a row can be further off, up to 1.5e-5 measured (nu = 2, condition number 7e3; nu =
+1: 1.3e-5). So the 1e-6 holds at K = 6 for nu >= 5, and not for nu <= 4 once the condition
+number is about 1e3 or more. That error is the rule's own, not the tables' (the same rule with
+exact t functions is within 3e-8 of it), and more points do not remove it: the t integrand is
+rough there, and the rule at 2^17 - 2^19 points still leaves up to 3.2e-6 (an alternative, the
+chi variable integrated explicitly, is no better at comparable cost), so ``CAP`` stays 2^16. The
+tables' own error (the t CDF's linear interpolation, up to about 3e-7 here) is part of these
+figures. Unit tests (tests/core/test_cubature.py): K = 2 and 3 against the t CDF and adaptive
+quadrature, exchangeable arms up to K = 6 against a 2-D quadrature, within 1e-6; ill-conditioned
+K = 6 rows against the scale mixture (nu = 3, 10, 60 within 1e-6; a nu = 1 row, measured at
+2.1e-6, within 5e-6); Monte Carlo (10^6 draws) bounds gross errors. Arms are limited to
+``MAX_ARMS``.
 
 **The draw** ``contrast_draw`` (what the engine uses; it skips the probabilities): with the
 decision's posterior uniforms u_1..u_{K-1}, T_1 = Q_nu(u_1), T_k = s_k Q_{nu+k-1}(u_k) (s_k as
