@@ -370,6 +370,26 @@ def _fit_regression(oracle: RegressionOracle, state: State, group: int, min_play
     return out
 
 
+
+def _ridge_fit(a: list[list[Any]], rhs: list[Any], yty: Any, n_rows: Any, g_count: int, rel_tol: float
+               ) -> tuple[Any, list[Any], Any, Any]:
+    """Per group: the solution of the (lower-triangle) system ``a`` beta = ``rhs``, whether its
+    factor is usable, the residual variance s^2 = (y'y - rhs'beta)+ / (rows - q) and each
+    coefficient's variance s^2 (a^-1)_jj (g_count groups, q = len(rhs))."""
+    q = len(rhs)
+    low, ok = _cholesky(a, rel_tol)
+    beta = _backward(low, _forward(low, rhs))
+    inv_diag = []
+    for j in range(q):
+        e = [np.zeros(g_count) for _ in range(q)]
+        e[j] = np.ones(g_count)
+        z = _forward(low, e)
+        inv_diag.append(_dot(z, z))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        s2 = np.maximum(yty - _dot(rhs, beta), 0.0) / np.where(n_rows > q, n_rows - q, 1)
+        var = s2[:, None] * np.stack(inv_diag, axis=1)
+    return ok, beta, s2, var
+
 def _stacked(oracle: RegressionOracle, state: State, group: int, min_players: int) -> list[Prior | None]:
     """The prior of a group before its players have fits of their own: the fit of every player's
     rows stacked (X'X, X'y, y'y summed over the players) on the intercept and arm columns alone,
@@ -395,18 +415,8 @@ def _stacked(oracle: RegressionOracle, state: State, group: int, min_players: in
         for j in range(i + 1):
             a[i][j] = xtx[:, k] + (oracle.config.ridge if i == j and cols[i] >= icpt + lags else 0.0)
             k += 1
-    low, ok = _cholesky(a, oracle.REL_TOL)
-    rhs = [xty[:, j] for j in range(q)]
-    beta = _backward(low, _forward(low, rhs))
-    inv_diag = []
-    for j in range(q):
-        e = [np.zeros(g_count) for _ in range(q)]
-        e[j] = np.ones(g_count)
-        z = _forward(low, e)
-        inv_diag.append(_dot(z, z))
+    ok, beta, s2, var_j = _ridge_fit(a, [xty[:, j] for j in range(q)], yty, n_rows, g_count, oracle.REL_TOL)
     with np.errstate(divide="ignore", invalid="ignore"):
-        s2 = np.maximum(yty - _dot(rhs, beta), 0.0) / np.where(n_rows > q, n_rows - q, 1)
-        var_j = s2[:, None] * np.stack(inv_diag, axis=1)
         var_lag = s2 / oracle.config.ridge
     good = ok & (players >= min_players) & (n_rows > q) & (s2 > 0.0) & np.isfinite(s2)
     good &= (np.isfinite(var_j) & (var_j > 0.0)).all(axis=1) & np.isfinite(var_lag)

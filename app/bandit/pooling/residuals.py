@@ -34,8 +34,7 @@ from typing import Any
 import numpy as np
 
 from app.bandit.estimates import FloatArray, State
-from app.bandit.linalg import _backward, _cholesky, _dot, _forward
-from app.bandit.pooling.fit import _arm_sum, _dersimonian_laird, _last, _players_last, _psum
+from app.bandit.pooling.fit import _arm_sum, _dersimonian_laird, _last, _players_last, _psum, _ridge_fit
 from app.bandit.pooling.prior import Prior
 from app.bandit.regression import RegressionOracle
 
@@ -69,18 +68,9 @@ def fit_residuals(oracle: RegressionOracle, state: State, group: int, min_player
     mat: list[list[Any]] = [[np.zeros(0)] * p for _ in range(p)]
     for k, (i, j) in enumerate(oracle._tri):
         mat[i][j] = sxx[:, k] + (ridge if i == j and i >= 1 else 0.0)
-    low, ok = _cholesky(mat, oracle.REL_TOL)
-    rhs = [sxy[:, j] for j in range(p)]
-    b = _backward(low, _forward(low, rhs))
-    inv_diag = []
-    for j in range(p):
-        e = [np.zeros(g_count) for _ in range(p)]
-        e[j] = np.ones(g_count)
-        z = _forward(low, e)
-        inv_diag.append(_dot(z, z))
+    ok, b, s2, stacked_var = _ridge_fit(mat, [sxy[:, j] for j in range(p)], syy, n_rows, g_count,
+                                        oracle.REL_TOL)  # stacked_var (G, p)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        s2 = np.maximum(syy - _dot(rhs, b), 0.0) / np.where(n_rows > p, n_rows - p, 1)
-        stacked_var = s2[:, None] * np.stack(inv_diag, axis=1)  # (G, p)
         # --- each player's lag-adjusted residual sums per arm (the population's lags only)
         bl = {k: np.repeat(b[k], group) for k in lag_cols}
         sums, counts = [], []
