@@ -35,15 +35,22 @@ def test_identified_needs_the_regression_oracle_and_a_ridge() -> None:
 def test_identified_prior_round_trips_and_does_not_depend_on_the_order_of_players(lags: int) -> None:
     cfg = _config(lags=lags)
     for t in (1, 3, 20):  # the stacked prior (few rows), and the players' own fits
-        state = Policy(cfg).fold(*(x[:, :t] for x in _players(4, 120, 20, spread=0.2)))
-        prior = fit_prior(cfg, state)
-        assert prior is not None
-        assert Prior.from_json(prior.to_json()) == prior
-        again = fit_prior(cfg, _permute(state, np.random.default_rng(t).permutation(120)))
-        assert again is not None and again.to_json() == prior.to_json()
-        for g, p in enumerate(fit_priors(cfg, state, 40)):
-            alone = fit_prior(cfg, _permute(state, np.arange(g * 40, (g + 1) * 40)))
-            assert p is not None and alone is not None and p.to_json() == alone.to_json()
+        prior_invariances(cfg, t)
+
+
+def prior_invariances(cfg: BanditConfig, t: int) -> Prior:
+    """The prior of 120 players after ``t`` days: its JSON round trip, the same bits for the
+    players in another order, and each group of 40 as that group fitted alone. Returns it."""
+    state = Policy(cfg).fold(*(x[:, :t] for x in _players(4, 120, 20, spread=0.2)))
+    prior = fit_prior(cfg, state)
+    assert prior is not None
+    assert Prior.from_json(prior.to_json()) == prior
+    again = fit_prior(cfg, _permute(state, np.random.default_rng(t).permutation(120)))
+    assert again is not None and again.to_json() == prior.to_json()
+    for g, p in enumerate(fit_priors(cfg, state, 40)):
+        alone = fit_prior(cfg, _permute(state, np.arange(g * 40, (g + 1) * 40)))
+        assert p is not None and alone is not None and p.to_json() == alone.to_json()
+    return prior
 
 
 def test_the_stacked_prior_exists_from_the_second_day_and_fits_the_arms_alone() -> None:

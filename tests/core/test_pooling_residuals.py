@@ -9,10 +9,11 @@ import numpy as np
 import pydantic
 import pytest
 
-from app.bandit import BanditConfig, Estimate, Policy, Prior, fit_prior, fit_priors, player_key, player_keys
+from app.bandit import BanditConfig, Estimate, Policy, fit_prior, player_key, player_keys
 from app.bandit.config import KnowledgeGradientConfig
 from app.bandit.strategies import KnowledgeGradient
-from tests.core.test_pooling import _permute, _players
+from tests.core.test_pooling import _players
+from tests.core.test_pooling_regression import prior_invariances
 
 ARMS = (-0.2, -0.1, 0.0)
 ORACLE = {"kind": "regression", "lags": 1, "arm_effects": "indicator", "ridge": 1e-3, "padding": "skip",
@@ -58,15 +59,7 @@ def test_residuals_needs_indicator_effects_an_intercept_and_skip_padding() -> No
 def test_prior_round_trips_does_not_depend_on_the_order_of_players_and_fits_groups_alone(lags: int) -> None:
     cfg = _config(lags=lags)
     for t in (1, 2, 4, 20):  # the arms' means alone (no lagged rows yet), then the stacked fit
-        state = Policy(cfg).fold(*(x[:, :t] for x in _players(4, 120, 20, spread=0.2)))
-        prior = fit_prior(cfg, state)
-        assert prior is not None and prior.params["fit"] == "residuals"
-        assert Prior.from_json(prior.to_json()) == prior
-        again = fit_prior(cfg, _permute(state, np.random.default_rng(t).permutation(120)))
-        assert again is not None and again.to_json() == prior.to_json()
-        for g, p in enumerate(fit_priors(cfg, state, 40)):
-            alone = fit_prior(cfg, _permute(state, np.arange(g * 40, (g + 1) * 40)))
-            assert p is not None and alone is not None and p.to_json() == alone.to_json()
+        assert prior_invariances(cfg, t).params["fit"] == "residuals"
 
 
 def test_before_lagged_rows_the_prior_is_the_arms_pooled_means() -> None:
