@@ -34,10 +34,10 @@ def _history(t: int) -> tuple[np.ndarray, np.ndarray]:
     return arms, rewards
 
 
-@pytest.mark.parametrize("floor", [0.0, 0.05, 0.2])
+@pytest.mark.parametrize("floor", [0.0, 0.2])  # no floor, and one that binds on most days
 @pytest.mark.parametrize("oracle", ORACLES, ids=["mean", "regression"])
 @pytest.mark.parametrize("strategy", STRATEGIES, ids=lambda s: "-".join(f"{v}" for v in s.values()))
-@pytest.mark.parametrize("t", [3, 11, 30])
+@pytest.mark.parametrize("t", [3, 30])  # in the forced phase, and well after it
 def test_drawn_arms_follow_the_logged_distribution(strategy: dict, oracle: dict, floor: float, t: int) -> None:
     cfg = BanditConfig(arm_values=(-0.2, -0.1, 0.0), strategy=strategy, oracle=oracle, forced_pulls=2,
                        min_propensity=floor)

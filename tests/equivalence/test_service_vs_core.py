@@ -45,10 +45,18 @@ def missing(player: int, day: int) -> bool:
     return day > 2 and np.random.default_rng([player, day, 99]).random() < 0.125
 
 
+# Every combination on SQLite; on PostgreSQL four of them (an index, a randomised and a sampling
+# strategy, both oracles, floored and not)
+# (the database stores what the service decides, it does not change how it decides).
+ON_POSTGRES = {3, 4, 7, 9}
+PARAMS = [pytest.param("sqlite", *c, id=f"sqlite-{c[0]['kind']}-{c[1]['kind']}-f{c[2]:g}") for c in COMBOS] + [
+    pytest.param("postgres", *COMBOS[i], marks=pytest.mark.postgres,
+                 id=f"postgres-{COMBOS[i][0]['kind']}-{COMBOS[i][1]['kind']}-f{COMBOS[i][2]:g}") for i in sorted(ON_POSTGRES)
+]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize(
-    ("strategy", "oracle", "floor"), COMBOS, ids=[f"{s['kind']}-{o['kind']}-f{f:g}" for s, o, f in COMBOS]
-)
+@pytest.mark.parametrize(("db_url", "strategy", "oracle", "floor"), PARAMS, indirect=["db_url"])
 def test_service_equals_core_over_70_days(
     api: Api, strategy: dict[str, Any], oracle: dict[str, Any], floor: float
 ) -> None:

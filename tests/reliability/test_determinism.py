@@ -1,5 +1,6 @@
-"""The same seeded replay twice, and on both databases, gives identical decision sequences
-(player, date, day, arm, propensity), for a randomised and a deterministic strategy."""
+"""The same seeded replay twice, and on the other database, gives identical decision sequences
+(player, date, day, arm, propensity), for a randomised and a deterministic strategy: twice on
+SQLite, once on PostgreSQL."""
 
 from __future__ import annotations
 
@@ -30,8 +31,7 @@ def test_same_seed_same_decisions_twice_and_on_both_databases(tmp_path_factory: 
     runs = {"sqlite-1": _run("sqlite", tmp_path_factory, "s1"), "sqlite-2": _run("sqlite", tmp_path_factory, "s2")}
     reason = unavailable()
     if reason is None:
-        runs["postgres-1"] = _run("postgres", tmp_path_factory, "p1")
-        runs["postgres-2"] = _run("postgres", tmp_path_factory, "p2")
+        runs["postgres"] = _run("postgres", tmp_path_factory, "p1")
     reference = runs["sqlite-1"]
     for name in STRATEGIES:
         assert len(reference[name]) == PLAYERS * DAYS

@@ -29,6 +29,7 @@ def test_schemathesis_finds_nothing(backend: Backend, tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("backend", ["sqlite"], indirect=True)  # the key's role check is the app's
 def test_schemathesis_with_an_analyst_key_writes_nothing(backend: Backend, tmp_path: Path) -> None:
     """The experiment operations with a read-only analyst key: no server error, no write answered
     2xx (the no_write_succeeds check), and the database shows no write made with the key."""

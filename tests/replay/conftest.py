@@ -53,6 +53,15 @@ def replay_server_env() -> dict[str, str]:
     return {}
 
 
+# A replay test that proves what the database does not change (the decisions' bits) runs on one
+# database: ``on_sqlite`` or ``on_postgres`` overrides ``replay_server``'s two params. The suite
+# keeps PostgreSQL replays (the floored and Thompson cells, the pooled snapshots) beside the
+# SQLite ones, and every service test runs on both databases.
+on_sqlite = pytest.mark.parametrize("replay_server", ["sqlite"], indirect=True)
+on_postgres = pytest.mark.parametrize("replay_server", [pytest.param("postgres", marks=pytest.mark.postgres)],
+                                      indirect=True)
+
+
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
 def replay_server(request: pytest.FixtureRequest, replay_server_env: dict[str, str]) -> Iterator[ServerProcess]:
     """A uvicorn process (the replay tools' own launcher) on a SQLite file, and on a fresh database

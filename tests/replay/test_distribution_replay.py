@@ -1,5 +1,6 @@
 """Floored and posterior-sampling cells replayed through a live server (uvicorn on loopback, the
-server the replay tools start themselves), on SQLite and PostgreSQL: the engine agrees decision by
+server the replay tools start themselves) on a fresh PostgreSQL database, the suite's replay of the
+production database (the other replays run on SQLite): the engine agrees decision by
 decision on arms, propensities, every arm's probability and the reason."""
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from app.bandit import BanditConfig
 from sim.engine import Cell
 from sim.experiments import cell, simulator
 from sim.harness.server import ServerProcess
-from tests.replay.conftest import replay_matching_the_engine
+from tests.replay.conftest import on_postgres, replay_matching_the_engine
 
 PLAYERS = 3
 SEED = 20261216
@@ -37,6 +38,7 @@ def cells() -> list[Cell]:
 
 
 @pytest.mark.slow
+@on_postgres
 def test_replay_of_floored_and_thompson_cells_has_zero_mismatches(replay_server: ServerProcess) -> None:
     assert replay_server.url.startswith("http://127.0.0.1:")
     replayed = cells()

@@ -1,4 +1,6 @@
-"""The replay's field mode through a live server (uvicorn on loopback), on SQLite and PostgreSQL:
+"""The replay's field mode through a live server (uvicorn on loopback) on SQLite (the field
+endpoints on both databases are tests/service/test_delivery.py's, test_plans.py's and
+test_available.py's):
 unavailable arms, undelivered decisions (learnt and ignored) and offline spells with plans
 recorded afterwards. Every decision equals the engine's field model and the core's recomputation
 on its own basis, and every reward, delivery report and plan use is read back."""
@@ -13,7 +15,7 @@ from sim.engine import Cell
 from sim.experiments import cell, simulator
 from sim.field import Field
 from sim.harness.server import ServerProcess
-from tests.replay.conftest import replay_matching_the_engine
+from tests.replay.conftest import on_sqlite, replay_matching_the_engine
 
 PLAYERS = 4
 SEED = 20261219
@@ -29,6 +31,7 @@ def cells() -> list[Cell]:
 
 
 @pytest.mark.slow
+@on_sqlite
 def test_field_replay_has_zero_mismatches_and_loses_nothing(replay_server: ServerProcess) -> None:
     doc = replay_matching_the_engine(replay_server, cells(), PLAYERS, SEED)
     exercised = doc["faults"]["exercised"]

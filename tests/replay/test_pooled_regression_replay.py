@@ -1,5 +1,5 @@
 """The knowledge gradient over the regression oracle's pooled coefficients through the live API
-(a uvicorn process on loopback, SQLite and PostgreSQL): every decision equals the engine's cohort
+(a uvicorn process on loopback over SQLite): every decision equals the engine's cohort
 mode, the prior snapshot asked for at every virtual day's end. A module of its own, so that the
 suite's workers run it beside the other pooled replays."""
 
@@ -10,7 +10,7 @@ import pytest
 from sim.experiments import simulator
 from sim.harness.server import ServerProcess
 from sim.pooled import personalized_cell
-from tests.replay.conftest import replay_matching_the_engine
+from tests.replay.conftest import on_sqlite, replay_matching_the_engine
 
 SEED = 20261217
 
@@ -21,6 +21,7 @@ def replay_server_env() -> dict[str, str]:
 
 
 @pytest.mark.slow
+@on_sqlite
 def test_regression_personalizing_cell_has_zero_mismatches(replay_server: ServerProcess) -> None:
     """The knowledge gradient over the regression oracle's pooled coefficients (indicator arm
     effects relative to C, one lag, "identified" coefficients: the stacked prior from day 2),

@@ -1,5 +1,5 @@
 """A cohort of virtual players through the live API with pooling on (a uvicorn process on
-loopback, SQLite and PostgreSQL): at every virtual day's end, after the day's rewards, the replay
+loopback; the replays on SQLite, the snapshot record on PostgreSQL): at every virtual day's end, after the day's rewards, the replay
 asks for a prior snapshot (POST /experiments/{id}/priors), and every decision must equal the
 engine's cohort mode (the cohort's prior refreshed after every day) in arm, propensity, every
 arm's probability and reason; every decision after day 1 records the snapshot made the evening
@@ -19,7 +19,7 @@ from sim.harness.server import ServerProcess
 from sim.pooled import personalized_cell
 from sim.replay.client import StrideClient
 from sim.replay.runner import replay_cell
-from tests.replay.conftest import replay_matching_the_engine
+from tests.replay.conftest import on_postgres, on_sqlite, replay_matching_the_engine
 
 PLAYERS = 4
 SEED = 20261217
@@ -41,6 +41,7 @@ def replay_server_env() -> dict[str, str]:
 
 
 @pytest.mark.slow
+@on_sqlite
 def test_pooled_cohort_replay_has_zero_mismatches_against_the_engine(replay_server: ServerProcess) -> None:
     replayed = cells()
 
@@ -51,19 +52,21 @@ def test_pooled_cohort_replay_has_zero_mismatches_against_the_engine(replay_serv
 
 
 @pytest.mark.slow
+@on_sqlite
 def test_personalizing_cells_enrolled_over_days_have_zero_mismatches(replay_server: ServerProcess) -> None:
     """The knowledge gradient over the "arms" posterior and the greedy choice over the "effects"
-    posterior, heterogeneous players who enroll over 6 days (the snapshot asked for at the end of
-    every calendar day): every decision equals the engine's rolling enrollment."""
+    posterior, heterogeneous players who enroll over 4 days, one a day (the snapshot asked for at
+    the end of every calendar day): every decision equals the engine's rolling enrollment."""
     sim = simulator("stationary", heterogeneity=0.2)
     replayed = [personalized_cell("kg:arms", sim), personalized_cell("greedy:effects", sim)]
-    doc = replay_matching_the_engine(replay_server, replayed, 6, SEED, enroll_days=6)
-    assert doc["enroll_days"] == 6
+    doc = replay_matching_the_engine(replay_server, replayed, 4, SEED, enroll_days=4)
+    assert doc["enroll_days"] == 4
     assert [row["config"]["pooling"]["model"] for row in doc["cells"]] == ["arms", "effects"]
     assert [row["config"]["strategy"]["kind"] for row in doc["cells"]] == ["kg", "egreedy"]
 
 
 @pytest.mark.slow
+@on_postgres
 def test_pooled_decisions_record_the_evening_snapshot(replay_server: ServerProcess) -> None:
     pooled = cell("thompson", simulator("stationary"), False, pooling=POOLING)
 

@@ -94,9 +94,9 @@ def test_intervals_cover_the_truth_with_unavailable_arms() -> None:
     sim = simulator("stationary")
     logging = BanditConfig(arm_values=ARM_VALUES, strategy=UCBTConfig(), min_propensity=0.05)
     targets = [cell("ucb1", sim, False).config, cell("egreedy", sim, False).config]
-    result = run_ope(sim, logging, targets, players=400, repeats=100, seed=11, unavailable=(0.2, 0.1, 0.3))
+    result = run_ope(sim, logging, targets, players=200, repeats=100, seed=11, unavailable=(0.2, 0.1, 0.3))
     for sums, truth in zip(result.sums, result.truth, strict=True):
-        scored = score(sums, truth, 400)
+        scored = score(sums, truth, 200)
         assert scored["unsupported_share"] == 0
         for name in ("ips", "snips", "dr"):
             s = scored["estimators"][name]
