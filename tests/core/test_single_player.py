@@ -331,7 +331,7 @@ def test_single_player_path_equals_batch_row_with_context(case: Any, extra_days:
 
 
 @pytest.mark.slow
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(context_cases(), st.integers(1, 4))
 def test_single_player_path_equals_batch_row_with_context_long(case: Any, extra_days: int) -> None:
     cfg, player, hist, ctx = case

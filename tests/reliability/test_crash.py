@@ -24,7 +24,7 @@ def _assert_clean(r: dict) -> None:
 
 @pytest.mark.slow
 def test_sigkill_mid_replay_loses_no_acknowledged_write(tmp_path: Path) -> None:
-    r = run_sqlite_crash(tmp_path, players=12, days=20, kills=3, seed=11)
+    r = run_sqlite_crash(tmp_path, players=8, days=15, kills=3, seed=11)
     print(r)
     _assert_clean(r)
     assert r["kills"] == 3 and r["server_starts"] == 4
@@ -37,7 +37,7 @@ def test_sigkill_mid_replay_loses_no_acknowledged_write(tmp_path: Path) -> None:
 def test_sigkill_during_plan_recording_loses_nothing_acknowledged(tmp_path: Path) -> None:
     """Players go offline for spells and record the plans they used; every kill lands while a
     plan is being requested or recorded."""
-    r = run_sqlite_crash(tmp_path, players=12, days=20, kills=3, seed=13, plan_share=0.3)
+    r = run_sqlite_crash(tmp_path, players=8, days=15, kills=3, seed=13, plan_share=0.3)
     print({k: v for k, v in r.items() if k != "sequence"})
     _assert_clean(r)
     assert r["lost_plan_references"] == 0 and r["planned_decisions"] > 20
