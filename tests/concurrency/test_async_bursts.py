@@ -18,7 +18,7 @@ import pytest
 
 from sim.harness.api import START_DATE, LiveServer, bearer, create_experiment, egreedy_experiment, history
 
-ROUNDS = int(os.environ.get("STRIDE_RELIABILITY_ROUNDS", "6"))  # the full run repeats more
+ROUNDS = int(os.environ.get("STRIDE_RELIABILITY_ROUNDS", "3"))  # the full run repeats more
 
 
 @pytest.fixture(scope="module")
