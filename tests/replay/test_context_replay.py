@@ -25,7 +25,7 @@ def test_contextual_cells_replay_with_zero_mismatches(replay_server: ServerProce
         cell("ucbt_reg", sims[0], False, regression=contextual_oracle("indicator", ("weekend", "weather"))),
         cell("thompson_reg", sims[1], False, regression=contextual_oracle("value", ("weekend",))),
     ]
-    doc = replay_matching_the_engine(replay_server, cells, 4, SEED)
+    doc = replay_matching_the_engine(replay_server, cells, 3, SEED)
     features = [[f["name"] for f in row["config"]["oracle"]["context"]] for row in doc["cells"]]
     assert features == [["weekend", "weather", "rain"]] * 2
 

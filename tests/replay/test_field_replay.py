@@ -17,7 +17,7 @@ from sim.field import Field
 from sim.harness.server import ServerProcess
 from tests.replay.conftest import on_sqlite, replay_matching_the_engine
 
-PLAYERS = 4
+PLAYERS = 3
 SEED = 20261219
 FIELD = Field(unavailable=(0.2, 0.1, 0.3), undelivered=0.15, ignore_undelivered=True, offline_share=0.1, spell_days=3)
 

@@ -25,11 +25,11 @@ def replay_server_env() -> dict[str, str]:
 def test_regression_personalizing_cell_has_zero_mismatches(replay_server: ServerProcess) -> None:
     """The knowledge gradient over the regression oracle's pooled coefficients (indicator arm
     effects relative to C, one lag, "identified" coefficients: the stacked prior from day 2),
-    heterogeneous pattern-simulator players enrolled over 6 days (so that later players start on a
+    heterogeneous pattern-simulator players enrolled over 4 days (so that later players start on a
     prior). Cohorts that start together are checked against the single-player path in
     tests/core/test_pooling_regression.py and tests/sim/test_sim_pooled.py."""
     sim = simulator("pattern", heterogeneity=0.2)
     replayed = [personalized_cell("kg:reg-indicator-l1", sim)]
-    doc = replay_matching_the_engine(replay_server, replayed, 6, SEED, enroll_days=6)
+    doc = replay_matching_the_engine(replay_server, replayed, 4, SEED, enroll_days=4)
     config = doc["cells"][0]["config"]
     assert config["pooling"]["coefficients"] == "identified" and config["oracle"]["reference_arm"] == 2

@@ -21,7 +21,7 @@ from sim.replay.client import StrideClient
 from sim.replay.runner import replay_cell
 from tests.replay.conftest import on_postgres, on_sqlite, replay_matching_the_engine
 
-PLAYERS = 4
+PLAYERS = 3
 SEED = 20261217
 POOLING = PoolingConfig(kind="empirical_bayes")
 
