@@ -14,6 +14,10 @@ fi
 stamp=.venv/.stride-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e '.[dev]'
+  # pip would compile every installed module to bytecode on one core; compileall does the same
+  # (the same .pyc files) on every core, in about half the wall time.
+  .venv/bin/python -m pip install -q --no-compile -e '.[dev]'
+  site=$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
+  .venv/bin/python -m compileall -q -j 0 "$site" >/dev/null 2>&1 || true  # a few vendored files do not compile
   touch "$stamp"
 fi

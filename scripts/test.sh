@@ -11,6 +11,9 @@ if command -v pg_ctlcluster >/dev/null 2>&1 && ! pg_isready -q -h 127.0.0.1 -p 5
   pg_ctlcluster --skip-systemctl-redirect "$(ls /etc/postgresql | head -n 1)" main start || true
   for _ in $(seq 1 30); do pg_isready -q -h 127.0.0.1 -p 5432 && break; sleep 1; done
 fi
+# The suite starts about a hundred Python processes (servers, workers, CLIs); with bytecode caching
+# off (PYTHONDONTWRITEBYTECODE) each would compile the project's own modules again.
+unset PYTHONDONTWRITEBYTECODE
 export STRIDE_TEST_POSTGRES_URL=${STRIDE_TEST_POSTGRES_URL:-postgresql+psycopg://postgres@127.0.0.1:5432/test}
 .venv/bin/ruff check app sim tests docs/scripts
 .venv/bin/mypy app
