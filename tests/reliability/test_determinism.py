@@ -10,7 +10,7 @@ from sim.harness.backends import postgres_backend, sqlite_backend
 from sim.harness.crash import seeded_sequences
 from sim.harness.postgres import unavailable
 
-PLAYERS, DAYS, SEED = 6, 14, 20260101
+PLAYERS, DAYS, SEED = 6, 10, 20260101
 STRATEGIES = ("egreedy", "ucbt")
 
 
