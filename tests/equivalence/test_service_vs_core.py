@@ -45,14 +45,19 @@ def missing(player: int, day: int) -> bool:
     return day > 2 and np.random.default_rng([player, day, 99]).random() < 0.125
 
 
-# Every combination on SQLite; on PostgreSQL four of them (an index, a randomised and a sampling
-# strategy, both oracles, floored and not)
-# (the database stores what the service decides, it does not change how it decides).
-ON_POSTGRES = {3, 4, 7, 9}
-PARAMS = [pytest.param("sqlite", *c, id=f"sqlite-{c[0]['kind']}-{c[1]['kind']}-f{c[2]:g}") for c in COMBOS] + [
-    pytest.param("postgres", *COMBOS[i], marks=pytest.mark.postgres,
-                 id=f"postgres-{COMBOS[i][0]['kind']}-{COMBOS[i][1]['kind']}-f{COMBOS[i][2]:g}") for i in sorted(ON_POSTGRES)
-]
+# Every combination on SQLite; on PostgreSQL four of them: an index, a randomised and a sampling
+# strategy, both oracles, floored and not (the database stores what the service decides, it does
+# not change how it decides).
+ON_POSTGRES = (3, 4, 7, 9)
+
+
+def _case(db: str, combo: tuple[dict[str, Any], dict[str, Any], float]) -> Any:
+    strategy, oracle, floor = combo
+    marks = [pytest.mark.postgres] if db == "postgres" else []
+    return pytest.param(db, *combo, marks=marks, id=f"{db}-{strategy['kind']}-{oracle['kind']}-f{floor:g}")
+
+
+PARAMS = [_case("sqlite", c) for c in COMBOS] + [_case("postgres", COMBOS[i]) for i in ON_POSTGRES]
 
 
 @pytest.mark.slow
